@@ -1,0 +1,356 @@
+"""Rig and task configuration (TOML), validated on load.
+
+Every problem is reported as one line that names the file, the key, the value found and what was
+expected, so that an operator can fix a config without reading a traceback.
+
+The schema is written as dataclasses; each field's metadata says what a valid value is. The
+loader walks the TOML table against the dataclass, refuses unknown keys (a typo must not be
+silently ignored: ``contol_rate_hz`` would otherwise leave the default in place), checks types,
+ranges and choices, and builds the dataclass.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+PACKAGE_DIR = Path(__file__).resolve().parent
+DEFAULT_RIG = PACKAGE_DIR / "rigs" / "sim.toml"
+TASKS_DIR = REPO_ROOT / "tasks"
+
+
+class ConfigError(ValueError):
+    """A config file is wrong. ``str(err)`` is the one line shown to the user."""
+
+    def __init__(self, file: str | Path, key: str, value: Any, expected: str):
+        self.file, self.key, self.value, self.expected = str(file), key, value, expected
+        shown = "<missing>" if value is _MISSING else repr(value)
+        super().__init__(f"{file}: {key} = {shown}: expected {expected}")
+
+
+_MISSING = object()
+
+
+def spec(default: Any = dataclasses.MISSING, *, expected: str | None = None, choices=None,
+         min=None, max=None, length=None, default_factory=dataclasses.MISSING):
+    """A dataclass field with validation metadata."""
+    meta = {"expected": expected, "choices": choices, "min": min, "max": max, "length": length}
+    if default_factory is not dataclasses.MISSING:
+        return field(default_factory=default_factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+# ----------------------------------------------------------------------------------------------
+# Rig
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    kind: str = spec("sim", choices=("sim", "xarm"))
+    model: str = spec("xarm6", expected="'xarm6' or a path to a URDF file")
+    ip: str = spec("", expected="the arm controller's IP address (xarm only)")
+    home_q: tuple[float, ...] = spec(default_factory=lambda: (0.0, -0.6, -0.9, 0.0, 1.5, 0.0),
+                                     length=6, expected="6 joint angles in rad")
+    # Flange-to-tool transform: the end effector's grasp point, in the flange frame (m).
+    tool_offset_m: tuple[float, ...] = spec(default_factory=lambda: (0.0, 0.0, 0.0), length=3)
+    velocity_limit_rad_s: float = spec(3.14, min=0.01, max=3.14,
+                                       expected="a joint speed in rad/s within the xArm6's 3.14")
+    acceleration_limit_rad_s2: float = spec(20.0, min=0.1, max=20.0)
+
+
+@dataclass(frozen=True)
+class EndEffectorConfig:
+    kind: str = spec("leap", choices=("leap", "gripper", "vacuum"))
+    driver: str = spec("sim", choices=("sim", "dynamixel", "xarm"))
+    glove_map: str = spec("udcap_leap_right", expected="a glove map name or a path to a TOML map")
+    port: str = spec("/dev/ttyUSB0")
+
+
+@dataclass(frozen=True)
+class BodyInputConfig:
+    source: str = spec("scripted", choices=("scripted", "rebocap", "vmc", "replay"))
+    address: str = spec("127.0.0.1")
+    port: int = spec(39539, min=1, max=65535)
+    stall_timeout_ms: float = spec(100.0, min=1.0, max=10_000.0)
+    rate_hz: float = spec(60.0, min=1.0, max=1000.0)
+
+
+@dataclass(frozen=True)
+class HandInputConfig:
+    source: str = spec("scripted", choices=("scripted", "udcap", "replay"))
+    address: str = spec("127.0.0.1")
+    port: int = spec(5555, min=1, max=65535)
+    side: str = spec("right", choices=("left", "right"))
+    stall_timeout_ms: float = spec(100.0, min=1.0, max=10_000.0)
+    rate_hz: float = spec(100.0, min=1.0, max=1000.0)
+
+
+@dataclass(frozen=True)
+class PedalConfig:
+    kind: str = spec("scripted", choices=("scripted", "keyboard", "evdev"))
+    # three_switch: switch 0 = preview (hold), 1 = success, 2 = failure.
+    # single: hold = preview; a quick double tap = success, a triple tap = failure.
+    layout: str = spec("three_switch", choices=("three_switch", "single"))
+    tap_max_s: float = spec(0.25, min=0.05, max=2.0, expected="the longest press (s) read as a tap")
+    gesture_window_s: float = spec(0.6, min=0.1, max=5.0,
+                                   expected="the longest gap (s) between taps of one gesture")
+    device: str = spec("", expected="an evdev device path or vendor:product")
+    keyboard_fallback: bool = spec(True)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    name: str = spec(expected="a camera name (letters, digits, _)")
+    kind: str = spec("sim", choices=("sim", "realsense", "opencv"))
+    width: int = spec(640, min=16, max=4096)
+    height: int = spec(480, min=16, max=4096)
+    fps: float = spec(30.0, min=1.0, max=120.0)
+    jpeg_quality: int = spec(85, min=10, max=100)
+    serial: str = spec("")
+    fx: float = spec(600.0, min=1.0)
+    fy: float = spec(600.0, min=1.0)
+    # Simulated cameras only: where the camera is in the robot base frame (m).
+    position_m: tuple[float, ...] = spec(default_factory=lambda: (1.2, 0.0, 0.8), length=3)
+    look_at_m: tuple[float, ...] = spec(default_factory=lambda: (0.3, 0.0, 0.1), length=3)
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    """Operator wrist -> robot end effector: p_e = p_e0 + S R_bh (p_w - p_w0), R_e = R_bh R_w R_wt."""
+
+    scale: float = spec(1.0, min=0.05, max=10.0)
+    # Orientation of the human world frame (feet midpoint, SMPL-X axes: x left, y up, z forward)
+    # in the robot base frame, as roll/pitch/yaw in degrees (extrinsic xyz). The default says the
+    # operator faces the robot's +x with y up: human z -> robot x, human x -> robot y.
+    human_to_robot_rpy_deg: tuple[float, ...] = spec(default_factory=lambda: (90.0, 0.0, 90.0),
+                                                     length=3)
+    # Fixed rotation from the human wrist frame to the robot tool frame (deg).
+    wrist_to_tool_rpy_deg: tuple[float, ...] = spec(default_factory=lambda: (0.0, 90.0, 0.0),
+                                                    length=3)
+    lowpass_hz: float = spec(0.0, min=0.0, max=100.0, expected="a cutoff in Hz (0 = off)")
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    name: str = spec("sim")
+    control_rate_hz: float = spec(100.0, min=10.0, max=250.0,
+                                  expected="a control rate in Hz within 10..250 (xArm servo max)")
+    output_root: str = spec("datasets")
+    arm: ArmConfig = spec(default_factory=ArmConfig)
+    end_effector: EndEffectorConfig = spec(default_factory=EndEffectorConfig)
+    body: BodyInputConfig = spec(default_factory=BodyInputConfig)
+    hand_input: HandInputConfig = spec(default_factory=HandInputConfig)
+    pedal: PedalConfig = spec(default_factory=PedalConfig)
+    mapping: MappingConfig = spec(default_factory=MappingConfig)
+    cameras: tuple[CameraConfig, ...] = spec(default_factory=tuple)
+    source_file: str = spec("")
+
+
+# ----------------------------------------------------------------------------------------------
+# Task
+
+
+@dataclass(frozen=True)
+class Keyframe:
+    """One pose of the scripted operator, in the robot base frame relative to the start pose."""
+
+    t: float = spec(min=0.0, expected="a time in s from the episode start")
+    pos: tuple[float, ...] = spec(length=3, expected="a displacement [dx, dy, dz] in m")
+    rpy: tuple[float, ...] = spec(default_factory=lambda: (180.0, 0.0, 0.0), length=3,
+                                  expected="the tool orientation [roll, pitch, yaw] in deg")
+    grip: float = spec(0.0, min=0.0, max=1.0, expected="hand closure 0 (open) .. 1 (closed)")
+
+
+@dataclass(frozen=True)
+class PedalAction:
+    t: float = spec(min=0.0)
+    action: str = spec(choices=("press", "release", "success", "failure"))
+
+
+@dataclass(frozen=True)
+class SceneObject:
+    name: str = spec()
+    size_m: tuple[float, ...] = spec(length=3)
+    position_m: tuple[float, ...] = spec(length=3)
+    color: tuple[int, ...] = spec(default_factory=lambda: (200, 120, 60), length=3)
+
+
+@dataclass(frozen=True)
+class OperatorScript:
+    keyframes: tuple[Keyframe, ...] = spec(expected="a list of keyframes, t increasing, at least 2")
+    pedal: tuple[PedalAction, ...] = spec(default_factory=tuple)
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    name: str = spec()
+    instruction: str = spec(expected="the instruction text shown to the operator")
+    time_limit_s: float = spec(min=1.0, max=3600.0)
+    operator: OperatorScript = spec(expected="a scripted operator table [operator]")
+    episodes_per_condition: int = spec(10, min=1, max=1000)
+    scene: tuple[SceneObject, ...] = spec(default_factory=tuple)
+    source_file: str = spec("")
+
+
+# ----------------------------------------------------------------------------------------------
+# Loader
+
+
+def _describe(tp) -> str:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        return "a list"
+    if dataclasses.is_dataclass(tp):
+        return "a table"
+    return {float: "a number", int: "an integer", str: "a string", bool: "true or false"}.get(
+        tp, str(tp))
+
+
+def _convert(value: Any, tp, meta: dict, file, key: str):
+    expected = meta.get("expected")
+
+    def fail(what: str | None = None):
+        raise ConfigError(file, key, value, what or expected or _describe(tp))
+
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            fail(f"a table ({_describe(tp)})")
+        return _build(tp, value, file, key)
+    if origin is tuple:
+        if not isinstance(value, list):
+            fail()
+        (item_tp, _ellipsis) = typing.get_args(tp)
+        if meta.get("length") is not None and len(value) != meta["length"]:
+            fail(expected or f"a list of {meta['length']} values")
+        items = tuple(_convert(v, item_tp, {}, file, f"{key}[{i}]") for i, v in enumerate(value))
+        for i, v in enumerate(items):
+            _check_range(v, meta, file, f"{key}[{i}]", expected)
+        return items
+    if tp is bool:
+        if not isinstance(value, bool):
+            fail()
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            fail()
+    elif tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            fail()
+        value = float(value)
+        if not math.isfinite(value):
+            fail()
+    elif tp is str:
+        if not isinstance(value, str):
+            fail()
+    if meta.get("choices") is not None and value not in meta["choices"]:
+        fail("one of " + ", ".join(repr(c) for c in meta["choices"]))
+    _check_range(value, meta, file, key, expected)
+    return value
+
+
+def _check_range(value, meta, file, key, expected):
+    lo, hi = meta.get("min"), meta.get("max")
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            rng = f"{lo if lo is not None else '-inf'}..{hi if hi is not None else 'inf'}"
+            raise ConfigError(file, key, value, f"{expected or 'a value'} in {rng}")
+
+
+def _build(cls, table: dict, file, prefix: str = ""):
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for name in table:
+        if name not in fields or name == "source_file":
+            where = f"{prefix}.{name}" if prefix else name
+            raise ConfigError(file, where, table[name],
+                              f"no such key; known keys: {', '.join(k for k in fields if k != 'source_file')}")
+    kwargs = {}
+    for name, f in fields.items():
+        key = f"{prefix}.{name}" if prefix else name
+        if name in table:
+            tp = hints[name]
+            if isinstance(tp, types.UnionType):
+                tp = typing.get_args(tp)[0]
+            kwargs[name] = _convert(table[name], tp, dict(f.metadata), file, key)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ConfigError(file, key, _MISSING, f.metadata.get("expected") or _describe(hints[name]))
+    return cls(**kwargs)
+
+
+def _read_toml(path: Path) -> dict:
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(path, "<file>", str(path), "an existing TOML file") from None
+    except IsADirectoryError:
+        raise ConfigError(path, "<file>", str(path), "a TOML file, not a folder") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(path, "<syntax>", str(exc), "valid TOML") from None
+    except UnicodeDecodeError:
+        raise ConfigError(path, "<file>", "<binary>", "a UTF-8 TOML file") from None
+
+
+def load_rig(path: str | Path | None = None) -> RigConfig:
+    path = Path(path) if path else DEFAULT_RIG
+    table = _read_toml(path)
+    if "rig" in table:
+        # Top-level [rig] holds the scalar settings; the device sections stand beside it.
+        table = {**table.pop("rig"), **table}
+    cams = table.get("cameras")
+    names = [c.get("name") for c in cams] if isinstance(cams, list) else []
+    rig = _build(RigConfig, table, path)
+    if len(set(names)) != len(names):
+        raise ConfigError(path, "cameras.name", names, "unique camera names")
+    if rig.end_effector.kind == "leap" and rig.end_effector.driver == "xarm":
+        raise ConfigError(path, "end_effector.driver", "xarm", "'sim' or 'dynamixel' for a LEAP hand")
+    if rig.arm.kind == "xarm" and not rig.arm.ip:
+        raise ConfigError(path, "arm.ip", "", "the arm controller's IP address for kind = 'xarm'")
+    return dataclasses.replace(rig, source_file=str(path))
+
+
+def task_path(name_or_path: str) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        return p
+    return TASKS_DIR / f"{name_or_path}.toml"
+
+
+def known_tasks() -> list[str]:
+    return sorted(p.stem for p in TASKS_DIR.glob("*.toml"))
+
+
+def load_task(name_or_path: str) -> TaskConfig:
+    path = task_path(name_or_path)
+    if not path.exists():
+        raise ConfigError(path, "--task", name_or_path,
+                          "a known task (" + ", ".join(known_tasks()) + ") or a task TOML file")
+    table = _read_toml(path)
+    if "task" in table:
+        table = {**table.pop("task"), **table}
+    task = _build(TaskConfig, table, path)
+    kfs = task.operator.keyframes
+    if len(kfs) < 2:
+        raise ConfigError(path, "operator.keyframes", len(kfs), "at least 2 keyframes")
+    for i in range(1, len(kfs)):
+        if kfs[i].t <= kfs[i - 1].t:
+            raise ConfigError(path, f"operator.keyframes[{i}].t", kfs[i].t,
+                              f"a time after the previous keyframe's {kfs[i - 1].t}")
+    for i, p in enumerate(task.operator.pedal):
+        if p.t > task.time_limit_s:
+            raise ConfigError(path, f"operator.pedal[{i}].t", p.t,
+                              f"a time within the task's time limit {task.time_limit_s} s")
+    return dataclasses.replace(task, source_file=str(path))
+
+
+def to_dict(cfg) -> dict:
+    """A plain dict of a config (for MCAP metadata and the session manifest)."""
+    return dataclasses.asdict(cfg)

@@ -1,0 +1,291 @@
+"""One episode's control loop: a fixed-rate step that reads the newest inputs, runs teleop and the
+safety filter, drives the mode machine, sends at most one command, and logs everything.
+
+``EpisodeLoop.step(now_ns)`` is one cycle and does no waiting, so tests drive it directly with any
+pedal sequence; ``run_fixed_rate`` is the real-time scheduler around it (it measures the period
+error of every cycle and counts the cycles it had to skip).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from collect.devices.pedal import DISCARD, PREVIEW, STOP, Mark, OutcomeDecoder
+from collect.episode import log as L
+from collect.preview.align import JointInterpolationPlanner, PlanningError
+from collect.preview.modes import SEGMENT_KIND, Mode, ModeMachine, Transition
+from collect.teleop.safety import JointSafetyFilter
+
+ALIGN_TOL_RAD = 0.01
+
+
+@dataclass
+class EpisodeResult:
+    outcome: str  # success | failure | discarded | stopped
+    reason: str
+    start_ns: int
+    end_ns: int
+    mark_ns: int
+    segments: list[dict] = field(default_factory=list)
+
+    @property
+    def wall_s(self) -> float:
+        return (self.mark_ns - self.start_ns) / 1e9
+
+    @property
+    def included_s(self) -> float:
+        return sum(s["end_ns"] - s["start_ns"] for s in self.segments if not s["excluded"]) / 1e9
+
+
+class LoopTimer:
+    """Period error (lateness against the fixed schedule) and skipped cycles."""
+
+    def __init__(self, period_ns: int):
+        self.period_ns = period_ns
+        self.errors_ns: list[int] = []
+        self.missed = 0
+        self.first_ns: int | None = None
+        self.last_ns: int | None = None
+
+    def record(self, scheduled_ns: int, actual_ns: int):
+        self.errors_ns.append(actual_ns - scheduled_ns)
+        if self.first_ns is None:
+            self.first_ns = actual_ns
+        self.last_ns = actual_ns
+
+    def summary(self, since: int = 0) -> dict:
+        errs = np.asarray(self.errors_ns[since:], float) / 1e6
+        n = len(self.errors_ns)
+        span = (self.last_ns - self.first_ns) / 1e9 if n > 1 else 0.0
+        return {
+            "cycles": n, "missed_cycles": self.missed,
+            "rate_hz": (n - 1) / span if span > 0 else 0.0,
+            "period_err_p50_ms": float(np.percentile(errs, 50)) if len(errs) else 0.0,
+            "period_err_p99_ms": float(np.percentile(errs, 99)) if len(errs) else 0.0,
+            "period_err_max_ms": float(errs.max()) if len(errs) else 0.0,
+        }
+
+
+class EpisodeLoop:
+    def __init__(self, rig, pipeline, task, condition: str, log: L.EpisodeLog, status: dict | None = None):
+        self.rig, self.pipeline, self.task, self.log = rig, pipeline, task, log
+        cfg = rig.cfg
+        self.dt = 1.0 / cfg.control_rate_hz
+        self.modes = ModeMachine(preview_enabled=(condition == "preview"))
+        self.decoder = OutcomeDecoder(cfg.pedal.layout, cfg.pedal.tap_max_s, cfg.pedal.gesture_window_s)
+        kin = rig.kin
+        arm_lim = dict(lower=kin.lower, upper=kin.upper, velocity_limit=cfg.arm.velocity_limit_rad_s,
+                       acceleration_limit=cfg.arm.acceleration_limit_rad_s2, dt=self.dt)
+        ad = rig.adapter
+        ee_lim = dict(lower=ad.lower, upper=ad.upper, velocity_limit=rig.ee_velocity_limit,
+                      acceleration_limit=rig.ee_velocity_limit * 20, dt=self.dt)
+        self.arm_filter = JointSafetyFilter(**arm_lim)
+        self.ee_filter = JointSafetyFilter(**ee_lim)
+        # The virtual robot obeys the same limits, so the preview shows what the robot can do.
+        self.preview_arm_filter = JointSafetyFilter(**arm_lim)
+        self.preview_ee_filter = JointSafetyFilter(**ee_lim)
+        self.planner = JointInterpolationPlanner(cfg.arm.velocity_limit_rad_s,
+                                                 cfg.arm.acceleration_limit_rad_s2,
+                                                 rig.ee_velocity_limit, kin.lower, kin.upper)
+        self.body_stall_ns = int(cfg.body.stall_timeout_ms * 1e6)
+        self.glove_stall_ns = int(cfg.hand_input.stall_timeout_ms * 1e6)
+        self.time_limit_ns = int(task.time_limit_s * 1e9)
+        self.status = status if status is not None else {}
+        self.segments: list[dict] = []
+        self.commands_by_mode = {m: 0 for m in Mode}
+        self.stalled = False
+        self.stall_events = 0
+        self.result: EpisodeResult | None = None
+        self._last_body_seq = self._last_glove_seq = None
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def begin(self, now_ns: int) -> None:
+        rig = self.rig
+        self.start_ns = now_ns
+        rig.start_script(now_ns)
+        self.cmd_arm = rig.arm.read_q()
+        self.cmd_ee = rig.ee.read_q()
+        self.arm_filter.reset(self.cmd_arm)
+        self.ee_filter.reset(self.cmd_ee)
+        self.preview_arm, self.preview_ee = self.cmd_arm.copy(), self.cmd_ee.copy()
+        self.need_anchor = True
+        self.traj = None
+        self.seg_start = now_ns
+        self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "start"})
+        self._log_mode(Transition(now_ns, Mode.TELEOP, Mode.TELEOP, "episode start"))
+
+    def _log_mode(self, tr: Transition):
+        self.log.write(L.T_MODE, tr.t_ns, {"t_ns": tr.t_ns, "log_time_ns": self.log.log_time(tr.t_ns),
+                                           "mode": tr.dst.value, "previous": tr.src.value,
+                                           "reason": tr.reason})
+        self.log.write(L.T_EVENT, tr.t_ns, {"t_ns": tr.t_ns, "event": "mode", "mode": tr.dst.value,
+                                            "reason": tr.reason})
+
+    def _close_segment(self, end_ns: int, mode: Mode):
+        if end_ns <= self.seg_start and self.segments:
+            return
+        kind = SEGMENT_KIND[mode]
+        seg = {"index": len(self.segments), "kind": kind, "start_ns": self.seg_start,
+               "end_ns": end_ns, "excluded": kind == "preview"}
+        self.segments.append(seg)
+        self.log.write(L.T_SEGMENT, end_ns, seg)
+        self.seg_start = end_ns
+
+    def _transition(self, tr: Transition | None):
+        if tr is None:
+            return
+        self._close_segment(tr.t_ns, tr.src)
+        self._log_mode(tr)
+        if tr.dst is Mode.PREVIEW:
+            # The virtual robot starts where the real one was last told to be.
+            self.preview_arm, self.preview_ee = self.cmd_arm.copy(), self.cmd_ee.copy()
+            self.preview_arm_filter.reset(self.preview_arm)
+            self.preview_ee_filter.reset(self.preview_ee)
+            self.traj = None
+        elif tr.dst is Mode.ALIGN:
+            try:
+                self.traj = self.planner.plan(self.cmd_arm, self.preview_arm, self.cmd_ee, self.preview_ee)
+            except PlanningError as exc:
+                self.log.write(L.T_EVENT, tr.t_ns, {"t_ns": tr.t_ns, "event": "align_failed",
+                                                    "reason": str(exc)})
+                self.status["message"] = f"align failed: {exc}"
+                self._transition(self.modes.align_failed(tr.t_ns, str(exc)))
+                return
+            self.align_start = tr.t_ns
+            # The robot has been holding still through the preview: restart the filter at rest.
+            self.arm_filter.reset(self.cmd_arm)
+            self.ee_filter.reset(self.cmd_ee)
+            self.log.write(L.T_ALIGN, tr.t_ns, {"duration_s": self.traj.duration_s, "planner": "joint-interpolation",
+                                                "waypoints": self.traj.waypoints()})
+        elif tr.dst is Mode.TELEOP:
+            self.need_anchor = True
+            self.traj = None
+
+    def finish(self, now_ns: int, outcome: str, reason: str, mark_ns: int | None = None) -> EpisodeResult:
+        self._close_segment(now_ns, self.modes.mode)
+        self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "outcome", "outcome": outcome,
+                                           "reason": reason})
+        self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "end"})
+        self.result = EpisodeResult(outcome, reason, self.start_ns, now_ns,
+                                    mark_ns if mark_ns is not None else now_ns, list(self.segments))
+        return self.result
+
+    # -- one cycle -----------------------------------------------------------------------------
+    def step(self, now_ns: int) -> EpisodeResult | None:
+        rig, log = self.rig, self.log
+        mark: Mark | None = None
+        for ev in rig.pedal.poll():
+            log.write(L.T_PEDAL, ev.t_ns, {"t_ns": ev.t_ns, "switch": ev.switch, "pressed": ev.pressed})
+            if ev.switch == STOP and ev.pressed:
+                return self.finish(now_ns, "stopped", "operator stopped the session")
+            if ev.switch == DISCARD and ev.pressed:
+                return self.finish(now_ns, "discarded", "operator discarded the take")
+            mark = mark or self.decoder.feed(ev)
+            if ev.switch == PREVIEW:
+                self._transition(self.modes.pedal(ev.pressed, ev.t_ns))
+        mark = mark or self.decoder.tick(now_ns)
+        if mark is not None:
+            return self.finish(now_ns, mark.outcome, f"marked by {mark.via}", mark.t_ns)
+        if now_ns - self.start_ns >= self.time_limit_ns:
+            return self.finish(now_ns, "failure", f"timeout after {self.task.time_limit_s:g} s")
+
+        body, glove = rig.body.latest(), rig.hand.latest()
+        self._log_inputs(body, glove)
+        stalled = (body is None or now_ns - body.t_ns > self.body_stall_ns
+                   or glove is None or now_ns - glove.t_ns > self.glove_stall_ns)
+        if stalled != self.stalled:
+            self.stalled = stalled
+            self.stall_events += stalled
+            log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "stall" if stalled else "stall_end"})
+            if stalled:
+                # Hold where the arm is, and command from there when the stream comes back.
+                rig.arm.hold()
+                self.cmd_arm = rig.arm.read_q()
+                self.arm_filter.reset(self.cmd_arm)
+        mode = self.modes.mode
+        if not stalled:
+            if mode is Mode.TELEOP:
+                if self.need_anchor:
+                    self.pipeline.anchor(body, self.cmd_arm)
+                    self.need_anchor = False
+                tg = self.pipeline.step(body, glove, self.cmd_arm)
+                self._log_target(now_ns, tg, mode)
+                self._send(now_ns, tg.arm_q, tg.ee_q, mode)
+            elif mode is Mode.PREVIEW:
+                tg = self.pipeline.step(body, glove, self.preview_arm)
+                self._log_target(now_ns, tg, mode)
+                self.preview_arm = self.preview_arm_filter(tg.arm_q)
+                self.preview_ee = self.preview_ee_filter(tg.ee_q)
+                pos, _ = rig.kin.fk(self.preview_arm)
+                log.write(L.T_PREVIEW, now_ns, {"arm_q": self.preview_arm, "ee_q": self.preview_ee, "ee_pos": pos})
+        if mode is Mode.ALIGN and self.traj is not None:
+            # The operator may move freely meanwhile; the robot follows the planned path only.
+            t = (now_ns - self.align_start) / 1e9
+            qa, qe = self.traj.sample(t)
+            self._send(now_ns, qa, qe, mode)
+            if t >= self.traj.duration_s and np.max(np.abs(self.cmd_arm - self.traj.arm_to)) < ALIGN_TOL_RAD:
+                self._transition(self.modes.align_arrived(now_ns))
+
+        arm_q, ee_q = rig.arm.read_q(), rig.ee.read_q()
+        pos, _ = rig.kin.fk(arm_q)
+        log.write(L.T_STATE, now_ns, {"arm_q": arm_q, "ee_q": ee_q, "ee_pos": pos})
+        self.status.update(mode=self.modes.mode.value, elapsed_s=(now_ns - self.start_ns) / 1e9,
+                           stalled=stalled)
+        return None
+
+    def _send(self, now_ns, arm_q, ee_q, mode: Mode):
+        self.cmd_arm = self.arm_filter(arm_q)
+        self.cmd_ee = self.ee_filter(ee_q)
+        sent_arm = self.rig.arm.send_q(self.cmd_arm)
+        sent_ee = self.rig.ee.send_q(self.cmd_ee)
+        self.commands_by_mode[mode] += 1
+        self.log.write(L.T_COMMAND, now_ns, {"arm_q": sent_arm, "ee_q": sent_ee, "mode": mode.value})
+
+    def _log_target(self, now_ns, tg, mode: Mode):
+        self.log.write(L.T_TARGET, now_ns, {
+            "arm_q": tg.arm_q, "ee_q": tg.ee_q, "ee_pos": tg.ee_pos,
+            "ee_quat_xyzw": Rotation.from_matrix(tg.ee_rot).as_quat(), "ik_ok": tg.ik_ok,
+            "mode": mode.value})
+
+    def _log_inputs(self, body, glove):
+        if body is not None and body.seq != self._last_body_seq:
+            self._last_body_seq = body.seq
+            self.log.write(L.T_BODY, body.t_ns, {"t_ns": body.t_ns, "seq": body.seq,
+                                                 "local_rotvec": body.local_rotvec.ravel(),
+                                                 "root_trans": body.root_trans})
+        if glove is not None and glove.seq != self._last_glove_seq:
+            self._last_glove_seq = glove.seq
+            self.log.write(L.T_GLOVE, glove.t_ns, {"t_ns": glove.t_ns, "seq": glove.seq,
+                                                   "side": glove.side, "values_deg": glove.values_deg})
+
+
+def run_fixed_rate(loop: EpisodeLoop, clock, rate_hz: float, timer: LoopTimer, on_second=None) -> EpisodeResult:
+    """Run ``loop.step`` on a fixed schedule until the episode ends."""
+    period = int(1e9 / rate_hz)
+    t_next = clock.now_ns()
+    loop.begin(t_next)
+    next_report = t_next + 1_000_000_000
+    while True:
+        try:
+            clock.sleep_until(t_next)
+            now = clock.now_ns()
+            timer.record(t_next, now)
+            result = loop.step(now)
+        except KeyboardInterrupt:
+            # Ctrl+C ends the episode cleanly: segments closed, outcome written, file finished.
+            return loop.finish(clock.now_ns(), "stopped", "interrupted (Ctrl+C)")
+        if result is not None:
+            return result
+        t_next += period
+        after = clock.now_ns()
+        if after > t_next + period:
+            # Overran by more than a period: skip the slots that are already gone.
+            skipped = (after - t_next) // period
+            timer.missed += int(skipped)
+            t_next += int(skipped) * period
+        if on_second is not None and now >= next_report:
+            on_second(now)
+            next_report += 1_000_000_000

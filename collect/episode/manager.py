@@ -1,0 +1,220 @@
+"""Sessions and episodes: numbering, reset, run, outcome, manifest, discard / re-record.
+
+Layout: ``<out>/<session>/session.json`` and ``<out>/<session>/<task>/episode_NNN.mcap``.
+The manifest is rewritten atomically (temp file + rename) at every change, so a crash leaves the
+previous complete manifest. Episode files are created exclusively and never overwritten; a
+discarded take is renamed ``episode_NNN.discarded-K.mcap`` (kept, never deleted) and its number is
+used again by the next take, so kept episodes stay numbered 0, 1, 2, ... without gaps.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import re
+import socket
+from dataclasses import dataclass
+from pathlib import Path
+
+from collect import __version__
+from collect.clock import wall_ns
+from collect.config import to_dict
+from collect.episode import log as L
+from collect.episode.loop import EpisodeLoop, EpisodeResult, LoopTimer, run_fixed_rate
+
+EPISODE_RE = re.compile(r"^episode_(\d{3,})\.mcap$")
+MANIFEST = "session.json"
+
+
+class OutputError(RuntimeError):
+    pass
+
+
+def _atomic_write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as fh:
+        json.dump(data, fh, indent=2)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def check_writable(folder: Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise OutputError(f"cannot write to output folder {folder}: {exc.strerror or exc}") from None
+
+
+@dataclass
+class Session:
+    root: Path
+    manifest: dict
+
+    @classmethod
+    def open(cls, out: Path, name: str | None, operator: str, condition: str, rig_cfg) -> "Session":
+        check_writable(out)
+        if name is None:
+            stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+            name = f"{stamp}_{operator}_{condition}"
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
+            raise OutputError(f"session name {name!r}: use letters, digits, '_', '-', '.'")
+        root = out / name
+        path = root / MANIFEST
+        if path.exists():
+            try:
+                manifest = json.loads(path.read_text())
+            except json.JSONDecodeError as exc:
+                raise OutputError(f"{path}: unreadable session manifest ({exc})") from None
+            if manifest.get("operator") != operator or manifest.get("condition") != condition:
+                raise OutputError(f"{path}: session belongs to operator {manifest.get('operator')!r}, "
+                                  f"condition {manifest.get('condition')!r}; start a new session")
+        else:
+            check_writable(root)
+            manifest = {"session": name, "operator": operator, "condition": condition,
+                        "created_wall_ns": wall_ns(), "host": socket.gethostname(),
+                        "collect_version": __version__, "rig": to_dict(rig_cfg), "episodes": []}
+        s = cls(root, manifest)
+        s.save()
+        return s
+
+    @property
+    def name(self) -> str:
+        return self.manifest["session"]
+
+    def save(self) -> None:
+        _atomic_write_json(self.root / MANIFEST, self.manifest)
+
+    def next_index(self, task: str) -> int:
+        folder = self.root / task
+        used = [int(m.group(1)) for p in folder.glob("episode_*.mcap") if (m := EPISODE_RE.match(p.name))]
+        return max(used) + 1 if used else 0
+
+    def entry(self, task: str, index: int) -> dict | None:
+        for e in self.manifest["episodes"]:
+            if e["task"] == task and e["index"] == index and e["status"] != "discarded":
+                return e
+        return None
+
+    def discard(self, task: str, index: int, reason: str) -> Path:
+        """Rename an episode file aside (kept) and free its number for the next take."""
+        path = self.root / task / f"episode_{index:03d}.mcap"
+        if not path.exists():
+            raise OutputError(f"{path}: no such episode")
+        k = 1
+        while (target := path.with_name(f"episode_{index:03d}.discarded-{k}.mcap")).exists():
+            k += 1
+        os.replace(path, target)
+        e = self.entry(task, index)
+        if e is not None:
+            e.update(status="discarded", file=str(target.relative_to(self.root)), discard_reason=reason)
+        self.save()
+        return target
+
+
+def _camera_messages(log: L.EpisodeLog, cam, t_ns):
+    from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+
+    K = cam.intrinsics
+    msg = CameraCalibration(frame_id=cam.name, width=K.width, height=K.height,
+                            distortion_model="plumb_bob", D=list(K.distortion),
+                            K=[K.fx, 0, K.cx, 0, K.fy, K.cy, 0, 0, 1],
+                            R=[1, 0, 0, 0, 1, 0, 0, 0, 1],
+                            P=[K.fx, 0, K.cx, 0, 0, K.fy, K.cy, 0, 0, 0, 1, 0])
+    msg.timestamp.FromNanoseconds(log.log_time(t_ns))
+    log.write_proto(L.calibration_topic(cam.name), t_ns, msg)
+
+
+def _image_sink(log: L.EpisodeLog, camera: str):
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+
+    topic = L.image_topic(camera)
+
+    def sink(frame) -> bool:
+        if frame.jpeg is None:
+            return False
+        msg = CompressedImage(frame_id=camera, data=frame.jpeg, format="jpeg")
+        msg.timestamp.FromNanoseconds(log.log_time(frame.t_ns))
+        return log.write_image(topic, frame.t_ns, msg)
+
+    return sink
+
+
+class EpisodeManager:
+    def __init__(self, session: Session, rig, task, condition: str, status: dict | None = None):
+        self.session, self.rig, self.task, self.condition = session, rig, task, condition
+        self.status = status if status is not None else {}
+        self.pipeline = rig.new_pipeline()
+
+    def record_one(self) -> tuple[EpisodeResult, Path, dict]:
+        rig, task, session = self.rig, self.task, self.session
+        clock = rig.clock
+        index = session.next_index(task.name)
+        folder = session.root / task.name
+        check_writable(folder)
+        path = folder / f"episode_{index:03d}.mcap"
+        entry = {"task": task.name, "index": index, "file": str(path.relative_to(session.root)),
+                 "status": "recording", "started_wall_ns": wall_ns()}
+        session.manifest["episodes"].append(entry)
+        session.save()
+
+        self.status.update(task=task.name, episode=index, mode="RESET", elapsed_s=0.0)
+        t0 = clock.now_ns()
+        rig.reset_episode()
+        log = L.EpisodeLog(path, clock)
+        log.metadata("session", {k: v for k, v in session.manifest.items() if k not in ("episodes", "rig")})
+        log.metadata("task", to_dict(task))
+        log.metadata("rig", to_dict(rig.cfg))
+        log.metadata("episode", {"index": index, "task": task.name, "condition": self.condition,
+                                 "operator": session.manifest["operator"],
+                                 "control_rate_hz": rig.cfg.control_rate_hz, "clock_speed": clock.speed,
+                                 "pedal": rig.pedal.description, "instruction": task.instruction})
+        for cam in rig.cameras:
+            _camera_messages(log, cam, t0)
+            cam.reset_counters()
+            cam.set_sink(_image_sink(log, cam.name))
+        log.write(L.T_EVENT, t0, {"t_ns": t0, "event": "reset", "home_q": list(rig.cfg.arm.home_q)})
+
+        loop = EpisodeLoop(rig, self.pipeline, task, self.condition, log, self.status)
+        timer = LoopTimer(int(1e9 / rig.cfg.control_rate_hz))
+        last = {"i": 0}
+
+        def per_second(now):
+            s = timer.summary(since=last["i"])
+            last["i"] = len(timer.errors_ns)
+            s["dropped_frames"] = sum(c.dropped for c in rig.cameras) + log.dropped_images
+            log.write(L.T_LOOP, now, s)
+            self.status.update(rate_hz=s["rate_hz"], dropped=s["dropped_frames"])
+
+        try:
+            result = run_fixed_rate(loop, clock, rig.cfg.control_rate_hz, timer, per_second)
+        finally:
+            for cam in rig.cameras:
+                cam.set_sink(None)
+        summary = timer.summary()
+        summary["dropped_frames"] = sum(c.dropped for c in rig.cameras) + log.dropped_images
+        summary["camera_frames"] = {c.name: c.delivered for c in rig.cameras}
+        summary["stall_events"] = loop.stall_events
+        summary["ik_failures"] = self.pipeline.ik_failures
+        summary["commands_by_mode"] = {m.value: n for m, n in loop.commands_by_mode.items()}
+        log.write(L.T_LOOP, result.end_ns, {**summary, "final": True})
+        outcome = {"outcome": result.outcome, "reason": result.reason,
+                   "start_ns": result.start_ns, "mark_ns": result.mark_ns, "end_ns": result.end_ns,
+                   "wall_time_s": result.wall_s, "included_time_s": result.included_s,
+                   "segments": len(result.segments),
+                   "excluded_segments": sum(s["excluded"] for s in result.segments)}
+        log.metadata("outcome", outcome)
+        log.metadata("loop", summary)
+        log.close()
+        entry.update(status="recorded", outcome=result.outcome, reason=result.reason,
+                     wall_time_s=result.wall_s, included_time_s=result.included_s,
+                     loop_rate_hz=summary["rate_hz"], missed_cycles=summary["missed_cycles"],
+                     dropped_frames=summary["dropped_frames"], bytes=path.stat().st_size)
+        session.save()
+        if result.outcome == "discarded":
+            session.discard(task.name, index, result.reason)
+        return result, path, summary

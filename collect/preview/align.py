@@ -1,0 +1,69 @@
+"""Align: move the real robot to the last preview configuration.
+
+This is the backbone's planner: a minimum-jerk joint-space interpolation timed so that no joint
+exceeds its velocity or acceleration limit. The align issue replaces it with OMPL + toppra behind
+the same ``Planner`` interface (plan -> trajectory with ``duration_s`` and ``sample(t)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+# Minimum-jerk profile s(u) = 10u^3 - 15u^4 + 6u^5: peak ds/du = 1.875, peak d2s/du2 = 5.7735.
+_PEAK_VEL = 1.875
+_PEAK_ACC = 5.7735
+
+
+def _min_jerk(u: float) -> float:
+    u = min(1.0, max(0.0, u))
+    return u ** 3 * (10 - 15 * u + 6 * u * u)
+
+
+class Trajectory(Protocol):
+    duration_s: float
+
+    def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+@dataclass
+class JointTrajectory:
+    arm_from: np.ndarray
+    arm_to: np.ndarray
+    ee_from: np.ndarray
+    ee_to: np.ndarray
+    duration_s: float
+
+    def sample(self, t_s: float):
+        s = _min_jerk(t_s / self.duration_s) if self.duration_s > 0 else 1.0
+        return (self.arm_from + s * (self.arm_to - self.arm_from),
+                self.ee_from + s * (self.ee_to - self.ee_from))
+
+    def waypoints(self, n: int = 20) -> list[list[float]]:
+        return [self.sample(self.duration_s * i / (n - 1))[0].tolist() for i in range(n)]
+
+
+class PlanningError(RuntimeError):
+    pass
+
+
+class JointInterpolationPlanner:
+    def __init__(self, arm_vmax, arm_amax, ee_vmax, lower, upper, margin: float = 1.05):
+        self.arm_vmax, self.arm_amax, self.ee_vmax = arm_vmax, arm_amax, ee_vmax
+        self.lower, self.upper, self.margin = np.asarray(lower), np.asarray(upper), margin
+
+    def plan(self, arm_from, arm_to, ee_from, ee_to) -> JointTrajectory:
+        arm_from, arm_to = np.asarray(arm_from, float), np.asarray(arm_to, float)
+        ee_from, ee_to = np.asarray(ee_from, float), np.asarray(ee_to, float)
+        if not (np.all(np.isfinite(arm_to)) and np.all(np.isfinite(ee_to))):
+            raise PlanningError("goal is not finite")
+        if np.any(arm_to < self.lower - 1e-9) or np.any(arm_to > self.upper + 1e-9):
+            raise PlanningError("goal outside the joint limits")
+        d = np.abs(arm_to - arm_from)
+        t_vel = _PEAK_VEL * d.max(initial=0.0) / np.min(self.arm_vmax)
+        t_acc = np.sqrt(_PEAK_ACC * d.max(initial=0.0) / np.min(self.arm_amax))
+        t_ee = _PEAK_VEL * np.abs(ee_to - ee_from).max(initial=0.0) / self.ee_vmax
+        duration = self.margin * max(t_vel, t_acc, t_ee)
+        return JointTrajectory(arm_from, arm_to, ee_from, ee_to, float(duration))

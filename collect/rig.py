@@ -1,0 +1,126 @@
+"""Build a rig's objects from its config: arm, end effector, input sources, pedal, cameras.
+
+The CLI wires; nothing here runs a loop. Drivers for real hardware (xArm, Dynamixel, RealSense,
+evdev, Rebocap / VMC, UDCAP) plug in behind the same interfaces; a config naming one that this
+build does not provide yet fails at start with a clear message, never half-way through a session.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from collect.config import ConfigError, RigConfig, TaskConfig
+from collect.devices.camera import SimCamera
+from collect.devices.pedal import MergedPedal, ScriptedPedal, TerminalKeys
+from collect.robots.models import LEAP_VELOCITY, ArmKinematics
+from collect.robots.sim import SimArm, SimEndEffector
+from collect.sim.operator import ScriptedBodySource, ScriptedHandSource, ScriptedOperator
+from collect.sim.scene import SimScene, intrinsics_of, look_at
+from collect.teleop.hand import make_adapter
+from collect.teleop.pipeline import TeleopPipeline
+from collect.teleop.skeleton import Skeleton
+from collect.teleop.wrist import WristMapper
+
+NOT_YET = "is not available in this build yet (real drivers arrive with the hardware issue)"
+
+
+@dataclass
+class Rig:
+    cfg: RigConfig
+    clock: object
+    kin: ArmKinematics
+    adapter: object
+    arm: object
+    ee: object
+    body: object
+    hand: object
+    pedal: object
+    cameras: list = field(default_factory=list)
+    operator: ScriptedOperator | None = None
+    scripted_pedal: ScriptedPedal | None = None
+    ee_velocity_limit: float = LEAP_VELOCITY
+
+    def new_pipeline(self) -> TeleopPipeline:
+        return TeleopPipeline(Skeleton(), WristMapper(self.cfg.mapping), self.kin, self.adapter,
+                              self.cfg.hand_input.side)
+
+    def reset_episode(self) -> None:
+        """Reset to home before a new episode (the sim rig places its joints there)."""
+        home = np.asarray(self.cfg.arm.home_q, float)
+        if isinstance(self.arm, SimArm):
+            self.arm.teleport(home)
+            self.ee.teleport(self.adapter.open_q)
+
+    def start_script(self, t0_ns: int) -> None:
+        """The scripted operator (sim) starts its motion and pedal actions at the episode start."""
+        if self.operator is not None:
+            self.operator.restart(t0_ns)
+        if self.scripted_pedal is not None:
+            self.scripted_pedal.restart(t0_ns)
+
+    def start_cameras(self) -> None:
+        for cam in self.cameras:
+            cam.start()
+
+    def close(self) -> None:
+        for cam in self.cameras:
+            cam.stop()
+        for dev in (self.pedal, self.body, self.hand, self.arm, self.ee):
+            try:
+                dev.close()
+            except Exception:
+                pass
+
+
+def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True) -> Rig:
+    src = cfg.source_file or "<rig>"
+    try:
+        kin = ArmKinematics.from_config(cfg.arm.model, cfg.arm.tool_offset_m)
+    except (FileNotFoundError, ValueError) as exc:
+        raise ConfigError(src, "arm.model", cfg.arm.model, f"a loadable arm model ({exc})") from None
+    try:
+        adapter = make_adapter(cfg.end_effector.kind, cfg.end_effector.glove_map)
+    except ValueError as exc:
+        raise ConfigError(src, "end_effector.glove_map", cfg.end_effector.glove_map, str(exc)) from None
+    ee_vmax = LEAP_VELOCITY if adapter.kind == "leap" else 2.0
+
+    if cfg.arm.kind != "sim":
+        raise ConfigError(src, "arm.kind", cfg.arm.kind, f"'sim': the '{cfg.arm.kind}' driver {NOT_YET}")
+    if cfg.end_effector.driver != "sim":
+        raise ConfigError(src, "end_effector.driver", cfg.end_effector.driver, f"'sim': that driver {NOT_YET}")
+    arm = SimArm(kin.joint_names, cfg.arm.home_q, kin.lower, kin.upper, cfg.arm.velocity_limit_rad_s, clock)
+    ee = SimEndEffector(adapter.kind, adapter.dof, adapter.open_q, adapter.lower, adapter.upper, ee_vmax, clock)
+
+    operator = None
+    if cfg.body.source == "scripted" or cfg.hand_input.source == "scripted":
+        operator = ScriptedOperator(task.operator.keyframes, Skeleton(), WristMapper(cfg.mapping),
+                                    cfg.body.rate_hz, cfg.hand_input.rate_hz)
+    if cfg.body.source != "scripted":
+        raise ConfigError(src, "body.source", cfg.body.source, f"'scripted': that source {NOT_YET}")
+    if cfg.hand_input.source != "scripted":
+        raise ConfigError(src, "hand_input.source", cfg.hand_input.source, f"'scripted': that source {NOT_YET}")
+    body = ScriptedBodySource(operator, clock)
+    hand = ScriptedHandSource(operator, clock, cfg.hand_input.side)
+
+    scripted_pedal = None
+    if cfg.pedal.kind == "scripted":
+        scripted_pedal = ScriptedPedal(task.operator.pedal, cfg.pedal.layout, clock)
+        main_pedal = scripted_pedal
+    elif cfg.pedal.kind == "keyboard":
+        main_pedal = None
+    else:
+        raise ConfigError(src, "pedal.kind", cfg.pedal.kind, f"'scripted' or 'keyboard': evdev {NOT_YET}")
+    keys = TerminalKeys(clock) if (keyboard and (cfg.pedal.keyboard_fallback or main_pedal is None)) else None
+    pedal = MergedPedal(main_pedal, keys)
+
+    rig = Rig(cfg, clock, kin, adapter, arm, ee, body, hand, pedal, [], operator, scripted_pedal, ee_vmax)
+    scene = SimScene(kin, task.scene, arm.read_q, ee.read_q)
+    for cam_cfg in cfg.cameras:
+        if cam_cfg.kind != "sim":
+            raise ConfigError(src, f"cameras.{cam_cfg.name}.kind", cam_cfg.kind, f"'sim': that camera {NOT_YET}")
+        rig.cameras.append(SimCamera(cam_cfg.name, intrinsics_of(cam_cfg),
+                                     look_at(cam_cfg.position_m, cam_cfg.look_at_m), cam_cfg.fps,
+                                     scene.render, clock, cam_cfg.jpeg_quality))
+    return rig

@@ -1,0 +1,177 @@
+"""Robot models written by the project from the published facts (../shared/facts/xarm6.md,
+leap_hand.md), and loaded through pinocchio. Any user URDF can replace them by config.
+
+The xArm6 URDF here is generated from UFactory's joint origins and limits; links carry simple
+capsule-like collision cylinders sized from the link lengths (enough for self-collision and
+table checks; a vendor URDF with meshes can be given instead).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+# (xyz, rpy) of joints 1..6, xarm6.md
+XARM6_JOINT_ORIGINS = (
+    ((0.0, 0.0, 0.267), (0.0, 0.0, 0.0)),
+    ((0.0, 0.0, 0.0), (-1.5708, 0.0, 0.0)),
+    ((0.0535, -0.2845, 0.0), (0.0, 0.0, 0.0)),
+    ((0.0775, 0.3425, 0.0), (-1.5708, 0.0, 0.0)),
+    ((0.0, 0.0, 0.0), (1.5708, 0.0, 0.0)),
+    ((0.076, 0.097, 0.0), (-1.5708, 0.0, 0.0)),
+)
+TWO_PI = 2 * math.pi
+XARM6_LOWER = (-TWO_PI, -2.059, -3.927, -TWO_PI, -1.69297, -TWO_PI)
+XARM6_UPPER = (TWO_PI, 2.0944, 0.19198, TWO_PI, math.pi, TWO_PI)
+XARM6_VELOCITY = 3.14  # rad/s, URDF
+XARM6_ACCELERATION = 20.0  # rad/s^2
+XARM6_JOINT_NAMES = tuple(f"joint{i}" for i in range(1, 7))
+XARM6_FLANGE = "link6"
+
+# LEAP right hand, leap_hand.md. Index in this tuple = motor id = URDF joint name.
+LEAP_LOWER = (-1.047, -0.314, -0.506, -0.366) * 3 + (-0.349, -0.47, -1.20, -1.34)
+LEAP_UPPER = (1.047, 2.23, 1.885, 2.042) * 3 + (2.094, 2.443, 1.90, 1.88)
+LEAP_VELOCITY = 8.48  # rad/s
+LEAP_JOINT_NAMES = tuple(str(i) for i in range(16))
+
+
+def xarm6_urdf() -> str:
+    links = ["link_base"] + [f"link{i}" for i in range(1, 7)]
+    parts = ['<?xml version="1.0"?>', '<robot name="xarm6_collect">']
+    # Collision cylinders: one per link, from its joint to the next joint's origin.
+    for i, name in enumerate(links):
+        parts.append(f'  <link name="{name}">')
+        parts.append('    <inertial><mass value="1.0"/><origin xyz="0 0 0"/>'
+                     '<inertia ixx="0.01" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial>')
+        if i < len(XARM6_JOINT_ORIGINS):
+            (x, y, z), _ = XARM6_JOINT_ORIGINS[i]
+            length = math.sqrt(x * x + y * y + z * z)
+            if length > 1e-6:
+                # Cylinder along the segment to the next joint (rotate z onto it).
+                d = np.array([x, y, z]) / length
+                pitch = math.acos(max(-1.0, min(1.0, d[2])))
+                yaw = math.atan2(d[1], d[0])
+                parts.append(
+                    f'    <collision><origin xyz="{x / 2} {y / 2} {z / 2}" rpy="0 {pitch} {yaw}"/>'
+                    f'<geometry><cylinder radius="0.045" length="{length}"/></geometry></collision>')
+        parts.append("  </link>")
+    for i, ((xyz, rpy), lo, hi) in enumerate(zip(XARM6_JOINT_ORIGINS, XARM6_LOWER, XARM6_UPPER)):
+        parts.append(
+            f'  <joint name="joint{i + 1}" type="revolute"><parent link="{links[i]}"/>'
+            f'<child link="{links[i + 1]}"/><origin xyz="{" ".join(map(str, xyz))}" '
+            f'rpy="{" ".join(map(str, rpy))}"/><axis xyz="0 0 1"/>'
+            f'<limit lower="{lo}" upper="{hi}" velocity="{XARM6_VELOCITY}" effort="50"/></joint>')
+    parts.append("</robot>")
+    return "\n".join(parts)
+
+
+@dataclass
+class ArmKinematics:
+    """Forward kinematics and Jacobians of an arm through pinocchio, joints ordered by name."""
+
+    model: object
+    data: object
+    ee_frame_id: int
+    joint_names: tuple[str, ...]
+    lower: np.ndarray
+    upper: np.ndarray
+    tool_offset: np.ndarray
+
+    @classmethod
+    def xarm6(cls, tool_offset=(0.0, 0.0, 0.0)) -> "ArmKinematics":
+        import pinocchio as pin
+
+        model = pin.buildModelFromXML(xarm6_urdf())
+        return cls._from_model(model, XARM6_FLANGE, XARM6_JOINT_NAMES, tool_offset)
+
+    @classmethod
+    def from_config(cls, model_name: str, tool_offset=(0.0, 0.0, 0.0)) -> "ArmKinematics":
+        if model_name == "xarm6":
+            return cls.xarm6(tool_offset)
+        import pinocchio as pin
+
+        path = Path(model_name)
+        if not path.exists():
+            raise FileNotFoundError(f"arm model {model_name!r}: no such URDF file")
+        model = pin.buildModelFromUrdf(str(path))
+        names = tuple(n for n in model.names[1:])
+        return cls._from_model(model, XARM6_FLANGE, names, tool_offset)
+
+    @classmethod
+    def _from_model(cls, model, ee_link, joint_names, tool_offset):
+        import pinocchio as pin
+
+        # Every joint of these models is 1-DoF revolute, so q index = joint index - 1.
+        order = [model.getJointId(n) - 1 for n in joint_names]
+        if order != list(range(len(joint_names))):
+            raise ValueError(f"unexpected joint order {order} in arm model")
+        parent_frame = model.getFrameId(ee_link)
+        parent_joint = model.frames[parent_frame].parentJoint
+        placement = model.frames[parent_frame].placement * pin.SE3(np.eye(3), np.asarray(tool_offset, float))
+        ee = model.addFrame(pin.Frame("tool", parent_joint, parent_frame, placement, pin.FrameType.OP_FRAME))
+        return cls(model, model.createData(), ee, tuple(joint_names),
+                   np.array(model.lowerPositionLimit), np.array(model.upperPositionLimit),
+                   np.asarray(tool_offset, float))
+
+    @property
+    def nq(self) -> int:
+        return self.model.nq
+
+    def fk(self, q: np.ndarray):
+        """Tool pose in the base frame as (position (3,), rotation (3, 3))."""
+        import pinocchio as pin
+
+        pin.framesForwardKinematics(self.model, self.data, np.asarray(q, float))
+        m = self.data.oMf[self.ee_frame_id]
+        return m.translation.copy(), m.rotation.copy()
+
+    def link_positions(self, q: np.ndarray) -> np.ndarray:
+        """Origins of every joint plus the tool point, (n + 2, 3), for drawing."""
+        import pinocchio as pin
+
+        pin.framesForwardKinematics(self.model, self.data, np.asarray(q, float))
+        pts = [np.zeros(3)] + [self.data.oMi[j].translation.copy() for j in range(1, self.model.njoints)]
+        pts.append(self.data.oMf[self.ee_frame_id].translation.copy())
+        return np.array(pts)
+
+
+class DlsIk:
+    """Damped least-squares IK on the tool frame, warm-started at the previous solution.
+
+    Returns the solution and whether it met the tolerance; the caller keeps the last good q when
+    it did not (an unreachable target must hold the arm, not make it jump).
+    """
+
+    def __init__(self, kin: ArmKinematics, damping: float = 1e-2, max_iters: int = 30,
+                 pos_tol: float = 1e-3, rot_tol: float = 1e-2, max_step: float = 0.2):
+        self.kin, self.damping, self.max_iters = kin, damping, max_iters
+        self.pos_tol, self.rot_tol, self.max_step = pos_tol, rot_tol, max_step
+
+    def solve(self, position, rotation, q0) -> tuple[np.ndarray, bool, float]:
+        import pinocchio as pin
+
+        kin = self.kin
+        target = pin.SE3(np.asarray(rotation, float), np.asarray(position, float))
+        q = np.clip(np.asarray(q0, float).copy(), kin.lower, kin.upper)
+        lam2 = self.damping ** 2
+        err = np.inf
+        for _ in range(self.max_iters):
+            pin.framesForwardKinematics(kin.model, kin.data, q)
+            current = kin.data.oMf[kin.ee_frame_id]
+            # Error in the local world-aligned frame: position error in base coordinates.
+            e6 = pin.log6(current.actInv(target)).vector
+            pos_err = np.linalg.norm(target.translation - current.translation)
+            rot_err = np.linalg.norm(e6[3:])
+            err = pos_err
+            if pos_err < self.pos_tol and rot_err < self.rot_tol:
+                return q, True, err
+            J = pin.computeFrameJacobian(kin.model, kin.data, q, kin.ee_frame_id, pin.LOCAL)
+            dq = J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(6), e6)
+            n = np.linalg.norm(dq)
+            if n > self.max_step:
+                dq *= self.max_step / n
+            q = np.clip(q + dq, kin.lower, kin.upper)
+        return q, False, err

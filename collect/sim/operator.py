@@ -1,0 +1,151 @@
+"""The scripted operator of the sim rig: a smooth, task-shaped motion as SMPL-X body frames and
+UDCAP glove frames, plus the task's pedal actions.
+
+A task's keyframes say where the robot's tool should go (displacements from the start pose in the
+robot base frame, tool roll/pitch/yaw, hand closure). The operator turns them into what a person
+in a mocap suit would produce: it solves the human arm (shoulder and elbow rotations, with part of
+the reach taken by a lean of the pelvis) for each keyframe once, sets the wrist rotation that maps
+to the wanted tool orientation, and interpolates local joint rotations (slerp, minimum-jerk
+timing) between keyframes. The frames then go through the same teleop pipeline as a real suit's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation, Slerp
+
+from collect.config import Keyframe
+from collect.messages import BodyFrame, GloveFrame
+from collect.teleop.skeleton import JOINT_INDEX, Skeleton
+from collect.teleop.wrist import WristMapper, rpy_deg_to_matrix
+
+SHOULDER, ELBOW, WRIST = (JOINT_INDEX[n] for n in ("right_shoulder", "right_elbow", "right_wrist"))
+# Where the operator holds the hand at the start, relative to the rest shoulder (model space:
+# x left, y up, z forward): a little to the right, below the shoulder, in front of the body.
+START_FROM_SHOULDER = np.array([-0.05, -0.30, 0.28])
+LEAN_SHARE = 0.5  # share of a horizontal reach the operator takes by leaning / stepping
+
+
+def glove_values(grip: float) -> np.ndarray:
+    """28 UDCAP values (deg) for a hand closed by ``grip`` (0 open .. 1 fist)."""
+    v = np.zeros(28)
+    for dip, pip, mcp in ((4, 5, 6), (8, 9, 10), (12, 13, 14), (16, 17, 18)):
+        v[dip], v[pip], v[mcp] = 55 * grip, 75 * grip, 70 * grip
+    v[0], v[1], v[2], v[3] = 40 * grip, 35 * grip, 30 * grip, 50 * grip  # thumb
+    v[24] = 1.0  # wrist IMU quaternion (w, y, x, z): identity
+    return v
+
+
+def _min_jerk(u):
+    u = np.clip(u, 0.0, 1.0)
+    return u ** 3 * (10 - 15 * u + 6 * u * u)
+
+
+class ScriptedOperator:
+    def __init__(self, keyframes: tuple[Keyframe, ...], skeleton: Skeleton, mapper: WristMapper,
+                 body_rate_hz: float = 60.0, glove_rate_hz: float = 100.0):
+        self.skeleton, self.mapper = skeleton, mapper
+        self.body_period_ns = int(1e9 / body_rate_hz)
+        self.glove_period_ns = int(1e9 / glove_rate_hz)
+        self.times = np.array([k.t for k in keyframes])
+        self.grips = np.array([k.grip for k in keyframes])
+        self._solve(keyframes)
+        self.t0_ns = 0
+
+    def _wrist_of(self, x, root):
+        rv = np.zeros((55, 3))
+        rv[SHOULDER], rv[ELBOW] = x[:3], x[3:6]
+        return self.skeleton.joint_pose(rv, root, WRIST)[0]
+
+    def _solve(self, keyframes):
+        sk = self.skeleton
+        start = sk.rest[SHOULDER] - sk.world_origin + START_FROM_SHOULDER
+        # A natural guess: upper arm down and a little forward, elbow bent ~90 deg.
+        x = np.array([0.0, 0.0, 1.3, 0.0, -1.5, 0.0])
+        shoulders, elbows, wrists, roots = [], [], [], []
+        R0 = rpy_deg_to_matrix(keyframes[0].rpy)
+        for kf in keyframes:
+            dp_h = self.mapper.human_displacement_for(np.asarray(kf.pos))
+            root = LEAN_SHARE * np.array([dp_h[0], 0.0, dp_h[2]])
+            target = start + dp_h
+            x_prev = x.copy()
+
+            def residual(z, target=target, root=root, x_prev=x_prev):
+                return np.concatenate([self._wrist_of(z, root) - target, 0.02 * (z - x_prev)])
+
+            x = least_squares(residual, x, method="lm").x
+            # Wrist: the local rotation whose global orientation maps to the keyframe's tool pose.
+            rv = np.zeros((55, 3))
+            rv[SHOULDER], rv[ELBOW] = x[:3], x[3:6]
+            _, R_elbow = sk.joint_pose(rv, root, ELBOW)
+            R_tool = rpy_deg_to_matrix(kf.rpy) if kf.rpy is not None else R0
+            R_w = self.mapper.human_rotation_for(R_tool)
+            shoulders.append(x[:3].copy())
+            elbows.append(x[3:6].copy())
+            wrists.append(Rotation.from_matrix(R_elbow.T @ R_w).as_rotvec())
+            roots.append(root)
+        self._slerps = [Slerp(self.times, Rotation.from_rotvec(np.array(v)))
+                        for v in (shoulders, elbows, wrists)]
+        self.roots = np.array(roots)
+
+    def _phase(self, t_s: float) -> float:
+        """Keyframe time with minimum-jerk easing inside each interval."""
+        t = float(np.clip(t_s, self.times[0], self.times[-1]))
+        i = int(np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 2))
+        t_a, t_b = self.times[i], self.times[i + 1]
+        return t_a + (t_b - t_a) * float(_min_jerk((t - t_a) / (t_b - t_a))), i
+
+    def body_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        tp, i = self._phase(t_s)
+        rv = np.zeros((55, 3))
+        for j, sl in zip((SHOULDER, ELBOW, WRIST), self._slerps):
+            rv[j] = sl([tp])[0].as_rotvec()
+        u = (tp - self.times[i]) / (self.times[i + 1] - self.times[i])
+        root = self.roots[i] + u * (self.roots[i + 1] - self.roots[i])
+        return rv, root
+
+    def grip_at(self, t_s: float) -> float:
+        tp, _ = self._phase(t_s)
+        return float(np.interp(tp, self.times, self.grips))
+
+    def restart(self, t0_ns: int) -> None:
+        self.t0_ns = t0_ns
+
+    def body_frame(self, now_ns: int) -> BodyFrame:
+        """The newest body frame a 60 fps suit would have delivered by ``now_ns``."""
+        k = max(0, (now_ns - self.t0_ns) // self.body_period_ns)
+        t_ns = self.t0_ns + k * self.body_period_ns
+        rv, root = self.body_at((t_ns - self.t0_ns) / 1e9)
+        return BodyFrame(t_ns, rv, root, seq=int(k))
+
+    def glove_frame(self, now_ns: int, side: str = "right") -> GloveFrame:
+        k = max(0, (now_ns - self.t0_ns) // self.glove_period_ns)
+        t_ns = self.t0_ns + k * self.glove_period_ns
+        return GloveFrame(t_ns, glove_values(self.grip_at((t_ns - self.t0_ns) / 1e9)), side, seq=int(k))
+
+
+class ScriptedBodySource:
+    description = "scripted SMPL-X body (sim operator)"
+
+    def __init__(self, operator: ScriptedOperator, clock):
+        self.operator, self.clock = operator, clock
+
+    def latest(self) -> BodyFrame:
+        return self.operator.body_frame(self.clock.now_ns())
+
+    def close(self) -> None:
+        pass
+
+
+class ScriptedHandSource:
+    description = "scripted UDCAP glove (sim operator)"
+
+    def __init__(self, operator: ScriptedOperator, clock, side: str = "right"):
+        self.operator, self.clock, self.side = operator, clock, side
+
+    def latest(self) -> GloveFrame:
+        return self.operator.glove_frame(self.clock.now_ns(), self.side)
+
+    def close(self) -> None:
+        pass

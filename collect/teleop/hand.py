@@ -1,0 +1,123 @@
+"""Glove -> end-effector joint targets.
+
+LEAP: per-joint linear map q_r[i] = s_i (q_g[k_i] - b_i) r_i, clipped to the joint's limits, with
+k_i, s_i, b_i, r_i in one TOML file per glove-hand pair (collect/teleop/maps/). Gripper: one glove
+value mapped linearly to the opening. Vacuum: the same value with a threshold and hysteresis.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from collect.robots.models import LEAP_LOWER, LEAP_UPPER
+
+MAPS_DIR = Path(__file__).resolve().parent / "maps"
+
+
+@dataclass
+class JointMap:
+    source: np.ndarray  # k_i: glove value index
+    scale: np.ndarray  # s_i
+    bias: np.ndarray  # b_i (deg)
+    sign: np.ndarray  # r_i (+1 / -1)
+    lower: np.ndarray
+    upper: np.ndarray
+    names: tuple[str, ...]
+
+    @classmethod
+    def load(cls, name_or_path: str, lower=LEAP_LOWER, upper=LEAP_UPPER) -> "JointMap":
+        path = Path(name_or_path)
+        if not path.suffix:
+            path = MAPS_DIR / f"{name_or_path}.toml"
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise ValueError(f"{path}: glove map not found") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"{path}: <syntax> = {exc}: expected valid TOML") from None
+        joints = data.get("joint")
+        if not isinstance(joints, list) or len(joints) != len(lower):
+            raise ValueError(f"{path}: joint = {len(joints) if isinstance(joints, list) else joints!r}:"
+                             f" expected {len(lower)} [[joint]] tables")
+        rows = []
+        for i, j in enumerate(joints):
+            try:
+                k, s, b, r = int(j["glove"]), float(j["scale"]), float(j.get("bias", 0.0)), float(j.get("sign", 1.0))
+            except (KeyError, TypeError, ValueError):
+                raise ValueError(f"{path}: joint[{i}] = {j!r}: expected glove (int), scale, bias, sign") from None
+            if not 0 <= k < 28 or r not in (1.0, -1.0):
+                raise ValueError(f"{path}: joint[{i}] = {j!r}: expected glove in 0..27 and sign +-1")
+            rows.append((k, s, b, r, str(j.get("name", i))))
+        k, s, b, r, names = zip(*rows)
+        return cls(np.array(k), np.array(s), np.array(b), np.array(r),
+                   np.asarray(lower, float), np.asarray(upper, float), tuple(names))
+
+    def __call__(self, glove_deg: np.ndarray) -> np.ndarray:
+        q = self.scale * (np.asarray(glove_deg, float)[self.source] - self.bias) * self.sign
+        return np.clip(q, self.lower, self.upper)
+
+
+class LeapAdapter:
+    kind = "leap"
+    dof = 16
+
+    def __init__(self, glove_map: str):
+        self.map = JointMap.load(glove_map)
+        self.lower, self.upper = self.map.lower, self.map.upper
+        self.open_q = np.clip(np.zeros(16), self.lower, self.upper)
+
+    def __call__(self, glove_deg: np.ndarray) -> np.ndarray:
+        return self.map(glove_deg)
+
+
+class GripperAdapter:
+    """Opening 0 (open) .. 1 (closed) from one glove value (default: index MCP pitch)."""
+
+    kind = "gripper"
+    dof = 1
+
+    def __init__(self, glove_index: int = 6, open_deg: float = 0.0, closed_deg: float = 80.0):
+        self.glove_index, self.open_deg, self.closed_deg = glove_index, open_deg, closed_deg
+        self.lower, self.upper = np.zeros(1), np.ones(1)
+        self.open_q = np.zeros(1)
+
+    def __call__(self, glove_deg: np.ndarray) -> np.ndarray:
+        v = (glove_deg[self.glove_index] - self.open_deg) / (self.closed_deg - self.open_deg)
+        return np.clip(np.array([v]), 0.0, 1.0)
+
+
+class VacuumAdapter:
+    """On above ``on_deg``, off below ``off_deg``: the band between keeps the state (no chatter)."""
+
+    kind = "vacuum"
+    dof = 1
+
+    def __init__(self, glove_index: int = 6, on_deg: float = 50.0, off_deg: float = 30.0):
+        if off_deg >= on_deg:
+            raise ValueError("vacuum hysteresis needs off_deg < on_deg")
+        self.glove_index, self.on_deg, self.off_deg = glove_index, on_deg, off_deg
+        self.state = False
+        self.lower, self.upper = np.zeros(1), np.ones(1)
+        self.open_q = np.zeros(1)
+
+    def __call__(self, glove_deg: np.ndarray) -> np.ndarray:
+        v = glove_deg[self.glove_index]
+        if self.state and v < self.off_deg:
+            self.state = False
+        elif not self.state and v > self.on_deg:
+            self.state = True
+        return np.array([1.0 if self.state else 0.0])
+
+
+def make_adapter(kind: str, glove_map: str):
+    if kind == "leap":
+        return LeapAdapter(glove_map)
+    if kind == "gripper":
+        return GripperAdapter()
+    if kind == "vacuum":
+        return VacuumAdapter()
+    raise ValueError(f"unknown end effector kind {kind!r}")
