@@ -19,7 +19,7 @@ from rich.text import Text
 
 from collect.config import ConfigError, load_rig, load_task
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_show_locals=False,
                   help="Teleoperation data collection with a virtual-robot preview.")
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks (each ends with one JSON line).")
 app.add_typer(bench_app, name="bench")
@@ -151,8 +151,12 @@ def inspect(path: Path = typer.Argument(..., help="An episode .mcap file.")):
                       + (" (truncated)" if seg.get("truncated") else ""))
     console.print(table)
     o = ep.outcome
+    def secs(key):
+        v = o.get(key)
+        return f"{v:.2f} s" if isinstance(v, (int, float)) else "-"
+
     console.print(f"  outcome [bold]{o.get('outcome', '?')}[/] ({o.get('reason', '')}); "
-                  f"wall {o.get('wall_time_s', float('nan')):.2f} s, included {o.get('included_time_s', float('nan')):.2f} s")
+                  f"wall {secs('wall_time_s')}, included {secs('included_time_s')}")
     loop = md.get("loop", {})
     if loop:
         console.print(f"  loop {loop.get('rate_hz', 0):.1f} Hz over {loop.get('cycles')} cycles; period error "
@@ -221,10 +225,10 @@ def discard(path: Path = typer.Argument(..., help="An episode .mcap file of a se
 
 @bench_app.command("loop")
 def bench_loop(seconds: float = typer.Option(60.0, "--seconds"),
-               out: Path = typer.Option(Path("/tmp/collect-bench"), "--out"),
+               out: Optional[Path] = typer.Option(None, "--out", help="Where the benchmark session goes (default: a temp folder)."),
                task: str = typer.Option("hang", "--task")):
     """60 s of recording on the sim rig: rate, period error, MCAP bytes/s, dropped frames."""
-    from tools.bench.loop import main as bench_main
+    from collect.bench.loop import main as bench_main
 
     bench_main(seconds=seconds, out=out, task=task)
 

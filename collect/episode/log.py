@@ -190,7 +190,7 @@ class EpisodeLog:
         last_flush = time.monotonic()
         try:
             while True:
-                timeout = max(0.0, self.flush_interval_s - (time.monotonic() - last_flush))
+                timeout = max(0.005, self.flush_interval_s - (time.monotonic() - last_flush))
                 try:
                     kind, topic, t_ns, payload = self._queue.get(timeout=timeout)
                 except queue.Empty:

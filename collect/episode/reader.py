@@ -123,7 +123,7 @@ class Recovery:
 def _stream_records(fh):
     """Every complete record before the cut; a torn chunk or record at the end is dropped."""
     reader = StreamReader(fh, skip_magic=False, validate_crcs=True)
-    it = reader.records()
+    it = iter(reader.records)
     while True:
         try:
             rec = next(it)
@@ -213,8 +213,16 @@ def recover(path: str | Path) -> Recovery:
                     ev_ch = w.register_channel(T_EVENT, "json", sch)
                 w.add_message(ev_ch, last_t, json.dumps({"t_ns": end, "event": "end", "truncated": True}).encode(), last_t)
         if "outcome" not in seen_metadata:
-            w.add_metadata("outcome", {"outcome": "incomplete",
-                                       "reason": json.dumps("recorder stopped before the episode ended; recovered")})
+            all_segs = segments + ([closed] if closed else [])
+            start = next((e["t_ns"] for e in events if e.get("event") == "start"), None)
+            end = max((s["end_ns"] for s in all_segs), default=start)
+            included = sum(s["end_ns"] - s["start_ns"] for s in all_segs if not s["excluded"]) / 1e9
+            w.add_metadata("outcome", {
+                "outcome": "incomplete",
+                "reason": "recorder stopped before the episode ended; recovered",
+                "start_ns": json.dumps(start), "end_ns": json.dumps(end),
+                "wall_time_s": json.dumps((end - start) / 1e9 if start is not None else None),
+                "included_time_s": json.dumps(included)})
         w.add_metadata("recovery", {"source": path.name + ".crashed", "messages": str(n),
                                     "last_log_time_ns": str(last_t)})
         w.finish()

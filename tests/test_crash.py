@@ -1,0 +1,59 @@
+"""Crash safety: kill -9 the recorder mid-episode, recover the file, lose at most ~1 s."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from mcap.reader import make_reader
+
+from collect.episode.reader import EpisodeFileError, read_episode, recover
+from conftest import ROOT, SMALL_RIG, run_cli
+
+pytestmark = pytest.mark.slow
+
+
+def test_kill_9_then_recover(tmp_path):
+    cmd = [sys.executable, "-m", "collect", "record", "--task", "tests/data/short.toml", "--episodes", "3",
+           "--out", str(tmp_path), "--session", "crash", "--rig", str(SMALL_RIG)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    folder = tmp_path / "crash" / "short"
+    target = folder / "episode_001.mcap"
+    deadline = time.time() + 120
+    while not target.exists() and time.time() < deadline:
+        time.sleep(0.05)
+    assert target.exists(), "the recorder never started episode 1"
+    time.sleep(2.5)  # well into the episode (preview at 0.8 s, align after 1.6 s)
+    kill_wall_ns = time.time_ns()
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+
+    with pytest.raises(EpisodeFileError, match="collect recover"):
+        read_episode(target)
+    r = run_cli("inspect", target)
+    assert r.returncode == 2 and "collect recover" in r.stderr and "Traceback" not in r.stderr
+
+    r = run_cli("recover", target)
+    assert r.returncode == 0, r.stderr
+    assert (folder / "episode_001.mcap.crashed").exists()  # the original is kept
+    ep = read_episode(target)
+    assert ep.outcome["outcome"] == "incomplete"
+    assert ep.counts["/robot/state"] > 100
+    with open(target, "rb") as fh:
+        last = max(m.log_time for _, _, m in make_reader(fh).iter_messages())
+    assert kill_wall_ns - last < 1.2e9, f"lost {(kill_wall_ns - last) / 1e9:.2f} s"
+    # Segments still cover the episode: the open one was closed at the last message.
+    assert ep.segments and ep.segments[-1].get("truncated")
+    for a, b in zip(ep.segments, ep.segments[1:]):
+        assert a["end_ns"] == b["start_ns"]
+    # The earlier episode is untouched and complete.
+    ep0 = read_episode(folder / "episode_000.mcap")
+    assert ep0.outcome["outcome"] == "success"
+    manifest = json.loads((tmp_path / "crash" / "session.json").read_text())
+    assert [e["status"] for e in manifest["episodes"]] == ["recorded", "recovered"]
+    # A second recover refuses: the file is complete now.
+    r = run_cli("recover", target)
+    assert r.returncode == 2 and "nothing to recover" in r.stderr
