@@ -14,7 +14,7 @@ import numpy as np
 from collect.config import ConfigError, RigConfig, TaskConfig
 from collect.devices.camera import SimCamera
 from collect.devices.pedal import MergedPedal, ScriptedPedal, TerminalKeys
-from collect.robots.models import LEAP_VELOCITY, ArmKinematics
+from collect.robots.models import LEAP_LOWER, LEAP_UPPER, LEAP_VELOCITY, ArmKinematics
 from collect.robots.sim import SimArm, SimEndEffector
 from collect.sim.operator import ScriptedBodySource, ScriptedHandSource, ScriptedOperator
 from collect.sim.scene import SimScene, intrinsics_of, look_at
@@ -81,7 +81,7 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True) ->
     except (FileNotFoundError, ValueError) as exc:
         raise ConfigError(src, "arm.model", cfg.arm.model, f"a loadable arm model ({exc})") from None
     try:
-        adapter = make_adapter(cfg.end_effector.kind, cfg.end_effector.glove_map)
+        adapter = make_adapter(cfg.end_effector.kind, cfg.end_effector.glove_map, LEAP_LOWER, LEAP_UPPER)
     except ValueError as exc:
         raise ConfigError(src, "end_effector.glove_map", cfg.end_effector.glove_map, str(exc)) from None
     ee_vmax = LEAP_VELOCITY if adapter.kind == "leap" else 2.0

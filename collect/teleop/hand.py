@@ -13,8 +13,6 @@ from pathlib import Path
 
 import numpy as np
 
-from collect.robots.models import LEAP_LOWER, LEAP_UPPER
-
 MAPS_DIR = Path(__file__).resolve().parent / "maps"
 
 
@@ -29,7 +27,7 @@ class JointMap:
     names: tuple[str, ...]
 
     @classmethod
-    def load(cls, name_or_path: str, lower=LEAP_LOWER, upper=LEAP_UPPER) -> "JointMap":
+    def load(cls, name_or_path: str, lower, upper) -> "JointMap":
         path = Path(name_or_path)
         if not path.suffix:
             path = MAPS_DIR / f"{name_or_path}.toml"
@@ -65,8 +63,8 @@ class LeapAdapter:
     kind = "leap"
     dof = 16
 
-    def __init__(self, glove_map: str):
-        self.map = JointMap.load(glove_map)
+    def __init__(self, glove_map: str, lower, upper):
+        self.map = JointMap.load(glove_map, lower, upper)
         self.lower, self.upper = self.map.lower, self.map.upper
         self.open_q = np.clip(np.zeros(16), self.lower, self.upper)
 
@@ -113,9 +111,10 @@ class VacuumAdapter:
         return np.array([1.0 if self.state else 0.0])
 
 
-def make_adapter(kind: str, glove_map: str):
+def make_adapter(kind: str, glove_map: str, hand_lower=None, hand_upper=None):
+    """The end-effector adapter for a rig; the hand's joint limits come from its robot model."""
     if kind == "leap":
-        return LeapAdapter(glove_map)
+        return LeapAdapter(glove_map, hand_lower, hand_upper)
     if kind == "gripper":
         return GripperAdapter()
     if kind == "vacuum":

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from collect.messages import BodyFrame, GloveFrame
-from collect.robots.models import ArmKinematics, DlsIk
+from collect.teleop.ik import DlsIk
 from collect.teleop.skeleton import Skeleton
 from collect.teleop.wrist import WristMapper
 
@@ -29,7 +29,7 @@ class Targets:
 
 
 class TeleopPipeline:
-    def __init__(self, skeleton: Skeleton, mapper: WristMapper, kin: ArmKinematics, adapter,
+    def __init__(self, skeleton: Skeleton, mapper: WristMapper, kin, adapter,
                  side: str = "right"):
         self.skeleton, self.mapper, self.kin, self.adapter = skeleton, mapper, kin, adapter
         self.ik = DlsIk(kin)

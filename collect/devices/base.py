@@ -1,0 +1,32 @@
+"""Operator input sources: the interfaces every suit and glove driver implements.
+
+A source delivers its newest frame through ``latest()`` (None before the first one) and never
+blocks: real drivers receive on their own thread, the sim twins compute the frame for the rig
+clock. The loop treats a frame older than the configured stall timeout as a stalled stream and
+holds the robot. Rebocap (24 SMPL joints + root, 60 fps), VMC over OSC, UDCAP UDP JSON (28 values
+per hand) and replay sources fit these as they are: see ../shared/facts/devices.md.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+from collect.messages import BodyFrame, GloveFrame
+
+
+@runtime_checkable
+class BodySource(Protocol):
+    description: str
+
+    def latest(self) -> BodyFrame | None: ...
+
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class HandSource(Protocol):
+    description: str
+
+    def latest(self) -> GloveFrame | None: ...
+
+    def close(self) -> None: ...
