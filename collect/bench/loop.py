@@ -57,8 +57,24 @@ def baseline(task_name: str, seconds: float) -> dict:
     return timer.summary()
 
 
+def machine_sleep_floor(seconds: float = 5.0, period_s: float = 0.01) -> dict:
+    """Lateness of a bare ``time.sleep`` schedule on this machine: the floor no loop goes below."""
+    import time
+
+    import numpy as np
+
+    errs, t_next, end = [], time.monotonic(), time.monotonic() + seconds
+    while t_next < end:
+        t_next += period_s
+        time.sleep(max(0.0, t_next - time.monotonic()))
+        errs.append(time.monotonic() - t_next)
+    e = np.asarray(errs) * 1e3
+    return {"period_err_p50_ms": float(np.percentile(e, 50)), "period_err_p99_ms": float(np.percentile(e, 99))}
+
+
 def main(seconds: float = 60.0, out: Path | None = None, task: str = "hang") -> dict:
     out = Path(out or tempfile.mkdtemp(prefix="collect-bench-"))
+    floor = machine_sleep_floor(min(5.0, seconds))
     base = baseline(task, min(10.0, seconds))
     clock = RealClock()
     rig_cfg = load_rig()
@@ -91,6 +107,10 @@ def main(seconds: float = 60.0, out: Path | None = None, task: str = "hang") -> 
     print(f"{'rate vs nominal':<22}{figures['rate_hz'] / nominal:>12.4f}{base['rate_hz'] / nominal:>12.4f}")
     print(f"{'dropped_frames':<22}{figures['dropped_frames']:>12d}   camera frames logged: {summary['camera_frames']}")
     print(f"{'mcap_bytes_per_s':<22}{figures['mcap_bytes_per_s']:>12.0f}")
+    print(f"machine floor (bare sleep schedule, no work): period error p50 {floor['period_err_p50_ms']:.3f} ms, "
+          f"p99 {floor['period_err_p99_ms']:.3f} ms; recording p99 / floor p99 = "
+          f"{figures['period_err_p99_ms'] / max(floor['period_err_p99_ms'], 1e-9):.2f}")
+    figures["machine_sleep_err_p99_ms"] = round(floor["period_err_p99_ms"], 4)
     print(json.dumps(figures))
     return figures
 
