@@ -63,6 +63,9 @@ class ArmConfig:
     velocity_limit_rad_s: float = spec(3.14, min=0.01, max=3.14,
                                        expected="a joint speed in rad/s within the xArm6's 3.14")
     acceleration_limit_rad_s2: float = spec(20.0, min=0.1, max=20.0)
+    # The tool point must stay inside this box (robot base frame, m); outside, the arm holds.
+    workspace_min_m: tuple[float, ...] = spec(default_factory=lambda: (-0.2, -0.7, 0.02), length=3)
+    workspace_max_m: tuple[float, ...] = spec(default_factory=lambda: (0.8, 0.7, 0.9), length=3)
 
 
 @dataclass(frozen=True)
@@ -70,6 +73,7 @@ class EndEffectorConfig:
     kind: str = spec("leap", choices=("leap", "gripper", "vacuum"))
     driver: str = spec("sim", choices=("sim", "dynamixel", "xarm"))
     glove_map: str = spec("udcap_leap_right", expected="a glove map name or a path to a TOML map")
+    model: str = spec("leap_right", expected="'leap_right' (the project's model) or a path to a hand URDF")
     port: str = spec("/dev/ttyUSB0")
 
 

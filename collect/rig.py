@@ -14,6 +14,7 @@ import numpy as np
 from collect.config import ConfigError, RigConfig, TaskConfig
 from collect.devices.camera import SimCamera
 from collect.devices.pedal import MergedPedal, ScriptedPedal, TerminalKeys
+from collect.robots.leap import HandModel
 from collect.robots.models import LEAP_LOWER, LEAP_UPPER, LEAP_VELOCITY, ArmKinematics
 from collect.robots.sim import SimArm, SimEndEffector
 from collect.sim.operator import ScriptedBodySource, ScriptedHandSource, ScriptedOperator
@@ -41,6 +42,7 @@ class Rig:
     operator: ScriptedOperator | None = None
     scripted_pedal: ScriptedPedal | None = None
     ee_velocity_limit: float = LEAP_VELOCITY
+    hand_model: HandModel | None = None
 
     def new_pipeline(self) -> TeleopPipeline:
         return TeleopPipeline(Skeleton(), WristMapper(self.cfg.mapping), self.kin, self.adapter,
@@ -80,8 +82,18 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True) ->
         kin = ArmKinematics.from_config(cfg.arm.model, cfg.arm.tool_offset_m)
     except (FileNotFoundError, ValueError) as exc:
         raise ConfigError(src, "arm.model", cfg.arm.model, f"a loadable arm model ({exc})") from None
+    hand_model = None
+    if cfg.end_effector.kind == "leap":
+        try:
+            hand_model = (HandModel.project_right() if cfg.end_effector.model == "leap_right"
+                          else HandModel.from_urdf_file(cfg.end_effector.model, with_collision=True))
+        except Exception as exc:  # pinocchio raises ValueError / RuntimeError for a bad URDF
+            raise ConfigError(src, "end_effector.model", cfg.end_effector.model,
+                              f"'leap_right' or a loadable hand URDF with joints '0'..'15' ({exc})") from None
+    lower = hand_model.lower if hand_model is not None else LEAP_LOWER
+    upper = hand_model.upper if hand_model is not None else LEAP_UPPER
     try:
-        adapter = make_adapter(cfg.end_effector.kind, cfg.end_effector.glove_map, LEAP_LOWER, LEAP_UPPER)
+        adapter = make_adapter(cfg.end_effector.kind, cfg.end_effector.glove_map, lower, upper)
     except ValueError as exc:
         raise ConfigError(src, "end_effector.glove_map", cfg.end_effector.glove_map, str(exc)) from None
     ee_vmax = LEAP_VELOCITY if adapter.kind == "leap" else 2.0
@@ -115,7 +127,8 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True) ->
     keys = TerminalKeys(clock) if (keyboard and (cfg.pedal.keyboard_fallback or main_pedal is None)) else None
     pedal = MergedPedal(main_pedal, keys)
 
-    rig = Rig(cfg, clock, kin, adapter, arm, ee, body, hand, pedal, [], operator, scripted_pedal, ee_vmax)
+    rig = Rig(cfg, clock, kin, adapter, arm, ee, body, hand, pedal, [], operator, scripted_pedal, ee_vmax,
+              hand_model)
     scene = SimScene(kin, task.scene, arm.read_q, ee.read_q)
     for cam_cfg in cfg.cameras:
         if cam_cfg.kind != "sim":

@@ -17,7 +17,7 @@ from collect.devices.pedal import DISCARD, PREVIEW, STOP, Mark, OutcomeDecoder
 from collect.episode import log as L
 from collect.preview.align import JointInterpolationPlanner, PlanningError
 from collect.preview.modes import SEGMENT_KIND, Mode, ModeMachine, Transition
-from collect.teleop.safety import JointSafetyFilter
+from collect.teleop.safety import CommandSafety, HoldIfUnsafe, JointSafetyFilter, workspace_checker
 
 ALIGN_TOL_RAD = 0.01
 
@@ -82,11 +82,17 @@ class EpisodeLoop:
         ad = rig.adapter
         ee_lim = dict(lower=ad.lower, upper=ad.upper, velocity_limit=rig.ee_velocity_limit,
                       acceleration_limit=rig.ee_velocity_limit * 20, dt=self.dt)
-        self.arm_filter = JointSafetyFilter(**arm_lim)
-        self.ee_filter = JointSafetyFilter(**ee_lim)
-        # The virtual robot obeys the same limits, so the preview shows what the robot can do.
-        self.preview_arm_filter = JointSafetyFilter(**arm_lim)
-        self.preview_ee_filter = JointSafetyFilter(**ee_lim)
+        outside = workspace_checker(kin.fk, cfg.arm.workspace_min_m, cfg.arm.workspace_max_m)
+        collides = rig.hand_model.in_collision if rig.hand_model is not None else None
+
+        def safety(lim, unsafe, name):
+            return CommandSafety(JointSafetyFilter(**lim), [HoldIfUnsafe(unsafe, name)] if unsafe else [])
+
+        self.arm_safety = safety(arm_lim, outside, "workspace")
+        self.ee_safety = safety(ee_lim, collides, "self-collision")
+        # The virtual robot obeys the same limits and checks, so the preview shows what the robot can do.
+        self.preview_arm_safety = safety(arm_lim, outside, "workspace")
+        self.preview_ee_safety = safety(ee_lim, collides, "self-collision")
         self.planner = JointInterpolationPlanner(cfg.arm.velocity_limit_rad_s,
                                                  cfg.arm.acceleration_limit_rad_s2,
                                                  rig.ee_velocity_limit, kin.lower, kin.upper)
@@ -108,8 +114,8 @@ class EpisodeLoop:
         rig.start_script(now_ns)
         self.cmd_arm = rig.arm.read_q()
         self.cmd_ee = rig.ee.read_q()
-        self.arm_filter.reset(self.cmd_arm)
-        self.ee_filter.reset(self.cmd_ee)
+        self.arm_safety.reset(self.cmd_arm)
+        self.ee_safety.reset(self.cmd_ee)
         self.preview_arm, self.preview_ee = self.cmd_arm.copy(), self.cmd_ee.copy()
         self.need_anchor = True
         self.traj = None
@@ -142,8 +148,8 @@ class EpisodeLoop:
         if tr.dst is Mode.PREVIEW:
             # The virtual robot starts where the real one was last told to be.
             self.preview_arm, self.preview_ee = self.cmd_arm.copy(), self.cmd_ee.copy()
-            self.preview_arm_filter.reset(self.preview_arm)
-            self.preview_ee_filter.reset(self.preview_ee)
+            self.preview_arm_safety.reset(self.preview_arm)
+            self.preview_ee_safety.reset(self.preview_ee)
             self.traj = None
         elif tr.dst is Mode.ALIGN:
             try:
@@ -156,8 +162,8 @@ class EpisodeLoop:
                 return
             self.align_start = tr.t_ns
             # The robot has been holding still through the preview: restart the filter at rest.
-            self.arm_filter.reset(self.cmd_arm)
-            self.ee_filter.reset(self.cmd_ee)
+            self.arm_safety.reset(self.cmd_arm)
+            self.ee_safety.reset(self.cmd_ee)
             self.log.write(L.T_ALIGN, tr.t_ns, {"duration_s": self.traj.duration_s, "planner": "joint-interpolation",
                                                 "waypoints": self.traj.waypoints()})
         elif tr.dst is Mode.TELEOP:
@@ -204,7 +210,7 @@ class EpisodeLoop:
                 # Hold where the arm is, and command from there when the stream comes back.
                 rig.arm.hold()
                 self.cmd_arm = rig.arm.read_q()
-                self.arm_filter.reset(self.cmd_arm)
+                self.arm_safety.reset(self.cmd_arm)
         mode = self.modes.mode
         if not stalled:
             if mode is Mode.TELEOP:
@@ -217,8 +223,9 @@ class EpisodeLoop:
             elif mode is Mode.PREVIEW:
                 tg = self.pipeline.step(body, glove, self.preview_arm)
                 self._log_target(now_ns, tg, mode)
-                self.preview_arm = self.preview_arm_filter(tg.arm_q)
-                self.preview_ee = self.preview_ee_filter(tg.ee_q)
+                qa, qe = self.preview_arm_safety(tg.arm_q), self.preview_ee_safety(tg.ee_q)
+                self.preview_arm = self.preview_arm if qa is None else qa
+                self.preview_ee = self.preview_ee if qe is None else qe
                 pos, _ = rig.kin.fk(self.preview_arm)
                 log.write(L.T_PREVIEW, now_ns, {"arm_q": self.preview_arm, "ee_q": self.preview_ee, "ee_pos": pos})
         if mode is Mode.ALIGN and self.traj is not None:
@@ -237,12 +244,19 @@ class EpisodeLoop:
         return None
 
     def _send(self, now_ns, arm_q, ee_q, mode: Mode):
-        self.cmd_arm = self.arm_filter(arm_q)
-        self.cmd_ee = self.ee_filter(ee_q)
-        sent_arm = self.rig.arm.send_q(self.cmd_arm)
-        sent_ee = self.rig.ee.send_q(self.cmd_ee)
+        """Safety first; what passes is sent and logged as sent. Nothing passes: nothing is sent."""
+        qa, qe = self.arm_safety(arm_q), self.ee_safety(ee_q)
+        record = {"mode": mode.value}
+        if qa is not None:
+            self.cmd_arm = qa
+            record["arm_q"] = self.rig.arm.send_q(qa)
+        if qe is not None:
+            self.cmd_ee = qe
+            record["ee_q"] = self.rig.ee.send_q(qe)
+        if qa is None and qe is None:
+            return
         self.commands_by_mode[mode] += 1
-        self.log.write(L.T_COMMAND, now_ns, {"arm_q": sent_arm, "ee_q": sent_ee, "mode": mode.value})
+        self.log.write(L.T_COMMAND, now_ns, record)
 
     def _log_target(self, now_ns, tg, mode: Mode):
         self.log.write(L.T_TARGET, now_ns, {

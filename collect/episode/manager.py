@@ -200,6 +200,8 @@ class EpisodeManager:
         summary["camera_frames"] = {c.name: c.delivered for c in rig.cameras}
         summary["stall_events"] = loop.stall_events
         summary["ik_failures"] = self.pipeline.ik_failures
+        summary["self_collision_holds"] = loop.ee_safety.guards[0].rejected if loop.ee_safety.guards else 0
+        summary["workspace_holds"] = loop.arm_safety.guards[0].rejected
         summary["commands_by_mode"] = {m.value: n for m, n in loop.commands_by_mode.items()}
         log.write(L.T_LOOP, result.end_ns, {**summary, "final": True})
         outcome = {"outcome": result.outcome, "reason": result.reason,

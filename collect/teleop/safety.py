@@ -31,20 +31,83 @@ class JointSafetyFilter:
             raise RuntimeError("safety filter used before reset()")
         target = np.asarray(target, float)
         if target.shape != self.q.shape or not np.all(np.isfinite(target)):
-            # A malformed target never reaches the robot: hold where the command is.
-            self.v = np.zeros_like(self.q)
+            # A malformed target never reaches the robot: brake to a hold where the command is.
             self.clipped_cycles += 1
-            return self.q.copy()
+            target = self.q
         goal = np.clip(target, self.lower, self.upper)
         d = goal - self.q
-        v_stop = np.sqrt(2.0 * self.amax * np.abs(d))
+        # Fastest speed from which braking at amax (one step of amax*dt per cycle) still stops
+        # within |d|: v^2 / 2a + v dt / 2 <= |d|.
+        adt = self.amax * self.dt
+        v_stop = -adt / 2 + np.sqrt(adt * adt / 4 + 2.0 * self.amax * np.abs(d))
         v_cap = np.minimum(self.vmax, v_stop)
         v_des = np.clip(d / self.dt, -v_cap, v_cap)
-        dv = np.clip(v_des - self.v, -self.amax * self.dt, self.amax * self.dt)
-        v = self.v + dv
+        v = self.v + np.clip(v_des - self.v, -adt, adt)
+        v = np.clip(v, -self.vmax, self.vmax)
+        # Hard joint limits last (reached only if a target jumped next to a limit at speed).
         q = np.clip(self.q + v * self.dt, self.lower, self.upper)
+        v = (q - self.q) / self.dt
         if not np.allclose(q, goal):
             self.clipped_cycles += 1
-        self.v = (q - self.q) / self.dt
+        self.v = v
         self.q = q
         return q.copy()
+
+
+class HoldIfUnsafe:
+    """Pass a joint command only if ``is_unsafe(q)`` is False; otherwise hold the last safe command.
+
+    Used for the hand's exact self-collision check (the checker comes from the hand model: coal
+    through pinocchio) and for the arm's workspace box (the checker runs FK). No configuration the
+    checker calls unsafe is ever returned, so none is ever sent.
+    """
+
+    def __init__(self, is_unsafe, name: str):
+        self.is_unsafe, self.name = is_unsafe, name
+        self.last_safe: np.ndarray | None = None
+        self.rejected = 0
+
+    def reset(self, q) -> None:
+        q = np.asarray(q, float).copy()
+        self.last_safe = q if not self.is_unsafe(q) else None
+
+    def __call__(self, q) -> tuple[np.ndarray | None, bool]:
+        """(command to send, whether q passed). None when nothing safe is known yet: send nothing."""
+        q = np.asarray(q, float)
+        if self.is_unsafe(q):
+            self.rejected += 1
+            return (None if self.last_safe is None else self.last_safe.copy()), False
+        self.last_safe = q.copy()
+        return q.copy(), True
+
+
+def workspace_checker(fk, lo, hi):
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+
+    def outside(q) -> bool:
+        p, _ = fk(q)
+        return bool(np.any(p < lo) or np.any(p > hi))
+
+    return outside
+
+
+class CommandSafety:
+    """Joint limits + velocity/acceleration limits, then the guards; the result is what is sent."""
+
+    def __init__(self, joint_filter: JointSafetyFilter, guards=()):
+        self.joint_filter, self.guards = joint_filter, list(guards)
+
+    def reset(self, q) -> None:
+        self.joint_filter.reset(q)
+        for g in self.guards:
+            g.reset(self.joint_filter.q)
+
+    def __call__(self, target) -> np.ndarray | None:
+        q = self.joint_filter(target)
+        for g in self.guards:
+            q_safe, ok = g(q)
+            if not ok:
+                if q_safe is not None:
+                    self.joint_filter.reset(q_safe)  # hold, at rest, at the last safe command
+                return q_safe
+        return q
