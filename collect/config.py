@@ -84,6 +84,9 @@ class BodyInputConfig:
     port: int = spec(39539, min=1, max=65535)
     stall_timeout_ms: float = spec(100.0, min=1.0, max=10_000.0)
     rate_hz: float = spec(60.0, min=1.0, max=1000.0)
+    file: str = spec("", expected="a motion file for source = 'replay' (AMASS .npz or an episode .mcap)")
+    quat_order: str = spec("xyzw", choices=("xyzw", "wxyz"))  # Rebocap: to be checked on a device
+    preset: str = spec("default", choices=("default", "smplx"))  # Rebocap coordinate preset
 
 
 @dataclass(frozen=True)
@@ -94,6 +97,7 @@ class HandInputConfig:
     side: str = spec("right", choices=("left", "right"))
     stall_timeout_ms: float = spec(100.0, min=1.0, max=10_000.0)
     rate_hz: float = spec(100.0, min=1.0, max=1000.0)
+    file: str = spec("", expected="an episode .mcap to replay for source = 'replay'")
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from collect.config import ConfigError, RigConfig, TaskConfig
+from collect.devices.body import RebocapSource, VmcSource, amass_replay, mcap_replay
 from collect.devices.camera import SimCamera
+from collect.devices.udcap import UdcapSource
 from collect.devices.pedal import MergedPedal, ScriptedPedal, TerminalKeys
 from collect.robots.leap import HandModel
 from collect.robots.models import LEAP_LOWER, LEAP_UPPER, LEAP_VELOCITY, ArmKinematics
@@ -59,6 +61,9 @@ class Rig:
         """The scripted operator (sim) starts its motion and pedal actions at the episode start."""
         if self.operator is not None:
             self.operator.restart(t0_ns)
+        for src in (self.body, self.hand):
+            if hasattr(src, "restart"):
+                src.restart(t0_ns)
         if self.scripted_pedal is not None:
             self.scripted_pedal.restart(t0_ns)
 
@@ -109,12 +114,15 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True) ->
     if cfg.body.source == "scripted" or cfg.hand_input.source == "scripted":
         operator = ScriptedOperator(task.operator.keyframes, Skeleton(), WristMapper(cfg.mapping),
                                     cfg.body.rate_hz, cfg.hand_input.rate_hz)
-    if cfg.body.source != "scripted":
-        raise ConfigError(src, "body.source", cfg.body.source, f"'scripted': that source {NOT_YET}")
-    if cfg.hand_input.source != "scripted":
-        raise ConfigError(src, "hand_input.source", cfg.hand_input.source, f"'scripted': that source {NOT_YET}")
-    body = ScriptedBodySource(operator, clock)
-    hand = ScriptedHandSource(operator, clock, cfg.hand_input.side)
+    try:
+        body = _body_source(cfg, clock, operator)
+    except (OSError, RuntimeError, ValueError) as exc:
+        raise ConfigError(src, "body.source", cfg.body.source, f"a body source that starts ({exc})") from None
+    try:
+        hand = _hand_source(cfg, clock, operator)
+    except (OSError, RuntimeError, ValueError) as exc:
+        body.close()
+        raise ConfigError(src, "hand_input.source", cfg.hand_input.source, f"a glove source that starts ({exc})") from None
 
     scripted_pedal = None
     if cfg.pedal.kind == "scripted":
@@ -137,3 +145,29 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True) ->
                                      look_at(cam_cfg.position_m, cam_cfg.look_at_m), cam_cfg.fps,
                                      scene.render, clock, cam_cfg.jpeg_quality))
     return rig
+
+
+def _body_source(cfg: RigConfig, clock, operator):
+    b = cfg.body
+    if b.source == "scripted":
+        return ScriptedBodySource(operator, clock)
+    if b.source == "vmc":
+        return VmcSource(clock, b.address, b.port)
+    if b.source == "rebocap":
+        return RebocapSource(clock, b.port, b.quat_order, b.preset)
+    if not b.file:
+        raise ValueError("body.source = 'replay' needs body.file")
+    if b.file.endswith(".npz"):
+        return amass_replay(b.file, clock)
+    return mcap_replay(b.file, clock, "/input/body")
+
+
+def _hand_source(cfg: RigConfig, clock, operator):
+    h = cfg.hand_input
+    if h.source == "scripted":
+        return ScriptedHandSource(operator, clock, h.side)
+    if h.source == "udcap":
+        return UdcapSource(clock, h.address, h.port, h.side)
+    if not h.file:
+        raise ValueError("hand_input.source = 'replay' needs hand_input.file")
+    return mcap_replay(h.file, clock, "/input/glove")

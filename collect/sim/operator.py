@@ -139,13 +139,23 @@ class ScriptedBodySource:
 
 
 class ScriptedHandSource:
+    """The sim glove speaks UDCAP: each frame is encoded as a UDCAP packet and decoded by the same
+    decoder as the real glove's packets, so the sim rig exercises the real input path."""
+
     description = "scripted UDCAP glove (sim operator)"
 
     def __init__(self, operator: ScriptedOperator, clock, side: str = "right"):
         self.operator, self.clock, self.side = operator, clock, side
+        self._last: GloveFrame | None = None
 
     def latest(self) -> GloveFrame:
-        return self.operator.glove_frame(self.clock.now_ns(), self.side)
+        from collect.devices import udcap
+
+        frame = self.operator.glove_frame(self.clock.now_ns(), self.side)
+        if self._last is None or frame.seq != self._last.seq:
+            frame.values_deg = udcap.decode(udcap.encode(frame.values_deg, self.side), self.side)
+            self._last = frame
+        return self._last
 
     def close(self) -> None:
         pass

@@ -1,0 +1,88 @@
+"""Shared machinery of the network input sources: a UDP listener thread, the newest-frame slot and
+the counters every source keeps (frames, malformed packets, last error)."""
+
+from __future__ import annotations
+
+import socket
+import threading
+from dataclasses import dataclass, field
+
+
+class PacketError(ValueError):
+    """A packet that cannot be used: it is counted, logged and dropped, never passed on."""
+
+
+@dataclass
+class StreamStats:
+    packets: int = 0
+    frames: int = 0
+    malformed: int = 0
+    last_error: str = ""
+    errors: dict = field(default_factory=dict)
+
+    def reject(self, why: str) -> None:
+        self.malformed += 1
+        self.last_error = why
+        key = why.split(":")[0]
+        self.errors[key] = self.errors.get(key, 0) + 1
+
+
+class LatestSlot:
+    """The newest frame, written by a receiver thread and read by the control loop."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._value = None
+
+    def put(self, value) -> None:
+        with self._lock:
+            self._value = value
+
+    def get(self):
+        with self._lock:
+            return self._value
+
+
+class UdpListener:
+    """Receives datagrams on (address, port) in a daemon thread and hands each to ``handle``.
+
+    Binds to 127.0.0.1 unless the config names another address; port 0 picks a free port (tests).
+    ``handle`` raising PacketError counts a malformed packet; any other exception is counted too,
+    so that no packet can stop the receiver.
+    """
+
+    def __init__(self, address: str, port: int, handle, stats: StreamStats, name: str, bufsize: int = 65535):
+        self.stats, self.handle, self.bufsize = stats, handle, bufsize
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self.sock.bind((address, port))
+        except OSError as exc:
+            self.sock.close()
+            raise OSError(f"{name}: cannot listen on {address}:{port}: {exc.strerror or exc}") from None
+        self.sock.settimeout(0.2)
+        self.address, self.port = self.sock.getsockname()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                data, _ = self.sock.recvfrom(self.bufsize)
+            except socket.timeout:
+                continue
+            except OSError:
+                break
+            self.stats.packets += 1
+            try:
+                self.handle(data)
+            except PacketError as exc:
+                self.stats.reject(str(exc))
+            except Exception as exc:  # a decoder bug must not kill the receiver
+                self.stats.reject(f"decoder error: {type(exc).__name__}: {exc}")
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1)
+        self.sock.close()
