@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import typer
 from rich.console import Console
 from rich.live import Live
@@ -23,6 +24,8 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="Teleoperation data collection with a virtual-robot preview.")
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks (each ends with one JSON line).")
 app.add_typer(bench_app, name="bench")
+calibrate_app = typer.Typer(no_args_is_help=True, help="Calibrations (glove per operator; cameras).")
+app.add_typer(calibrate_app, name="calibrate")
 console = Console()
 err_console = Console(stderr=True)
 
@@ -87,12 +90,14 @@ def record(
         clock = make_clock(speed)
         sess = Session.open(out if out is not None else Path(rig_cfg.output_root), session, operator,
                             condition, rig_cfg)
-        the_rig = build_rig(rig_cfg, task_cfg, clock)
+        the_rig = build_rig(rig_cfg, task_cfg, clock, operator=operator)
     except (ConfigError, OutputError) as exc:
         fail(str(exc))
     console.print(f"[bold]collect record[/] task [cyan]{task_cfg.name}[/] ({task_cfg.instruction})")
     console.print(f"  session {sess.root}  operator {operator}  condition {condition}  rig {rig_cfg.name}")
     console.print(f"  pedal: {the_rig.pedal.description}")
+    console.print(f"  body: {the_rig.body.description}; glove: {the_rig.hand.description}; "
+                  f"glove map: {the_rig.glove_map}", highlight=False)
     status: dict = {}
     mgr = EpisodeManager(sess, the_rig, task_cfg, condition, status)
     kept = 0
@@ -221,6 +226,58 @@ def discard(path: Path = typer.Argument(..., help="An episode .mcap file of a se
     except OutputError as exc:
         fail(str(exc))
     console.print(f"discarded: {path} -> {target.name}")
+
+
+@calibrate_app.command("glove")
+def calibrate_glove(
+    operator: str = typer.Option(..., "--operator", help="Operator id; the calibration is saved for them."),
+    rig: Optional[Path] = typer.Option(None, "--rig", help="Rig TOML (default: the simulated rig)."),
+    seconds: float = typer.Option(8.0, "--seconds", min=1.0, help="How long to record the hand's range."),
+    speed: float = typer.Option(1.0, "--speed", help="Sim clock speed factor (sim rig only)."),
+):
+    """Open and close the hand (and spread the fingers) for a few seconds: sets the glove map's
+    scale and bias so that the glove's min/max meet each robot joint's min/max, per operator."""
+    from rich.progress import Progress
+
+    from collect.clock import make_clock
+    from collect.rig import _hand_source
+    from collect.robots.leap import HandModel
+    from collect.sim.operator import CalibrationGloveSource
+    from collect.teleop.calibrate import calibrate_and_save, collect_range, operator_map_path
+    from collect.teleop.hand import JointMap
+
+    if not all(c.isalnum() or c in "_-" for c in operator):
+        fail(f"--operator {operator!r}: expected letters, digits, '_' or '-'")
+    try:
+        rig_cfg = load_rig(rig)
+    except ConfigError as exc:
+        fail(str(exc))
+    if rig_cfg.end_effector.kind != "leap":
+        fail(f"{rig_cfg.source_file}: end_effector.kind = {rig_cfg.end_effector.kind!r}: glove calibration "
+             "maps a glove to the LEAP hand's joints (a gripper or vacuum uses one value with fixed thresholds)")
+    clock = make_clock(speed)
+    hand = HandModel.project_right(with_collision=False)
+    try:
+        base = JointMap.load(rig_cfg.end_effector.glove_map, hand.lower, hand.upper)
+        source = (CalibrationGloveSource(clock) if rig_cfg.hand_input.source == "scripted"
+                  else _hand_source(rig_cfg, clock, None))
+    except (ValueError, OSError, RuntimeError) as exc:
+        fail(str(exc))
+    path = operator_map_path(rig_cfg.calibration_root, operator, rig_cfg.end_effector.glove_map)
+    console.print(f"glove calibration for [bold]{operator}[/] from {source.description}: "
+                  f"open and close the hand, spread the fingers, for {seconds:g} s")
+    try:
+        with Progress(console=console, transient=True) as progress:
+            bar = progress.add_task("recording the hand's range", total=seconds)
+            rng = collect_range(source, clock, seconds, lambda t: progress.update(bar, completed=t))
+        new, flat = calibrate_and_save(base, rng, path, operator, source.description)
+    except (RuntimeError, OSError) as exc:
+        fail(str(exc))
+    finally:
+        source.close()
+    console.print(f"saved {path} ({rng.frames} frames)")
+    for i in np.flatnonzero(flat):
+        console.print(f"  [yellow]joint {i}[/]: glove value {int(base.source[i])} barely moved; default kept")
 
 
 @bench_app.command("loop")

@@ -151,6 +151,7 @@ class RigConfig:
     control_rate_hz: float = spec(100.0, min=10.0, max=250.0,
                                   expected="a control rate in Hz within 10..250 (xArm servo max)")
     output_root: str = spec("datasets")
+    calibration_root: str = spec("calibration", expected="the folder of per-operator and camera calibrations")
     arm: ArmConfig = spec(default_factory=ArmConfig)
     end_effector: EndEffectorConfig = spec(default_factory=EndEffectorConfig)
     body: BodyInputConfig = spec(default_factory=BodyInputConfig)

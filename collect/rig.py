@@ -21,6 +21,7 @@ from collect.robots.models import LEAP_LOWER, LEAP_UPPER, LEAP_VELOCITY, ArmKine
 from collect.robots.sim import SimArm, SimEndEffector
 from collect.sim.operator import ScriptedBodySource, ScriptedHandSource, ScriptedOperator
 from collect.sim.scene import SimScene, intrinsics_of, look_at
+from collect.teleop.calibrate import operator_map_path
 from collect.teleop.hand import make_adapter
 from collect.teleop.pipeline import TeleopPipeline
 from collect.teleop.skeleton import Skeleton
@@ -45,6 +46,7 @@ class Rig:
     scripted_pedal: ScriptedPedal | None = None
     ee_velocity_limit: float = LEAP_VELOCITY
     hand_model: HandModel | None = None
+    glove_map: str = ""
 
     def new_pipeline(self) -> TeleopPipeline:
         return TeleopPipeline(Skeleton(), WristMapper(self.cfg.mapping), self.kin, self.adapter,
@@ -81,7 +83,7 @@ class Rig:
                 pass
 
 
-def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True) -> Rig:
+def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, operator: str | None = None) -> Rig:
     src = cfg.source_file or "<rig>"
     try:
         kin = ArmKinematics.from_config(cfg.arm.model, cfg.arm.tool_offset_m)
@@ -97,8 +99,13 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True) ->
                               f"'leap_right' or a loadable hand URDF with joints '0'..'15' ({exc})") from None
     lower = hand_model.lower if hand_model is not None else LEAP_LOWER
     upper = hand_model.upper if hand_model is not None else LEAP_UPPER
+    glove_map = cfg.end_effector.glove_map
+    if operator is not None:  # the operator's own calibration, when `collect calibrate glove` made one
+        own = operator_map_path(cfg.calibration_root, operator, glove_map)
+        if own.exists():
+            glove_map = str(own)
     try:
-        adapter = make_adapter(cfg.end_effector.kind, cfg.end_effector.glove_map, lower, upper)
+        adapter = make_adapter(cfg.end_effector.kind, glove_map, lower, upper)
     except ValueError as exc:
         raise ConfigError(src, "end_effector.glove_map", cfg.end_effector.glove_map, str(exc)) from None
     ee_vmax = LEAP_VELOCITY if adapter.kind == "leap" else 2.0
@@ -136,7 +143,7 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True) ->
     pedal = MergedPedal(main_pedal, keys)
 
     rig = Rig(cfg, clock, kin, adapter, arm, ee, body, hand, pedal, [], operator, scripted_pedal, ee_vmax,
-              hand_model)
+              hand_model, glove_map)
     scene = SimScene(kin, task.scene, arm.read_q, ee.read_q)
     for cam_cfg in cfg.cameras:
         if cam_cfg.kind != "sim":

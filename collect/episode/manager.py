@@ -172,7 +172,9 @@ class EpisodeManager:
         log.metadata("episode", {"index": index, "task": task.name, "condition": self.condition,
                                  "operator": session.manifest["operator"],
                                  "control_rate_hz": rig.cfg.control_rate_hz, "clock_speed": clock.speed,
-                                 "pedal": rig.pedal.description, "instruction": task.instruction})
+                                 "pedal": rig.pedal.description, "instruction": task.instruction,
+                                 "body_source": rig.body.description, "hand_source": rig.hand.description,
+                                 "glove_map": rig.glove_map})
         for cam in rig.cameras:
             _camera_messages(log, cam, t0)
             cam.reset_counters()

@@ -37,6 +37,33 @@ def glove_values(grip: float) -> np.ndarray:
     return v
 
 
+def calibration_glove_values(t_s: float) -> np.ndarray:
+    """The sim operator's calibration motion: open / close every 2 s, fingers spread and closed."""
+    v = glove_values(0.5 - 0.5 * np.cos(np.pi * t_s))
+    spread = 20.0 * np.sin(0.5 * np.pi * t_s)
+    v[7], v[11], v[15], v[19] = spread, 0.3 * spread, -spread, -1.2 * spread  # finger yaw
+    v[20], v[21], v[22] = 0.5 * spread, 0.3 * spread, -0.3 * spread  # rolls
+    return v
+
+
+class CalibrationGloveSource:
+    """A sim glove that plays the calibration motion (for `collect calibrate glove` on the sim rig)."""
+
+    description = "scripted UDCAP glove, calibration motion (sim operator)"
+
+    def __init__(self, clock, period_s: float = 0.01):
+        self.clock, self.period_ns = clock, int(period_s * 1e9)
+        self.t0 = clock.now_ns()
+
+    def latest(self) -> GloveFrame:
+        k = (self.clock.now_ns() - self.t0) // self.period_ns
+        return GloveFrame(self.t0 + k * self.period_ns, calibration_glove_values(k * self.period_ns / 1e9),
+                          "right", int(k))
+
+    def close(self) -> None:
+        pass
+
+
 def _min_jerk(u):
     u = np.clip(u, 0.0, 1.0)
     return u ** 3 * (10 - 15 * u + 6 * u * u)

@@ -7,6 +7,7 @@ value mapped linearly to the opening. Vacuum: the same value with a threshold an
 
 from __future__ import annotations
 
+import json
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,6 +58,30 @@ class JointMap:
     def __call__(self, glove_deg: np.ndarray) -> np.ndarray:
         q = self.scale * (np.asarray(glove_deg, float)[self.source] - self.bias) * self.sign
         return np.clip(q, self.lower, self.upper)
+
+    def calibrated(self, glove_min: np.ndarray, glove_max: np.ndarray, min_range_deg: float = 5.0):
+        """Range alignment: a map whose glove min/max (per used value) meet the joint min/max.
+
+        With r = +1 the glove's min goes to the joint's min; with r = -1 to its max. A value that
+        hardly moved during calibration (range < ``min_range_deg``) keeps its old scale and bias,
+        and is reported, rather than being stretched into a hair trigger.
+        """
+        gmin = np.asarray(glove_min, float)[self.source]
+        gmax = np.asarray(glove_max, float)[self.source]
+        span = gmax - gmin
+        ok = span >= min_range_deg
+        s = np.where(ok, (self.upper - self.lower) / np.where(ok, span, 1.0), self.scale)
+        b = np.where(self.sign > 0, gmin - self.lower / s, gmin + self.upper / s)
+        b = np.where(ok, b, self.bias)
+        return JointMap(self.source.copy(), s, b, self.sign.copy(), self.lower, self.upper, self.names), ~ok
+
+    def to_toml(self, header: str = "") -> str:
+        lines = [f"# {ln}" for ln in header.splitlines()] + [""]
+        for i in range(len(self.source)):
+            lines += ["[[joint]]", f"name = {json.dumps(self.names[i])}", f"glove = {int(self.source[i])}",
+                      f"scale = {float(self.scale[i])!r}", f"bias = {float(self.bias[i])!r}",
+                      f"sign = {int(self.sign[i])}", ""]
+        return "\n".join(lines)
 
 
 class LeapAdapter:
