@@ -290,6 +290,14 @@ def bench_loop(seconds: float = typer.Option(60.0, "--seconds"),
     bench_main(seconds=seconds, out=out, task=task)
 
 
+@bench_app.command("teleop")
+def bench_teleop(frames: int = typer.Option(1500, "--frames", help="Frames per task.")):
+    """Per-frame cost of body FK + wrist map + IK and of glove map + safety, on one core."""
+    from collect.bench.teleop import main as bench_main
+
+    bench_main(frames)
+
+
 def main():
     try:
         app()
