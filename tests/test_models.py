@@ -37,6 +37,30 @@ def test_ik_reaches_and_refuses_unreachable():
     assert not ok
 
 
+@pytest.mark.skipif(not (VENDOR / "xarm6").exists(), reason="../shared/robots not present")
+def test_xarm6_joint_origins_match_the_vendor_kinematics():
+    import yaml
+
+    from collect.robots.models import XARM6_JOINT_ORIGINS
+
+    vendor = yaml.safe_load((VENDOR / "xarm6" / "xarm6_default_kinematics.yaml").read_text())["kinematics"]
+    for i, (xyz, rpy) in enumerate(XARM6_JOINT_ORIGINS):
+        v = vendor[f"joint{i + 1}"]
+        assert np.allclose(xyz, [v["x"], v["y"], v["z"]]) and np.allclose(rpy, [v["roll"], v["pitch"], v["yaw"]])
+
+
+def test_hand_distance_is_positive_when_free_and_negative_in_collision():
+    h = HandModel.project_right()
+    assert h.min_distance(np.zeros(16)) > 0
+    rng = np.random.default_rng(5)
+    for q in rng.uniform(h.lower, h.upper, (50, 16)):
+        if h.in_collision(q):
+            assert h.min_distance(q) <= 1e-6
+            break
+    else:
+        pytest.fail("no colliding sample found")
+
+
 @needs_vendor
 def test_leap_fingertips_match_the_vendor_urdf():
     ours = HandModel.project_right(with_collision=False)

@@ -152,6 +152,13 @@ class HandModel:
         return bool(pin.computeCollisions(self.model, self.data, self.geom_model, self.geom_data,
                                           self.to_pin(q_named), True))
 
+    def min_distance(self, q_named: np.ndarray) -> float:
+        """Smallest signed distance over the checked pairs (m; negative when penetrating)."""
+        import pinocchio as pin
+
+        pin.computeDistances(self.model, self.data, self.geom_model, self.geom_data, self.to_pin(q_named))
+        return float(min(r.min_distance for r in self.geom_data.distanceResults))
+
     def colliding_pairs(self, q_named: np.ndarray) -> list[tuple[str, str]]:
         import pinocchio as pin
 
