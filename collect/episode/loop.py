@@ -259,6 +259,10 @@ class EpisodeLoop:
         self.log.write(L.T_COMMAND, now_ns, record)
 
     def _log_target(self, now_ns, tg, mode: Mode):
+        if not tg.ik_ok:
+            self.status["message"] = f"target out of reach ({tg.ik_err_m * 1000:.0f} mm): holding"
+        elif self.status.get("message", "").startswith("target out of reach"):
+            self.status["message"] = ""
         self.log.write(L.T_TARGET, now_ns, {
             "arm_q": tg.arm_q, "ee_q": tg.ee_q, "ee_pos": tg.ee_pos,
             "ee_quat_xyzw": Rotation.from_matrix(tg.ee_rot).as_quat(), "ik_ok": tg.ik_ok,
