@@ -49,6 +49,15 @@ def test_xarm6_joint_origins_match_the_vendor_kinematics():
         assert np.allclose(xyz, [v["x"], v["y"], v["z"]]) and np.allclose(rpy, [v["roll"], v["pitch"], v["yaw"]])
 
 
+def test_broad_phase_matches_the_all_pairs_check():
+    h = HandModel.project_right()
+    rng = np.random.default_rng(9)
+    qs = np.concatenate([rng.uniform(h.lower, h.upper, (300, 16)), rng.uniform(h.lower, h.upper, (300, 16)) * 0.4])
+    a = [h.in_collision(q) for q in qs]
+    b = [h.in_collision_all_pairs(q) for q in qs]
+    assert a == b and 0.2 < np.mean(a) < 0.95
+
+
 def test_hand_distance_is_positive_when_free_and_negative_in_collision():
     h = HandModel.project_right()
     assert h.min_distance(np.zeros(16)) > 0

@@ -93,6 +93,7 @@ class HandModel:
     index: np.ndarray  # index[i] = position in pinocchio's q of joint named JOINT_NAMES[i]
     lower: np.ndarray
     upper: np.ndarray
+    broad_phase: object | None = None
 
     @classmethod
     def from_urdf_string(cls, urdf: str, with_collision: bool = True) -> "HandModel":
@@ -129,11 +130,15 @@ class HandModel:
         index = np.array([model.idx_qs[model.getJointId(n)] for n in JOINT_NAMES])
         lower = np.array(model.lowerPositionLimit)[index]
         upper = np.array(model.upperPositionLimit)[index]
-        gdata = None
+        gdata = broad = None
+        data = model.createData()
         if geom is not None:
             _add_pairs(model, geom)
             gdata = pin.GeometryData(geom)
-        return cls(model, model.createData(), geom, gdata, index, lower, upper)
+            # coal's dynamic AABB tree as the broad phase: ~10x faster than testing every pair
+            # (same answers; checked in the tests against the all-pairs narrow phase).
+            broad = pin.BroadPhaseManager_DynamicAABBTreeCollisionManager(model, geom, gdata)
+        return cls(model, data, geom, gdata, index, lower, upper, broad)
 
     def to_pin(self, q_named: np.ndarray) -> np.ndarray:
         q = np.zeros(self.model.nq)
@@ -147,6 +152,14 @@ class HandModel:
         return np.array([self.data.oMf[self.model.getFrameId(f)].translation for f in frames])
 
     def in_collision(self, q_named: np.ndarray) -> bool:
+        import pinocchio as pin
+
+        if self.broad_phase is not None:
+            return bool(pin.computeCollisions(self.model, self.data, self.broad_phase, self.to_pin(q_named), True))
+        return self.in_collision_all_pairs(q_named)
+
+    def in_collision_all_pairs(self, q_named: np.ndarray) -> bool:
+        """Every active pair through the narrow phase: the reference the broad phase must match."""
         import pinocchio as pin
 
         return bool(pin.computeCollisions(self.model, self.data, self.geom_model, self.geom_data,
