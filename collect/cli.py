@@ -280,6 +280,85 @@ def calibrate_glove(
         console.print(f"  [yellow]joint {i}[/]: glove value {int(base.source[i])} barely moved; default kept")
 
 
+train_app = typer.Typer(no_args_is_help=True, help="Self-collision networks (CPN + CCN) for the hand.")
+app.add_typer(train_app, name="train-collision")
+
+
+def _generate(out: Path, uniform: int, boundary: int, glove: int, seed: int, urdf: Optional[Path], distance: bool):
+    from rich.progress import Progress
+
+    from collect.teleop.collision.data import generate
+
+    total = uniform + glove + 2 * boundary
+    with Progress(console=console, transient=True) as progress:
+        bar = progress.add_task(f"exact labels ({uniform} uniform, {boundary} boundary, {glove} glove)", total=total)
+        ds = generate(uniform, boundary, glove, seed=seed, urdf_path=str(urdf) if urdf else None,
+                      with_distance=distance, boundary_sigma=(0.02, 0.05, 0.1),
+                      progress=lambda n: progress.advance(bar, n))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    ds.save(out)
+    console.print(f"{len(ds.q)} samples -> {out}; collide: {ds.any.mean():.3f} "
+                  f"(uniform {ds.any[ds.kind == 0].mean() if uniform else float('nan'):.3f}, "
+                  f"boundary {ds.any[ds.kind == 1].mean() if boundary else float('nan'):.3f}, "
+                  f"glove {ds.any[ds.kind == 2].mean() if glove else float('nan'):.3f})")
+    return ds
+
+
+@train_app.command("generate")
+def train_generate(out: Path = typer.Option(Path("datasets/collision/train.npz"), "--out"),
+                   uniform: int = typer.Option(60000, "--uniform"), boundary: int = typer.Option(160000, "--boundary"),
+                   glove: int = typer.Option(60000, "--glove"), seed: int = typer.Option(0, "--seed"),
+                   urdf: Optional[Path] = typer.Option(None, "--urdf", help="Another hand URDF (default: the project's LEAP)."),
+                   distance: bool = typer.Option(False, "--distance", help="Also the signed distance (slower).")):
+    """Exact self-collision labels (pinocchio + coal) for uniform, near-boundary and glove-like hands."""
+    _generate(out, uniform, boundary, glove, seed, urdf, distance)
+
+
+@train_app.command("train")
+def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), "--data"),
+                out: Optional[Path] = typer.Option(None, "--out", help="Weights file (default: the shipped one)."),
+                urdf: Optional[Path] = typer.Option(None, "--urdf"),
+                cpn_epochs: int = typer.Option(40, "--cpn-epochs"), ccn_epochs: int = typer.Option(10, "--ccn-epochs"),
+                hidden: int = typer.Option(192, "--hidden"), layers: int = typer.Option(3, "--layers"),
+                seed: int = typer.Option(0, "--seed")):
+    """Train the CPN (BCE) and the CCN (alpha * MSE + beta * CPN, grid over alpha/beta); write the
+    weights and their manifest (model hash, data seed, metrics)."""
+    from collect.robots.leap import HandModel
+    from collect.teleop.collision.data import Dataset, generate
+    from collect.teleop.collision.train import DEFAULT_WEIGHTS, TrainConfig, train_all
+
+    if not data.exists():
+        fail(f"{data}: no training data; run: collect train-collision generate --out {data}")
+    try:
+        ds = Dataset.load(data)
+    except Exception as exc:
+        fail(f"{data}: not a collision dataset ({type(exc).__name__}: {exc})")
+    hand = HandModel.project_right() if urdf is None else HandModel.from_urdf_file(str(urdf), with_collision=True)
+    if urdf is not None and out is None:
+        fail("--urdf needs --out: the shipped weights belong to the project's LEAP model")
+    console.print("validation sets: fresh near-boundary and uniform samples")
+    u = str(urdf) if urdf else None
+    val = {"boundary": generate(0, 4000, 0, seed=seed + 101, urdf_path=u),
+           "uniform": generate(4000, 0, 0, seed=seed + 102, urdf_path=u),
+           "glove": generate(0, 0, 4000, seed=seed + 103, urdf_path=u)}
+    cfg = TrainConfig(hidden=hidden, layers=layers, cpn_epochs=cpn_epochs, ccn_epochs=ccn_epochs, seed=seed)
+    target = out or DEFAULT_WEIGHTS
+    manifest = train_all(ds, val, hand, cfg, target, show=True, log=console.print)
+    m = manifest["metrics"]
+    console.print(f"saved {target} and {target.with_suffix('.json')}")
+    console.print(f"CPN balanced accuracy: boundary {m['cpn_boundary']['balanced_accuracy']:.4f}, "
+                  f"uniform {m['cpn_uniform']['balanced_accuracy']:.4f}; CCN collision-free "
+                  f"{m['ccn']['collision_free_frac']:.4f}, mean deviation {m['ccn']['mean_deviation_rad']:.4f} rad")
+
+
+@bench_app.command("retarget")
+def bench_retarget():
+    """Ours vs dex-retargeting (vector, DexPilot): latency and self-collision of the output."""
+    from collect.bench.retarget import main as bench_main
+
+    bench_main()
+
+
 @bench_app.command("loop")
 def bench_loop(seconds: float = typer.Option(60.0, "--seconds"),
                out: Optional[Path] = typer.Option(None, "--out", help="Where the benchmark session goes (default: a temp folder)."),

@@ -74,6 +74,8 @@ class EndEffectorConfig:
     driver: str = spec("sim", choices=("sim", "dynamixel", "xarm"))
     glove_map: str = spec("udcap_leap_right", expected="a glove map name or a path to a TOML map")
     model: str = spec("leap_right", expected="'leap_right' (the project's model) or a path to a hand URDF")
+    # CPN + CCN weights: 'default' = the shipped ones for the project's LEAP model, 'off', or a path.
+    collision_nets: str = spec("default", expected="'default', 'off' or a weights file from collect train-collision")
     port: str = spec("/dev/ttyUSB0")
 
 

@@ -8,6 +8,7 @@ build does not provide yet fails at start with a clear message, never half-way t
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -22,6 +23,8 @@ from collect.robots.sim import SimArm, SimEndEffector
 from collect.sim.operator import ScriptedBodySource, ScriptedHandSource, ScriptedOperator
 from collect.sim.scene import SimScene, intrinsics_of, look_at
 from collect.teleop.calibrate import operator_map_path
+from collect.teleop.collision.runtime import CollisionCorrector
+from collect.teleop.collision.train import DEFAULT_WEIGHTS
 from collect.teleop.hand import make_adapter
 from collect.teleop.pipeline import TeleopPipeline
 from collect.teleop.skeleton import Skeleton
@@ -47,10 +50,11 @@ class Rig:
     ee_velocity_limit: float = LEAP_VELOCITY
     hand_model: HandModel | None = None
     glove_map: str = ""
+    corrector: object | None = None
 
     def new_pipeline(self) -> TeleopPipeline:
         return TeleopPipeline(Skeleton(), WristMapper(self.cfg.mapping), self.kin, self.adapter,
-                              self.cfg.hand_input.side)
+                              self.cfg.hand_input.side, self.corrector)
 
     def reset_episode(self) -> None:
         """Reset to home before a new episode (the sim rig places its joints there)."""
@@ -97,6 +101,18 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
         except Exception as exc:  # pinocchio raises ValueError / RuntimeError for a bad URDF
             raise ConfigError(src, "end_effector.model", cfg.end_effector.model,
                               f"'leap_right' or a loadable hand URDF with joints '0'..'15' ({exc})") from None
+    corrector = None
+    nets = cfg.end_effector.collision_nets
+    if hand_model is not None and nets != "off":
+        path = DEFAULT_WEIGHTS if nets == "default" else Path(nets)
+        if nets == "default" and (cfg.end_effector.model != "leap_right" or not DEFAULT_WEIGHTS.exists()):
+            path = None  # the shipped nets fit the project's model only; the exact check still guards
+        if path is not None:
+            try:
+                corrector = CollisionCorrector.load(path)
+            except Exception as exc:  # missing or foreign file
+                raise ConfigError(src, "end_effector.collision_nets", nets,
+                                  f"a weights file written by collect train-collision ({type(exc).__name__}: {exc})") from None
     lower = hand_model.lower if hand_model is not None else LEAP_LOWER
     upper = hand_model.upper if hand_model is not None else LEAP_UPPER
     glove_map = cfg.end_effector.glove_map
@@ -143,7 +159,7 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
     pedal = MergedPedal(main_pedal, keys)
 
     rig = Rig(cfg, clock, kin, adapter, arm, ee, body, hand, pedal, [], operator, scripted_pedal, ee_vmax,
-              hand_model, glove_map)
+              hand_model, glove_map, corrector)
     scene = SimScene(kin, task.scene, arm.read_q, ee.read_q)
     for cam_cfg in cfg.cameras:
         if cam_cfg.kind != "sim":

@@ -86,7 +86,8 @@ class EpisodeLoop:
         collides = rig.hand_model.in_collision if rig.hand_model is not None else None
 
         def safety(lim, unsafe, name):
-            return CommandSafety(JointSafetyFilter(**lim), [HoldIfUnsafe(unsafe, name)] if unsafe else [])
+            # On a rejected command, 5 bisection steps toward it find the nearest safe point on the way.
+            return CommandSafety(JointSafetyFilter(**lim), [HoldIfUnsafe(unsafe, name, bisect_steps=5)] if unsafe else [])
 
         self.arm_safety = safety(arm_lim, outside, "workspace")
         self.ee_safety = safety(ee_lim, collides, "self-collision")

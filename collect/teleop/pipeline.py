@@ -30,8 +30,9 @@ class Targets:
 
 class TeleopPipeline:
     def __init__(self, skeleton: Skeleton, mapper: WristMapper, kin, adapter,
-                 side: str = "right"):
+                 side: str = "right", corrector=None):
         self.skeleton, self.mapper, self.kin, self.adapter = skeleton, mapper, kin, adapter
+        self.corrector = corrector  # CPN -> CCN on the mapped hand q (the exact check comes later)
         self.ik = DlsIk(kin)
         self.wrist_joint = f"{side}_wrist"
         self.ik_failures = 0
@@ -55,5 +56,6 @@ class TeleopPipeline:
             self.ik_failures += 1
             q = np.asarray(q_seed, float).copy()
         if glove is not None:
-            self.last_ee_q = self.adapter(glove.values_deg)
+            q_hand = self.adapter(glove.values_deg)
+            self.last_ee_q = self.corrector(q_hand) if self.corrector is not None else q_hand
         return Targets(q, self.last_ee_q.copy(), p_e, R_e, p_w, ok, err)

@@ -55,15 +55,17 @@ class JointSafetyFilter:
 
 
 class HoldIfUnsafe:
-    """Pass a joint command only if ``is_unsafe(q)`` is False; otherwise hold the last safe command.
+    """Pass a joint command only if ``is_unsafe(q)`` is False; otherwise fall back to the nearest
+    safe option along the way: bisection on the segment from the last safe command toward q keeps
+    the furthest point the checker accepts (``bisect_steps`` checks; 0 = hold the last safe q).
 
     Used for the hand's exact self-collision check (the checker comes from the hand model: coal
-    through pinocchio) and for the arm's workspace box (the checker runs FK). No configuration the
-    checker calls unsafe is ever returned, so none is ever sent.
+    through pinocchio) and for the arm's workspace box (the checker runs FK). Every returned q has
+    been passed by the checker, so no configuration it calls unsafe is ever sent.
     """
 
-    def __init__(self, is_unsafe, name: str):
-        self.is_unsafe, self.name = is_unsafe, name
+    def __init__(self, is_unsafe, name: str, bisect_steps: int = 0):
+        self.is_unsafe, self.name, self.bisect_steps = is_unsafe, name, bisect_steps
         self.last_safe: np.ndarray | None = None
         self.rejected = 0
 
@@ -74,11 +76,22 @@ class HoldIfUnsafe:
     def __call__(self, q) -> tuple[np.ndarray | None, bool]:
         """(command to send, whether q passed). None when nothing safe is known yet: send nothing."""
         q = np.asarray(q, float)
-        if self.is_unsafe(q):
-            self.rejected += 1
-            return (None if self.last_safe is None else self.last_safe.copy()), False
-        self.last_safe = q.copy()
-        return q.copy(), True
+        if not self.is_unsafe(q):
+            self.last_safe = q.copy()
+            return q.copy(), True
+        self.rejected += 1
+        if self.last_safe is None:
+            return None, False
+        a, b = 0.0, 1.0
+        for _ in range(self.bisect_steps):
+            m = (a + b) / 2
+            if self.is_unsafe(self.last_safe + m * (q - self.last_safe)):
+                b = m
+            else:
+                a = m
+        if a > 0.0:
+            self.last_safe = self.last_safe + a * (q - self.last_safe)  # checked: safe
+        return self.last_safe.copy(), False
 
 
 def workspace_checker(fk, lo, hi):

@@ -1,0 +1,243 @@
+"""Benchmark: glove -> LEAP hand retargeting, ours (map -> CPN -> CCN -> safety with the exact check)
+against dex-retargeting 0.5.0 (vector and DexPilot, LEAP right configs), on the same glove stream.
+
+The stream: every task's scripted glove motion, the calibration motion, and glove-like random hands.
+dex-retargeting takes 21 hand keypoints (MANO order), made from the same glove values through the
+SMPL-X hand skeleton (flexion about each finger's bend axis), expressed in the robot hand's frame
+by one fixed rotation fitted on the open hand. Every output frame of every method is checked by
+the exact self-collision check of the project's model. Also: the CCN's deviation against an optimal
+projection (SLSQP minimising ||q - q_raw|| subject to the exact signed distance >= margin) on the
+same colliding inputs. Needs `pip install dex-retargeting==0.5.0` and ../shared/robots for the
+vendor URDF that dex-retargeting loads. Last line: one JSON object (keys in the issue).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.spatial.transform import Rotation
+
+from collect.config import known_tasks, load_rig, load_task
+from collect.robots.leap import JOINT_NAMES, TIP_FRAMES, HandModel
+from collect.sim.operator import ScriptedOperator, calibration_glove_values
+from collect.teleop.collision.data import generate, glove_like
+from collect.teleop.collision.runtime import CollisionCorrector
+from collect.teleop.collision.train import DEFAULT_WEIGHTS, binary_metrics
+from collect.teleop.hand import LeapAdapter
+from collect.teleop.safety import CommandSafety, HoldIfUnsafe, JointSafetyFilter
+from collect.teleop.skeleton import Skeleton
+from collect.teleop.wrist import WristMapper
+
+ROBOTS = Path(__file__).resolve().parents[3] / "shared" / "robots"
+FINGERS = ("thumb", "index", "middle", "ring", "pinky")
+GLOVE_PITCH = {"thumb": (2, 1, 0), "index": (6, 5, 4), "middle": (10, 9, 8), "ring": (14, 13, 12), "pinky": (18, 17, 16)}
+GLOVE_YAW = {"thumb": 3, "index": 7, "middle": 11, "ring": 15, "pinky": 19}
+
+
+def glove_stream(n_random: int = 800, seed: int = 0) -> np.ndarray:
+    rig = load_rig()
+    frames = []
+    for name in known_tasks():
+        task = load_task(name)
+        op = ScriptedOperator(task.operator.keyframes, Skeleton(), WristMapper(rig.mapping))
+        T = task.operator.keyframes[-1].t
+        frames += [op.glove_frame(int(t * 1e9)).values_deg for t in np.linspace(0, T, 200)]
+    frames += [calibration_glove_values(t) for t in np.linspace(0, 8, 400)]
+    rng = np.random.default_rng(seed)
+    for _ in range(n_random):  # a glove-like random hand: closures and spreads, noisy
+        v = calibration_glove_values(0.0)
+        for f, (a, b, c) in GLOVE_PITCH.items():
+            g = rng.beta(0.8, 0.8)
+            v[a], v[b], v[c] = 55 * g, 75 * g, 70 * g
+            v[GLOVE_YAW[f]] = rng.normal(0, 12)
+        frames.append(v + rng.normal(0, 2.0, 28) * (np.arange(28) < 24))
+    return np.array(frames)
+
+
+class GloveKeypoints:
+    """21 MANO-order keypoints of the right hand from glove values, via the SMPL-X hand skeleton."""
+
+    def __init__(self):
+        self.sk = Skeleton()
+        from collect.teleop.skeleton import JOINT_INDEX
+
+        self.idx = JOINT_INDEX
+        self.wrist = self.sk.rest[JOINT_INDEX["right_wrist"]]
+
+    def __call__(self, v: np.ndarray) -> np.ndarray:
+        sk, J = self.sk, self.idx
+        pts = [np.zeros(3)]
+        for f in FINGERS:
+            chain = [J[f"right_{f}{i}"] for i in (1, 2, 3)]
+            pitches = np.radians([v[k] for k in GLOVE_PITCH[f]])  # MCP, PIP, DIP
+            R = Rotation.from_euler("y", np.radians(v[GLOVE_YAW[f]]))  # spread
+            p = sk.rest[chain[0]] - self.wrist
+            pts.append(p.copy())
+            bend_axis = np.array([0.0, 0.0, 1.0]) if f != "thumb" else np.array([0.7, 0.0, 0.7]) / np.hypot(0.7, 0.7)
+            for k in range(3):
+                R = R * Rotation.from_rotvec(bend_axis * pitches[k])
+                bone = (sk.rest[chain[k + 1]] - sk.rest[chain[k]]) if k < 2 else 0.8 * (sk.rest[chain[2]] - sk.rest[chain[1]])
+                p = p + R.apply(bone)
+                pts.append(p.copy())
+        return np.array(pts)
+
+
+def _dex(config_name: str):
+    from dex_retargeting.retargeting_config import RetargetingConfig
+    import dex_retargeting
+
+    RetargetingConfig.set_default_urdf_dir(str(ROBOTS))
+    path = Path(dex_retargeting.__file__).parent / "configs" / "teleop" / config_name
+    return RetargetingConfig.load_from_file(path).build()
+
+
+def _ref(retargeting, kp):
+    idx = retargeting.optimizer.target_link_human_indices
+    if retargeting.optimizer.retargeting_type == "POSITION":
+        return kp[idx, :]
+    return kp[idx[1, :], :] - kp[idx[0, :], :]
+
+
+def _pct(a, p):
+    return float(np.percentile(np.asarray(a) * 1e3, p))
+
+
+def optimal_projection(hand, q_raw, margin=0.0005):
+    """The nearest configuration (joint space) whose exact signed distance is >= margin (SLSQP)."""
+    cons = {"type": "ineq", "fun": lambda q: hand.min_distance(q) - margin}
+    res = minimize(lambda q: float(np.sum((q - q_raw) ** 2)), q_raw, jac=lambda q: 2 * (q - q_raw),
+                   method="SLSQP", bounds=list(zip(hand.lower, hand.upper)), constraints=[cons],
+                   options={"maxiter": 60, "ftol": 1e-7})
+    return res.x
+
+
+def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int = 60) -> dict:
+    try:
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    except (AttributeError, OSError):
+        pass
+    rig = load_rig()
+    hand = HandModel.project_right()
+    adapter = LeapAdapter(rig.end_effector.glove_map, hand.lower, hand.upper)
+    corrector = CollisionCorrector.load(weights)
+    stream = glove_stream(n_random)
+    dt = 1.0 / rig.control_rate_hz
+
+    # Ours: map -> CPN -> CCN -> joint filter -> exact check with bisection fallback.
+    safety = CommandSafety(JointSafetyFilter(hand.lower, hand.upper, 8.48, 1e6, dt),
+                           [HoldIfUnsafe(hand.in_collision, "self-collision", bisect_steps=5)])
+    safety.reset(adapter.open_q)
+    ours_t, ours_out, raw = [], [], []
+    for v in stream:
+        t0 = time.perf_counter()
+        q_raw = adapter(v)
+        q = safety(corrector(q_raw))
+        ours_t.append(time.perf_counter() - t0)
+        ours_out.append(q)
+        raw.append(q_raw)
+    ours_out, raw = np.array(ours_out), np.array(raw)
+    ours_col = np.mean([hand.in_collision(q) for q in ours_out])
+    raw_col = np.mean([hand.in_collision(q) for q in raw])
+
+    # dex-retargeting, same stream as keypoints.
+    kp_of = GloveKeypoints()
+    kps = np.array([kp_of(v) for v in stream])
+    robot_tips = hand.frame_positions(np.zeros(16), [f for f in ("thumb_tip_head", "index_tip_head",
+                                                                 "middle_tip_head", "ring_tip_head")])
+    base = hand.frame_positions(np.zeros(16), ["base"])[0]
+    open_kp = kp_of(np.where(np.arange(28) < 24, 0.0, calibration_glove_values(0.0)))
+    human_vecs = open_kp[[4, 8, 12, 16]] - open_kp[0]
+    R_fit, _ = Rotation.align_vectors(robot_tips - base, human_vecs)
+    kps = np.einsum("ij,nkj->nki", R_fit.as_matrix(), kps)
+    results = {}
+    for label, cfg_name in (("vector", "leap_hand_right.yml"), ("dexpilot", "leap_hand_right_dexpilot.yml")):
+        r = _dex(cfg_name)
+        names = list(r.joint_names)
+        order = [names.index(n) for n in JOINT_NAMES]
+        times, outs = [], []
+        for kp in kps:
+            ref = _ref(r, kp)
+            t0 = time.perf_counter()
+            qpos = r.retarget(ref)
+            times.append(time.perf_counter() - t0)
+            outs.append(np.asarray(qpos)[order])
+        outs = np.array(outs)
+        results[label] = {"times": times, "collision_frac": float(np.mean([hand.in_collision(q) for q in outs]))}
+
+    # CPN on fresh near-boundary and uniform samples; CCN before the fallback on colliding inputs.
+    fresh_b = generate(0, 3000, 0, seed=777, workers=1)
+    fresh_u = generate(3000, 0, 0, seed=778, workers=1)
+    nets = corrector.nets
+    cpn_b = binary_metrics([nets.predicts_collision(q) for q in fresh_b.q], fresh_b.any)
+    cpn_u = binary_metrics([nets.predicts_collision(q) for q in fresh_u.q], fresh_u.any)
+    colliding = np.concatenate([raw[[hand.in_collision(q) for q in raw]], fresh_b.q[fresh_b.any]])
+    ccn_out = np.array([nets.correct(q) for q in colliding])
+    ccn_free = float(np.mean([not hand.in_collision(q) for q in ccn_out]))
+    rng = np.random.default_rng(1)
+    pick = rng.choice(len(colliding), min(n_projection, len(colliding)), replace=False)
+    dev_ccn, dev_opt = [], []
+    for i in pick:
+        q_opt = optimal_projection(hand, colliding[i])
+        if hand.in_collision(q_opt):
+            continue  # the optimizer failed on this one; compare only where it found a free q
+        dev_opt.append(np.linalg.norm(q_opt - colliding[i]))
+        dev_ccn.append(np.linalg.norm(ccn_out[i] - colliding[i]))
+    dev_ratio = float(np.mean(dev_ccn) / max(np.mean(dev_opt), 1e-9)) if dev_opt else float("nan")
+
+    # numpy vs torch at batch 1 (why the runtime uses numpy).
+    import torch
+
+    torch.set_num_threads(1)
+    payload = torch.load(weights, map_location="cpu", weights_only=True)
+    from collect.teleop.collision.nets import build_mlp
+
+    tnet = build_mlp(16, len(nets.links), payload["meta"]["hidden"], payload["meta"]["layers"])
+    tnet.load_state_dict(payload["cpn"])
+    x = torch.zeros(1, 16)
+    with torch.inference_mode():
+        t0 = time.perf_counter()
+        for _ in range(500):
+            tnet(x)
+        torch_us = (time.perf_counter() - t0) / 500 * 1e6
+    u = np.zeros(16)
+    t0 = time.perf_counter()
+    for _ in range(500):
+        nets.cpn(u)
+    numpy_us = (time.perf_counter() - t0) / 500 * 1e6
+
+    figures = {
+        "ours_p50_ms": round(_pct(ours_t, 50), 4), "ours_p99_ms": round(_pct(ours_t, 99), 4),
+        "dex_vector_p99_ms": round(_pct(results["vector"]["times"], 99), 3),
+        "dex_dexpilot_p99_ms": round(_pct(results["dexpilot"]["times"], 99), 3),
+        "speedup_vs_dex_vector": round(_pct(results["vector"]["times"], 99) / max(_pct(ours_t, 99), 1e-9), 1),
+        "ours_collision_frac": float(ours_col),
+        "dex_vector_collision_frac": round(results["vector"]["collision_frac"], 4),
+        "dex_dexpilot_collision_frac": round(results["dexpilot"]["collision_frac"], 4),
+        "cpn_balanced_accuracy": round(cpn_b["balanced_accuracy"], 4),
+        "ccn_collision_free_frac": round(ccn_free, 4),
+        "ccn_deviation_ratio_vs_optimal": round(dev_ratio, 3),
+    }
+    print(f"retarget benchmark: {len(stream)} glove frames (tasks, calibration motion, random hands); "
+          f"raw glove map output in collision: {raw_col:.3f}")
+    print(f"{'method':<34}{'p50 ms':>9}{'p99 ms':>9}{'collision frac':>16}{'p99 / ours':>12}")
+    for label, t, col in (("ours (map+CPN+CCN+exact check)", ours_t, ours_col),
+                          ("dex-retargeting vector", results["vector"]["times"], results["vector"]["collision_frac"]),
+                          ("dex-retargeting DexPilot", results["dexpilot"]["times"], results["dexpilot"]["collision_frac"])):
+        print(f"{label:<34}{_pct(t, 50):>9.3f}{_pct(t, 99):>9.3f}{col:>16.4f}{_pct(t, 99) / _pct(ours_t, 99):>12.1f}")
+    print(f"CPN 'any collision' near the boundary: {cpn_b}")
+    print(f"CPN 'any collision' uniform: {cpn_u}")
+    print(f"CCN on {len(colliding)} colliding inputs: {ccn_free:.4f} collision-free before the fallback; "
+          f"deviation {np.mean(dev_ccn) if dev_ccn else float('nan'):.4f} rad vs optimal projection "
+          f"{np.mean(dev_opt) if dev_opt else float('nan'):.4f} rad over {len(dev_opt)} inputs (ratio {dev_ratio:.2f})")
+    print(f"CPN at batch 1: numpy {numpy_us:.1f} us, torch {torch_us:.1f} us (ratio {torch_us / numpy_us:.1f})")
+    print(json.dumps(figures))
+    return figures
+
+
+if __name__ == "__main__":
+    main()

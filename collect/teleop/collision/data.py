@@ -1,0 +1,179 @@
+"""Ground truth for the self-collision networks: exact labels from pinocchio + coal.
+
+Every sample is a hand configuration q (16, by joint name) with
+- ``labels`` (17,): link l collides with some other link (pairs of adjacent links and pairs in
+  contact at rest are excluded by the hand model), from the all-pairs narrow phase;
+- ``any``: any link collides;
+- ``distance`` (optional, slower): the smallest signed distance over the checked pairs (m).
+
+Uniform samples alone are mostly colliding (83% on the vendor model), so the generator mixes
+three kinds: ``uniform`` over the joint ranges; ``boundary``: points found by bisection on the
+segment between a free and a colliding configuration, then jittered, so both classes sit within a
+few degrees of the collision boundary; ``glove``: configurations a glove produces (independent
+finger closures and spreads through the glove map, with noise). Work is split over processes
+(both cores), each with its own hand model.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+_WORKER = {}
+
+
+def _init_worker(urdf_path: str | None):
+    from collect.robots.leap import HandModel
+
+    _WORKER["hand"] = (HandModel.project_right() if urdf_path is None
+                       else HandModel.from_urdf_file(urdf_path, with_collision=True))
+
+
+def hand_links(hand) -> list[str]:
+    """The links that carry collision geometry, in a fixed order (the CPN's outputs)."""
+    names = []
+    for g in hand.geom_model.geometryObjects:
+        n = hand.model.frames[g.parentFrame].name
+        if n not in names:
+            names.append(n)
+    return names
+
+
+def label_batch(hand, qs: np.ndarray, with_distance: bool = False):
+    import pinocchio as pin
+
+    links = hand_links(hand)
+    link_of_geom = np.array([links.index(hand.model.frames[g.parentFrame].name)
+                             for g in hand.geom_model.geometryObjects])
+    pairs = np.array([(cp.first, cp.second) for cp in hand.geom_model.collisionPairs])
+    labels = np.zeros((len(qs), len(links)), bool)
+    dist = np.full(len(qs), np.nan)
+    for i, q in enumerate(qs):
+        qp = hand.to_pin(q)
+        if not with_distance and not hand.in_collision(q):
+            continue  # free (broad phase, first hit): no link collides
+        pin.computeCollisions(hand.model, hand.data, hand.geom_model, hand.geom_data, qp, False)
+        hit = np.array([r.isCollision() for r in hand.geom_data.collisionResults])
+        if hit.any():
+            labels[i, link_of_geom[pairs[hit, 0]]] = True
+            labels[i, link_of_geom[pairs[hit, 1]]] = True
+        if with_distance:
+            pin.computeDistances(hand.model, hand.data, hand.geom_model, hand.geom_data, qp)
+            dist[i] = min(r.min_distance for r in hand.geom_data.distanceResults)
+    return labels, dist
+
+
+def _label_chunk(args):
+    qs, with_distance = args
+    return label_batch(_WORKER["hand"], qs, with_distance)
+
+
+def _boundary_chunk(args):
+    """Bisect free -> colliding segments to the boundary, then jitter."""
+    seed, n, sigma = args
+    hand = _WORKER["hand"]
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < n:
+        q_col = rng.uniform(hand.lower, hand.upper)
+        if not hand.in_collision(q_col):
+            continue
+        q_free = q_col * rng.uniform(0.0, 0.3)  # toward the open hand, which is free
+        q_free = np.clip(q_free, hand.lower, hand.upper)
+        if hand.in_collision(q_free):
+            continue
+        a, b = 0.0, 1.0
+        for _ in range(10):
+            m = (a + b) / 2
+            if hand.in_collision(q_free + m * (q_col - q_free)):
+                b = m
+            else:
+                a = m
+        q_b = q_free + (a + b) / 2 * (q_col - q_free)
+        out.append(np.clip(q_b + rng.normal(0.0, sigma, 16), hand.lower, hand.upper))
+    return np.array(out)
+
+
+def glove_like(rng, n: int, lower, upper, noise: float = 0.05) -> np.ndarray:
+    """Hands a person makes: per-finger closure and spread, mapped as the glove map would."""
+    close = rng.beta(0.7, 0.7, (n, 4))  # index, middle, ring, thumb closure; often near open/closed
+    spread = rng.normal(0.0, 0.35, (n, 3))
+    q = np.zeros((n, 16))
+    for f in range(3):
+        q[:, 4 * f] = spread[:, f] * upper[4 * f]
+        for j in (1, 2, 3):
+            k = 4 * f + j
+            q[:, k] = lower[k] + close[:, f] * (upper[k] - lower[k]) * rng.uniform(0.7, 1.0, n)
+    for j in range(12, 16):
+        q[:, j] = lower[j] + close[:, 3] * (upper[j] - lower[j]) * rng.uniform(0.5, 1.0, n)
+    return np.clip(q + rng.normal(0.0, noise, q.shape), lower, upper)
+
+
+@dataclass
+class Dataset:
+    q: np.ndarray
+    labels: np.ndarray
+    kind: np.ndarray  # 0 uniform, 1 boundary, 2 glove
+    distance: np.ndarray
+    links: list
+    seed: int
+
+    @property
+    def any(self) -> np.ndarray:
+        return self.labels.any(axis=1)
+
+    def save(self, path) -> None:
+        np.savez_compressed(path, q=self.q, labels=self.labels, kind=self.kind, distance=self.distance,
+                            links=np.array(self.links), seed=self.seed)
+
+    @classmethod
+    def load(cls, path) -> "Dataset":
+        with np.load(path, allow_pickle=False) as z:
+            return cls(z["q"], z["labels"], z["kind"], z["distance"], [str(s) for s in z["links"]], int(z["seed"]))
+
+    def digest(self) -> str:
+        return hashlib.sha256(self.q.tobytes() + self.labels.tobytes()).hexdigest()[:16]
+
+
+KINDS = {"uniform": 0, "boundary": 1, "glove": 2}
+
+
+def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_path: str | None = None,
+             with_distance: bool = False, workers: int | None = None, boundary_sigma=0.04,
+             progress=None) -> Dataset:
+    """``boundary_sigma``: the jitter (rad) around boundary points; a tuple splits the boundary
+    samples evenly over several jitters (the training recipe mixes 0.02, 0.05 and 0.1)."""
+    """Exact labels for a mix of sample kinds, on ``workers`` processes (default: all cores)."""
+    from collect.robots.leap import HandModel
+
+    workers = workers or max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count())
+    hand = HandModel.project_right() if urdf_path is None else HandModel.from_urdf_file(urdf_path, with_collision=True)
+    links = hand_links(hand)
+    rng = np.random.default_rng(seed)
+    chunk = 2000
+    with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(urdf_path,)) as pool:
+        sigmas = tuple(boundary_sigma) if isinstance(boundary_sigma, (tuple, list)) else (boundary_sigma,)
+        jobs = [(seed * 1000 + i, min(chunk, n_boundary - i * chunk), sigmas[i % len(sigmas)])
+                for i in range((n_boundary + chunk - 1) // chunk)]
+        parts = []
+        for part in pool.map(_boundary_chunk, jobs):
+            parts.append(part)
+            if progress:
+                progress(len(part))
+        q_b = np.concatenate(parts) if parts else np.zeros((0, 16))
+        q_u = rng.uniform(hand.lower, hand.upper, (n_uniform, 16))
+        q_g = glove_like(rng, n_glove, hand.lower, hand.upper)
+        q = np.concatenate([q_u, q_b, q_g])
+        kind = np.concatenate([np.zeros(n_uniform, int), np.ones(len(q_b), int), np.full(n_glove, 2)])
+        labels, dist = [], []
+        for lab, d in pool.map(_label_chunk, [(q[i:i + chunk], with_distance) for i in range(0, len(q), chunk)]):
+            labels.append(lab)
+            dist.append(d)
+            if progress:
+                progress(len(lab))
+    return Dataset(q, np.concatenate(labels) if labels else np.zeros((0, len(links)), bool), kind,
+                   np.concatenate(dist) if dist else np.zeros(0), links, seed)

@@ -1,0 +1,212 @@
+"""Training of the CPN and CCN, their evaluation against the exact check, and the weights manifest."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from collect.teleop.collision.data import KINDS, Dataset
+from collect.teleop.collision.nets import CollisionNets, Normaliser, build_mlp
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+DEFAULT_WEIGHTS = WEIGHTS_DIR / "leap_right.pt"
+
+
+@dataclass
+class TrainConfig:
+    hidden: int = 256
+    layers: int = 3
+    cpn_epochs: int = 30
+    ccn_epochs: int = 15
+    batch: int = 1024
+    lr: float = 2e-3
+    seed: int = 0
+    grid: tuple = ((1.0, 0.003), (1.0, 0.01), (1.0, 0.03))  # (alpha, beta)
+    ccn_margin_logit: float = 1.0
+    ccn_steps: int = 3  # runtime: CCN re-applied while the CPN still predicts a collision
+    min_free_frac: float = 0.99  # grid choice: least deviation among those at least this collision-free
+    threads: int = 2
+
+
+def binary_metrics(pred: np.ndarray, truth: np.ndarray) -> dict:
+    pred, truth = np.asarray(pred, bool), np.asarray(truth, bool)
+    tp, tn = np.sum(pred & truth), np.sum(~pred & ~truth)
+    fp, fn = np.sum(pred & ~truth), np.sum(~pred & truth)
+    tpr = tp / max(1, tp + fn)
+    tnr = tn / max(1, tn + fp)
+    return {"n": int(len(truth)), "accuracy": float((tp + tn) / max(1, len(truth))),
+            "balanced_accuracy": float((tpr + tnr) / 2), "precision": float(tp / max(1, tp + fp)),
+            "recall": float(tpr), "positive_frac": float(truth.mean()) if len(truth) else 0.0}
+
+
+def _progress(desc: str, total: int, enabled: bool):
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    if not enabled:
+        return None
+    p = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                 TimeRemainingColumn(), transient=True)
+    p.start()
+    p.add_task(desc, total=total)
+    return p
+
+
+def _fit(net, n: int, batch_loss, epochs: int, lr: float, batch: int, desc: str, show: bool) -> list[float]:
+    """AdamW + one-cycle schedule over shuffled mini-batches; ``batch_loss(indices)`` gives the loss."""
+    import torch
+
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-5)
+    steps = epochs * ((n + batch - 1) // batch)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=max(1, steps))
+    bar = _progress(desc, epochs, show)
+    losses = []
+    for _ in range(epochs):
+        perm = torch.randperm(n)
+        total = 0.0
+        for i in range(0, n, batch):
+            idx = perm[i:i + batch]
+            loss = batch_loss(idx)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            total += loss.item() * len(idx)
+        losses.append(total / n)
+        if bar:
+            bar.update(bar.task_ids[0], advance=1, description=f"{desc} loss {losses[-1]:.5f}")
+    if bar:
+        bar.stop()
+    return losses
+
+
+def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, show: bool = True, log=print):
+    import torch
+
+    torch.manual_seed(cfg.seed)
+    x = torch.tensor(norm.to_unit(train.q.astype(np.float32)))
+    y = torch.tensor(train.labels.astype(np.float32))
+    net = build_mlp(16, y.shape[1], cfg.hidden, cfg.layers)
+    bce = torch.nn.BCEWithLogitsLoss()
+    losses = _fit(net, len(x), lambda idx: bce(net(x[idx]), y[idx]), cfg.cpn_epochs, cfg.lr, cfg.batch, "CPN", show)
+    log(f"CPN: loss {losses[0]:.4f} -> {losses[-1]:.4f} over {cfg.cpn_epochs} epochs")
+    return net, losses
+
+
+def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, alpha: float, beta: float, show: bool = True):
+    import torch
+
+    torch.manual_seed(cfg.seed + 1)
+    for p in cpn.parameters():
+        p.requires_grad_(False)
+    x = torch.tensor(norm.to_unit(train.q.astype(np.float32)))
+    net = build_mlp(16, 16, cfg.hidden, cfg.layers)
+    torch.nn.init.zeros_(net[-1].weight)
+    torch.nn.init.zeros_(net[-1].bias)  # starts as the identity
+    half = torch.tensor(norm.half)
+
+    def batch_loss(idx):
+        u = x[idx]
+        u_hat = torch.clamp(u + net(u), -1.0, 1.0)
+        mse = (((u_hat - u) * half) ** 2).mean()  # in rad^2
+        # The paper's penalty is the CPN's collision probability of q_hat. Its sigmoid saturates deep
+        # inside collision (no gradient where the correction is needed most), so the same quantity
+        # is used in its non-saturating form, -log(1 - p) = softplus(logit), for the most likely
+        # link, with a margin so that the correction aims clearly inside free space.
+        pen = torch.nn.functional.softplus(cpn(u_hat) + cfg.ccn_margin_logit).amax(dim=1).mean()
+        return alpha * mse + beta * pen
+
+    losses = _fit(net, len(x), batch_loss, cfg.ccn_epochs, cfg.lr / 2, cfg.batch, f"CCN a={alpha} b={beta}", show)
+    return net, losses
+
+
+CCN_SETS = ("boundary", "glove")  # what a teleop stream collides with; uniform hands are rarer
+
+
+def evaluate(nets: CollisionNets, hand, sets: dict[str, Dataset], cpn: bool = True) -> dict:
+    """CPN metrics per held-out set; CCN exact collision-free rate and deviation on the colliding
+    inputs of the near-boundary and glove-like sets."""
+    out = {}
+    for name, ds in sets.items():
+        if cpn:
+            pred = np.array([nets.predicts_collision(q) for q in ds.q])
+            out[f"cpn_{name}"] = binary_metrics(pred, ds.any)
+    colliding = np.concatenate([ds.q[ds.any] for name, ds in sets.items() if name in CCN_SETS])
+    fixed = np.array([nets.correct(q) for q in colliding])
+    free = np.array([not hand.in_collision(q) for q in fixed])
+    dev = np.linalg.norm(fixed - colliding, axis=1)
+    out["ccn"] = {"n": int(len(colliding)), "collision_free_frac": float(free.mean()) if len(free) else 0.0,
+                  "mean_deviation_rad": float(dev.mean()) if len(dev) else 0.0}
+    return out
+
+
+def _payload(cpn, ccn, meta):
+    return {"cpn": {k: v.detach().clone() for k, v in cpn.state_dict().items()},
+            "ccn": {k: v.detach().clone() for k, v in ccn.state_dict().items()}, "meta": meta}
+
+
+def model_hash(hand) -> str:
+    """Hash of the hand model the nets were trained for: joint limits and collision geometry."""
+    h = hashlib.sha256()
+    h.update(np.asarray(hand.lower).tobytes() + np.asarray(hand.upper).tobytes())
+    for g in hand.geom_model.geometryObjects:
+        h.update(g.name.encode() + np.asarray(g.placement.homogeneous).tobytes())
+    return h.hexdigest()[:16]
+
+
+def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, out: Path, show: bool = True,
+              log=print, cpn=None) -> dict:
+    """Train the CPN (unless a trained one is given) and the CCN grid; save weights + manifest."""
+    import torch
+
+    torch.set_num_threads(cfg.threads)
+    t0 = time.time()
+    norm = Normaliser(hand.lower, hand.upper)
+    if cpn is None:
+        cpn, cpn_losses = train_cpn(train, cfg, norm, show, log)
+    else:
+        cpn_losses = [float("nan"), float("nan")]
+    meta = {"links": train.links, "lower": [float(v) for v in hand.lower], "upper": [float(v) for v in hand.upper],
+            "threshold": 0.5, "hidden": cfg.hidden, "layers": cfg.layers, "ccn_steps": cfg.ccn_steps}
+    # Grid over (alpha, beta), judged on validation by the exact collision-free rate first, then deviation.
+    colliding_train = Dataset(train.q[train.any | (train.kind == KINDS["boundary"])],
+                              train.labels[train.any | (train.kind == KINDS["boundary"])],
+                              train.kind[train.any | (train.kind == KINDS["boundary"])],
+                              train.distance[train.any | (train.kind == KINDS["boundary"])] if len(train.distance) else train.distance,
+                              train.links, train.seed)
+    grid = []
+    best = None
+    for alpha, beta in cfg.grid:
+        ccn, losses = train_ccn(colliding_train, cpn, cfg, norm, alpha, beta, show)
+        nets = CollisionNets(_payload(cpn, ccn, meta))
+        ev = evaluate(nets, hand, val, cpn=False)["ccn"]
+        grid.append({"alpha": alpha, "beta": beta, **ev, "final_loss": losses[-1]})
+        log(f"CCN alpha={alpha} beta={beta}: collision-free {ev['collision_free_frac']:.4f}, "
+            f"mean deviation {ev['mean_deviation_rad']:.4f} rad")
+        # Judged by both: among the grid points collision-free often enough, the least deviation;
+        # if none is, the most collision-free.
+        ok = ev["collision_free_frac"] >= cfg.min_free_frac
+        key = (ok, -ev["mean_deviation_rad"] if ok else ev["collision_free_frac"])
+        if best is None or key > best[0]:
+            best = (key, ccn, alpha, beta)
+    _, ccn, alpha, beta = best
+    meta.update(alpha=alpha, beta=beta)
+    payload = _payload(cpn, ccn, meta)
+    nets = CollisionNets(payload)
+    metrics = evaluate(nets, hand, val)
+    manifest = {
+        "model_hash": model_hash(hand), "data_seed": train.seed, "train_samples": int(len(train.q)),
+        "train_digest": train.digest(), "cpn_loss_first_last": [cpn_losses[0], cpn_losses[-1]],
+        "ccn_grid": grid, "chosen": {"alpha": alpha, "beta": beta}, "metrics": metrics,
+        "train_config": {k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_epochs", "ccn_epochs", "batch", "lr", "seed")},
+        "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
+    }
+    payload["meta"]["manifest_hash"] = hashlib.sha256(json.dumps(manifest, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(payload, out)
+    out.with_suffix(".json").write_text(json.dumps(manifest, indent=2, default=float))
+    return manifest

@@ -1,0 +1,79 @@
+"""Self-collision networks: exact ground truth, a tiny training run that learns, the shipped
+weights, and a runtime that never returns a colliding hand."""
+
+import numpy as np
+import pytest
+
+from collect.robots.leap import HandModel
+from collect.teleop.collision.data import Dataset, generate, hand_links, label_batch
+from collect.teleop.collision.nets import CollisionNets
+from collect.teleop.collision.runtime import CollisionCorrector
+from collect.teleop.collision.train import DEFAULT_WEIGHTS, TrainConfig, binary_metrics, train_all
+from collect.teleop.safety import CommandSafety, HoldIfUnsafe, JointSafetyFilter
+
+HAND = HandModel.project_right()
+
+
+def test_labels_agree_with_the_exact_check_and_the_mix_is_balanced(tmp_path):
+    ds = generate(400, 400, 400, seed=5, workers=2)
+    assert ds.q.shape == (1200, 16) and ds.labels.shape == (1200, len(hand_links(HAND)))
+    exact = np.array([HAND.in_collision(q) for q in ds.q])
+    assert np.array_equal(exact, ds.any)
+    uniform, boundary = ds.any[ds.kind == 0].mean(), ds.any[ds.kind == 1].mean()
+    assert uniform > 0.7 and 0.3 < boundary < 0.7  # near-boundary samples fall on both sides
+    ds.save(tmp_path / "d.npz")
+    back = Dataset.load(tmp_path / "d.npz")
+    assert np.array_equal(back.labels, ds.labels) and back.links == ds.links
+    lab, dist = label_batch(HAND, ds.q[:20], with_distance=True)
+    assert np.all((dist <= 1e-9) == lab.any(axis=1))  # signed distance <= 0 exactly when colliding
+
+
+def test_tiny_training_learns_something_measurable(tmp_path):
+    train = generate(3000, 5000, 2000, seed=1, workers=2)
+    val = {"boundary": generate(0, 1000, 0, seed=2, workers=2), "uniform": generate(1000, 0, 0, seed=3, workers=2)}
+    cfg = TrainConfig(hidden=128, layers=3, cpn_epochs=40, ccn_epochs=3, batch=128, grid=((1.0, 0.01),))
+    out = tmp_path / "w.pt"
+    manifest = train_all(train, val, HAND, cfg, out, show=False, log=lambda *a: None)
+    first, last = manifest["cpn_loss_first_last"]
+    assert last < 0.8 * first
+    for name in ("cpn_boundary", "cpn_uniform"):
+        m = manifest["metrics"][name]
+        # Always answering the majority class scores a balanced accuracy of exactly 0.5.
+        assert m["balanced_accuracy"] > 0.62, (name, m)
+    m = manifest["metrics"]["cpn_boundary"]
+    assert m["accuracy"] > max(m["positive_frac"], 1 - m["positive_frac"])
+    nets = CollisionNets.load(out)
+    assert nets.links == hand_links(HAND) and out.with_suffix(".json").exists()
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped weights in this checkout")
+def test_shipped_weights_load_and_meet_a_loose_floor():
+    import json
+
+    nets = CollisionNets.load(DEFAULT_WEIGHTS)  # weights_only=True inside
+    manifest = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    from collect.teleop.collision.train import model_hash
+
+    assert manifest["model_hash"] == model_hash(HAND)
+    fresh = {"boundary": generate(0, 800, 0, seed=4242, workers=2), "uniform": generate(800, 0, 0, seed=4243, workers=2)}
+    b = binary_metrics([nets.predicts_collision(q) for q in fresh["boundary"].q], fresh["boundary"].any)
+    u = binary_metrics([nets.predicts_collision(q) for q in fresh["uniform"].q], fresh["uniform"].any)
+    assert b["balanced_accuracy"] > 0.8 and u["accuracy"] > 0.85
+    assert DEFAULT_WEIGHTS.stat().st_size < 5e6
+
+
+def test_runtime_never_returns_a_colliding_hand_on_adversarial_targets():
+    corrector = None
+    if DEFAULT_WEIGHTS.exists():
+        corrector = CollisionCorrector.load(DEFAULT_WEIGHTS)
+    safety = CommandSafety(JointSafetyFilter(HAND.lower, HAND.upper, 8.48, 170.0, 0.01),
+                           [HoldIfUnsafe(HAND.in_collision, "self-collision", bisect_steps=5)])
+    safety.reset(np.zeros(16))
+    rng = np.random.default_rng(0)
+    targets = np.concatenate([rng.uniform(HAND.lower, HAND.upper, (150, 16)),  # mostly colliding
+                              np.repeat(rng.uniform(HAND.lower, HAND.upper, (15, 16)), 10, axis=0),  # held
+                              np.tile([HAND.upper, HAND.lower], (20, 1))])  # bang-bang between extremes
+    for q_t in targets:
+        q_in = corrector(q_t) if corrector is not None else q_t
+        q = safety(q_in)
+        assert q is not None and not HAND.in_collision(q)
