@@ -7,7 +7,6 @@ on stderr and exit code 2; no traceback.
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 from typing import Optional
 
@@ -287,7 +286,7 @@ app.add_typer(train_app, name="train-collision")
 def _generate(out: Path, uniform: int, boundary: int, glove: int, seed: int, urdf: Optional[Path], distance: bool):
     from rich.progress import Progress
 
-    from collect.teleop.collision.data import generate
+    from collect.train.collision_data import generate
 
     total = uniform + glove + 2 * boundary
     with Progress(console=console, transient=True) as progress:
@@ -324,8 +323,8 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
     """Train the CPN (BCE) and the CCN (alpha * MSE + beta * CPN, grid over alpha/beta); write the
     weights and their manifest (model hash, data seed, metrics)."""
     from collect.robots.leap import HandModel
-    from collect.teleop.collision.data import Dataset, generate
-    from collect.teleop.collision.train import DEFAULT_WEIGHTS, TrainConfig, train_all
+    from collect.train.collision_data import Dataset, generate
+    from collect.train.collision_train import DEFAULT_WEIGHTS, TrainConfig, train_all
 
     if not data.exists():
         fail(f"{data}: no training data; run: collect train-collision generate --out {data}")

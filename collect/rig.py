@@ -23,8 +23,7 @@ from collect.robots.sim import SimArm, SimEndEffector
 from collect.sim.operator import ScriptedBodySource, ScriptedHandSource, ScriptedOperator
 from collect.sim.scene import SimScene, intrinsics_of, look_at
 from collect.teleop.calibrate import operator_map_path
-from collect.teleop.collision.runtime import CollisionCorrector
-from collect.teleop.collision.train import DEFAULT_WEIGHTS
+from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector
 from collect.teleop.hand import make_adapter
 from collect.teleop.pipeline import TeleopPipeline
 from collect.teleop.skeleton import Skeleton

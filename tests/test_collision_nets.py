@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 from collect.robots.leap import HandModel
-from collect.teleop.collision.data import Dataset, generate, hand_links, label_batch
+from collect.train.collision_data import Dataset, generate, hand_links, label_batch
 from collect.teleop.collision.nets import CollisionNets
 from collect.teleop.collision.runtime import CollisionCorrector
-from collect.teleop.collision.train import DEFAULT_WEIGHTS, TrainConfig, binary_metrics, train_all
+from collect.train.collision_train import DEFAULT_WEIGHTS, TrainConfig, binary_metrics, train_all
 from collect.teleop.safety import CommandSafety, HoldIfUnsafe, JointSafetyFilter
 
 HAND = HandModel.project_right()
@@ -52,7 +52,7 @@ def test_shipped_weights_load_and_meet_a_loose_floor():
 
     nets = CollisionNets.load(DEFAULT_WEIGHTS)  # weights_only=True inside
     manifest = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
-    from collect.teleop.collision.train import model_hash
+    from collect.train.collision_train import model_hash
 
     assert manifest["model_hash"] == model_hash(HAND)
     fresh = {"boundary": generate(0, 800, 0, seed=4242, workers=2), "uniform": generate(800, 0, 0, seed=4243, workers=2)}

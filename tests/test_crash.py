@@ -10,7 +10,7 @@ import time
 import pytest
 from mcap.reader import make_reader
 
-from collect.episode.reader import EpisodeFileError, read_episode, recover
+from collect.episode.reader import EpisodeFileError, read_episode
 from conftest import ROOT, SMALL_RIG, run_cli
 
 pytestmark = pytest.mark.slow

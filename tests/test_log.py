@@ -1,6 +1,5 @@
 """The MCAP episode log: round trip, dropped images, and recovery from every kind of cut."""
 
-import json
 import os
 
 import pytest
@@ -105,7 +104,7 @@ def test_recover_any_cut_point(tmp_path, keep):
     clock = FakeClock()
     path, log = _flushed_prefix(tmp_path, clock)
     data = path.read_bytes()
-    cut = tmp_path / f"cut.mcap"
+    cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: max(8, int(len(data) * keep))])
     rec = recover(cut)
     ep = read_episode(cut)

@@ -142,9 +142,11 @@ def test_loop_never_commands_the_robot_in_preview(seq, condition):
     end = t + 300 * 10_000_000
     while clock.now_ns() < end:
         clock.advance(10_000_000)
-        before = rig.arm.commands_received
+        before, mode_before = rig.arm.commands_received, loop.modes.mode
         assert loop.step(clock.now_ns()) is None
         assert loop.modes.mode in Mode
+        if mode_before is Mode.PREVIEW and loop.modes.mode is Mode.PREVIEW:
+            assert rig.arm.commands_received == before  # the real robot got nothing
         if condition == "no-preview":
             assert loop.modes.mode is Mode.TELEOP
     assert Mode.PREVIEW not in sent_in

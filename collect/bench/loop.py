@@ -17,7 +17,6 @@ from pathlib import Path
 
 from collect.clock import RealClock
 from collect.config import load_rig, load_task
-from collect.episode import log as L
 from collect.episode.loop import EpisodeLoop, LoopTimer, run_fixed_rate
 from collect.episode.manager import EpisodeManager, Session
 from collect.rig import build_rig

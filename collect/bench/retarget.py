@@ -23,11 +23,11 @@ from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 from collect.config import known_tasks, load_rig, load_task
-from collect.robots.leap import JOINT_NAMES, TIP_FRAMES, HandModel
+from collect.robots.leap import JOINT_NAMES, HandModel
 from collect.sim.operator import ScriptedOperator, calibration_glove_values
-from collect.teleop.collision.data import generate, glove_like
+from collect.train.collision_data import generate
 from collect.teleop.collision.runtime import CollisionCorrector
-from collect.teleop.collision.train import DEFAULT_WEIGHTS, binary_metrics
+from collect.train.collision_train import DEFAULT_WEIGHTS, binary_metrics
 from collect.teleop.hand import LeapAdapter
 from collect.teleop.safety import CommandSafety, HoldIfUnsafe, JointSafetyFilter
 from collect.teleop.skeleton import Skeleton

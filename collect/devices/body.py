@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 
 from collect.devices.streams import LatestSlot, PacketError, StreamStats, UdpListener
 from collect.messages import SMPLX_NUM_JOINTS, BodyFrame, GloveFrame
-from collect.teleop.skeleton import JOINT_INDEX
+from collect.smplx import JOINT_INDEX
 
 UNITY_TO_SMPLX = {
     "Hips": "pelvis", "Spine": "spine1", "Chest": "spine2", "UpperChest": "spine3", "Neck": "neck",

@@ -17,7 +17,7 @@ class DlsIk:
     it did not (an unreachable target must hold the arm, not make it jump).
     """
 
-    def __init__(self, kin: ArmKinematics, damping: float = 1e-2, max_iters: int = 30,
+    def __init__(self, kin, damping: float = 1e-2, max_iters: int = 30,
                  pos_tol: float = 1e-3, rot_tol: float = 1e-2, max_step: float = 0.2):
         self.kin, self.damping, self.max_iters = kin, damping, max_iters
         self.pos_tol, self.rot_tol, self.max_step = pos_tol, rot_tol, max_step

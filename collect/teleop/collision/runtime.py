@@ -13,6 +13,9 @@ import numpy as np
 
 from collect.teleop.collision.nets import CollisionNets
 
+# The shipped weights for the project's LEAP model, written by `collect train-collision train`.
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "leap_right.pt"
+
 
 class CollisionCorrector:
     def __init__(self, nets: CollisionNets):

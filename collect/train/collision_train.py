@@ -10,11 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-from collect.teleop.collision.data import KINDS, Dataset
+from collect.train.collision_data import KINDS, Dataset
 from collect.teleop.collision.nets import CollisionNets, Normaliser, build_mlp
+from collect.teleop.collision.runtime import DEFAULT_WEIGHTS  # noqa: F401  (re-exported for the CLI)
 
-WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-DEFAULT_WEIGHTS = WEIGHTS_DIR / "leap_right.pt"
 
 
 @dataclass
