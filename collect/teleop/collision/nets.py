@@ -38,23 +38,24 @@ class Normaliser:
 
 
 class NumpyMLP:
-    """The torch MLP's weights, evaluated with numpy (SiLU hidden layers, linear output)."""
+    """The torch MLP's weights, evaluated with numpy (SiLU hidden layers, linear output), in
+    float32 as trained: at batch 1 that is 1.7x faster than float64 here (20 vs 34 us)."""
 
     def __init__(self, state_dict: dict):
         keys = sorted({k.rsplit(".", 1)[0] for k in state_dict}, key=lambda k: int(k))
-        self.W = [np.ascontiguousarray(state_dict[f"{k}.weight"].T, dtype=np.float64) for k in keys]
-        self.b = [np.asarray(state_dict[f"{k}.bias"], dtype=np.float64) for k in keys]
+        self.W = [np.ascontiguousarray(state_dict[f"{k}.weight"].T, dtype=np.float32) for k in keys]
+        self.b = [np.asarray(state_dict[f"{k}.bias"], dtype=np.float32) for k in keys]
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        h = np.asarray(x, np.float64)
+        h = np.asarray(x, np.float32)
         for W, b in zip(self.W[:-1], self.b[:-1]):
             h = h @ W + b
-            h = h / (1.0 + np.exp(-h))  # SiLU
+            h = h / (1.0 + np.exp(np.minimum(-h, 80.0)))  # SiLU (exp capped: no float32 overflow)
         return h @ self.W[-1] + self.b[-1]
 
 
 def sigmoid(x):
-    return 1.0 / (1.0 + np.exp(-x))
+    return 1.0 / (1.0 + np.exp(np.minimum(-x, 80.0)))
 
 
 class CollisionNets:
@@ -76,7 +77,7 @@ class CollisionNets:
         return cls(torch.load(path, map_location="cpu", weights_only=True))
 
     def link_probabilities(self, q: np.ndarray) -> np.ndarray:
-        return sigmoid(self.cpn(self.norm.to_unit(np.asarray(q, np.float64))))
+        return sigmoid(self.cpn(self.norm.to_unit(np.asarray(q, np.float32))))
 
     def predicts_collision(self, q: np.ndarray) -> bool:
         return bool(np.max(self.link_probabilities(q)) > self.threshold)
@@ -86,9 +87,9 @@ class CollisionNets:
         each step is a small learned move toward free space, so a few of them approach the nearest
         free configuration instead of one large jump."""
         steps = self.max_steps if max_steps is None else max_steps
-        u = self.norm.to_unit(np.asarray(q, np.float64))
+        u = self.norm.to_unit(np.asarray(q, np.float32))
         for k in range(steps):
             u = np.clip(u + self.ccn(u), -1.0, 1.0)
             if k + 1 < steps and np.max(sigmoid(self.cpn(u))) <= self.threshold:
                 break
-        return self.norm.from_unit(u)
+        return self.norm.from_unit(u).astype(np.float64)
