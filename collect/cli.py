@@ -99,6 +99,9 @@ def record(
                   f"glove map: {the_rig.glove_map}", highlight=False)
     status: dict = {}
     mgr = EpisodeManager(sess, the_rig, task_cfg, condition, status)
+    # The control loop shares the interpreter with cameras, the log writer and the planner: a 1 ms
+    # switch interval (default 5 ms) lets it take the GIL back within a millisecond when it wakes.
+    sys.setswitchinterval(0.001)
     kept = 0
     the_rig.start_cameras()
     try:

@@ -66,6 +66,10 @@ class ArmConfig:
     # The tool point must stay inside this box (robot base frame, m); outside, the arm holds.
     workspace_min_m: tuple[float, ...] = spec(default_factory=lambda: (-0.2, -0.7, 0.02), length=3)
     workspace_max_m: tuple[float, ...] = spec(default_factory=lambda: (0.8, 0.7, 0.9), length=3)
+    # Align planner: 'ompl' (RRT-Connect over the exact collision check, toppra timing) or 'joint'
+    # (the straight joint-space interpolation, no collision check).
+    planner: str = spec("ompl", choices=("ompl", "joint"))
+    planning_timeout_s: float = spec(1.0, min=0.05, max=30.0)
 
 
 @dataclass(frozen=True)
@@ -77,6 +81,9 @@ class EndEffectorConfig:
     # CPN + CCN weights: 'default' = the shipped ones for the project's LEAP model, 'off', or a path.
     collision_nets: str = spec("default", expected="'default', 'off' or a weights file from collect train-collision")
     port: str = spec("/dev/ttyUSB0")
+    # The end effector as one box on the flange for the arm's collision checks (m), from the
+    # flange along its z axis.
+    collision_box_m: tuple[float, ...] = spec(default_factory=lambda: (0.10, 0.10, 0.08), length=3)
 
 
 @dataclass(frozen=True)
@@ -154,6 +161,9 @@ class RigConfig:
                                   expected="a control rate in Hz within 10..250 (xArm servo max)")
     output_root: str = spec("datasets")
     calibration_root: str = spec("calibration", expected="the folder of per-operator and camera calibrations")
+    # The table the arm stands on: its top height and extent (x0, y0, x1, y1) in the base frame (m).
+    table_top_m: float = spec(0.0, min=-2.0, max=2.0)
+    table_xy_m: tuple[float, ...] = spec(default_factory=lambda: (-0.3, -0.8, 1.0, 0.8), length=4)
     arm: ArmConfig = spec(default_factory=ArmConfig)
     end_effector: EndEffectorConfig = spec(default_factory=EndEffectorConfig)
     body: BodyInputConfig = spec(default_factory=BodyInputConfig)

@@ -18,7 +18,8 @@ from collect.devices.camera import SimCamera
 from collect.devices.udcap import UdcapSource
 from collect.devices.pedal import MergedPedal, ScriptedPedal, TerminalKeys
 from collect.robots.leap import HandModel
-from collect.robots.models import LEAP_LOWER, LEAP_UPPER, LEAP_VELOCITY, ArmKinematics
+from collect.preview.planner import OmplPlanner
+from collect.robots.models import ArmCollision, LEAP_LOWER, LEAP_UPPER, LEAP_VELOCITY, ArmKinematics
 from collect.robots.sim import SimArm, SimEndEffector
 from collect.sim.operator import ScriptedBodySource, ScriptedHandSource, ScriptedOperator
 from collect.sim.scene import SimScene, intrinsics_of, look_at
@@ -50,6 +51,7 @@ class Rig:
     hand_model: HandModel | None = None
     glove_map: str = ""
     corrector: object | None = None
+    planner: object | None = None
 
     def new_pipeline(self) -> TeleopPipeline:
         return TeleopPipeline(Skeleton(), WristMapper(self.cfg.mapping), self.kin, self.adapter,
@@ -157,8 +159,15 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
     keys = TerminalKeys(clock) if (keyboard and (cfg.pedal.keyboard_fallback or main_pedal is None)) else None
     pedal = MergedPedal(main_pedal, keys)
 
+    planner = None
+    if cfg.arm.planner == "ompl":
+        collision = ArmCollision(kin, cfg.end_effector.collision_box_m, cfg.table_top_m, cfg.table_xy_m)
+        planner = OmplPlanner(lambda q: not collision.in_collision(q), collision.reason, kin.lower, kin.upper,
+                              cfg.arm.velocity_limit_rad_s, cfg.arm.acceleration_limit_rad_s2, ee_vmax,
+                              timeout_s=cfg.arm.planning_timeout_s, check_dt=1.0 / cfg.control_rate_hz)
+        planner.warm_up()
     rig = Rig(cfg, clock, kin, adapter, arm, ee, body, hand, pedal, [], operator, scripted_pedal, ee_vmax,
-              hand_model, glove_map, corrector)
+              hand_model, glove_map, corrector, planner)
     scene = SimScene(kin, task.scene, arm.read_q, ee.read_q)
     for cam_cfg in cfg.cameras:
         if cam_cfg.kind != "sim":

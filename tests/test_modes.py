@@ -178,7 +178,7 @@ def test_preview_holds_robot_and_align_reaches_preview_pose_then_resumes_without
         modes.append(loop.modes.mode)
         if loop.modes.mode is Mode.PREVIEW:
             assert rig.arm.commands_received == n
-        if loop.modes.mode is Mode.ALIGN:
+        if loop.modes.mode is Mode.ALIGN and loop.traj is not None:  # None while the plan runs
             goal = loop.traj.arm_to.copy()
             assert np.allclose(goal, loop.preview_arm)  # the goal is the last preview pose
         if modes[-1] is Mode.TELEOP and len(modes) > 1 and modes[-2] is Mode.ALIGN:

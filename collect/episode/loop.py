@@ -8,6 +8,7 @@ error of every cycle and counts the cycles it had to skip).
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -94,9 +95,12 @@ class EpisodeLoop:
         # The virtual robot obeys the same limits and checks, so the preview shows what the robot can do.
         self.preview_arm_safety = safety(arm_lim, outside, "workspace")
         self.preview_ee_safety = safety(ee_lim, collides, "self-collision")
-        self.planner = JointInterpolationPlanner(cfg.arm.velocity_limit_rad_s,
-                                                 cfg.arm.acceleration_limit_rad_s2,
-                                                 rig.ee_velocity_limit, kin.lower, kin.upper)
+        self.planner = rig.planner or JointInterpolationPlanner(cfg.arm.velocity_limit_rad_s,
+                                                                cfg.arm.acceleration_limit_rad_s2,
+                                                                rig.ee_velocity_limit, kin.lower, kin.upper)
+        # Planning runs beside the loop: the loop never waits on it (the robot holds meanwhile).
+        self._plan_pool = ThreadPoolExecutor(1, thread_name_prefix="align-plan")
+        self.plan_future = None
         self.body_stall_ns = int(cfg.body.stall_timeout_ms * 1e6)
         self.glove_stall_ns = int(cfg.hand_input.stall_timeout_ms * 1e6)
         self.time_limit_ns = int(task.time_limit_s * 1e9)
@@ -152,30 +156,40 @@ class EpisodeLoop:
             self.preview_arm_safety.reset(self.preview_arm)
             self.preview_ee_safety.reset(self.preview_ee)
             self.traj = None
+            self.plan_future = None  # a plan still running for an abandoned align is ignored
         elif tr.dst is Mode.ALIGN:
-            try:
-                self.traj = self.planner.plan(self.cmd_arm, self.preview_arm, self.cmd_ee, self.preview_ee)
-            except PlanningError as exc:
-                self.log.write(L.T_EVENT, tr.t_ns, {"t_ns": tr.t_ns, "event": "align_failed",
-                                                    "reason": str(exc)})
-                self.status["message"] = f"align failed: {exc}"
-                self._transition(self.modes.align_failed(tr.t_ns, str(exc)))
-                return
-            self.align_start = tr.t_ns
-            # The robot has been holding still through the preview: restart the filter at rest.
-            self.arm_safety.reset(self.cmd_arm)
-            self.ee_safety.reset(self.cmd_ee)
-            self.log.write(L.T_ALIGN, tr.t_ns, {"duration_s": self.traj.duration_s, "planner": "joint-interpolation",
-                                                "waypoints": self.traj.waypoints()})
+            self.traj = None
+            self.plan_future = self._plan_pool.submit(self.planner.plan, self.cmd_arm.copy(), self.preview_arm.copy(),
+                                                      self.cmd_ee.copy(), self.preview_ee.copy())
+            self.status["message"] = "planning the align"
         elif tr.dst is Mode.TELEOP:
             self.need_anchor = True
             self.traj = None
+
+    def _start_align(self, now_ns: int) -> None:
+        fut, self.plan_future = self.plan_future, None
+        try:
+            traj = fut.result()
+        except PlanningError as exc:
+            self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "align_failed", "reason": str(exc)})
+            self.status["message"] = f"align failed: {exc} (still in PREVIEW: press and release to retry)"
+            self._transition(self.modes.align_failed(now_ns, str(exc)))
+            return
+        self.traj = traj
+        self.align_start = now_ns
+        self.status["message"] = ""
+        # The robot has been holding still through the preview: restart the filter at rest.
+        self.arm_safety.reset(self.cmd_arm)
+        self.ee_safety.reset(self.cmd_ee)
+        self.log.write(L.T_ALIGN, now_ns, {"duration_s": traj.duration_s, "planner": getattr(traj, "planner", "joint-interpolation"),
+                                           "waypoints": traj.waypoints(), "timings_ms": getattr(traj, "timings", {})})
 
     def finish(self, now_ns: int, outcome: str, reason: str, mark_ns: int | None = None) -> EpisodeResult:
         self._close_segment(now_ns, self.modes.mode)
         self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "outcome", "outcome": outcome,
                                            "reason": reason})
         self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "end"})
+        self._plan_pool.shutdown(wait=False, cancel_futures=True)
         self.result = EpisodeResult(outcome, reason, self.start_ns, now_ns,
                                     mark_ns if mark_ns is not None else now_ns, list(self.segments))
         return self.result
@@ -229,6 +243,9 @@ class EpisodeLoop:
                 self.preview_ee = self.preview_ee if qe is None else qe
                 pos, _ = rig.kin.fk(self.preview_arm)
                 log.write(L.T_PREVIEW, now_ns, {"arm_q": self.preview_arm, "ee_q": self.preview_ee, "ee_pos": pos})
+        if mode is Mode.ALIGN and self.traj is None and self.plan_future is not None and self.plan_future.done():
+            self._start_align(now_ns)
+            mode = self.modes.mode
         if mode is Mode.ALIGN and self.traj is not None:
             # The operator may move freely meanwhile; the robot follows the planned path only.
             t = (now_ns - self.align_start) / 1e9

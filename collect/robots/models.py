@@ -41,7 +41,8 @@ LEAP_JOINT_NAMES = tuple(str(i) for i in range(16))
 def xarm6_urdf() -> str:
     links = ["link_base"] + [f"link{i}" for i in range(1, 7)]
     parts = ['<?xml version="1.0"?>', '<robot name="xarm6_collect">']
-    # Collision cylinders: one per link, from its joint to the next joint's origin.
+    # Collision shapes: per link, a cylinder from its joint to the next joint's origin, or a sphere
+    # at the joint when the next joint shares its origin; link6 gets the end effector's box.
     for i, name in enumerate(links):
         parts.append(f'  <link name="{name}">')
         parts.append('    <inertial><mass value="1.0"/><origin xyz="0 0 0"/>'
@@ -54,9 +55,13 @@ def xarm6_urdf() -> str:
                 d = np.array([x, y, z]) / length
                 pitch = math.acos(max(-1.0, min(1.0, d[2])))
                 yaw = math.atan2(d[1], d[0])
+                # Stop 4 cm short of each joint: the housings there belong to the joints' links.
                 parts.append(
                     f'    <collision><origin xyz="{x / 2} {y / 2} {z / 2}" rpy="0 {pitch} {yaw}"/>'
-                    f'<geometry><cylinder radius="0.045" length="{length}"/></geometry></collision>')
+                    f'<geometry><cylinder radius="0.045" length="{max(0.01, length - 0.08)}"/></geometry></collision>')
+            else:  # joint housings whose next joint sits at the same origin (shoulder, wrist)
+                parts.append('    <collision><origin xyz="0 0 0" rpy="0 0 0"/>'
+                             '<geometry><sphere radius="0.055"/></geometry></collision>')
         parts.append("  </link>")
     for i, ((xyz, rpy), lo, hi) in enumerate(zip(XARM6_JOINT_ORIGINS, XARM6_LOWER, XARM6_UPPER)):
         parts.append(
@@ -136,3 +141,78 @@ class ArmKinematics:
         pts = [np.zeros(3)] + [self.data.oMi[j].translation.copy() for j in range(1, self.model.njoints)]
         pts.append(self.data.oMf[self.ee_frame_id].translation.copy())
         return np.array(pts)
+
+
+class ArmCollision:
+    """Exact collision checks of the arm (link cylinders + the end effector's box) against itself
+    and the table, through pinocchio + coal. Pairs of adjacent links and pairs that can never touch
+    (sampled once: tools/derive_xarm_disabled_pairs.py -> xarm6_disabled_pairs.py) are skipped."""
+
+    def __init__(self, kin: ArmKinematics, tool_box_m=(0.10, 0.10, 0.08), table_top_m: float = 0.0,
+                 table_xy_m=(-0.3, -0.8, 1.0, 0.8), disabled=None, urdf: str | None = None):
+        import coal
+        import pinocchio as pin
+
+        from collect.robots.xarm6_disabled_pairs import DISABLED
+
+        self.kin = kin
+        model = kin.model
+        geom = pin.buildGeomFromUrdfString(model, urdf or xarm6_urdf(), pin.GeometryType.COLLISION)
+        link6 = model.getFrameId(XARM6_FLANGE)
+        sx, sy, sz = tool_box_m
+        geom.addGeometryObject(pin.GeometryObject("tool_box", model.frames[link6].parentJoint, link6,
+                                                  pin.SE3(np.eye(3), np.array([0.0, 0.0, sz / 2])),
+                                                  coal.Box(sx, sy, sz)))
+        x0, y0, x1, y1 = table_xy_m
+        table_frame = model.getFrameId("universe")
+        geom.addGeometryObject(pin.GeometryObject(
+            "table", 0, table_frame, pin.SE3(np.eye(3), np.array([(x0 + x1) / 2, (y0 + y1) / 2, table_top_m - 0.05])),
+            coal.Box(x1 - x0, y1 - y0, 0.1)))
+        disabled = set(map(frozenset, DISABLED if disabled is None else disabled))
+        objs = geom.geometryObjects
+        link_of = [o.name.rsplit("_", 1)[0] if o.name not in ("tool_box", "table") else o.name for o in objs]
+        link_of = [("link6" if n == "tool_box" else n) for n in link_of]
+        self.names = [o.name for o in objs]
+        for i in range(len(objs)):
+            for j in range(i + 1, len(objs)):
+                a, b = link_of[i], link_of[j]
+                if a == b:
+                    continue
+                if "table" in (a, b):
+                    other = b if a == "table" else a
+                    if other in ("link_base", "link1"):  # the base stands on the table
+                        continue
+                    geom.addCollisionPair(pin.CollisionPair(i, j))
+                    continue
+                ji, jj = objs[i].parentJoint, objs[j].parentJoint
+                if ji == jj or model.parents[ji] == jj or model.parents[jj] == ji:
+                    continue
+                if frozenset((a, b)) in disabled:
+                    continue
+                geom.addCollisionPair(pin.CollisionPair(i, j))
+        self.geom, self.gdata = geom, pin.GeometryData(geom)
+        self.data = model.createData()
+
+    def colliding(self, q) -> list[tuple[str, str]]:
+        import pinocchio as pin
+
+        pin.computeCollisions(self.kin.model, self.data, self.geom, self.gdata, np.asarray(q, float), False)
+        out = []
+        for k, cp in enumerate(self.geom.collisionPairs):
+            if self.gdata.collisionResults[k].isCollision():
+                out.append((self.names[cp.first], self.names[cp.second]))
+        return out
+
+    def in_collision(self, q) -> bool:
+        import pinocchio as pin
+
+        return bool(pin.computeCollisions(self.kin.model, self.data, self.geom, self.gdata, np.asarray(q, float), True))
+
+    def reason(self, q) -> str:
+        pairs = self.colliding(q)
+        if not pairs:
+            return ""
+        a, b = pairs[0]
+        if "table" in (a, b):
+            return f"{b if a == 'table' else a} inside the table"
+        return f"self-collision {a} / {b}"
