@@ -361,6 +361,14 @@ def bench_retarget():
     bench_main()
 
 
+@bench_app.command("align")
+def bench_align(n: int = typer.Option(200, "--n", help="Random start/goal pairs.")):
+    """Align planner: planning + simplification + timing p50/p99, success, path ratio."""
+    from collect.bench.align import main as bench_main
+
+    bench_main(n)
+
+
 @bench_app.command("loop")
 def bench_loop(seconds: float = typer.Option(60.0, "--seconds"),
                out: Optional[Path] = typer.Option(None, "--out", help="Where the benchmark session goes (default: a temp folder)."),
