@@ -33,7 +33,9 @@ def _check(traj, a, b, valid):
     qs = np.array([traj.sample(min(t, traj.duration_s))[0] for t in ts])
     assert np.allclose(qs[0], a, atol=1e-4) and np.allclose(qs[-1], b, atol=1e-4)
     assert np.all(qs >= KIN.lower - 1e-9) and np.all(qs <= KIN.upper + 1e-9)
-    assert np.all(np.abs(np.diff(qs, axis=0)) / dt <= VMAX * 1.02)
+    v = np.diff(qs, axis=0) / dt
+    assert np.all(np.abs(v) <= VMAX * 1.02)
+    assert np.all(np.abs(np.diff(v, axis=0)) / dt <= AMAX * 1.05)
     assert all(valid(q) for q in qs)
 
 

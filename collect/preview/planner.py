@@ -133,6 +133,9 @@ class OmplPlanner:
         v = np.diff(qs, axis=0) / self.check_dt
         if np.any(np.abs(v) > self.vmax * 1.02):
             return False
+        acc = np.diff(v, axis=0) / self.check_dt
+        if len(acc) and np.any(np.abs(acc) > self.amax * 1.05):  # toppra's spline fit overshoot guard
+            return False
         return all(self.is_valid(q) for q in qs)
 
     def plan(self, arm_from, arm_to, ee_from, ee_to) -> TimedTrajectory:

@@ -24,7 +24,7 @@ SHOULDER, ELBOW, WRIST = (JOINT_INDEX[n] for n in ("right_shoulder", "right_elbo
 # Where the operator holds the hand at the start, relative to the rest shoulder (model space:
 # x left, y up, z forward): a little to the right, below the shoulder, in front of the body.
 START_FROM_SHOULDER = np.array([-0.05, -0.30, 0.28])
-LEAN_SHARE = 0.5  # share of a horizontal reach the operator takes by leaning / stepping
+LEAN_SHARE = 0.5  # share of a reach the operator takes with the body (lean, step, crouch)
 
 
 def glove_values(grip: float) -> np.ndarray:
@@ -94,7 +94,7 @@ class ScriptedOperator:
         R0 = rpy_deg_to_matrix(keyframes[0].rpy)
         for kf in keyframes:
             dp_h = self.mapper.human_displacement_for(np.asarray(kf.pos))
-            root = LEAN_SHARE * np.array([dp_h[0], 0.0, dp_h[2]])
+            root = LEAN_SHARE * dp_h  # leaning, stepping and crouching take part of the reach
             target = start + dp_h
             x_prev = x.copy()
 
@@ -121,7 +121,8 @@ class ScriptedOperator:
         t = float(np.clip(t_s, self.times[0], self.times[-1]))
         i = int(np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 2))
         t_a, t_b = self.times[i], self.times[i + 1]
-        return t_a + (t_b - t_a) * float(_min_jerk((t - t_a) / (t_b - t_a))), i
+        tp = t_a + (t_b - t_a) * float(_min_jerk((t - t_a) / (t_b - t_a)))
+        return min(max(tp, t_a), t_b), i  # rounding must not step past the last keyframe
 
     def body_at(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         tp, i = self._phase(t_s)
