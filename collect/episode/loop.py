@@ -123,6 +123,7 @@ class EpisodeLoop:
         self.ee_safety.reset(self.cmd_ee)
         self.preview_arm, self.preview_ee = self.cmd_arm.copy(), self.cmd_ee.copy()
         self.need_anchor = True
+        self.pipeline.mapper.reset()  # the pipeline lives across episodes; its anchors do not
         self.traj = None
         self.seg_start = now_ns
         self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "start"})
@@ -236,6 +237,8 @@ class EpisodeLoop:
                 self._log_target(now_ns, tg, mode)
                 self._send(now_ns, tg.arm_q, tg.ee_q, mode)
             elif mode is Mode.PREVIEW:
+                if not self.pipeline.mapper.anchored:  # pedal pressed before the first teleop cycle
+                    self.pipeline.anchor(body, self.preview_arm)
                 tg = self.pipeline.step(body, glove, self.preview_arm)
                 self._log_target(now_ns, tg, mode)
                 qa, qe = self.preview_arm_safety(tg.arm_q), self.preview_ee_safety(tg.ee_q)

@@ -38,6 +38,10 @@ class WristMapper:
     def anchored(self) -> bool:
         return self.p_w0 is not None
 
+    def reset(self) -> None:
+        """Forget the anchors (a new episode starts from a new pose)."""
+        self.p_w0 = self.p_e0 = self._filtered = self._last_t_ns = None
+
     def anchor(self, p_w: np.ndarray, p_e: np.ndarray) -> None:
         self.p_w0 = np.array(p_w, float)
         self.p_e0 = np.array(p_e, float)
