@@ -72,6 +72,9 @@ def machine_sleep_floor(seconds: float = 5.0, period_s: float = 0.01) -> dict:
 
 
 def main(seconds: float = 60.0, out: Path | None = None, task: str = "hang") -> dict:
+    import sys
+
+    sys.setswitchinterval(0.001)  # as `collect record` runs its loop
     out = Path(out or tempfile.mkdtemp(prefix="collect-bench-"))
     floor = machine_sleep_floor(min(5.0, seconds))
     base = baseline(task, min(10.0, seconds))
