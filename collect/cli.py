@@ -23,7 +23,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="Teleoperation data collection with a virtual-robot preview.")
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks (each ends with one JSON line).")
 app.add_typer(bench_app, name="bench")
-calibrate_app = typer.Typer(no_args_is_help=True, help="Calibrations (glove per operator; cameras).")
+calibrate_app = typer.Typer(no_args_is_help=True, help="Calibrations (the glove, per operator).")
 app.add_typer(calibrate_app, name="calibrate")
 console = Console()
 err_console = Console(stderr=True)
@@ -356,8 +356,14 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
 @bench_app.command("retarget")
 def bench_retarget():
     """Ours vs dex-retargeting (vector, DexPilot): latency and self-collision of the output."""
-    from collect.bench.retarget import main as bench_main
+    import importlib.util
 
+    from collect.bench.retarget import ROBOTS, main as bench_main
+
+    if importlib.util.find_spec("dex_retargeting") is None:
+        fail('the baseline is not installed: .venv/bin/pip install -c requirements/constraints.txt -e ".[bench]"')
+    if not (ROBOTS / "leap_hand" / "leap_hand_right.urdf").exists():
+        fail(f"{ROBOTS}/leap_hand/leap_hand_right.urdf: dex-retargeting loads the vendor URDF from ../shared/robots")
     bench_main()
 
 

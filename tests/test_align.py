@@ -1,12 +1,10 @@
 """Align: plans reach the goal inside the limits, refuse goals in the table, failures keep PREVIEW,
 and several preview-align cycles record end to end."""
 
-import dataclasses
 
 import numpy as np
 import pytest
 
-from collect.config import load_rig, load_task
 from collect.devices.pedal import PREVIEW
 from collect.messages import PedalEvent
 from collect.preview.align import PlanningError
