@@ -132,12 +132,14 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     safety = CommandSafety(JointSafetyFilter(hand.lower, hand.upper, 8.48, 1e6, dt),
                            [HoldIfUnsafe(hand.in_collision, "self-collision", bisect_steps=5)])
     safety.reset(adapter.open_q)
-    ours_t, ours_out, raw = [], [], []
+    ours_t, ours_cpu, ours_out, raw = [], [], [], []
     for v in stream:
+        c0 = time.thread_time()
         t0 = time.perf_counter()
         q_raw = adapter(v)
         q = safety(corrector(q_raw))
         ours_t.append(time.perf_counter() - t0)
+        ours_cpu.append(time.thread_time() - c0)  # CPU time: what the work costs, without the VM's stalls
         ours_out.append(q)
         raw.append(q_raw)
     ours_out, raw = np.array(ours_out), np.array(raw)
@@ -221,6 +223,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         "cpn_balanced_accuracy": round(cpn_b["balanced_accuracy"], 4),
         "ccn_collision_free_frac": round(ccn_free, 4),
         "ccn_deviation_ratio_vs_optimal": round(dev_ratio, 3),
+        "ours_p99_cpu_ms": round(_pct(ours_cpu, 99), 4),
     }
     print(f"retarget benchmark: {len(stream)} glove frames (tasks, calibration motion, random hands); "
           f"raw glove map output in collision: {raw_col:.3f}")
@@ -229,6 +232,8 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
                           ("dex-retargeting vector", results["vector"]["times"], results["vector"]["collision_frac"]),
                           ("dex-retargeting DexPilot", results["dexpilot"]["times"], results["dexpilot"]["collision_frac"])):
         print(f"{label:<34}{_pct(t, 50):>9.3f}{_pct(t, 99):>9.3f}{col:>16.4f}{_pct(t, 99) / _pct(ours_t, 99):>12.1f}")
+    print(f"ours, thread CPU time instead of wall time (excludes this shared VM's stalls): "
+          f"p50 {_pct(ours_cpu, 50):.3f} ms, p99 {_pct(ours_cpu, 99):.3f} ms")
     print(f"CPN 'any collision' near the boundary: {cpn_b}")
     print(f"CPN 'any collision' uniform: {cpn_u}")
     print(f"CCN on {len(colliding)} colliding inputs: {ccn_free:.4f} collision-free before the fallback; "
