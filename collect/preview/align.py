@@ -49,18 +49,25 @@ class PlanningError(RuntimeError):
     pass
 
 
+def checked_request(arm_from, arm_to, ee_from, ee_to, lower, upper):
+    """The plan request as float arrays, or PlanningError when the goal is not finite or is
+    outside the joint limits (every planner refuses those the same way)."""
+    arm_from, arm_to = np.asarray(arm_from, float), np.asarray(arm_to, float)
+    ee_from, ee_to = np.asarray(ee_from, float), np.asarray(ee_to, float)
+    if not (np.all(np.isfinite(arm_to)) and np.all(np.isfinite(ee_to))):
+        raise PlanningError("goal is not finite")
+    if np.any(arm_to < lower - 1e-9) or np.any(arm_to > upper + 1e-9):
+        raise PlanningError("goal outside the joint limits")
+    return arm_from, arm_to, ee_from, ee_to
+
+
 class JointInterpolationPlanner:
     def __init__(self, arm_vmax, arm_amax, ee_vmax, lower, upper, margin: float = 1.05):
         self.arm_vmax, self.arm_amax, self.ee_vmax = arm_vmax, arm_amax, ee_vmax
         self.lower, self.upper, self.margin = np.asarray(lower), np.asarray(upper), margin
 
     def plan(self, arm_from, arm_to, ee_from, ee_to) -> JointTrajectory:
-        arm_from, arm_to = np.asarray(arm_from, float), np.asarray(arm_to, float)
-        ee_from, ee_to = np.asarray(ee_from, float), np.asarray(ee_to, float)
-        if not (np.all(np.isfinite(arm_to)) and np.all(np.isfinite(ee_to))):
-            raise PlanningError("goal is not finite")
-        if np.any(arm_to < self.lower - 1e-9) or np.any(arm_to > self.upper + 1e-9):
-            raise PlanningError("goal outside the joint limits")
+        arm_from, arm_to, ee_from, ee_to = checked_request(arm_from, arm_to, ee_from, ee_to, self.lower, self.upper)
         d = np.abs(arm_to - arm_from)
         t_vel = _PEAK_VEL * d.max(initial=0.0) / np.min(self.arm_vmax)
         t_acc = np.sqrt(_PEAK_ACC * d.max(initial=0.0) / np.min(self.arm_amax))

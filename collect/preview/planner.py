@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from collect.preview.align import _PEAK_VEL, PlanningError, _min_jerk
+from collect.preview.align import _PEAK_VEL, PlanningError, _min_jerk, checked_request
 
 
 @dataclass
@@ -140,12 +140,7 @@ class OmplPlanner:
 
     def plan(self, arm_from, arm_to, ee_from, ee_to) -> TimedTrajectory:
         t0 = time.perf_counter()
-        a, b = np.asarray(arm_from, float), np.asarray(arm_to, float)
-        ee_from, ee_to = np.asarray(ee_from, float), np.asarray(ee_to, float)
-        if not (np.all(np.isfinite(b)) and np.all(np.isfinite(ee_to))):
-            raise PlanningError("goal is not finite")
-        if np.any(b < self.lower - 1e-9) or np.any(b > self.upper + 1e-9):
-            raise PlanningError("goal outside the joint limits")
+        a, b, ee_from, ee_to = checked_request(arm_from, arm_to, ee_from, ee_to, self.lower, self.upper)
         if not self.is_valid(b):
             raise PlanningError(f"goal in collision: {self.why_invalid(b)}")
         if not self.is_valid(a):
