@@ -21,7 +21,7 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from collect.devices.streams import LatestSlot, PacketError, StreamStats, UdpListener
+from collect.devices.streams import LatestSlot, PacketError, StreamStats, UdpFrameSource
 from collect.messages import SMPLX_NUM_JOINTS, BodyFrame, GloveFrame
 from collect.smplx import JOINT_INDEX
 
@@ -101,29 +101,18 @@ class VmcDecoder:
         return updated
 
 
-class VmcSource:
+class VmcSource(UdpFrameSource):
+    name = "vmc"
+
     def __init__(self, clock, address: str = "127.0.0.1", port: int = 39539):
-        self.clock = clock
-        self.stats = StreamStats()
-        self._slot = LatestSlot()
         self._decoder = VmcDecoder()
-        self._seq = 0
-        self._listener = UdpListener(address, port, self._handle, self.stats, "vmc")
-        self.port = self._listener.port
-        self.description = f"VMC over OSC, UDP {self._listener.address}:{self.port}"
+        super().__init__(clock, address, port)
+        self.description = f"VMC over OSC, UDP {self.address}:{self.port}"
 
-    def _handle(self, data: bytes) -> None:
-        if self._decoder.feed(data):
-            self._seq += 1
-            self.stats.frames += 1
-            self._slot.put(BodyFrame(self.clock.now_ns(), self._decoder.rotvec.copy(),
-                                     self._decoder.root.copy(), self._seq))
-
-    def latest(self) -> BodyFrame | None:
-        return self._slot.get()
-
-    def close(self) -> None:
-        self._listener.close()
+    def make_frame(self, data: bytes, t_ns: int, seq: int) -> BodyFrame | None:
+        if not self._decoder.feed(data):
+            return None
+        return BodyFrame(t_ns, self._decoder.rotvec.copy(), self._decoder.root.copy(), seq)
 
 
 class RebocapSource:

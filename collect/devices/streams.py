@@ -86,3 +86,35 @@ class UdpListener:
         self._stop.set()
         self._thread.join(timeout=1)
         self.sock.close()
+
+
+class UdpFrameSource:
+    """A source fed by datagrams: subclasses turn one datagram into a frame (``make_frame``; None
+    when the datagram carries nothing new, PacketError when it is bad); this keeps the newest frame,
+    its sequence number and the counters."""
+
+    name = "udp"
+
+    def __init__(self, clock, address: str, port: int):
+        self.clock = clock
+        self.stats = StreamStats()
+        self._slot = LatestSlot()
+        self._seq = 0
+        self._listener = UdpListener(address, port, self._handle, self.stats, self.name)
+        self.address, self.port = self._listener.address, self._listener.port
+
+    def make_frame(self, data: bytes, t_ns: int, seq: int):
+        raise NotImplementedError
+
+    def _handle(self, data: bytes) -> None:
+        frame = self.make_frame(data, self.clock.now_ns(), self._seq + 1)
+        if frame is not None:
+            self._seq += 1
+            self.stats.frames += 1
+            self._slot.put(frame)
+
+    def latest(self):
+        return self._slot.get()
+
+    def close(self) -> None:
+        self._listener.close()

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from collect.devices.streams import LatestSlot, PacketError, StreamStats, UdpListener
+from collect.devices.streams import PacketError, UdpFrameSource
 from collect.messages import UDCAP_NUM_VALUES, GloveFrame
 
 ANGLE_LIMIT_DEG = 360.0
@@ -63,26 +63,15 @@ def encode(values_deg, side: str = "right", role: str = "Glove") -> bytes:
     return json.dumps({role: {"Parameter": params}}).encode()
 
 
-class UdcapSource:
+class UdcapSource(UdpFrameSource):
     """Listens for UDCAP packets; ``latest()`` is the newest valid frame of the configured hand."""
 
+    name = "udcap"
+
     def __init__(self, clock, address: str = "127.0.0.1", port: int = 5555, side: str = "right"):
-        self.clock, self.side = clock, side
-        self.stats = StreamStats()
-        self._slot = LatestSlot()
-        self._seq = 0
-        self._listener = UdpListener(address, port, self._handle, self.stats, "udcap")
-        self.port = self._listener.port
-        self.description = f"UDCAP glove, UDP {self._listener.address}:{self.port} ({side} hand)"
+        self.side = side
+        super().__init__(clock, address, port)
+        self.description = f"UDCAP glove, UDP {self.address}:{self.port} ({side} hand)"
 
-    def _handle(self, data: bytes) -> None:
-        values = decode(data, self.side)
-        self._seq += 1
-        self.stats.frames += 1
-        self._slot.put(GloveFrame(self.clock.now_ns(), values, self.side, self._seq))
-
-    def latest(self) -> GloveFrame | None:
-        return self._slot.get()
-
-    def close(self) -> None:
-        self._listener.close()
+    def make_frame(self, data: bytes, t_ns: int, seq: int) -> GloveFrame:
+        return GloveFrame(t_ns, decode(data, self.side), self.side, seq)
