@@ -17,7 +17,7 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
-from collect.config import ConfigError, load_rig, load_task
+from collect.config import ConfigError, known_tasks, load_rig, load_task
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_show_locals=False,
                   help="Teleoperation data collection with a virtual-robot preview.")
@@ -69,6 +69,8 @@ def record(
     rig: Optional[Path] = typer.Option(None, "--rig", help="Rig TOML (default: the simulated rig)."),
     session: Optional[str] = typer.Option(None, "--session", help="Append to this session instead of a new one."),
     speed: float = typer.Option(1.0, "--speed", help="Sim clock speed factor (tests: e.g. 10)."),
+    viewer: Optional[bool] = typer.Option(None, "--viewer/--no-viewer", help="Serve the viewer page (default: rig config)."),
+    viewer_port: Optional[int] = typer.Option(None, "--viewer-port", help="Viewer port (0: any free one)."),
 ):
     """Record episodes of a task on a rig (default: the simulated rig, no hardware)."""
     from collect.clock import make_clock
@@ -92,12 +94,19 @@ def record(
         the_rig = build_rig(rig_cfg, task_cfg, clock, operator=operator)
     except (ConfigError, OutputError) as exc:
         fail(str(exc))
+    status: dict = {}
+    try:
+        the_rig.start_preview(status, lambda m: console.print(f"  {m}", highlight=False), viewer, viewer_port)
+    except OSError as exc:
+        the_rig.close()
+        fail(f"viewer: cannot listen on {rig_cfg.preview.host}:{viewer_port or rig_cfg.preview.port} ({exc})")
     console.print(f"[bold]collect record[/] task [cyan]{task_cfg.name}[/] ({task_cfg.instruction})")
     console.print(f"  session {sess.root}  operator {operator}  condition {condition}  rig {rig_cfg.name}")
     console.print(f"  pedal: {the_rig.pedal.description}")
     console.print(f"  body: {the_rig.body.description}; glove: {the_rig.hand.description}; "
                   f"glove map: {the_rig.glove_map}", highlight=False)
-    status: dict = {}
+    if the_rig.viewer is not None:
+        console.print(f"  viewer: {the_rig.viewer.url}  (views, mode, timer; pedal buttons and keys)")
     mgr = EpisodeManager(sess, the_rig, task_cfg, condition, status)
     # The control loop shares the interpreter with cameras, the log writer and the planner: a 1 ms
     # switch interval (default 5 ms) lets it take the GIL back within a millisecond when it wakes.
@@ -280,6 +289,95 @@ def calibrate_glove(
     console.print(f"saved {path} ({rng.frames} frames)")
     for i in np.flatnonzero(flat):
         console.print(f"  [yellow]joint {i}[/]: glove value {int(base.source[i])} barely moved; default kept")
+
+
+@calibrate_app.command("cameras")
+def calibrate_cameras(
+    rig: Optional[Path] = typer.Option(None, "--rig", help="Rig TOML (default: the simulated rig)."),
+    camera: Optional[list[str]] = typer.Option(None, "--camera", help="Only these cameras (repeat the option)."),
+    poses: Optional[int] = typer.Option(None, "--poses", min=4, help="Robot poses per fixed camera (default: config)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Calibration file (default: <calibration_root>/<rig>/cameras.json)."),
+    yes: bool = typer.Option(False, "--yes", help="Do not wait for Enter before the robot moves (real rigs)."),
+):
+    """Find each camera's pose in the robot base frame from AprilTags: fixed cameras eye-to-hand
+    (the end-effector tag over N robot poses), floating cameras from the table tag."""
+    import dataclasses
+
+    from collect.clock import make_clock
+    from collect.preview.calibrate import CameraCalibrationRun, sample_arm_qs, sim_overlay_iou
+    from collect.preview.calibration import CalibrationError, calibration_path, pose_error
+    from collect.rig import build_rig
+
+    try:
+        rig_cfg = load_rig(rig)
+        task_cfg = dataclasses.replace(load_task(known_tasks()[0]), scene=())  # a clear table
+        the_rig = build_rig(rig_cfg, task_cfg, make_clock(1.0), keyboard=False)
+    except ConfigError as exc:
+        fail(str(exc))
+    if not the_rig.cameras:
+        the_rig.close()
+        fail(f"{rig_cfg.source_file or 'rig'}: no [[cameras]] to calibrate")
+    cc = rig_cfg.calibration
+    console.print(f"camera calibration, rig [bold]{rig_cfg.name}[/]: tag36h11 id {cc.ee_tag_id} on the end effector, "
+                  f"id {cc.table_tag_id} on the table, black square {cc.tag_size_m * 1000:g} mm")
+    if rig_cfg.arm.kind != "sim" and not yes:
+        console.print("The robot will move through calibration poses near its home. Keep the area clear; "
+                      "press Enter to start (Ctrl+C to cancel).")
+        input()
+    path = out or calibration_path(rig_cfg.calibration_root, rig_cfg.name)
+    try:
+        cal = CameraCalibrationRun(the_rig, lambda m: console.print(f"  {m}", highlight=False)).run(camera, poses)
+        cal.save(path)
+        table = Table(title=f"saved {path}")
+        for col in ("camera", "method", "views", "reprojection px"):
+            table.add_column(col)
+        sim = the_rig.world is not None
+        if sim:
+            table.add_column("true error mm / deg")
+        for name, c in cal.cameras.items():
+            row = [name, c.method, str(c.views), f"{c.reprojection_rms_px:.2f}"]
+            if sim:
+                cam = next(k for k in the_rig.cameras if k.name == name)
+                e_t, e_r = pose_error(c.pose, cam.T_base_camera)
+                row.append(f"{e_t:.2f} / {e_r:.3f}")
+            table.add_row(*row)
+        console.print(table)
+        if sim:
+            ious = sim_overlay_iou(the_rig, cal, sample_arm_qs(the_rig, 5))
+            console.print("  sim closure, preview vs real robot silhouette IoU (worst of 5 poses): "
+                          + ", ".join(f"{k} {v:.3f}" for k, v in ious.items()), highlight=False)
+    except (CalibrationError, OSError) as exc:
+        fail(str(exc))
+    finally:
+        the_rig.close()
+
+
+@calibrate_app.command("print-tag")
+def calibrate_print_tag(
+    tag_id: int = typer.Option(0, "--id", min=0, max=586, help="tag36h11 id."),
+    size_mm: Optional[float] = typer.Option(None, "--size-mm", help="Black square edge (default: the rig's tag_size_m)."),
+    rig: Optional[Path] = typer.Option(None, "--rig", help="Rig TOML (for the default size)."),
+    out: Path = typer.Option(Path("tag36h11.svg"), "--out", help="SVG (A4, print at 100%) or PNG file."),
+):
+    """Write a printable tag36h11 tag at its true size (SVG), or a PNG image of it."""
+    import cv2
+
+    from collect.preview.tags import tag_image, tag_svg
+
+    try:
+        size = size_mm if size_mm is not None else load_rig(rig).calibration.tag_size_m * 1000
+    except ConfigError as exc:
+        fail(str(exc))
+    if not 5 <= size <= 190:
+        fail(f"--size-mm {size:g}: expected 5..190 mm (it must fit an A4 page)")
+    try:
+        if out.suffix.lower() == ".png":
+            cv2.imwrite(str(out), tag_image(tag_id, cell_px=40))
+        else:
+            out.write_text(tag_svg(tag_id, size))
+    except OSError as exc:
+        fail(f"{out}: {exc.strerror}")
+    console.print(f"wrote {out}: tag36h11 id {tag_id}, black square {size:g} mm. Check the printed size with a ruler.")
 
 
 train_app = typer.Typer(no_args_is_help=True, help="Self-collision networks (CPN + CCN) for the hand.")

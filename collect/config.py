@@ -133,7 +133,8 @@ class CameraConfig:
     serial: str = spec("")
     fx: float = spec(600.0, min=1.0)
     fy: float = spec(600.0, min=1.0)
-    # Simulated cameras only: where the camera is in the robot base frame (m).
+    # Where the camera is in the robot base frame (m): exact for a sim camera; for a real one a
+    # rough placement that aims the calibration poses (the calibration file gives the true pose).
     position_m: tuple[float, ...] = spec(default_factory=lambda: (1.2, 0.0, 0.8), length=3)
     look_at_m: tuple[float, ...] = spec(default_factory=lambda: (0.3, 0.0, 0.1), length=3)
 
@@ -155,6 +156,43 @@ class MappingConfig:
 
 
 @dataclass(frozen=True)
+class CalibrationConfig:
+    """Camera calibration with tag36h11 AprilTags (`collect calibrate cameras`)."""
+
+    tag_size_m: float = spec(0.08, min=0.01, max=1.0, expected="the edge of the tag's black square in m")
+    ee_tag_id: int = spec(0, min=0, max=586)  # the tag on the end effector's bracket (fixed cameras)
+    table_tag_id: int = spec(1, min=0, max=586)  # the tag on the table (floating cameras)
+    poses: int = spec(12, min=4, max=100, expected="robot poses per fixed camera (>= 4)")
+    max_age_days: float = spec(30.0, min=0.0)  # an older calibration file loads with a warning
+    # Per camera: "fixed" (eye-to-hand, from robot poses) or "floating" (from the table tag).
+    floating_cameras: tuple[str, ...] = spec(default_factory=tuple)
+    # Where the bracket holds the end-effector tag in the tool frame, roughly: the robot poses are
+    # aimed with it and the solver finds the exact one. The sim rig mounts its tag exactly here.
+    ee_tag_offset_m: tuple[float, ...] = spec(default_factory=lambda: (0.0, -0.13, 0.02), length=3)
+    ee_tag_rpy_deg: tuple[float, ...] = spec(default_factory=lambda: (180.0, 0.0, 0.0), length=3)
+    # The sim rig's table tag (a real rig's lies wherever it was stuck; calibration finds it).
+    sim_table_tag_xy_m: tuple[float, ...] = spec(default_factory=lambda: (0.62, 0.32), length=2)
+    sim_table_tag_yaw_deg: float = spec(20.0)
+
+
+@dataclass(frozen=True)
+class PreviewConfig:
+    """The virtual robot over the camera images, and the viewer page that shows it."""
+
+    enabled: bool = spec(True)
+    fps: float = spec(15.0, min=1.0, max=60.0, expected="composited frames per second (renders are dropped beyond)")
+    opacity: float = spec(0.55, min=0.05, max=1.0)
+    tint_rgb: tuple[int, ...] = spec(default_factory=lambda: (60, 200, 255), length=3)
+    occlusion: bool = spec(True)  # real objects nearer than the virtual robot hide it (needs depth)
+    show_in_teleop: bool = spec(False)  # draw the robot's command as a ghost outside PREVIEW too
+    viewer: bool = spec(True)
+    # 127.0.0.1 keeps the page on this machine. A headset on the LAN needs the LAN address here.
+    host: str = spec("127.0.0.1")
+    port: int = spec(8765, min=0, max=65535, expected="a TCP port (0: any free one)")
+    jpeg_quality: int = spec(75, min=10, max=100)
+
+
+@dataclass(frozen=True)
 class RigConfig:
     name: str = spec("sim")
     control_rate_hz: float = spec(100.0, min=10.0, max=250.0,
@@ -171,6 +209,8 @@ class RigConfig:
     pedal: PedalConfig = spec(default_factory=PedalConfig)
     mapping: MappingConfig = spec(default_factory=MappingConfig)
     cameras: tuple[CameraConfig, ...] = spec(default_factory=tuple)
+    calibration: CalibrationConfig = spec(default_factory=CalibrationConfig)
+    preview: PreviewConfig = spec(default_factory=PreviewConfig)
     source_file: str = spec("")
 
 

@@ -22,7 +22,8 @@ from collect.preview.planner import OmplPlanner
 from collect.robots.models import ArmCollision, LEAP_LOWER, LEAP_UPPER, LEAP_VELOCITY, ArmKinematics
 from collect.robots.sim import SimArm, SimEndEffector
 from collect.sim.operator import ScriptedBodySource, ScriptedHandSource, ScriptedOperator
-from collect.sim.scene import SimScene, intrinsics_of, look_at
+from collect.preview.render import RobotGeometry
+from collect.sim.scene import WorldProcesses, intrinsics_of, look_at
 from collect.teleop.calibrate import operator_map_path
 from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector
 from collect.teleop.hand import make_adapter
@@ -52,6 +53,10 @@ class Rig:
     glove_map: str = ""
     corrector: object | None = None
     planner: object | None = None
+    world: WorldProcesses | None = None  # the sim rig's rendered world (None on a real rig)
+    geometry: RobotGeometry | None = None  # the robot's meshes, for the preview
+    preview: object | None = None  # collect.preview.service.PreviewService, when the preview runs
+    viewer: object | None = None
 
     def new_pipeline(self) -> TeleopPipeline:
         return TeleopPipeline(Skeleton(), WristMapper(self.cfg.mapping), self.kin, self.adapter,
@@ -78,9 +83,31 @@ class Rig:
         for cam in self.cameras:
             cam.start()
 
+    def start_preview(self, status: dict, log=print, viewer: bool | None = None, port: int | None = None):
+        """The preview thread over the cameras, and the viewer page with its pedal buttons."""
+        from collect.preview.service import PreviewService, camera_poses
+
+        pc = self.cfg.preview
+        if pc.enabled and self.cameras:
+            self.preview = PreviewService(self.geometry, self.cameras, camera_poses(self, log), pc, status)
+            self.preview.start()
+        if pc.viewer if viewer is None else viewer:
+            from collect.preview.viewer import start_viewer
+
+            self.viewer, web = start_viewer(status, self.preview, self.clock, pc.host,
+                                            pc.port if port is None else port, log)
+            self.pedal.pedals.append(web)
+            self.pedal.description += f"; {web.description}"
+
     def close(self) -> None:
+        if self.viewer is not None:
+            self.viewer.close()
+        if self.preview is not None:
+            self.preview.stop()
         for cam in self.cameras:
             cam.stop()
+        if self.world is not None:
+            self.world.close()
         for dev in (self.pedal, self.body, self.hand, self.arm, self.ee):
             try:
                 dev.close()
@@ -168,14 +195,33 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
         planner.warm_up()
     rig = Rig(cfg, clock, kin, adapter, arm, ee, body, hand, pedal, [], operator, scripted_pedal, ee_vmax,
               hand_model, glove_map, corrector, planner)
-    scene = SimScene(kin, task.scene, arm.read_q, ee.read_q)
+    rig.geometry = RobotGeometry(kin, hand_model if adapter.kind == "leap" else None,
+                                 cfg.end_effector.collision_box_m)
     for cam_cfg in cfg.cameras:
         if cam_cfg.kind != "sim":
             raise ConfigError(src, f"cameras.{cam_cfg.name}.kind", cam_cfg.kind, f"'sim': that camera {NOT_YET}")
+    if cfg.cameras:
+        rig.world = WorldProcesses(cfg, task.scene, arm.read_q, ee.read_q)
+    for cam_cfg in cfg.cameras:
+        try:
+            rig.world.add_camera(cam_cfg.name, cam_cfg.width, cam_cfg.height)
+        except RuntimeError as exc:
+            rig.close()
+            raise ConfigError(src, f"cameras.{cam_cfg.name}", cam_cfg.kind, f"a sim camera that starts ({exc})") from None
         rig.cameras.append(SimCamera(cam_cfg.name, intrinsics_of(cam_cfg),
                                      look_at(cam_cfg.position_m, cam_cfg.look_at_m), cam_cfg.fps,
-                                     scene.render, clock, cam_cfg.jpeg_quality))
+                                     rig.world.camera_renderer(cam_cfg.name), clock, cam_cfg.jpeg_quality))
     return rig
+
+
+def robot_geometry(cfg: RigConfig) -> RobotGeometry:
+    """The robot's meshes (arm + hand or tool box), as the preview and the sim cameras draw it."""
+    kin = ArmKinematics.from_config(cfg.arm.model, cfg.arm.tool_offset_m)
+    hand = None
+    if cfg.end_effector.kind == "leap":
+        hand = (HandModel.project_right() if cfg.end_effector.model == "leap_right"
+                else HandModel.from_urdf_file(cfg.end_effector.model, with_collision=True))
+    return RobotGeometry(kin, hand, cfg.end_effector.collision_box_m)
 
 
 def _body_source(cfg: RigConfig, clock, operator):

@@ -23,6 +23,10 @@ class Camera(Protocol):
     T_base_camera: np.ndarray | None  # known only for the sim camera (ground truth)
     dropped: int
     delivered: int
+    latest: CameraFrame | None  # the newest frame, color (+ aligned depth where the camera has it)
+
+    def grab(self) -> CameraFrame:
+        """One frame now (calibration); the streaming path is ``start``."""
 
     def start(self, sink: Callable[[CameraFrame], bool]) -> None: ...
 
@@ -42,6 +46,8 @@ class SimCamera:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
+        self.latest: CameraFrame | None = None  # the newest frame (the preview reads it)
+        self.frames = 0  # frames produced
 
     def set_sink(self, sink: Callable[[CameraFrame], bool] | None) -> None:
         with self._lock:
@@ -59,9 +65,13 @@ class SimCamera:
 
     def grab(self) -> CameraFrame:
         t = self.clock.now_ns()
-        rgb = self.render(self.T_base_camera, self.intrinsics)
+        out = self.render(self.T_base_camera, self.intrinsics)
+        rgb, depth = (out, None) if isinstance(out, np.ndarray) else (out.color, out.depth)
         ok, jpg = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
-        return CameraFrame(t, self.name, color=rgb, jpeg=jpg.tobytes() if ok else None)
+        frame = CameraFrame(t, self.name, color=rgb, depth_m=depth, jpeg=jpg.tobytes() if ok else None)
+        self.latest = frame
+        self.frames += 1
+        return frame
 
     def _run(self):
         next_t = self.clock.now_ns()

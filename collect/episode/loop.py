@@ -262,6 +262,13 @@ class EpisodeLoop:
         log.write(L.T_STATE, now_ns, {"arm_q": arm_q, "ee_q": ee_q, "ee_pos": pos})
         self.status.update(mode=self.modes.mode.value, elapsed_s=(now_ns - self.start_ns) / 1e9,
                            stalled=stalled)
+        preview = getattr(rig, "preview", None)
+        if preview is not None:  # a tuple swap: the preview thread renders it when it can
+            m = self.modes.mode
+            if m is Mode.PREVIEW or m is Mode.ALIGN:  # the goal the robot is (about to be) aligned to
+                preview.show(m.value, self.preview_arm, self.preview_ee)
+            else:
+                preview.show(m.value, self.cmd_arm, self.cmd_ee)
         return None
 
     def _send(self, now_ns, arm_q, ee_q, mode: Mode):

@@ -162,7 +162,7 @@ class EpisodeManager:
         session.manifest["episodes"].append(entry)
         session.save()
 
-        self.status.update(task=task.name, episode=index, mode="RESET", elapsed_s=0.0)
+        self.status.update(task=task.name, episode=index, mode="RESET", elapsed_s=0.0, outcome="")
         t0 = clock.now_ns()
         rig.reset_episode()
         log = L.EpisodeLog(path, clock)
@@ -212,6 +212,9 @@ class EpisodeManager:
                    "segments": len(result.segments),
                    "excluded_segments": sum(s["excluded"] for s in result.segments)}
         log.metadata("outcome", outcome)
+        self.status["outcome"] = result.outcome
+        if getattr(rig, "preview", None) is not None:
+            summary["preview"] = rig.preview.stats.summary()
         log.metadata("loop", summary)
         log.close()
         entry.update(status="recorded", outcome=result.outcome, reason=result.reason,

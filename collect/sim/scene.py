@@ -1,19 +1,24 @@
-"""The simulated world seen by the sim cameras: a table, the task's objects and the robot.
+"""The simulated world seen by the sim cameras: the table, the task's objects, the robot and the
+calibration AprilTags, rendered with pyrender (color + aligned depth, like a RealSense).
 
-Drawn with OpenCV from a pinhole model of each camera placed by the rig config (a known pose, so
-that calibration can later be checked against the truth). Cheap by design: it runs in the camera
-threads beside the control loop. The photoreal pyrender path belongs to the preview.
+Each camera is placed by the rig config (a known pose, the ground truth that calibration is
+checked against). The robot is drawn with the same meshes the preview uses, in grey; so with a
+correct calibration the preview's virtual robot at the real robot's q lies exactly on it.
 """
 
 from __future__ import annotations
 
-import itertools
+import threading
 
-import cv2
 import numpy as np
 
-from collect.config import CameraConfig, SceneObject
+from collect.config import CameraConfig, CalibrationConfig, SceneObject
 from collect.messages import CameraIntrinsics
+from collect.preview.render import Rendered, RobotGeometry, ViewRenderer, textured_quad
+from collect.preview.tags import CELLS, tag_image
+
+ROBOT_GREY = (0.78, 0.78, 0.80)
+TABLE_COLOR = (0.59, 0.53, 0.43)
 
 
 def look_at(position, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -36,56 +41,270 @@ def intrinsics_of(cfg: CameraConfig) -> CameraIntrinsics:
                             cfg.fy * cfg.width / 640.0, cfg.width / 2.0, cfg.height / 2.0)
 
 
-class SimScene:
-    def __init__(self, kin, objects: tuple[SceneObject, ...], arm_q_fn, ee_q_fn,
-                 table_height: float = 0.0):
-        self.kin, self.objects = kin, objects
-        self.arm_q_fn, self.ee_q_fn = arm_q_fn, ee_q_fn
-        self.table_height = table_height
+def rpy_matrix(rpy_deg) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
 
-    def render(self, T_base_cam: np.ndarray, K: CameraIntrinsics) -> np.ndarray:
-        img = np.full((K.height, K.width, 3), (70, 70, 78), np.uint8)
-        T_cam_base = np.linalg.inv(T_base_cam)
-        Km = K.matrix()
+    return Rotation.from_euler("xyz", rpy_deg, degrees=True).as_matrix()
 
-        def project(pts):
-            pts = np.atleast_2d(pts)
-            pc = pts @ T_cam_base[:3, :3].T + T_cam_base[:3, 3]
-            z = pc[:, 2]
-            uv = (pc @ Km.T)[:, :2] / np.maximum(z, 1e-6)[:, None]
-            return uv, z
 
-        def poly(pts3, color):
-            uv, z = project(pts3)
-            if np.all(z > 0.05):
-                hull = cv2.convexHull(uv.astype(np.float32)).astype(np.int32)
-                cv2.fillConvexPoly(img, hull, color, lineType=cv2.LINE_AA)
+class SimWorld:
+    """The 'real' world of the sim rig, drawn in-process: one GL renderer per camera view.
 
-        # Table: a 1.2 m x 1.2 m square with a grid, in front of the robot.
-        h = self.table_height
-        poly(np.array([[-0.2, -0.6, h], [1.0, -0.6, h], [1.0, 0.6, h], [-0.2, 0.6, h]]), (150, 135, 110))
-        for s in np.linspace(-0.2, 1.0, 7):
-            self._line(img, project, (s, -0.6, h), (s, 0.6, h), (120, 108, 90), 1)
-        for s in np.linspace(-0.6, 0.6, 7):
-            self._line(img, project, (-0.2, s, h), (1.0, s, h), (120, 108, 90), 1)
+    The rig does not use this directly in its camera threads: :class:`WorldProcesses` runs one
+    of these per camera in a child process (see there why)."""
+
+    def __init__(self, geometry: RobotGeometry, objects: tuple[SceneObject, ...], calib: CalibrationConfig,
+                 table_top_m: float = 0.0, table_xy_m=(-0.3, -0.8, 1.0, 0.8)):
+        self.geometry, self.objects = geometry, objects
+        self.calib = calib
+        self.table_top_m, self.table_xy_m = table_top_m, table_xy_m
+        self._views: dict[tuple, tuple] = {}
+
+    # Where the tags are in truth (the calibration must find these on its own).
+    def T_tool_ee_tag(self) -> np.ndarray:
+        return tool_tag_pose(self.calib)
+
+    def T_base_table_tag(self) -> np.ndarray:
+        return table_tag_pose(self.calib, self.table_top_m)
+
+    def _build_view(self, width: int, height: int):
+        import trimesh
+
+        view = ViewRenderer(width, height)
+        static = []
+        x0, y0, x1, y1 = self.table_xy_m
+        table = trimesh.creation.box(extents=(x1 - x0, y1 - y0, 0.04))
+        T = np.eye(4)
+        T[:3, 3] = ((x0 + x1) / 2, (y0 + y1) / 2, self.table_top_m - 0.02)
+        static.append(view.add_static(table, T, TABLE_COLOR))
         for ob in self.objects:
-            c, half = np.asarray(ob.position_m), np.asarray(ob.size_m) / 2
-            corners = np.array([c + half * np.array(sgn) for sgn in itertools.product((-1, 1), repeat=3)])
-            poly(corners, tuple(int(v) for v in ob.color[::-1]))  # config RGB, image BGR
-        # Robot: thick segments through the joint origins, the hand as a disc that shrinks as it closes.
-        pts = self.kin.link_positions(self.arm_q_fn())
-        for a, b in zip(pts, pts[1:]):
-            self._line(img, project, a, b, (235, 235, 235), 9)
-        closure = float(np.clip(np.mean(np.abs(self.ee_q_fn())) / 1.5, 0, 1))
-        uv, z = project(pts[-1])
-        if z[0] > 0.05:
-            r = int(max(3, (1.0 - 0.6 * closure) * 0.05 * K.fx / z[0]))
-            cv2.circle(img, tuple(int(v) for v in uv[0]), r, (60, 160, 240), -1, cv2.LINE_AA)
-        return img[:, :, ::-1].copy()  # RGB
+            T = np.eye(4)
+            T[:3, 3] = ob.position_m
+            static.append(view.add_static(trimesh.creation.box(extents=ob.size_m), T,
+                                          tuple(c / 255.0 for c in ob.color)))
+        side = self.calib.tag_size_m * CELLS / 8.0
+        cal = self.calib
+        static.append(view.add_static(textured_quad(tag_image(cal.table_tag_id), side), self.T_base_table_tag()))
+        ee_tag = view.add_static(textured_quad(tag_image(cal.ee_tag_id), side))
+        robot = view.add_posed([p.mesh for p in self.geometry.parts], ROBOT_GREY)
+        return {"view": view, "static": static, "robot": robot, "ee_tag": ee_tag, "background": None}
 
     @staticmethod
-    def _line(img, project, a, b, color, width):
-        uv, z = project(np.array([a, b]))
-        if np.all(z > 0.05):
-            p = [tuple(int(round(v)) for v in q) for q in uv]
-            cv2.line(img, p[0], p[1], color, width, cv2.LINE_AA)
+    def _show(nodes, visible: bool) -> None:
+        for n in nodes:
+            n.mesh.is_visible = visible
+
+    def render(self, key, T_base_camera: np.ndarray, K: CameraIntrinsics, arm_q, ee_q,
+               ee_tag_mounted: bool = False) -> Rendered:
+        """The world from one camera. What never moves (table, objects, table tag) is drawn once per
+        camera pose and kept; each frame draws the robot (and the tool's tag) alone and merges it
+        in by depth, which halves the cost of a frame (the table fills most of the image)."""
+        k = (key, K.width, K.height)
+        e = self._views.get(k)
+        if e is None:
+            e = self._views[k] = self._build_view(K.width, K.height)
+        view, robot, ee_tag = e["view"], e["robot"], e["ee_tag"]
+        cam_key = (np.asarray(T_base_camera, float).tobytes(), K)
+        if e["background"] is None or e["background"][0] != cam_key:
+            view.set_camera(T_base_camera, K)
+            self._show(e["static"], True)
+            self._show([ee_tag], False)
+            robot.mesh.is_visible = False
+            e["background"] = (cam_key, view.render())
+        bg = e["background"][1]
+        self._show(e["static"], False)
+        robot.mesh.is_visible = True
+        ee_tag.mesh.is_visible = ee_tag_mounted
+        if ee_tag_mounted:
+            pos, rot = self.geometry.kin.fk(arm_q)
+            T_tool = np.eye(4)
+            T_tool[:3, :3], T_tool[:3, 3] = rot, pos
+            view.scene.set_pose(ee_tag, T_tool @ self.T_tool_ee_tag())
+        view.set_camera(T_base_camera, K)
+        fg = view.render([(robot, self.geometry.poses(arm_q, ee_q))])
+        front = (fg.depth > 0) & ((bg.depth == 0) | (fg.depth < bg.depth))
+        color, depth = bg.color.copy(), bg.depth.copy()
+        color[front], depth[front] = fg.color[front], fg.depth[front]
+        return Rendered(color, depth)
+
+    def close(self) -> None:
+        for e in self._views.values():
+            e["view"].close()
+        self._views.clear()
+
+
+def tool_tag_pose(calib: CalibrationConfig) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = rpy_matrix(calib.ee_tag_rpy_deg)
+    T[:3, 3] = calib.ee_tag_offset_m
+    return T
+
+
+def table_tag_pose(calib: CalibrationConfig, table_top_m: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = rpy_matrix((0.0, 0.0, calib.sim_table_tag_yaw_deg))
+    T[:3, 3] = (*calib.sim_table_tag_xy_m, table_top_m + 0.001)
+    return T
+
+
+def _attach(name: str):
+    from multiprocessing import resource_tracker, shared_memory
+
+    shm = shared_memory.SharedMemory(name=name)
+    # Python 3.11 registers an attached segment with this process's resource tracker, which would
+    # unlink it (and warn) when this process exits; the parent owns it.
+    resource_tracker.unregister(shm._name, "shared_memory")
+    return shm
+
+
+def _serve_world(conn, rig_cfg, objects, width: int, height: int, color_name: str, depth_name: str):
+    """Child process: build the world, then render on request into the shared buffers."""
+    from collect.rig import robot_geometry
+
+    color_shm, depth_shm = _attach(color_name), _attach(depth_name)
+    color = np.ndarray((height, width, 3), np.uint8, buffer=color_shm.buf)
+    depth = np.ndarray((height, width), np.float32, buffer=depth_shm.buf)
+    world = None
+    try:
+        world = SimWorld(robot_geometry(rig_cfg), objects, rig_cfg.calibration, rig_cfg.table_top_m,
+                         rig_cfg.table_xy_m)
+        conn.send("ready")
+        while True:
+            try:
+                req = conn.recv()
+            except (EOFError, OSError):  # the parent is gone
+                break
+            if req is None:
+                break
+            T, K, arm_q, ee_q, mounted = req
+            try:
+                out = world.render("view", T, K, arm_q, ee_q, mounted)
+                color[:] = out.color
+                depth[:] = out.depth
+                conn.send("ok")
+            except Exception as exc:  # reported to the camera thread, which counts the frame lost
+                conn.send(f"render failed: {type(exc).__name__}: {exc}")
+    except Exception as exc:
+        try:
+            conn.send(f"world failed: {type(exc).__name__}: {exc}")
+        except OSError:
+            pass
+    finally:
+        if world is not None:
+            world.close()
+        del color, depth
+        color_shm.close()
+        depth_shm.close()
+
+
+class WorldProcess:
+    """One sim camera's view of the world, rendered in a child process.
+
+    Why a process: OSMesa renders of one process do not run in parallel (two render threads gave
+    the throughput of one, two processes twice that), and a camera's renders would otherwise take
+    CPU from the control loop's process. So, like a real camera, each sim camera is its own device:
+    the camera thread sends the robot's q and the camera pose, the child draws color + depth into
+    shared memory, and the thread waits for it without holding the GIL.
+    """
+
+    def __init__(self, rig_cfg, objects, width: int, height: int, timeout_s: float = 60.0):
+        import socket
+        import subprocess
+        import sys
+        from multiprocessing import shared_memory
+        from multiprocessing.connection import Connection
+
+        self.width, self.height = width, height
+        self._color = shared_memory.SharedMemory(create=True, size=width * height * 3)
+        self._depth = shared_memory.SharedMemory(create=True, size=width * height * 4)
+        # A fresh interpreter (`python -m collect.sim.scene FD`), not multiprocessing's spawn: that
+        # re-imports the caller's main script, which breaks any user script without a main guard.
+        # Never fork: this process runs threads.
+        mine, theirs = socket.socketpair()
+        self.proc = subprocess.Popen([sys.executable, "-m", "collect.sim.scene", str(theirs.fileno())],
+                                     pass_fds=[theirs.fileno()])
+        theirs.close()
+        self.conn = Connection(mine.detach())
+        self.conn.send((rig_cfg, objects, width, height, self._color.name, self._depth.name))
+        self._lock = threading.Lock()
+        if not self.conn.poll(timeout_s):
+            self.close()
+            raise RuntimeError(f"the sim camera process did not start within {timeout_s:g} s")
+        msg = self.conn.recv()
+        if msg != "ready":
+            self.close()
+            raise RuntimeError(f"sim camera process: {msg}")
+
+    def render(self, T_base_camera, K, arm_q, ee_q, ee_tag_mounted=False, timeout_s: float = 5.0) -> Rendered:
+        with self._lock:
+            self.conn.send((np.asarray(T_base_camera, float), K, np.asarray(arm_q, float),
+                            np.asarray(ee_q, float), bool(ee_tag_mounted)))
+            if not self.conn.poll(timeout_s):
+                raise RuntimeError(f"sim camera render took over {timeout_s:g} s")
+            msg = self.conn.recv()
+            if msg != "ok":
+                raise RuntimeError(msg)
+            color = np.ndarray((self.height, self.width, 3), np.uint8, buffer=self._color.buf).copy()
+            depth = np.ndarray((self.height, self.width), np.float32, buffer=self._depth.buf).copy()
+        return Rendered(color, depth)
+
+    def close(self) -> None:
+        try:
+            self.conn.send(None)
+        except (OSError, ValueError):
+            pass
+        try:
+            self.proc.wait(timeout=3)
+        except Exception:
+            self.proc.kill()
+            self.proc.wait(timeout=1)
+        self.conn.close()
+        for shm in (self._color, self._depth):
+            shm.close()
+            try:
+                shm.unlink()
+            except FileNotFoundError:
+                pass
+
+
+class WorldProcesses:
+    """The sim rig's world as its cameras see it: one :class:`WorldProcess` per camera, the robot's
+    q read from the sim arm and hand at each frame. ``ee_tag_mounted`` puts the calibration tag on
+    the tool (only while calibrating)."""
+
+    def __init__(self, rig_cfg, objects, arm_q_fn, ee_q_fn):
+        self.rig_cfg, self.objects = rig_cfg, objects
+        self.arm_q_fn, self.ee_q_fn = arm_q_fn, ee_q_fn
+        self.calib = rig_cfg.calibration
+        self.ee_tag_mounted = False
+        self._procs: dict[str, WorldProcess] = {}
+
+    def T_tool_ee_tag(self) -> np.ndarray:
+        return tool_tag_pose(self.calib)
+
+    def T_base_table_tag(self) -> np.ndarray:
+        return table_tag_pose(self.calib, self.rig_cfg.table_top_m)
+
+    def add_camera(self, name: str, width: int, height: int) -> None:
+        self._procs[name] = WorldProcess(self.rig_cfg, self.objects, width, height)
+
+    def camera_renderer(self, name: str):
+        proc = self._procs[name]
+        return lambda T, K: proc.render(T, K, self.arm_q_fn(), self.ee_q_fn(), self.ee_tag_mounted)
+
+    def close(self) -> None:
+        for p in self._procs.values():
+            p.close()
+        self._procs.clear()
+
+
+if __name__ == "__main__":  # a sim camera's render process (WorldProcess starts it)
+    import sys
+    from multiprocessing.connection import Connection
+
+    _conn = Connection(int(sys.argv[1]))
+    try:
+        _args = _conn.recv()
+    except EOFError:
+        sys.exit(0)
+    _serve_world(_conn, *_args)
