@@ -465,6 +465,14 @@ def bench_retarget():
     bench_main()
 
 
+@bench_app.command("preview")
+def bench_preview(frames: int = typer.Option(60, "--frames", help="Composited frames to time.")):
+    """Preview: calibration error, overlay IoU, render + composite of 2 views at 640x480 on the CPU."""
+    from collect.bench.preview import main as bench_main
+
+    bench_main(frames)
+
+
 @bench_app.command("align")
 def bench_align(n: int = typer.Option(200, "--n", help="Random start/goal pairs.")):
     """Align planner: planning + simplification + timing p50/p99, success, path ratio."""

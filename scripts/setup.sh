@@ -8,15 +8,16 @@ cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3.11}
 command -v "$PY" >/dev/null 2>&1 || PY=python3
 
-# System libraries: ffmpeg (LeRobot video), OSMesa/EGL (pyrender offscreen), libGL for OpenCV.
+# System libraries: ffmpeg (LeRobot video), OSMesa/EGL (pyrender offscreen), libGL for OpenCV,
+# and Debian's headless Chromium, in which the tests open the viewer page.
 need_apt=()
-for pkg in ffmpeg libosmesa6 libegl1 libgl1 libgbm1; do
+for pkg in ffmpeg libosmesa6 libegl1 libgl1 libgbm1 chromium-headless-shell; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
 done
 if ((${#need_apt[@]})); then
   SUDO=""; [[ $(id -u) -ne 0 ]] && SUDO="sudo"
   $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need_apt[@]}" >/dev/null
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${need_apt[@]}" >/dev/null
 fi
 
 [[ -x .venv/bin/python ]] || "$PY" -m venv .venv
