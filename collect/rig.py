@@ -196,7 +196,8 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
     rig = Rig(cfg, clock, kin, adapter, arm, ee, body, hand, pedal, [], operator, scripted_pedal, ee_vmax,
               hand_model, glove_map, corrector, planner)
     rig.geometry = RobotGeometry(kin, hand_model if adapter.kind == "leap" else None,
-                                 cfg.end_effector.collision_box_m)
+                                 cfg.end_effector.collision_box_m,
+                                 hand_urdf_path=None if cfg.end_effector.model == "leap_right" else cfg.end_effector.model)
     for cam_cfg in cfg.cameras:
         if cam_cfg.kind != "sim":
             raise ConfigError(src, f"cameras.{cam_cfg.name}.kind", cam_cfg.kind, f"'sim': that camera {NOT_YET}")
@@ -217,11 +218,14 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
 def robot_geometry(cfg: RigConfig) -> RobotGeometry:
     """The robot's meshes (arm + hand or tool box), as the preview and the sim cameras draw it."""
     kin = ArmKinematics.from_config(cfg.arm.model, cfg.arm.tool_offset_m)
-    hand = None
+    hand, hand_urdf = None, None
     if cfg.end_effector.kind == "leap":
-        hand = (HandModel.project_right() if cfg.end_effector.model == "leap_right"
-                else HandModel.from_urdf_file(cfg.end_effector.model, with_collision=True))
-    return RobotGeometry(kin, hand, cfg.end_effector.collision_box_m)
+        if cfg.end_effector.model == "leap_right":
+            hand = HandModel.project_right()
+        else:
+            hand_urdf = cfg.end_effector.model
+            hand = HandModel.from_urdf_file(hand_urdf, with_collision=True)
+    return RobotGeometry(kin, hand, cfg.end_effector.collision_box_m, hand_urdf_path=hand_urdf)
 
 
 def _body_source(cfg: RigConfig, clock, operator):

@@ -247,3 +247,30 @@ def test_viewer_http_pedal_and_bad_requests():
             urllib.request.urlopen(v.url + "frame.jpg", timeout=5)  # no preview: 503, not a hang
     finally:
         v.close()
+
+
+VENDOR_LEAP = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "robots" / "leap_hand" / "leap_hand_right.urdf"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not VENDOR_LEAP.exists(), reason="../shared/robots (vendor LEAP URDF) not on this machine")
+def test_a_user_urdf_renders_with_its_own_meshes():
+    from collect.preview.render import RobotGeometry
+    from collect.robots.leap import HandModel
+    from collect.robots.models import ArmKinematics
+
+    hand = HandModel.from_urdf_file(str(VENDOR_LEAP))
+    g = RobotGeometry(ArmKinematics.xarm6(), hand, hand_urdf_path=str(VENDOR_LEAP))
+    ours = RobotGeometry(ArmKinematics.xarm6(), HandModel.project_right())
+    assert sum(len(p.mesh.faces) for p in g.parts) > 10 * sum(len(p.mesh.faces) for p in ours.parts)
+    K = CameraIntrinsics(320, 240, 300, 300, 160, 120)
+    T = look_at((0.8, -0.4, 0.5), (0.35, 0.0, 0.2))
+    q = np.array([0.0, -0.3255, -0.5602, 0.0, 0.8857, 0.0])
+    masks = []
+    for geom in (g, ours):
+        r = RobotRenderer(geom, K.width, K.height)
+        try:
+            masks.append(r.render(q, np.zeros(16), T, K).mask)
+        finally:
+            r.close()
+    assert masks[0].mean() > 0.02 and iou(masks[0], masks[1]) > 0.6  # the same robot, drawn two ways

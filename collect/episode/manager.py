@@ -82,6 +82,21 @@ class Session:
         s.save()
         return s
 
+    @classmethod
+    def load(cls, root: Path) -> "Session":
+        """An existing session folder (questionnaires, practice, export, stats)."""
+        root = Path(root)
+        path = root / MANIFEST
+        if not path.is_file():
+            raise OutputError(f"{root}: not a session folder (no {MANIFEST})")
+        try:
+            manifest = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise OutputError(f"{path}: unreadable session manifest ({exc})") from None
+        if not isinstance(manifest, dict) or "episodes" not in manifest or "session" not in manifest:
+            raise OutputError(f"{path}: not a collect session manifest")
+        return cls(root, manifest)
+
     @property
     def name(self) -> str:
         return self.manifest["session"]
@@ -194,6 +209,7 @@ class EpisodeManager:
 
         try:
             result = run_fixed_rate(loop, clock, rig.cfg.control_rate_hz, timer, per_second)
+            finished_wall_ns = wall_ns()
         finally:
             for cam in rig.cameras:
                 cam.set_sink(None)
@@ -217,6 +233,8 @@ class EpisodeManager:
             summary["preview"] = rig.preview.stats.summary()
         log.metadata("loop", summary)
         log.close()
+        # From here the file is complete (summary written, fsynced): export can read it.
+        entry.update(finished_wall_ns=finished_wall_ns, closed_wall_ns=wall_ns())
         entry.update(status="recorded", outcome=result.outcome, reason=result.reason,
                      wall_time_s=result.wall_s, included_time_s=result.included_s,
                      loop_rate_hz=summary["rate_hz"], missed_cycles=summary["missed_cycles"],

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import threading
+from pathlib import Path
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,7 +113,7 @@ class RobotGeometry:
     """
 
     def __init__(self, kin, hand_model=None, tool_box_m=(0.10, 0.10, 0.08), arm_urdf: str | None = None,
-                 geometry_type: str = "collision"):
+                 geometry_type: str = "collision", hand_urdf_path: str | None = None):
         import pinocchio as pin
 
         from collect.robots.models import XARM6_FLANGE, xarm6_urdf
@@ -128,6 +129,9 @@ class RobotGeometry:
         if hand_model is not None:
             self.hand_data = hand_model.model.createData()
             self.hand_geom = hand_model.geom_model
+            if hand_urdf_path is not None:  # a user URDF: draw its visual meshes
+                self.hand_geom = pin.buildGeomFromUrdf(hand_model.model, str(hand_urdf_path), pin.GeometryType.VISUAL,
+                                                       package_dirs=[str(Path(hand_urdf_path).parent)])
             for g in self.hand_geom.geometryObjects:
                 self.parts.append(Part("hand", g.parentJoint, _se3_to_matrix(g.placement), shape_mesh(g)))
         else:  # a gripper or vacuum tool: its bounding box below the flange

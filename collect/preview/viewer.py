@@ -23,6 +23,7 @@ from collect.devices.pedal import DISCARD, FAILURE, PREVIEW, STOP, SUCCESS
 from collect.messages import PedalEvent
 
 PAGE = Path(__file__).resolve().parent / "static" / "viewer.html"
+QUESTIONNAIRE_PAGE = Path(__file__).resolve().parent / "static" / "questionnaire.html"
 SWITCHES = {PREVIEW, SUCCESS, FAILURE, DISCARD, STOP}
 
 
@@ -55,9 +56,10 @@ class WebPedal:
 
 class Viewer:
     def __init__(self, status: dict, preview=None, pedal: WebPedal | None = None, host: str = "127.0.0.1",
-                 port: int = 8765, extra_routes: dict | None = None):
+                 port: int = 8765, extra_routes: dict | None = None, pages: dict | None = None):
         self.status, self.preview, self.pedal = status, preview, pedal
-        self.extra_routes = extra_routes or {}
+        self.extra_routes = extra_routes or {}  # POST path -> fn(body) -> (code, reply)
+        self.pages = pages or {}  # GET path -> HTML file
         viewer = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -88,6 +90,8 @@ class Viewer:
                         self._send(200, jpg, "image/jpeg")
                 elif path == "/stream.mjpg":
                     self._stream()
+                elif path in viewer.pages:
+                    self._send(200, Path(viewer.pages[path]).read_bytes(), "text/html; charset=utf-8")
                 else:
                     self._send(404, b"not found", "text/plain")
 
@@ -141,7 +145,10 @@ class Viewer:
                         return
                     self._send(200, b'{"ok": true}', "application/json")
                 elif path in viewer.extra_routes:
-                    code, reply = viewer.extra_routes[path](body)
+                    try:
+                        code, reply = viewer.extra_routes[path](body)
+                    except ValueError as exc:
+                        code, reply = 400, {"error": str(exc)}
                     self._send(code, json.dumps(reply).encode(), "application/json")
                 else:
                     self._send(404, b"not found", "text/plain")
