@@ -203,15 +203,18 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
             raise ConfigError(src, f"cameras.{cam_cfg.name}.kind", cam_cfg.kind, f"'sim': that camera {NOT_YET}")
     if cfg.cameras:
         rig.world = WorldProcesses(cfg, task.scene, arm.read_q, ee.read_q)
-    for cam_cfg in cfg.cameras:
         try:
-            rig.world.add_camera(cam_cfg.name, cam_cfg.width, cam_cfg.height)
+            for cam_cfg in cfg.cameras:
+                rig.world.add_camera(cam_cfg.name, cam_cfg.width, cam_cfg.height)
+            rig.world.wait_ready()
         except RuntimeError as exc:
             rig.close()
-            raise ConfigError(src, f"cameras.{cam_cfg.name}", cam_cfg.kind, f"a sim camera that starts ({exc})") from None
-        rig.cameras.append(SimCamera(cam_cfg.name, intrinsics_of(cam_cfg),
-                                     look_at(cam_cfg.position_m, cam_cfg.look_at_m), cam_cfg.fps,
-                                     rig.world.camera_renderer(cam_cfg.name), clock, cam_cfg.jpeg_quality))
+            raise ConfigError(src, "cameras", cam_cfg.name, f"sim cameras that start ({exc})") from None
+    for cam_cfg in cfg.cameras:
+        cam = SimCamera(cam_cfg.name, intrinsics_of(cam_cfg), look_at(cam_cfg.position_m, cam_cfg.look_at_m),
+                        cam_cfg.fps, rig.world.camera_renderer(cam_cfg.name), clock, cam_cfg.jpeg_quality)
+        rig.cameras.append(cam)
+        cam.grab()  # the first render builds the camera's GL scene (about a second): not in an episode
     return rig
 
 

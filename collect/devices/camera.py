@@ -48,6 +48,7 @@ class SimCamera:
         self._lock = threading.Lock()
         self.latest: CameraFrame | None = None  # the newest frame (the preview reads it)
         self.frames = 0  # frames produced
+        self.error = ""  # the last failure to produce a frame
 
     def set_sink(self, sink: Callable[[CameraFrame], bool] | None) -> None:
         with self._lock:
@@ -79,7 +80,13 @@ class SimCamera:
             self.clock.sleep_until(next_t)
             if self._stop.is_set():
                 break
-            frame = self.grab()
+            try:
+                frame = self.grab()
+            except Exception as exc:  # a failed frame is a lost frame, never a dead camera thread
+                self.error = f"{type(exc).__name__}: {exc}"
+                self.dropped += 1
+                next_t = self.clock.now_ns() + self.period_ns
+                continue
             with self._lock:
                 sink = self._sink
             if sink is not None:

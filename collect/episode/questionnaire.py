@@ -111,3 +111,17 @@ def ask_in_terminal(console, prompt_fn=None) -> dict[str, int]:
             except AnswerError as exc:
                 console.print(f"[red]{exc}[/]")
     return out
+
+
+def record_practice(session: Session, operator: str, modality: str, seconds: float, start_wall_ns: int | None = None) -> dict:
+    """A practice time measured elsewhere (a stopwatch, the fixture generator)."""
+    if modality not in MODALITIES:
+        raise OutputError(f"modality {modality!r}: expected one of {', '.join(MODALITIES)}")
+    if not seconds >= 0:
+        raise OutputError(f"practice time {seconds!r}: expected seconds >= 0")
+    start = start_wall_ns if start_wall_ns is not None else wall_ns() - int(seconds * 1e9)
+    entry = {"operator": operator, "modality": modality, "start_wall_ns": start,
+             "stop_wall_ns": start + int(seconds * 1e9), "seconds": round(float(seconds), 3)}
+    session.manifest.setdefault("practice", []).append(entry)
+    session.save()
+    return entry

@@ -227,6 +227,14 @@ class WorldProcess:
         self.conn = Connection(mine.detach())
         self.conn.send((rig_cfg, objects, width, height, self._color.name, self._depth.name))
         self._lock = threading.Lock()
+        self.timeout_s = timeout_s
+        self._ready = False
+
+    def wait_ready(self) -> None:
+        """Block until the child has built its world (processes start in parallel, then wait)."""
+        if self._ready:
+            return
+        timeout_s = self.timeout_s
         if not self.conn.poll(timeout_s):
             self.close()
             raise RuntimeError(f"the sim camera process did not start within {timeout_s:g} s")
@@ -234,6 +242,7 @@ class WorldProcess:
         if msg != "ready":
             self.close()
             raise RuntimeError(f"sim camera process: {msg}")
+        self._ready = True
 
     def render(self, T_base_camera, K, arm_q, ee_q, ee_tag_mounted=False, timeout_s: float = 5.0) -> Rendered:
         with self._lock:
@@ -286,7 +295,12 @@ class WorldProcesses:
         return table_tag_pose(self.calib, self.rig_cfg.table_top_m)
 
     def add_camera(self, name: str, width: int, height: int) -> None:
+        """Start the camera's process (returns at once; ``wait_ready`` waits for all of them)."""
         self._procs[name] = WorldProcess(self.rig_cfg, self.objects, width, height)
+
+    def wait_ready(self) -> None:
+        for p in self._procs.values():
+            p.wait_ready()
 
     def camera_renderer(self, name: str):
         proc = self._procs[name]

@@ -1,0 +1,380 @@
+"""MCAP sessions -> one LeRobot v3.0 dataset, through lerobot's own writer.
+
+Per recorded episode, one LeRobot episode made only of the included segments (aligned and
+continuous teleop; preview segments are cut out), sampled at the dataset fps on each segment's own
+clock and laid end to end, so the LeRobot episode is continuous (its timestamps are frame_index /
+fps, set by the writer). Each frame holds, at its sample time, the newest
+- ``observation.state``: the measured arm + end-effector joints (``/robot/state``);
+- ``action``: the command actually sent (``/robot/command``; the state before the first one);
+- ``observation.images.<camera>``: the camera's JPEG, decoded;
+plus ``next.success`` and ``next.done`` (true on the last frame; success only if the episode's
+outcome is success). The task instruction is the LeRobot task. Episode-level columns (outcome,
+success, wall and included times, operator, condition, session, source file) are added to
+``meta/episodes``; the sessions' questionnaires and practice times go to ``meta/collect_*.parquet``
+and what was included or skipped, and why, to ``meta/collect_export.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from collect.episode.reader import EpisodeFileError, read_episode
+
+STATE_TOPIC, COMMAND_TOPIC = "/robot/state", "/robot/command"
+
+
+class ExportError(RuntimeError):
+    pass
+
+
+@dataclass
+class Candidate:
+    session: str
+    session_root: Path
+    path: Path
+    manifest_entry: dict | None
+    operator: str
+    condition: str
+    task: str
+    included: bool = False
+    reason: str = ""
+    outcome: str = ""
+    frames: int = 0
+    episode_index: int | None = None
+
+
+@dataclass
+class ExportReport:
+    out: Path
+    fps: int
+    episodes: list[Candidate] = field(default_factory=list)
+    frames: int = 0
+    recorded_s: float = 0.0  # wall time of the exported episodes
+    included_s: float = 0.0
+
+    def to_dict(self) -> dict:
+        return {"out": str(self.out), "fps": self.fps, "frames": self.frames,
+                "recorded_s": round(self.recorded_s, 3), "included_s": round(self.included_s, 3),
+                "episodes": [{"session": c.session, "file": str(c.path), "operator": c.operator,
+                              "condition": c.condition, "task": c.task, "outcome": c.outcome,
+                              "included": c.included, "reason": c.reason, "frames": c.frames,
+                              "lerobot_episode_index": c.episode_index} for c in self.episodes]}
+
+
+def discover(sessions: list[Path]) -> tuple[list[Candidate], list[dict]]:
+    """Every episode file of the sessions (manifest entries and stray files alike), and the sessions'
+    manifests. Discarded takes are listed as such, never silently left out."""
+    from collect.episode.manager import OutputError, Session
+
+    out, manifests = [], []
+    for root in sessions:
+        try:
+            s = Session.load(root)
+        except OutputError as exc:
+            raise ExportError(str(exc)) from None
+        manifests.append(s.manifest)
+        seen = set()
+        for e in s.manifest["episodes"]:
+            path = s.root / e["file"]
+            seen.add(path.resolve())
+            out.append(Candidate(s.name, s.root, path, e, s.manifest["operator"], s.manifest["condition"], e["task"]))
+        for path in sorted(s.root.glob("*/episode_*.mcap")):  # files the manifest does not know
+            if path.resolve() not in seen:
+                out.append(Candidate(s.name, s.root, path, None, s.manifest["operator"], s.manifest["condition"],
+                                     path.parent.name))
+    return out, manifests
+
+
+def _stream(reader, topics):
+    for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
+        yield channel.topic, message
+
+
+class EpisodeData:
+    """The streams of one episode file that a dataset needs, as arrays on one time axis (clock ns)."""
+
+    def __init__(self, path: Path, cameras: list[str]):
+        from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+        from mcap.reader import make_reader
+
+        self.ep = read_episode(path)
+        offset = None
+        state_t, state, cmd_t, cmd_arm, cmd_ee = [], [], [], [], []
+        self.images: dict[str, tuple[list, list]] = {c: ([], []) for c in cameras}
+        topics = [STATE_TOPIC, COMMAND_TOPIC, "/episode/segments"] + [f"/camera/{c}/image" for c in cameras]
+        with open(path, "rb") as fh:
+            reader = make_reader(fh)
+            for topic, m in _stream(reader, topics):
+                if topic == "/episode/segments":
+                    rec = json.loads(m.data)
+                    offset = m.log_time - rec["end_ns"]  # log time = clock time + offset
+                    continue
+                if topic == STATE_TOPIC:
+                    rec = json.loads(m.data)
+                    state_t.append(m.log_time)
+                    state.append(np.concatenate([rec["arm_q"], rec["ee_q"]]))
+                elif topic == COMMAND_TOPIC:
+                    rec = json.loads(m.data)
+                    cmd_t.append(m.log_time)
+                    cmd_arm.append(rec.get("arm_q"))
+                    cmd_ee.append(rec.get("ee_q"))
+                else:
+                    cam = topic.split("/")[2]
+                    img = CompressedImage.FromString(m.data)
+                    ts, data = self.images[cam]
+                    ts.append(m.log_time)
+                    data.append(img.data)
+        if offset is None:
+            raise EpisodeFileError(f"{path}: no segment records")
+        if not state:
+            raise EpisodeFileError(f"{path}: no {STATE_TOPIC} messages")
+        self.offset = offset
+        self.state_t, self.state = np.array(state_t), np.array(state, np.float32)
+        self.n_arm = len(_rig_of(self.ep).get("arm", {}).get("home_q", [])) or 6
+        # Commands: arm and hand may be sent separately (one of them held by safety): keep each
+        # part's newest value, starting from the measured state.
+        arm, ee = self.state[0][: self.n_arm].copy(), self.state[0][self.n_arm:].copy()
+        actions = []
+        for a, e in zip(cmd_arm, cmd_ee):
+            if a is not None:
+                arm = np.asarray(a, np.float32)
+            if e is not None:
+                ee = np.asarray(e, np.float32)
+            actions.append(np.concatenate([arm, ee]))
+        self.cmd_t = np.array(cmd_t)
+        self.actions = np.array(actions, np.float32) if actions else np.zeros((0, self.state.shape[1]), np.float32)
+
+    def sample_times(self, fps: int) -> list[np.ndarray]:
+        """Per included segment, its sample times (log ns): start + k / fps while before the end."""
+        out = []
+        step = 1e9 / fps
+        for seg in self.ep.included_segments():
+            s, e = seg["start_ns"] + self.offset, seg["end_ns"] + self.offset
+            n = int(np.ceil((e - s) / step))
+            if n > 0:
+                out.append(s + np.arange(n) * step)
+        return out
+
+    @staticmethod
+    def _latest(ts: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return np.clip(np.searchsorted(ts, t, side="right") - 1, 0, max(len(ts) - 1, 0))
+
+    def frames(self, fps: int, cameras: list[str]):
+        """Yield (t_log_ns, state, action, {camera: rgb}) per sample time of every included segment."""
+        import cv2
+
+        decoded: dict[tuple[str, int], np.ndarray] = {}
+        for times in self.sample_times(fps):
+            si = self._latest(self.state_t, times)
+            ai = self._latest(self.cmd_t, times) if len(self.cmd_t) else None
+            cam_idx = {c: self._latest(np.array(self.images[c][0]), times) for c in cameras}
+            for k, t in enumerate(times):
+                state = self.state[si[k]]
+                if ai is None or self.cmd_t[ai[k]] > t:
+                    action = state  # nothing sent yet: the robot holds where it is
+                else:
+                    action = self.actions[ai[k]]
+                imgs = {}
+                for c in cameras:
+                    j = int(cam_idx[c][k])
+                    key = (c, j)
+                    if key not in decoded:
+                        if len(decoded) > 8:  # frames only move forward: keep a few
+                            decoded.clear()
+                        bgr = cv2.imdecode(np.frombuffer(self.images[c][1][j], np.uint8), cv2.IMREAD_COLOR)
+                        decoded[key] = bgr[:, :, ::-1]
+                    imgs[c] = decoded[key]
+                yield t, state, action, imgs
+
+
+def _names(rig: dict) -> tuple[list[str], list[str]]:
+    arm = [f"arm_joint{i}" for i in range(1, 7)]
+    kind = rig.get("end_effector", {}).get("kind", "leap")
+    ee = [f"hand_joint{i}" for i in range(16)] if kind == "leap" else [kind]
+    return arm, ee
+
+
+def _rig_of(ep) -> dict:
+    return ep.metadata.get("rig", {})
+
+
+def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo_id: str | None = None,
+                   only_success: bool = False, conditions: list[str] | None = None,
+                   operators: list[str] | None = None, tasks: list[str] | None = None,
+                   overwrite: bool = False, progress=None, streaming: bool = True) -> ExportReport:
+    """``streaming``: frames go straight to lerobot's video encoder threads (no PNG files on the
+    way; the benchmark compares both)."""
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")  # local only: never reach for the Hub
+    os.environ.setdefault("SVT_LOG", "1")  # the AV1 encoder's banner: errors only
+    try:
+        import av
+
+        av.logging.set_level(av.logging.ERROR)  # FFmpeg's muxer notes
+    except (ImportError, AttributeError):
+        pass
+    out = Path(out)
+    if out.exists():
+        if not overwrite:
+            raise ExportError(f"{out} exists; choose another --out or pass --overwrite")
+        shutil.rmtree(out)
+    candidates, manifests = discover([Path(s) for s in sessions])
+
+    # Decide per episode, with a reason either way.
+    for c in candidates:
+        e = c.manifest_entry
+        if e is not None and e.get("status") == "discarded":
+            c.reason = f"discarded take ({e.get('discard_reason', 'no reason given')})"
+            continue
+        if conditions and c.condition not in conditions:
+            c.reason = f"condition {c.condition} not selected"
+            continue
+        if operators and c.operator not in operators:
+            c.reason = f"operator {c.operator} not selected"
+            continue
+        if tasks and c.task not in tasks:
+            c.reason = f"task {c.task} not selected"
+            continue
+        try:
+            ep = read_episode(c.path)
+        except EpisodeFileError as exc:
+            c.reason = f"unreadable: {exc}"
+            continue
+        c.outcome = ep.outcome.get("outcome", "")
+        if c.outcome not in ("success", "failure"):
+            c.reason = f"outcome {c.outcome or 'missing'} (not a finished episode)"
+            continue
+        if only_success and c.outcome != "success":
+            c.reason = "failure (only successful episodes selected)"
+            continue
+        if not ep.included_segments():
+            c.reason = "no included segments"
+            continue
+        c.included = True
+        c.reason = "included"
+    chosen = [c for c in candidates if c.included]
+    if not chosen:
+        raise ExportError("nothing to export:\n" + "\n".join(f"  {c.path}: {c.reason}" for c in candidates))
+
+    # The dataset's shape from the first episode; every other must match it.
+    first = read_episode(chosen[0].path)
+    rig = _rig_of(first)
+    cameras = sorted(t.split("/")[2] for t in first.counts if t.startswith("/camera/") and t.endswith("/image"))
+    cam_fps = [float(c.get("fps", 30)) for c in rig.get("cameras", [])] or [30.0]
+    fps = int(fps or round(min(cam_fps)))
+    arm_names, ee_names = _names(rig)
+    probe = EpisodeData(chosen[0].path, cameras)
+    dim = probe.state.shape[1]
+    if dim != len(arm_names) + len(ee_names):
+        arm_names, ee_names = arm_names[:6], [f"ee_joint{i}" for i in range(dim - 6)]
+    names = arm_names + ee_names
+    shapes = {}
+    for cam in cameras:
+        _, data = probe.images[cam]
+        if not data:
+            raise ExportError(f"{chosen[0].path}: camera {cam} has no frames")
+        import cv2
+
+        h, w = cv2.imdecode(np.frombuffer(data[0], np.uint8), cv2.IMREAD_COLOR).shape[:2]
+        shapes[cam] = (h, w, 3)
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (dim,), "names": names},
+        "action": {"dtype": "float32", "shape": (dim,), "names": names},
+        "next.success": {"dtype": "bool", "shape": (1,), "names": None},
+        "next.done": {"dtype": "bool", "shape": (1,), "names": None},
+        # Where each frame comes from: seconds since the start of its recording (the MCAP's
+        # clock), so any frame can be traced back to its segment.
+        "source_time_s": {"dtype": "float32", "shape": (1,), "names": None},
+    }
+    for cam in cameras:
+        features[f"observation.images.{cam}"] = {"dtype": "video", "shape": shapes[cam],
+                                                 "names": ["height", "width", "channels"]}
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    robot_type = f"{rig.get('arm', {}).get('model', 'xarm6')}_{rig.get('end_effector', {}).get('kind', 'leap')}"
+    ds = LeRobotDataset.create(repo_id or f"local/{out.name}", fps, features, root=out, robot_type=robot_type,
+                               use_videos=bool(cameras), streaming_encoding=streaming and bool(cameras),
+                               image_writer_threads=0 if streaming else 4)
+    report = ExportReport(out, fps, candidates)
+    episode_rows = []
+    try:
+        for c in chosen:
+            try:
+                data = probe if c is chosen[0] else EpisodeData(c.path, cameras)
+            except EpisodeFileError as exc:
+                c.included, c.reason = False, f"unreadable: {exc}"
+                continue
+            if data.state.shape[1] != dim or any(not data.images[cam][0] for cam in cameras):
+                c.included, c.reason = False, "features differ from the dataset's (robot or cameras changed)"
+                continue
+            task = data.ep.metadata.get("task", {}).get("instruction") or c.task
+            n = sum(len(t) for t in data.sample_times(fps))
+            success = data.ep.outcome.get("outcome") == "success"
+            bar = progress.add_task(f"{c.session}/{c.path.name}", total=n) if progress else None
+            t0 = data.ep.outcome.get("start_ns", data.ep.segments[0]["start_ns"]) + data.offset
+            for k, (t, state, action, imgs) in enumerate(data.frames(fps, cameras)):
+                last = k == n - 1
+                frame = {"observation.state": state, "action": action,
+                         "next.success": np.array([success and last]), "next.done": np.array([last]),
+                         "source_time_s": np.array([(t - t0) / 1e9], np.float32), "task": task}
+                for cam in cameras:
+                    if imgs[cam].shape != shapes[cam]:
+                        raise ExportError(f"{c.path}: camera {cam} changed size to {imgs[cam].shape}")
+                    frame[f"observation.images.{cam}"] = imgs[cam]
+                ds.add_frame(frame)
+                if bar is not None and k % 10 == 0:
+                    progress.update(bar, completed=k + 1)
+            ds.save_episode()
+            if bar is not None:
+                progress.update(bar, completed=n)
+            c.frames, c.episode_index = n, len(episode_rows)
+            o = data.ep.outcome
+            episode_rows.append({"episode_index": c.episode_index, "success": success, "outcome": o.get("outcome"),
+                                 "wall_time_s": float(o.get("wall_time_s", 0.0)),
+                                 "included_time_s": float(o.get("included_time_s", 0.0)),
+                                 "operator": c.operator, "condition": c.condition, "session": c.session,
+                                 "collect_task": c.task, "source_mcap": str(c.path)})
+            report.frames += n
+            report.recorded_s += float(o.get("wall_time_s", 0.0))
+            report.included_s += float(o.get("included_time_s", 0.0))
+    finally:
+        ds.finalize()
+    _add_episode_columns(out, episode_rows)
+    _write_study_tables(out, manifests)
+    (out / "meta" / "collect_export.json").write_text(json.dumps(report.to_dict(), indent=1))
+    return report
+
+
+def _add_episode_columns(root: Path, rows: list[dict]) -> None:
+    """Outcome, success, timings, operator, condition beside LeRobot's own episode metadata."""
+    import pandas as pd
+
+    if not rows:
+        return
+    extra = pd.DataFrame(rows).set_index("episode_index")
+    for f in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
+        df = pd.read_parquet(f)
+        for col in extra.columns:
+            df[col] = df["episode_index"].map(extra[col])
+        df.to_parquet(f, index=False)
+
+
+def _write_study_tables(root: Path, manifests: list[dict]) -> None:
+    import pandas as pd
+
+    q_rows, p_rows = [], []
+    for m in manifests:
+        for q in m.get("questionnaires", []):
+            q_rows.append({"session": m["session"], "operator": q["operator"], "condition": q["condition"],
+                           "task": q["task"], "wall_ns": q["wall_ns"], **q["answers"]})
+        for p in m.get("practice", []):
+            p_rows.append({"session": m["session"], **p})
+    if q_rows:
+        pd.DataFrame(q_rows).to_parquet(root / "meta" / "collect_questionnaires.parquet", index=False)
+    if p_rows:
+        pd.DataFrame(p_rows).to_parquet(root / "meta" / "collect_practice.parquet", index=False)

@@ -1,0 +1,241 @@
+"""Export to LeRobot v3.0 and study statistics, from recorded sessions; questionnaires; practice."""
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from collect.clock import wall_ns
+from collect.episode import log as L
+from collect.episode.manager import OutputError, Session
+from collect.episode.questionnaire import (ITEM_KEYS, AnswerError, practice_start, practice_stop, record_practice,
+                                           record_questionnaire)
+from collect.episode.reader import read_episode
+from conftest import DATA, SMALL_RIG, FakeClock, run_cli
+
+
+# ------------------------------------------------------------------ synthetic sessions (stats)
+
+def _fake_episode(path, outcome, wall_s, included_s, ee_kind="leap"):
+    clock = FakeClock()
+    log = L.EpisodeLog(path, clock)
+    t0 = clock.now_ns()
+    log.metadata("rig", {"end_effector": {"kind": ee_kind}})
+    clock.advance(int(wall_s * 1e9))
+    log.write(L.T_SEGMENT, clock.now_ns(), {"index": 0, "kind": "continuous", "start_ns": t0,
+                                            "end_ns": clock.now_ns(), "excluded": False})
+    log.metadata("outcome", {"outcome": outcome, "reason": "test", "start_ns": t0, "mark_ns": clock.now_ns(),
+                             "end_ns": clock.now_ns(), "wall_time_s": wall_s, "included_time_s": included_s})
+    log.close()
+
+
+def _fake_session(root, operator, condition, episodes, ee_kind="leap", answers=None, practice_s=None):
+    """episodes: [(task, outcome, wall_s)]"""
+    folder = root / f"{operator}_{condition}"
+    manifest = {"session": folder.name, "operator": operator, "condition": condition, "created_wall_ns": wall_ns(),
+                "rig": {"end_effector": {"kind": ee_kind}}, "episodes": []}
+    for k, (task, outcome, wall_s) in enumerate(episodes):
+        (folder / task).mkdir(parents=True, exist_ok=True)
+        rel = f"{task}/episode_{k:03d}.mcap"
+        _fake_episode(folder / rel, outcome, wall_s, wall_s - 1.0, ee_kind)
+        manifest["episodes"].append({"task": task, "index": k, "file": rel, "status": "recorded", "outcome": outcome})
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "session.json").write_text(json.dumps(manifest))
+    s = Session.load(folder)
+    if answers is not None:
+        record_questionnaire(s, dict(zip(ITEM_KEYS, answers)), "hang")
+    if practice_s is not None:
+        record_practice(s, operator, condition, practice_s)
+    return folder
+
+
+@pytest.fixture
+def study(tmp_path):
+    """5 operators x 2 conditions; preview always faster by a known amount; known outcomes."""
+    roots = []
+    for k in range(5):
+        op = f"u{k}"
+        roots.append(_fake_session(tmp_path, op, "preview",
+                                   [("hang", "success", 20.0 + k), ("hang", "success", 22.0 + k), ("pour", "success", 30.0)],
+                                   answers=[2, 2, 1, 2, 5], practice_s=100.0 + 10 * k))
+        roots.append(_fake_session(tmp_path, op, "no-preview",
+                                   [("hang", "success", 30.0 + k), ("hang", "failure", 50.0), ("pour", "success", 30.0)],
+                                   ee_kind="gripper" if k == 4 else "leap",
+                                   answers=[4, 3, 3, 4, 3], practice_s=200.0))
+    return tmp_path, roots
+
+
+def test_stats_reproduce_known_answers_exactly(study):
+    from collect.study.stats import (condition_difference, episode_table, likert_summary, load_sessions,
+                                     paired_tests, practice_summary, practice_table, questionnaire_table, table_ii)
+
+    _, roots = study
+    ss = load_sessions(roots)
+    df, notes = episode_table(ss)
+    assert len(df) == 30 and notes == []
+    t2 = table_ii(df).set_index(["task", "condition"])
+    hang_p, hang_n = t2.loc[("hang", "preview")], t2.loc[("hang", "no-preview")]
+    assert hang_p["success_rate"] == 1.0 and hang_n["success_rate"] == 0.5
+    times_p = np.array([20.0 + k for k in range(5)] + [22.0 + k for k in range(5)])
+    assert hang_p["time_mean_s"] == pytest.approx(times_p.mean())
+    assert hang_p["time_std_s"] == pytest.approx(times_p.std(ddof=1))
+    assert hang_n["time_mean_s"] == pytest.approx(32.0) and hang_n["time_std_s"] == pytest.approx(np.std([30, 31, 32, 33, 34], ddof=1))
+    assert t2.loc[("pour", "preview"), "time_std_s"] == 0.0
+    diff = condition_difference(table_ii(df)).set_index("task")
+    assert diff.loc["hang", "success_rate_diff"] == -0.5
+    assert diff.loc["hang", "time_mean_diff_s"] == pytest.approx(32.0 - times_p.mean())
+    lk = likert_summary(questionnaire_table(ss)).set_index(["item", "condition"])
+    assert lk.loc[("mental_demand", "no-preview"), "mean"] == 4.0 and lk.loc[("mental_demand", "preview"), "std"] == 0.0
+    ps = practice_summary(practice_table(ss)).set_index("modality")
+    assert ps.loc["preview", "mean_s"] == 120.0 and ps.loc["preview", "std_s"] == pytest.approx(np.std([100, 110, 120, 130, 140], ddof=1))
+    tests = paired_tests(df, questionnaire_table(ss), min_pairs=5).set_index(["task", "measure"])
+    # Every operator faster with preview (5 pairs, all the same sign): exact two-sided p = 2 / 2^5.
+    t = tests.loc[("hang", "time_s")]
+    assert t["n"] == 5 and t["statistic"] == 0.0 and t["p"] == pytest.approx(0.0625)
+    assert tests.loc[("pour", "time_s"), "note"] == "all pairs equal"
+    assert paired_tests(df, questionnaire_table(ss), min_pairs=6).loc[0, "note"] == "fewer than 6 pairs"
+
+
+def test_stats_report_files_and_end_effector_table(study, tmp_path):
+    _, roots = study
+    out = tmp_path / "report"
+    r = run_cli("stats", *roots, "--out", out)
+    assert r.returncode == 0, r.stderr
+    names = set(os.listdir(out))
+    for f in ("index.md", "episodes.csv", "table_ii.csv", "table_ii.tex", "table_iii.csv", "workload.png",
+              "practice.png", "paired_tests.csv", "workload.tex"):
+        assert f in names, f
+    index = (out / "index.md").read_text()
+    assert "Table II" in index and "Table III" in index and "gripper" in index
+
+
+def test_stats_name_a_broken_file_and_count_the_rest(study):
+    from collect.study.stats import episode_table, load_sessions
+
+    _, roots = study
+    bad = roots[0] / "hang" / "episode_000.mcap"
+    bad.write_bytes(bad.read_bytes()[: len(bad.read_bytes()) // 2])  # cut in half, as a crash would
+    df, notes = episode_table(load_sessions(roots))
+    assert len(df) == 29 and any("episode_000.mcap" in n and "collect recover" in n for n in notes)
+
+
+def test_questionnaire_refuses_answers_outside_1_to_5(tmp_path):
+    folder = _fake_session(tmp_path, "u9", "preview", [("hang", "success", 10.0)])
+    s = Session.load(folder)
+    for bad in ([0, 2, 3, 4, 5], [1, 2, 3, 4, 6], [1, 2, 3.5, 4, 5], [1, 2, True, 4, 5], ["x", 2, 3, 4, 5]):
+        with pytest.raises(AnswerError):
+            record_questionnaire(s, dict(zip(ITEM_KEYS, bad)))
+    with pytest.raises(AnswerError, match="missing"):
+        record_questionnaire(s, {"mental_demand": 3})
+    assert "questionnaires" not in json.loads((folder / "session.json").read_text())
+    r = run_cli("questionnaire", "--session", folder, "--answers", "1,2,3,4,9")
+    assert r.returncode == 2 and "outside 1..5" in r.stderr
+    r = run_cli("questionnaire", "--session", folder, "--answers", "1,2,3,4,5", "--task", "hang")
+    assert r.returncode == 0, r.stderr
+    q = json.loads((folder / "session.json").read_text())["questionnaires"]
+    assert q[0]["answers"] == dict(zip(ITEM_KEYS, [1, 2, 3, 4, 5])) and q[0]["operator"] == "u9" and q[0]["task"] == "hang"
+
+
+def test_practice_start_stop_and_misuse(tmp_path):
+    folder = _fake_session(tmp_path, "u8", "preview", [("hang", "success", 10.0)])
+    s = Session.load(folder)
+    practice_start(s, "u8", "preview")
+    with pytest.raises(OutputError, match="already running"):
+        practice_start(s, "u8", "preview")
+    e = practice_stop(s, "u8", "preview")
+    assert e["seconds"] >= 0 and e["stop_wall_ns"] >= e["start_wall_ns"]
+    with pytest.raises(OutputError, match="no running practice"):
+        practice_stop(s, "u8", "preview")
+    with pytest.raises(OutputError, match="modality"):
+        practice_start(s, "u8", "vr")
+    r = run_cli("practice", "start", "--operator", "u8", "--modality", "other", "--session", folder)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((folder / "session.json").read_text())["practice"][-1]["modality"] == "other"
+
+
+# ------------------------------------------------------------------ recorded sessions (export)
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rec")
+    for cond in ("preview", "no-preview"):
+        r = run_cli("record", "--task", DATA / "short.toml", "--episodes", "2", "--speed", "5", "--out", out,
+                    "--session", f"u1_{cond}", "--operator", "u1", "--condition", cond, "--rig", SMALL_RIG,
+                    "--no-viewer", timeout=600)
+        assert r.returncode == 0, r.stdout + r.stderr
+    return out
+
+
+@pytest.mark.slow
+def test_export_lerobot_from_included_segments_only(recorded, tmp_path):
+    os.environ["HF_HUB_OFFLINE"] = "1"
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    sessions = sorted(p for p in recorded.iterdir() if p.is_dir())
+    # A crashed file beside the good ones: reported by name, skipped, the rest exported.
+    good = sessions[0] / "short" / "episode_000.mcap"
+    stray = sessions[0] / "short" / "episode_007.mcap"
+    stray.write_bytes(good.read_bytes()[:5000])
+    out = tmp_path / "ds"
+    r = run_cli("export", "--format", "lerobot", "--out", out, *sessions, "--fps", "10", timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    report = json.loads((out / "meta" / "collect_export.json").read_text())
+    bad = [e for e in report["episodes"] if e["file"].endswith("episode_007.mcap")]
+    assert bad and not bad[0]["included"] and "unreadable" in bad[0]["reason"]
+    assert "episode_007.mcap" in r.stdout
+    kept = [e for e in report["episodes"] if e["included"]]
+    assert len(kept) == 4
+
+    ds = LeRobotDataset("local/ds", root=out)
+    assert ds.fps == 10 and ds.num_episodes == 4
+    eps = ds.meta.episodes.to_pandas() if hasattr(ds.meta.episodes, "to_pandas") else ds.meta.episodes
+    data = ds.hf_dataset.to_pandas()
+    for e in kept:
+        i = e["lerobot_episode_index"]
+        src = read_episode(e["file"])
+        inc = src.included_segments()
+        expected = sum((s["end_ns"] - s["start_ns"]) / 1e9 for s in inc) * 10
+        frames = data[data["episode_index"] == i]
+        assert abs(len(frames) - expected) <= len(inc), (len(frames), expected)
+        # Every frame comes from an included segment, never from a preview one.
+        t0 = src.outcome["start_ns"]
+        t = np.array([v[0] if hasattr(v, "__len__") else v for v in frames["source_time_s"]])
+        in_inc = np.zeros(len(t), bool)
+        for s in inc:
+            in_inc |= (t >= (s["start_ns"] - t0) / 1e9 - 1e-3) & (t < (s["end_ns"] - t0) / 1e9 + 1e-3)
+        assert in_inc.all()
+        for s in src.segments:
+            if s["kind"] == "preview":
+                inside = (t > (s["start_ns"] - t0) / 1e9 + 1e-3) & (t < (s["end_ns"] - t0) / 1e9 - 1e-3)
+                assert not inside.any()
+        # Timestamps are re-based: continuous from 0 at the dataset fps.
+        assert np.allclose(np.diff(frames["timestamp"].to_numpy()), 0.1, atol=1e-4)
+        # Labels and timings match the MCAP outcome.
+        row = eps[eps["episode_index"] == i].iloc[0]
+        assert row["outcome"] == src.outcome["outcome"] and bool(row["success"]) == (src.outcome["outcome"] == "success")
+        assert row["wall_time_s"] == pytest.approx(src.outcome["wall_time_s"])
+        assert row["included_time_s"] == pytest.approx(src.outcome["included_time_s"])
+        succ = np.array([bool(np.ravel(v)[0]) for v in frames["next.success"]])
+        done = np.array([bool(np.ravel(v)[0]) for v in frames["next.done"]])
+        assert done[-1] and not done[:-1].any()
+        assert succ[-1] == (src.outcome["outcome"] == "success") and not succ[:-1].any()
+    item = ds[0]
+    assert item["observation.images.top_down"].shape == (3, 120, 160)
+    assert item["observation.state"].shape == (22,) and item["task"] == "Move the hand forward and back."
+
+
+@pytest.mark.slow
+def test_export_filters_and_says_why(recorded, tmp_path):
+    sessions = sorted(p for p in recorded.iterdir() if p.is_dir())
+    out = tmp_path / "only"
+    r = run_cli("export", "--out", out, *sessions, "--condition", "preview", "--fps", "5", timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    report = json.loads((out / "meta" / "collect_export.json").read_text())
+    assert {e["condition"] for e in report["episodes"] if e["included"]} == {"preview"}
+    assert all("condition no-preview not selected" == e["reason"] for e in report["episodes"] if not e["included"])
+    r = run_cli("export", "--out", out, *sessions)
+    assert r.returncode == 2 and "--overwrite" in r.stderr
+    r = run_cli("export", "--out", tmp_path / "none", *sessions, "--operator", "nobody")
+    assert r.returncode == 2 and "nothing to export" in r.stderr and "operator u1 not selected" in r.stderr
