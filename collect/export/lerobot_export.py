@@ -214,10 +214,16 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
     os.environ.setdefault("SVT_LOG", "1")  # the AV1 encoder's banner: errors only
     try:
         import av
+        import datasets
 
         av.logging.set_level(av.logging.ERROR)  # FFmpeg's muxer notes
+        datasets.disable_progress_bars()  # ours are the rich bars
     except (ImportError, AttributeError):
         pass
+    import warnings
+
+    # lerobot's stats of our bool features (next.success / next.done) convert them to uint8, and say so.
+    warnings.filterwarnings("ignore", message="Converting input from bool", category=RuntimeWarning)
     out = Path(out)
     if out.exists():
         if not overwrite:

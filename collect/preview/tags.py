@@ -71,18 +71,26 @@ class TagDetector:
                                  refine_edges=True)
 
     def detect(self, rgb: np.ndarray, K) -> list[TagDetection]:
+        """Tags and their poses. pupil-apriltags finds the corners; the pose comes from OpenCV's
+        IPPE solver for squares, not from pupil's ``estimate_tag_pose``: that path corrupted the
+        heap here once in a full test run (a known report: pupil-labs/apriltags#39)."""
         import cv2
 
         gray = rgb if rgb.ndim == 2 else cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
-        dets = self.detector.detect(gray, estimate_tag_pose=True, camera_params=(K.fx, K.fy, K.cx, K.cy),
-                                    tag_size=self.tag_size)
+        dets = self.detector.detect(np.ascontiguousarray(gray), estimate_tag_pose=False)
+        h = self.tag_size / 2
+        # pupil's corner order, which is the order IPPE_SQUARE expects its object points in.
+        obj = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+        Km, dist = K.matrix(), np.asarray(K.distortion, float)
         out = []
         for d in dets:
-            if d.pose_R is None:
+            corners = np.asarray(d.corners, float)
+            ok, rvec, tvec = cv2.solvePnP(obj, corners, Km, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+            if not ok:
                 continue
             T = np.eye(4)
-            T[:3, :3], T[:3, 3] = d.pose_R, np.ravel(d.pose_t)
-            out.append(TagDetection(int(d.tag_id), T, np.asarray(d.corners, float), float(d.decision_margin)))
+            T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], np.ravel(tvec)
+            out.append(TagDetection(int(d.tag_id), T, corners, float(d.decision_margin)))
         return out
 
 
