@@ -81,6 +81,15 @@ class EndEffectorConfig:
     # CPN + CCN weights: 'default' = the shipped ones for the project's LEAP model, 'off', or a path.
     collision_nets: str = spec("default", expected="'default', 'off' or a weights file from collect train-collision")
     port: str = spec("/dev/ttyUSB0")
+    # LEAP over Dynamixel (leap_hand.md): current-based position control, gains and current limit.
+    baudrate: int = spec(4_000_000, min=9600, max=4_500_000)
+    kp: int = spec(600, min=0, max=16383)
+    kp_side: int = spec(450, min=0, max=16383)  # the abduction motors 0 / 4 / 8
+    kd: int = spec(200, min=0, max=16383)
+    kd_side: int = spec(150, min=0, max=16383)
+    ki: int = spec(0, min=0, max=16383)
+    current_limit_ma: float = spec(350.0, min=10.0, max=550.0)
+    comm_retries: int = spec(3, min=0, max=20)
     # The end effector as one box on the flange for the arm's collision checks (m), from the
     # flange along its z axis.
     collision_box_m: tuple[float, ...] = spec(default_factory=lambda: (0.10, 0.10, 0.08), length=3)
