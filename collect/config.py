@@ -128,6 +128,10 @@ class PedalConfig:
     gesture_window_s: float = spec(0.6, min=0.1, max=5.0,
                                    expected="the longest gap (s) between taps of one gesture")
     device: str = spec("", expected="an evdev device path or vendor:product")
+    # evdev: the key of each switch (a 3-switch pedal often sends a, b, c; a single one sends b).
+    keys: tuple[str, ...] = spec(default_factory=lambda: ("KEY_A", "KEY_B", "KEY_C"),
+                                 expected="evdev key names, one per switch: preview, success, failure")
+    grab: bool = spec(True)  # keep the pedal's keystrokes from other applications
     keyboard_fallback: bool = spec(True)
 
 
@@ -139,7 +143,11 @@ class CameraConfig:
     height: int = spec(480, min=16, max=4096)
     fps: float = spec(30.0, min=1.0, max=120.0)
     jpeg_quality: int = spec(85, min=10, max=100)
-    serial: str = spec("")
+    serial: str = spec("")  # realsense: the device's serial number ("" = the only one)
+    device: str = spec("0", expected="opencv: a camera index (0) or a device path / video file")
+    # opencv: a JSON file with fx, fy, cx, cy (and distortion) from a checkerboard calibration;
+    # without it the config's fx / fy and the image centre are used (a warning says so).
+    intrinsics_file: str = spec("")
     fx: float = spec(600.0, min=1.0)
     fy: float = spec(600.0, min=1.0)
     # Where the camera is in the robot base frame (m): exact for a sim camera; for a real one a

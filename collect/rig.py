@@ -31,7 +31,6 @@ from collect.teleop.pipeline import TeleopPipeline
 from collect.teleop.skeleton import Skeleton
 from collect.teleop.wrist import WristMapper
 
-NOT_YET = "is not available in this build yet (real drivers arrive with the hardware issue)"
 
 
 @dataclass
@@ -154,12 +153,7 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
         raise ConfigError(src, "end_effector.glove_map", cfg.end_effector.glove_map, str(exc)) from None
     ee_vmax = LEAP_VELOCITY if adapter.kind == "leap" else 2.0
 
-    if cfg.arm.kind != "sim":
-        raise ConfigError(src, "arm.kind", cfg.arm.kind, f"'sim': the '{cfg.arm.kind}' driver {NOT_YET}")
-    if cfg.end_effector.driver != "sim":
-        raise ConfigError(src, "end_effector.driver", cfg.end_effector.driver, f"'sim': that driver {NOT_YET}")
-    arm = SimArm(kin.joint_names, cfg.arm.home_q, kin.lower, kin.upper, cfg.arm.velocity_limit_rad_s, clock)
-    ee = SimEndEffector(adapter.kind, adapter.dof, adapter.open_q, adapter.lower, adapter.upper, ee_vmax, clock)
+    arm, ee = _arm_and_end_effector(cfg, kin, adapter, ee_vmax, clock)
 
     operator = None
     if cfg.body.source == "scripted" or cfg.hand_input.source == "scripted":
@@ -182,7 +176,14 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
     elif cfg.pedal.kind == "keyboard":
         main_pedal = None
     else:
-        raise ConfigError(src, "pedal.kind", cfg.pedal.kind, f"'scripted' or 'keyboard': evdev {NOT_YET}")
+        from collect.devices.pedal import EvdevPedal, PedalDeviceError, find_evdev_device
+
+        try:
+            main_pedal = EvdevPedal(find_evdev_device(cfg.pedal.device), cfg.pedal.keys, clock, cfg.pedal.grab)
+        except (PedalDeviceError, ImportError) as exc:
+            for dev in (body, hand, arm, ee):
+                dev.close()
+            raise ConfigError(src, "pedal.device", cfg.pedal.device, f"a readable pedal ({exc})") from None
     keys = TerminalKeys(clock) if (keyboard and (cfg.pedal.keyboard_fallback or main_pedal is None)) else None
     pedal = MergedPedal(main_pedal, keys)
 
@@ -198,24 +199,92 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
     rig.geometry = RobotGeometry(kin, hand_model if adapter.kind == "leap" else None,
                                  cfg.end_effector.collision_box_m,
                                  hand_urdf_path=None if cfg.end_effector.model == "leap_right" else cfg.end_effector.model)
-    for cam_cfg in cfg.cameras:
-        if cam_cfg.kind != "sim":
-            raise ConfigError(src, f"cameras.{cam_cfg.name}.kind", cam_cfg.kind, f"'sim': that camera {NOT_YET}")
-    if cfg.cameras:
+    sim_cams = [c for c in cfg.cameras if c.kind == "sim"]
+    if sim_cams:
         rig.world = WorldProcesses(cfg, task.scene, arm.read_q, ee.read_q)
         try:
-            for cam_cfg in cfg.cameras:
+            for cam_cfg in sim_cams:
                 rig.world.add_camera(cam_cfg.name, cam_cfg.width, cam_cfg.height)
             rig.world.wait_ready()
         except RuntimeError as exc:
             rig.close()
             raise ConfigError(src, "cameras", cam_cfg.name, f"sim cameras that start ({exc})") from None
     for cam_cfg in cfg.cameras:
-        cam = SimCamera(cam_cfg.name, intrinsics_of(cam_cfg), look_at(cam_cfg.position_m, cam_cfg.look_at_m),
-                        cam_cfg.fps, rig.world.camera_renderer(cam_cfg.name), clock, cam_cfg.jpeg_quality)
+        try:
+            cam = _camera(cfg, cam_cfg, rig, clock)
+        except (OSError, RuntimeError, ValueError, ImportError) as exc:
+            rig.close()
+            raise ConfigError(src, f"cameras.{cam_cfg.name}", cam_cfg.kind, f"a camera that starts ({exc})") from None
         rig.cameras.append(cam)
-        cam.grab()  # the first render builds the camera's GL scene (about a second): not in an episode
+        cam.grab()  # the first frame (a sim camera builds its GL scene, about a second): not in an episode
     return rig
+
+
+def _arm_and_end_effector(cfg: RigConfig, kin, adapter, ee_vmax: float, clock):
+    src = cfg.source_file or "<rig>"
+    if cfg.arm.kind == "sim":
+        arm = SimArm(kin.joint_names, cfg.arm.home_q, kin.lower, kin.upper, cfg.arm.velocity_limit_rad_s, clock)
+    else:
+        from collect.robots.xarm import XArmDriver, XArmError
+
+        try:
+            arm = XArmDriver(cfg.arm.ip, kin, cfg.arm.velocity_limit_rad_s, cfg.control_rate_hz, clock)
+            arm.connect()
+        except (XArmError, OSError, ImportError) as exc:
+            raise ConfigError(src, "arm.ip", cfg.arm.ip, f"a reachable xArm ({exc})") from None
+    d = cfg.end_effector
+    try:
+        if d.driver == "sim":
+            ee = SimEndEffector(adapter.kind, adapter.dof, adapter.open_q, adapter.lower, adapter.upper, ee_vmax, clock)
+        elif d.driver == "dynamixel":
+            if d.kind != "leap":
+                raise ValueError("the dynamixel driver drives the LEAP hand (end_effector.kind = 'leap')")
+            from collect.robots.leap_dynamixel import LeapDynamixel
+
+            ee = LeapDynamixel(d.port, d.baudrate, d.kp, d.kp_side, d.kd, d.kd_side, d.ki, d.current_limit_ma,
+                               d.comm_retries, adapter.lower, adapter.upper)
+            ee.connect()
+        else:  # the xArm's own gripper or vacuum
+            from collect.robots.xarm import XArmDriver, XArmGripper, XArmVacuum
+
+            if not isinstance(arm, XArmDriver) or d.kind == "leap":
+                raise ValueError("end_effector.driver = 'xarm' is the xArm gripper or vacuum on an xArm (arm.kind = 'xarm')")
+            ee = XArmGripper(arm) if d.kind == "gripper" else XArmVacuum(arm)
+            ee.connect()
+    except Exception as exc:  # DynamixelError, XArmError, ValueError
+        arm.close()
+        raise ConfigError(src, "end_effector.driver", d.driver, f"an end effector that starts ({exc})") from None
+    return arm, ee
+
+
+def _camera(cfg: RigConfig, cam_cfg, rig, clock):
+    from collect.devices.camera import OpenCVCamera, RealSenseCamera
+
+    if cam_cfg.kind == "sim":
+        return SimCamera(cam_cfg.name, intrinsics_of(cam_cfg), look_at(cam_cfg.position_m, cam_cfg.look_at_m),
+                         cam_cfg.fps, rig.world.camera_renderer(cam_cfg.name), clock, cam_cfg.jpeg_quality)
+    if cam_cfg.kind == "realsense":
+        return RealSenseCamera(cam_cfg.name, cam_cfg.serial, cam_cfg.width, cam_cfg.height, cam_cfg.fps, clock,
+                               cam_cfg.jpeg_quality)
+    K = intrinsics_of(cam_cfg)
+    if cam_cfg.intrinsics_file:
+        K = load_intrinsics(cam_cfg.intrinsics_file, cam_cfg.width, cam_cfg.height)
+    return OpenCVCamera(cam_cfg.name, cam_cfg.device, cam_cfg.width, cam_cfg.height, cam_cfg.fps, K, clock,
+                        cam_cfg.jpeg_quality)
+
+
+def load_intrinsics(path: str, width: int, height: int):
+    """fx, fy, cx, cy (+ distortion) from a JSON file (e.g. from OpenCV's checkerboard calibration)."""
+    import json
+
+    from collect.messages import CameraIntrinsics
+
+    try:
+        d = json.loads(Path(path).read_text())
+        return CameraIntrinsics(width, height, float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
+                                tuple(float(x) for x in d.get("distortion", (0, 0, 0, 0, 0))))
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"intrinsics file {path}: {type(exc).__name__}: {exc} (expected JSON with fx, fy, cx, cy)") from None
 
 
 def robot_geometry(cfg: RigConfig) -> RobotGeometry:

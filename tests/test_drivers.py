@@ -12,6 +12,15 @@ from collect.robots.leap_dynamixel import DynamixelError, LeapDynamixel, to_tick
 from collect.robots.models import LEAP_LOWER, LEAP_UPPER
 
 
+def _wait(pred, timeout=3.0):
+    t = time.monotonic() + timeout
+    while time.monotonic() < t:
+        if pred():
+            return True
+        time.sleep(0.005)
+    return False
+
+
 @pytest.fixture
 def bus():
     b = DxlBus()
@@ -42,10 +51,10 @@ def test_leap_goal_positions_offset_by_pi_in_name_order_and_clipped(bus):
         q = np.linspace(-2.0, 3.0, 16)  # some beyond the limits
         sent = hand.send_q(q)
         clipped = np.clip(q, LEAP_LOWER, LEAP_UPPER)
+        assert _wait(lambda: bus.value(15, 116, 4) != 0)  # the bus emulator has taken the sync write
         for i in range(16):  # motor id i gets joint '<i>'
             assert bus.value(i, 116, 4) == round((clipped[i] + math.pi) * 4096 / (2 * math.pi))
         assert np.allclose(sent, clipped, atol=2 * math.pi / 4096)
-        time.sleep(0.02)
         assert np.allclose(hand.read_q(), clipped, atol=2 * math.pi / 4096)
         assert to_ticks(np.array([0.0]))[0] == 2048  # URDF 0 = hardware pi = flat
         bus.set_value(3, 126, 2, -120)  # present current, signed
@@ -60,7 +69,7 @@ def test_leap_retries_corrupt_replies_then_holds_and_marks(bus):
     hand.connect()
     try:
         good = hand.send_q(np.full(16, 0.3))
-        time.sleep(0.02)
+        assert _wait(lambda: bus.value(15, 116, 4) != 0)
         bus.corrupt_next = 2  # two bad CRCs: retried, no fault
         assert np.allclose(hand.read_q(), good, atol=1e-3) and hand.fault == "" and hand.comm_errors >= 1
         bus.drop_next = 10_000  # the bus goes silent: timeouts
@@ -199,15 +208,6 @@ class FakeXArmAPI:
         return [np.array(c[1]) for c in self.calls if c[0] == "set_servo_angle_j"]
 
 
-def _wait(pred, timeout=3.0):
-    t = time.monotonic() + timeout
-    while time.monotonic() < t:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return False
-
-
 @pytest.fixture
 def xarm():
     clock = FakeClock()
@@ -328,3 +328,225 @@ def test_xarm_gripper_and_vacuum_map_to_sdk_calls(xarm):
     assert [c for c in api.calls if c[0] == "set_vacuum_gripper"] == [("set_vacuum_gripper", True)]
     v.close()
     assert api.calls[-1] == ("set_vacuum_gripper", False)  # never left on
+
+
+# ------------------------------------------------------------------ pedal (evdev)
+
+import os  # noqa: E402
+from types import SimpleNamespace  # noqa: E402
+
+from collect.devices.pedal import EvdevPedal, PedalDeviceError, find_evdev_device  # noqa: E402
+
+
+class FakeInputDevice:
+    """An evdev.InputDevice stand-in: a pipe's read end as its fd, events queued by the test."""
+
+    def __init__(self, path="/dev/input/event7", name="PCsensor FootSwitch", vendor=0x0C45, product=0x7403):
+        self.path, self.name = path, name
+        self.info = SimpleNamespace(vendor=vendor, product=product)
+        self.fd, self._w = os.pipe()
+        self.pending = []
+        self.grabbed = False
+
+    def grab(self):
+        self.grabbed = True
+
+    def ungrab(self):
+        self.grabbed = False
+
+    def push(self, code, value):
+        import evdev
+
+        self.pending.append(SimpleNamespace(type=evdev.ecodes.EV_KEY, code=code, value=value))
+        os.write(self._w, b"x")
+
+    def read(self):
+        os.read(self.fd, 4096)
+        out, self.pending = self.pending, []
+        return out
+
+    def close(self):
+        for fd in (self.fd, self._w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+def test_evdev_pedal_maps_keys_to_switches_ignores_repeats():
+    import evdev
+
+    dev = FakeInputDevice()
+    pedal = EvdevPedal(dev, ("KEY_A", "KEY_B", "KEY_C"), FakeClock(), grab=True)
+    try:
+        assert dev.grabbed and "grabbed" in pedal.description and "/dev/input/event7" in pedal.description
+        K = evdev.ecodes
+        for code, value in ((K.KEY_A, 1), (K.KEY_A, 2), (K.KEY_A, 2), (K.KEY_A, 0), (K.KEY_B, 1), (K.KEY_B, 0),
+                            (K.KEY_Z, 1)):
+            dev.push(code, value)
+        assert _wait(lambda: pedal._q.qsize() >= 4)
+        events = pedal.poll()
+        assert [(e.switch, e.pressed) for e in events] == [(0, True), (0, False), (1, True), (1, False)]
+    finally:
+        pedal.close()
+    assert not dev.grabbed
+    with pytest.raises(PedalDeviceError, match="not an evdev key name"):
+        EvdevPedal(FakeInputDevice(), ("KEY_NOPE",), FakeClock())
+
+
+def test_evdev_device_lookup_by_vendor_product_and_clear_errors():
+    devs = {"/dev/input/event3": FakeInputDevice("/dev/input/event3", "keyboard", 0x046D, 0xC31C),
+            "/dev/input/event7": FakeInputDevice()}
+    fake_evdev = SimpleNamespace(list_devices=lambda: list(devs), InputDevice=lambda p: devs[p])
+    assert find_evdev_device("0c45:7403", fake_evdev).path == "/dev/input/event7"
+    with pytest.raises(PedalDeviceError, match="no input device 05f3:00ff; present: /dev/input/event3 046d:c31c"):
+        find_evdev_device("05f3:00ff", fake_evdev)
+    with pytest.raises(PedalDeviceError, match="expected a path or vendor:product"):
+        find_evdev_device("pedal", fake_evdev)
+    with pytest.raises(PedalDeviceError, match="cannot open pedal /dev/input/event99"):
+        find_evdev_device("/dev/input/event99")
+
+
+def _uinput_available():
+    try:
+        import evdev
+
+        evdev.UInput().close()
+        return True, ""
+    except Exception as exc:
+        return False, f"no virtual input devices here ({type(exc).__name__}: {exc}); /dev/uinput needs the uinput module"
+
+
+@pytest.mark.skipif(not _uinput_available()[0], reason=_uinput_available()[1])
+def test_evdev_pedal_on_a_virtual_input_device():
+    import evdev
+
+    K = evdev.ecodes
+    ui = evdev.UInput({K.EV_KEY: [K.KEY_A, K.KEY_B, K.KEY_C]}, name="collect-test-pedal", vendor=0x1234, product=0x5678)
+    try:
+        time.sleep(0.3)
+        pedal = EvdevPedal(find_evdev_device("1234:5678"), ("KEY_A", "KEY_B", "KEY_C"), FakeClock())
+        try:
+            ui.write(K.EV_KEY, K.KEY_B, 1)
+            ui.write(K.EV_KEY, K.KEY_B, 0)
+            ui.syn()
+            assert _wait(lambda: pedal._q.qsize() >= 2)
+            assert [(e.switch, e.pressed) for e in pedal.poll()] == [(1, True), (1, False)]
+        finally:
+            pedal.close()
+    finally:
+        ui.close()
+
+
+# ------------------------------------------------------------------ cameras
+
+from collect.devices.camera import OpenCVCamera, RealSenseCamera  # noqa: E402
+from collect.messages import CameraIntrinsics  # noqa: E402
+
+
+def test_opencv_camera_reads_a_stream_with_intrinsics_from_a_file(tmp_path):
+    import cv2
+
+    from collect.rig import load_intrinsics
+
+    video = tmp_path / "uvc.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (320, 240))
+    for k in range(5):
+        w.write(np.full((240, 320, 3), 40 * k, np.uint8))
+    w.release()
+    (tmp_path / "K.json").write_text('{"fx": 310.5, "fy": 311.0, "cx": 161.0, "cy": 119.5, "distortion": [0.1, 0, 0, 0, 0]}')
+    K = load_intrinsics(str(tmp_path / "K.json"), 320, 240)
+    assert (K.fx, K.cy, K.distortion[0]) == (310.5, 119.5, 0.1)
+    cam = OpenCVCamera("webcam", str(video), 320, 240, 10, K, FakeClock())
+    try:
+        f = cam.grab()
+        assert f.color.shape == (240, 320, 3) and f.depth_m is None and f.jpeg[:2] == b"\xff\xd8"
+        for _ in range(4):
+            cam.grab()
+        with pytest.raises(OSError, match="no frame"):
+            cam.grab()  # the stream ended
+    finally:
+        cam.close()
+    with pytest.raises(OSError, match="cannot open"):
+        OpenCVCamera("webcam", str(tmp_path / "missing.avi"), 320, 240, 10, K, FakeClock())
+    (tmp_path / "bad.json").write_text('{"fx": 1}')
+    with pytest.raises(ValueError, match="expected JSON with fx, fy, cx, cy"):
+        load_intrinsics(str(tmp_path / "bad.json"), 320, 240)
+
+
+class FakeRealSense:
+    """The pyrealsense2 surface the driver uses."""
+
+    class _Intr:
+        width, height, fx, fy, ppx, ppy, coeffs = 640, 480, 615.0, 615.5, 321.0, 239.0, [0.0] * 5
+
+    def __init__(self, serials=("123456",)):
+        self.serials = serials
+        self.stream = SimpleNamespace(color="color", depth="depth")
+        self.format = SimpleNamespace(rgb8="rgb8", z16="z16")
+        self.camera_info = SimpleNamespace(serial_number="serial")
+        self.enabled = []
+        fake = self
+
+        class Device:
+            def __init__(self, s):
+                self.s = s
+
+            def get_info(self, _):
+                return self.s
+
+        class Context:
+            def query_devices(self):
+                return [Device(s) for s in fake.serials]
+
+        class Config:
+            def enable_device(self, s):
+                fake.enabled.append(("device", s))
+
+            def enable_stream(self, *a):
+                fake.enabled.append(a)
+
+        class Frame:
+            def __init__(self, data):
+                self.data = data
+
+            def get_data(self):
+                return self.data
+
+            def __bool__(self):
+                return True
+
+        class Frames:
+            def get_color_frame(self):
+                return Frame(np.full((480, 640, 3), 7, np.uint8))
+
+            def get_depth_frame(self):
+                return Frame(np.full((480, 640), 1500, np.uint16))
+
+        class Pipeline:
+            def start(self, cfg):
+                prof = SimpleNamespace(as_video_stream_profile=lambda: SimpleNamespace(get_intrinsics=lambda: FakeRealSense._Intr()))
+                dev = SimpleNamespace(first_depth_sensor=lambda: SimpleNamespace(get_depth_scale=lambda: 0.001))
+                return SimpleNamespace(get_stream=lambda s: prof, get_device=lambda: dev)
+
+            def wait_for_frames(self, timeout):
+                return Frames()
+
+            def stop(self):
+                fake.stopped = True
+
+        self.context, self.config, self.pipeline = Context, Config, Pipeline
+        self.align = lambda stream: SimpleNamespace(process=lambda frames: frames)
+
+
+def test_realsense_by_serial_color_aligned_depth_and_intrinsics():
+    rs = FakeRealSense()
+    cam = RealSenseCamera("top", "123456", 640, 480, 30, FakeClock(), rs=rs)
+    assert ("device", "123456") in rs.enabled and ("color", 640, 480, "rgb8", 30) in rs.enabled
+    assert cam.intrinsics == CameraIntrinsics(640, 480, 615.0, 615.5, 321.0, 239.0, (0.0,) * 5)
+    f = cam.grab()
+    assert f.color.shape == (480, 640, 3) and f.depth_m.dtype == np.float32 and f.depth_m[0, 0] == pytest.approx(1.5)
+    cam.close()
+    assert rs.stopped
+    with pytest.raises(OSError, match="no RealSense with serial 999 .connected: 123456"):
+        RealSenseCamera("top", "999", 640, 480, 30, FakeClock(), rs=rs)

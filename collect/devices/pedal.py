@@ -204,3 +204,98 @@ class MergedPedal:
     def close(self) -> None:
         for p in self.pedals:
             p.close()
+
+
+class PedalDeviceError(RuntimeError):
+    pass
+
+
+def find_evdev_device(spec: str, evdev_module=None):
+    """An input device by path (/dev/input/eventN) or by vendor:product in hex (0c45:7403)."""
+    evdev = evdev_module
+    if evdev is None:
+        import evdev
+    if not spec:
+        raise PedalDeviceError("pedal.device is empty: give /dev/input/eventN or vendor:product (e.g. 0c45:7403)")
+    if spec.startswith("/"):
+        try:
+            return evdev.InputDevice(spec)
+        except (OSError, PermissionError) as exc:
+            raise PedalDeviceError(f"cannot open pedal {spec}: {exc.strerror or exc} (input group or a udev rule?)") from None
+    try:
+        vendor, product = (int(x, 16) for x in spec.split(":"))
+    except ValueError:
+        raise PedalDeviceError(f"pedal.device {spec!r}: expected a path or vendor:product in hex") from None
+    seen = []
+    for path in evdev.list_devices():
+        try:
+            dev = evdev.InputDevice(path)
+        except OSError:
+            continue
+        if dev.info.vendor == vendor and dev.info.product == product:
+            return dev
+        seen.append(f"{path} {dev.info.vendor:04x}:{dev.info.product:04x} {dev.name}")
+        dev.close()
+    raise PedalDeviceError(f"no input device {spec}; present: {', '.join(seen) or 'none readable'}")
+
+
+class EvdevPedal:
+    """A USB foot pedal read with evdev (it enumerates as a keyboard): each configured key is a
+    switch (press / release; key repeats ignored). ``grab`` keeps its keys from other programs."""
+
+    def __init__(self, device, keys: tuple[str, ...], clock, grab: bool = True, evdev_module=None):
+        evdev = evdev_module
+        if evdev is None:
+            import evdev
+        self.evdev, self.dev, self.clock = evdev, device, clock
+        self.codes = {}
+        for switch, name in enumerate(keys):
+            code = evdev.ecodes.ecodes.get(name)
+            if code is None:
+                raise PedalDeviceError(f"pedal.keys: {name!r} is not an evdev key name (e.g. KEY_B)")
+            self.codes[code] = switch
+        self._q: queue.SimpleQueue[PedalEvent] = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self.grabbed = False
+        if grab:
+            try:
+                device.grab()
+                self.grabbed = True
+            except OSError:
+                pass  # someone else holds it: still readable
+        self.description = (f"evdev pedal {device.path} ({device.name}){', grabbed' if self.grabbed else ''}; "
+                            f"keys {', '.join(keys)}")
+        self._thread = threading.Thread(target=self._run, name="evdev-pedal", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        ev_key = self.evdev.ecodes.EV_KEY
+        while not self._stop.is_set():
+            r, _, _ = select.select([self.dev.fd], [], [], 0.1)
+            if not r:
+                continue
+            try:
+                events = list(self.dev.read())
+            except (OSError, BlockingIOError):
+                continue
+            for e in events:
+                if e.type == ev_key and e.code in self.codes and e.value in (0, 1):  # 2 = auto-repeat
+                    self._q.put(PedalEvent(self.clock.now_ns(), self.codes[e.code], e.value == 1))
+
+    def poll(self) -> list[PedalEvent]:
+        out = []
+        while True:
+            try:
+                out.append(self._q.get_nowait())
+            except queue.Empty:
+                return out
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1)
+        if self.grabbed:
+            try:
+                self.dev.ungrab()
+            except OSError:
+                pass
+        self.dev.close()

@@ -209,6 +209,13 @@ class EpisodeLoop:
             if ev.switch == PREVIEW:
                 self._transition(self.modes.pedal(ev.pressed, ev.t_ns))
         mark = mark or self.decoder.tick(now_ns)
+        for dev in (rig.arm, rig.ee):  # a driver that gave up (robot error, e-stop, bus failure)
+            fault = getattr(dev, "fault", "")
+            if fault:
+                self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "device_fault", "device": type(dev).__name__,
+                                                   "fault": fault, "code": getattr(dev, "error_code", None)})
+                rig.arm.hold()
+                return self.finish(now_ns, "aborted", fault)
         if mark is not None:
             return self.finish(now_ns, mark.outcome, f"marked by {mark.via}", mark.t_ns)
         if now_ns - self.start_ns >= self.time_limit_ns:
