@@ -192,3 +192,21 @@ def test_preview_holds_robot_and_align_reaches_preview_pose_then_resumes_without
     # The virtual robot moved during the preview while the real one held.
     previews = [p for topic, _, p in log.records if topic == "/preview/state"]
     assert np.max(np.abs(np.asarray(previews[-1]["arm_q"]) - np.asarray(previews[0]["arm_q"]))) > 0.01
+
+
+def test_a_driver_fault_ends_the_episode_as_aborted_and_stops_commands():
+    clock = FakeClock()
+    rig, loop, log, sent_in = make_loop(clock)
+    loop.begin(clock.now_ns())
+    for _ in range(20):
+        clock.advance(10_000_000)
+        assert loop.step(clock.now_ns()) is None
+    n = len(sent_in)
+    rig.arm.fault = "xArm error C22: self-collision"  # what XArmDriver sets from its error callback
+    rig.arm.error_code = 22
+    clock.advance(10_000_000)
+    result = loop.step(clock.now_ns())
+    assert result is not None and result.outcome == "aborted" and "C22" in result.reason
+    assert len(sent_in) == n
+    events = [p for topic, _, p in log.records if topic == "/episode/events" and p.get("event") == "device_fault"]
+    assert events and events[0]["code"] == 22

@@ -113,7 +113,10 @@ class XArmDriver:
         api.register_error_warn_changed_callback(self._on_error_warn)
         api.register_connect_changed_callback(self._on_connect)
         api.register_state_changed_callback(self._on_state)
-        api.connect()
+        try:
+            api.connect()
+        except Exception as exc:  # the SDK raises a bare Exception('connect socket failed')
+            raise XArmError(f"no xArm controller answers at {self.ip} ({exc})") from None
         if not getattr(api, "connected", False):
             raise XArmError(f"no xArm controller answers at {self.ip}")
         if getattr(api, "error_code", 0):

@@ -1,0 +1,180 @@
+"""One contract for the simulated and the real drivers: whatever the rig is built with, the loop
+can rely on the same behaviour. Real drivers run at their boundary (emulated bus, fake SDK)."""
+
+import numpy as np
+import pytest
+
+from conftest import FakeClock
+from collect.robots.models import LEAP_LOWER, LEAP_UPPER, ArmKinematics
+from collect.robots.sim import SimArm, SimEndEffector
+from test_drivers import HOME, FakeInputDevice, FakeRealSense, FakeXArmAPI, _wait
+from dxl_emulator import DxlBus
+
+
+def _sim_arm():
+    k = ArmKinematics.xarm6()
+    a = SimArm(k.joint_names, HOME, k.lower, k.upper, 3.14, FakeClock())
+    return a, (lambda: None)
+
+
+def _xarm():
+    from collect.robots.xarm import XArmDriver
+
+    clock = FakeClock()
+    a = XArmDriver("10.0.0.2", ArmKinematics.xarm6(), 3.14, 100, clock, api_factory=FakeXArmAPI)
+    a.tick = lambda: clock.advance(10_000_000)
+    return a, (lambda: None)
+
+
+@pytest.fixture(params=["sim", "xarm"])
+def arm(request):
+    a, cleanup = {"sim": _sim_arm, "xarm": _xarm}[request.param]()
+    a.connect()
+    yield a
+    a.close()
+    cleanup()
+
+
+def test_arm_contract(arm):
+    q0 = arm.read_q()
+    assert q0.shape == (6,) and np.allclose(q0, HOME, atol=1e-6)
+    assert tuple(arm.joint_names) == tuple(f"joint{i}" for i in range(1, 7))
+    k = ArmKinematics.xarm6()
+    wild = np.array([9.0, 9.0, 9.0, -9.0, 9.0, -9.0])
+    getattr(arm, "tick", lambda: None)()
+    sent = arm.send_q(wild)
+    assert np.all(sent >= k.lower - 1e-9) and np.all(sent <= k.upper + 1e-9)  # never beyond the limits
+    arm.hold()
+    assert arm.read_q().shape == (6,)
+
+
+def _sim_hand():
+    return SimEndEffector("leap", 16, np.zeros(16), LEAP_LOWER, LEAP_UPPER, 8.48, FakeClock()), (lambda: None)
+
+
+def _dxl_hand():
+    from collect.robots.leap_dynamixel import LeapDynamixel
+
+    bus = DxlBus()
+    return LeapDynamixel(bus.port), bus.close
+
+
+def _gripper():
+    from collect.robots.xarm import XArmDriver, XArmGripper
+
+    a = XArmDriver("10.0.0.2", ArmKinematics.xarm6(), 3.14, 100, FakeClock(), api_factory=FakeXArmAPI)
+    a.connect()
+    return XArmGripper(a), a.close
+
+
+def _vacuum():
+    from collect.robots.xarm import XArmDriver, XArmVacuum
+
+    a = XArmDriver("10.0.0.2", ArmKinematics.xarm6(), 3.14, 100, FakeClock(), api_factory=FakeXArmAPI)
+    a.connect()
+    return XArmVacuum(a), a.close
+
+
+def _sim_gripper():
+    return SimEndEffector("gripper", 1, np.zeros(1), [0.0], [1.0], 2.0, FakeClock()), (lambda: None)
+
+
+@pytest.fixture(params=["sim-leap", "dynamixel-leap", "sim-gripper", "xarm-gripper", "xarm-vacuum"])
+def end_effector(request):
+    ee, cleanup = {"sim-leap": _sim_hand, "dynamixel-leap": _dxl_hand, "sim-gripper": _sim_gripper,
+                   "xarm-gripper": _gripper, "xarm-vacuum": _vacuum}[request.param]()
+    ee.connect()
+    yield ee
+    ee.close()
+    cleanup()
+
+
+def test_end_effector_contract(end_effector):
+    ee = end_effector
+    assert ee.kind in ("leap", "gripper", "vacuum") and ee.dof == (16 if ee.kind == "leap" else 1)
+    q = ee.read_q()
+    assert q.shape == (ee.dof,)
+    lo = np.asarray(LEAP_LOWER if ee.kind == "leap" else [0.0])
+    hi = np.asarray(LEAP_UPPER if ee.kind == "leap" else [1.0])
+    sent = ee.send_q(np.full(ee.dof, 50.0))
+    assert sent.shape == (ee.dof,) and np.all(sent <= hi + 1e-3) and np.all(sent >= lo - 1e-3)
+    sent = ee.send_q(np.full(ee.dof, -50.0))
+    assert np.all(sent >= lo - 1e-3)
+
+
+def _sim_camera():
+    from collect.devices.camera import SimCamera
+    from collect.messages import CameraIntrinsics
+
+    K = CameraIntrinsics(64, 48, 60, 60, 32, 24)
+    return SimCamera("c", K, np.eye(4), 30, lambda T, K: np.zeros((K.height, K.width, 3), np.uint8), FakeClock())
+
+
+def _realsense():
+    from collect.devices.camera import RealSenseCamera
+
+    return RealSenseCamera("c", "123456", 640, 480, 30, FakeClock(), rs=FakeRealSense())
+
+
+def _opencv(tmp_path):
+    import cv2
+
+    from collect.devices.camera import OpenCVCamera
+    from collect.messages import CameraIntrinsics
+
+    video = tmp_path / "v.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 48))
+    for _ in range(20):
+        w.write(np.zeros((48, 64, 3), np.uint8))
+    w.release()
+    return OpenCVCamera("c", str(video), 64, 48, 10, CameraIntrinsics(64, 48, 60, 60, 32, 24), FakeClock())
+
+
+@pytest.mark.parametrize("make", ["sim", "realsense", "opencv"])
+def test_camera_contract(make, tmp_path):
+    cam = {"sim": _sim_camera, "realsense": _realsense, "opencv": lambda: _opencv(tmp_path)}[make]()
+    try:
+        K = cam.intrinsics
+        f = cam.grab()
+        assert f.color.shape == (K.height, K.width, 3) and f.color.dtype == np.uint8 and f.jpeg[:2] == b"\xff\xd8"
+        assert f.depth_m is None or f.depth_m.shape == (K.height, K.width)
+        assert cam.latest is f and cam.frames == 1
+        got = []
+        cam.start(lambda fr: got.append(fr) or True)
+        assert _wait(lambda: len(got) >= 2)
+        cam.stop()
+        assert cam.delivered >= 2
+    finally:
+        cam.close()
+
+
+@pytest.mark.parametrize("make", ["scripted", "web", "evdev"])
+def test_pedal_contract(make):
+    import evdev
+
+    from collect.config import PedalAction
+    from collect.devices.pedal import EvdevPedal, ScriptedPedal
+    from collect.preview.viewer import WebPedal
+
+    clock = FakeClock()
+    if make == "scripted":
+        p = ScriptedPedal((PedalAction(0.0, "press"), PedalAction(0.01, "release")), "three_switch", clock)
+        p.restart(clock.now_ns())
+        clock.advance(int(0.5e9))
+    elif make == "web":
+        p = WebPedal(clock)
+        p.press(0, True)
+        p.press(0, False)
+    else:
+        dev = FakeInputDevice()
+        p = EvdevPedal(dev, ("KEY_A", "KEY_B", "KEY_C"), clock)
+        dev.push(evdev.ecodes.KEY_A, 1)
+        dev.push(evdev.ecodes.KEY_A, 0)
+        assert _wait(lambda: p._q.qsize() >= 2)
+    try:
+        events = p.poll()
+        assert [(e.switch, e.pressed) for e in events] == [(0, True), (0, False)]
+        assert all(isinstance(e.t_ns, int) for e in events) and p.poll() == []
+        assert isinstance(p.description, str) and p.description
+    finally:
+        p.close()

@@ -1,0 +1,83 @@
+"""`collect doctor`: verdicts against a rig whose hardware is absent, emulated or faked."""
+
+import dataclasses
+import socket
+import threading
+import time
+
+from collect import doctor
+from collect.config import load_rig
+from conftest import DATA, run_cli
+from dxl_emulator import DxlBus
+
+LAB = DATA / "lab_rig.toml"
+
+
+def test_doctor_on_the_sim_rig_is_ready():
+    r = run_cli("doctor", "--listen", "0.1")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "ready" in r.stdout and "fail" not in r.stdout.split("ready")[0].replace("0 fail", "")
+
+
+def test_doctor_names_every_missing_device_and_fails():
+    r = run_cli("doctor", "--rig", LAB, "--listen", "0.1")
+    assert r.returncode == 1
+    out = " ".join(r.stdout.split())
+    for text in ("192.0.2.10", "/dev/ttyUSB0 does not exist", "RealSense", "0c45:7403", "no packets on 127.0.0.1:5555"):
+        assert text in out, text
+
+
+def test_doctor_finds_the_hand_on_a_bus_and_streams_on_their_ports():
+    cfg = load_rig(LAB)
+    bus = DxlBus()
+    try:
+        ee = dataclasses.replace(cfg.end_effector, port=bus.port)
+        c = doctor.check_end_effector(dataclasses.replace(cfg, end_effector=ee))
+        assert c.verdict == doctor.OK and "16 of 16" in c.detail
+    finally:
+        bus.close()
+    bus = DxlBus(ids=range(14))
+    try:
+        ee = dataclasses.replace(cfg.end_effector, port=bus.port)
+        c = doctor.check_end_effector(dataclasses.replace(cfg, end_effector=ee))
+        assert c.verdict == doctor.FAIL and "missing ids [14, 15]" in c.detail
+    finally:
+        bus.close()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    stop = threading.Event()
+
+    def send():
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            while not stop.is_set():
+                s.sendto(b"{}", ("127.0.0.1", port))
+                time.sleep(0.01)
+
+    t = threading.Thread(target=send, daemon=True)
+    t.start()
+    try:
+        c = doctor.check_udp("glove input", "UDCAP", "127.0.0.1", port, 0.5)
+    finally:
+        stop.set()
+        t.join()
+    assert c.verdict == doctor.OK and "packets/s" in c.detail
+
+
+def test_doctor_probes_the_arm_address(monkeypatch):
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+    monkeypatch.setattr(doctor, "XARM_PORT", srv.getsockname()[1])
+    cfg = load_rig(LAB)
+    cfg = dataclasses.replace(cfg, arm=dataclasses.replace(cfg.arm, ip="127.0.0.1"))
+    try:
+        assert doctor.check_arm(cfg, 1.0).verdict == doctor.OK
+    finally:
+        srv.close()
+    assert doctor.check_arm(cfg, 0.5).verdict == doctor.FAIL
+
+
+def test_a_rig_naming_absent_hardware_fails_at_start_with_one_line(tmp_path):
+    r = run_cli("record", "--task", "hang", "--rig", LAB, "--out", tmp_path, "--no-viewer", timeout=120)
+    assert r.returncode == 2 and "arm.ip" in r.stderr and "192.0.2.10" in r.stderr and "Traceback" not in r.stderr
