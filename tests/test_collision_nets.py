@@ -65,7 +65,7 @@ def test_shipped_weights_load_and_meet_a_loose_floor():
 def test_runtime_never_returns_a_colliding_hand_on_adversarial_targets():
     corrector = None
     if DEFAULT_WEIGHTS.exists():
-        corrector = CollisionCorrector.load(DEFAULT_WEIGHTS)
+        corrector = CollisionCorrector.load(DEFAULT_WEIGHTS, HAND.in_collision)
     safety = CommandSafety(JointSafetyFilter(HAND.lower, HAND.upper, 8.48, 170.0, 0.01),
                            [HoldIfUnsafe(HAND.in_collision, "self-collision", bisect_steps=5)])
     safety.reset(np.zeros(16))
@@ -77,3 +77,21 @@ def test_runtime_never_returns_a_colliding_hand_on_adversarial_targets():
         q_in = corrector(q_t) if corrector is not None else q_t
         q = safety(q_in)
         assert q is not None and not HAND.in_collision(q)
+
+
+def test_exact_line_search_pulls_the_ccn_output_back_and_stays_free():
+    if not DEFAULT_WEIGHTS.exists():
+        pytest.skip("no shipped weights")
+    plain = CollisionCorrector.load(DEFAULT_WEIGHTS)
+    refined = CollisionCorrector.load(DEFAULT_WEIGHTS, HAND.in_collision, refine_steps=5)
+    data = generate(0, 300, 0, seed=99, workers=1)
+    closer = 0
+    for q in data.q[data.any][:60]:
+        a, b = plain(q), refined(q)
+        if HAND.in_collision(a):
+            assert np.allclose(a, b)  # a CCN output the exact check rejects is left to the safety chain
+            continue
+        assert not HAND.in_collision(b)
+        assert np.linalg.norm(b - q) <= np.linalg.norm(a - q) + 1e-12
+        closer += np.linalg.norm(b - q) < 0.8 * np.linalg.norm(a - q)
+    assert closer > 10 and refined.refined > 0

@@ -124,11 +124,12 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     rig = load_rig()
     hand = HandModel.project_right()
     adapter = LeapAdapter(rig.end_effector.glove_map, hand.lower, hand.upper)
-    corrector = CollisionCorrector.load(weights)
+    corrector = CollisionCorrector.load(weights, hand.in_collision)
     stream = glove_stream(n_random)
     dt = 1.0 / rig.control_rate_hz
 
-    # Ours: map -> CPN -> CCN -> joint filter -> exact check with bisection fallback.
+    # Ours: map -> CPN -> CCN -> exact line search back toward the glove -> joint filter -> exact
+    # check with bisection fallback.
     safety = CommandSafety(JointSafetyFilter(hand.lower, hand.upper, 8.48, 1e6, dt),
                            [HoldIfUnsafe(hand.in_collision, "self-collision", bisect_steps=5)])
     safety.reset(adapter.open_q)
@@ -182,14 +183,16 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     ccn_free = float(np.mean([not hand.in_collision(q) for q in ccn_out]))
     rng = np.random.default_rng(1)
     pick = rng.choice(len(colliding), min(n_projection, len(colliding)), replace=False)
-    dev_ccn, dev_opt = [], []
+    dev_ccn, dev_opt, dev_run = [], [], []
     for i in pick:
         q_opt = optimal_projection(hand, colliding[i])
         if hand.in_collision(q_opt):
             continue  # the optimizer failed on this one; compare only where it found a free q
         dev_opt.append(np.linalg.norm(q_opt - colliding[i]))
         dev_ccn.append(np.linalg.norm(ccn_out[i] - colliding[i]))
+        dev_run.append(np.linalg.norm(corrector.refine(colliding[i], ccn_out[i]) - colliding[i]))
     dev_ratio = float(np.mean(dev_ccn) / max(np.mean(dev_opt), 1e-9)) if dev_opt else float("nan")
+    run_ratio = float(np.mean(dev_run) / max(np.mean(dev_opt), 1e-9)) if dev_opt else float("nan")
 
     # numpy vs torch at batch 1 (why the runtime uses numpy).
     import torch
@@ -223,6 +226,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         "cpn_balanced_accuracy": round(cpn_b["balanced_accuracy"], 4),
         "ccn_collision_free_frac": round(ccn_free, 4),
         "ccn_deviation_ratio_vs_optimal": round(dev_ratio, 3),
+        "runtime_deviation_ratio_vs_optimal": round(run_ratio, 3),
         "ours_p99_cpu_ms": round(_pct(ours_cpu, 99), 4),
     }
     print(f"retarget benchmark: {len(stream)} glove frames (tasks, calibration motion, random hands); "
@@ -238,7 +242,9 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     print(f"CPN 'any collision' uniform: {cpn_u}")
     print(f"CCN on {len(colliding)} colliding inputs: {ccn_free:.4f} collision-free before the fallback; "
           f"deviation {np.mean(dev_ccn) if dev_ccn else float('nan'):.4f} rad vs optimal projection "
-          f"{np.mean(dev_opt) if dev_opt else float('nan'):.4f} rad over {len(dev_opt)} inputs (ratio {dev_ratio:.2f})")
+          f"{np.mean(dev_opt) if dev_opt else float('nan'):.4f} rad over {len(dev_opt)} inputs (ratio {dev_ratio:.2f}); "
+          f"CCN + exact line search (what the runtime sends) {np.mean(dev_run) if dev_run else float('nan'):.4f} rad "
+          f"(ratio {run_ratio:.2f})")
     print(f"CPN at batch 1: numpy {numpy_us:.1f} us, torch {torch_us:.1f} us (ratio {torch_us / numpy_us:.1f})")
     print(json.dumps(figures))
     return figures
