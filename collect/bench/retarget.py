@@ -190,9 +190,15 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
             continue  # the optimizer failed on this one; compare only where it found a free q
         dev_opt.append(np.linalg.norm(q_opt - colliding[i]))
         dev_ccn.append(np.linalg.norm(ccn_out[i] - colliding[i]))
-        dev_run.append(np.linalg.norm(corrector.refine(colliding[i], ccn_out[i]) - colliding[i]))
+        dev_run.append(np.linalg.norm(corrector.correct(colliding[i]) - colliding[i]))
     dev_ratio = float(np.mean(dev_ccn) / max(np.mean(dev_opt), 1e-9)) if dev_opt else float("nan")
     run_ratio = float(np.mean(dev_run) / max(np.mean(dev_opt), 1e-9)) if dev_opt else float("nan")
+    # The same line search held to the optimizer's margin (min distance >= 0.5 mm), for a fair
+    # comparison (the runtime's stops at the collision surface itself).
+    fair = CollisionCorrector(corrector.nets, lambda q: hand.min_distance(q) < 0.0005, corrector.refine_steps)
+    dev_fair = [np.linalg.norm(fair.correct(colliding[i]) - colliding[i]) for i in pick
+                if not hand.in_collision(optimal_projection(hand, colliding[i]))]
+    fair_ratio = float(np.mean(dev_fair) / max(np.mean(dev_opt), 1e-9)) if dev_fair else float("nan")
 
     # numpy vs torch at batch 1 (why the runtime uses numpy).
     import torch
@@ -227,6 +233,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         "ccn_collision_free_frac": round(ccn_free, 4),
         "ccn_deviation_ratio_vs_optimal": round(dev_ratio, 3),
         "runtime_deviation_ratio_vs_optimal": round(run_ratio, 3),
+        "runtime_deviation_ratio_same_margin": round(fair_ratio, 3),
         "ours_p99_cpu_ms": round(_pct(ours_cpu, 99), 4),
     }
     print(f"retarget benchmark: {len(stream)} glove frames (tasks, calibration motion, random hands); "
@@ -244,7 +251,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
           f"deviation {np.mean(dev_ccn) if dev_ccn else float('nan'):.4f} rad vs optimal projection "
           f"{np.mean(dev_opt) if dev_opt else float('nan'):.4f} rad over {len(dev_opt)} inputs (ratio {dev_ratio:.2f}); "
           f"CCN + exact line search (what the runtime sends) {np.mean(dev_run) if dev_run else float('nan'):.4f} rad "
-          f"(ratio {run_ratio:.2f})")
+          f"(ratio {run_ratio:.2f}; held to the optimizer's 0.5 mm margin: ratio {fair_ratio:.2f})")
     print(f"CPN at batch 1: numpy {numpy_us:.1f} us, torch {torch_us:.1f} us (ratio {torch_us / numpy_us:.1f})")
     print(json.dumps(figures))
     return figures

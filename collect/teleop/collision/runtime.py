@@ -22,9 +22,9 @@ class CollisionCorrector:
     back toward the operator's hand along the CCN's own direction, by ``refine_steps`` bisection
     steps on the exact check: the CCN finds a way out, the exact geometry says how far is enough.
     (Measured on near-boundary inputs: the CCN alone moved 6.2x the optimal projection's distance,
-    refined 1.25x.)"""
+    refined with 6 steps 1.25x.) Each step is one exact check (~25 us), so the steps are few."""
 
-    def __init__(self, nets: CollisionNets, in_collision=None, refine_steps: int = 5):
+    def __init__(self, nets: CollisionNets, in_collision=None, refine_steps: int = 4):
         self.nets = nets
         self.in_collision = in_collision
         self.refine_steps = refine_steps
@@ -33,13 +33,15 @@ class CollisionCorrector:
         self.refined = 0
 
     @classmethod
-    def load(cls, path: str | Path, in_collision=None, refine_steps: int = 5) -> "CollisionCorrector":
+    def load(cls, path: str | Path, in_collision=None, refine_steps: int = 4) -> "CollisionCorrector":
         return cls(CollisionNets.load(path), in_collision, refine_steps)
 
-    def refine(self, q_raw: np.ndarray, q_free: np.ndarray) -> np.ndarray:
+    def refine(self, q_raw: np.ndarray, q_free: np.ndarray, known_free: bool = False) -> np.ndarray:
         """The point nearest q_raw on the segment q_raw -> q_free that the exact check calls free
         (to 1 / 2^steps of the segment); q_free itself when the check rejects it."""
-        if self.in_collision is None or self.refine_steps <= 0 or self.in_collision(q_free):
+        if self.in_collision is None or self.refine_steps <= 0:
+            return q_free
+        if not known_free and self.in_collision(q_free):
             return q_free
         lo, hi = 0.0, 1.0  # lo: colliding side, hi: free side
         d = q_free - q_raw
@@ -57,4 +59,17 @@ class CollisionCorrector:
         if not self.nets.predicts_collision(q):
             return q
         self.predicted += 1
-        return self.refine(q, self.nets.correct(q))
+        return self.correct(q)
+
+    def correct(self, q: np.ndarray) -> np.ndarray:
+        """The correction of a hand the CPN calls colliding (the CPN's gate is in ``__call__``)."""
+        if self.in_collision is None:
+            return self.nets.correct(q)
+        # With the exact check at hand one CCN step is tried first (the line search pulls an
+        # overshoot back); only if it is still colliding do the CCN's further steps run.
+        q_c = self.nets.correct(q, max_steps=1)
+        if self.in_collision(q_c):
+            q_c = self.nets.correct(q)
+            if self.in_collision(q_c):
+                return q_c  # the safety chain's exact check and fallback take it from here
+        return self.refine(q, q_c, known_free=True)
