@@ -83,9 +83,11 @@ def main(seconds: float = 60.0, out: Path | None = None, task: str = "hang") -> 
     task_cfg = _task_without_mark(task, seconds)
     session = Session.open(out, None, "bench", "preview", rig_cfg)
     rig = build_rig(rig_cfg, task_cfg, clock, keyboard=False)
+    status: dict = {}
+    rig.start_preview(status, log=lambda m: None, viewer=False)  # the preview renders beside the loop, as in record
     rig.start_cameras()
     try:
-        result, path, summary = EpisodeManager(session, rig, task_cfg, "preview").record_one()
+        result, path, summary = EpisodeManager(session, rig, task_cfg, "preview", status).record_one()
     finally:
         rig.close()
     duration = (result.end_ns - result.start_ns) / 1e9
@@ -108,6 +110,8 @@ def main(seconds: float = 60.0, out: Path | None = None, task: str = "hang") -> 
         print(f"{key:<22}{figures[key]:>12.4g}{b:>12.4g}{r:>8.2f}")
     print(f"{'rate vs nominal':<22}{figures['rate_hz'] / nominal:>12.4f}{base['rate_hz'] / nominal:>12.4f}")
     print(f"{'dropped_frames':<22}{figures['dropped_frames']:>12d}   camera frames logged: {summary['camera_frames']}")
+    if "preview" in summary:
+        print(f"preview (2 views, in its own thread): {summary['preview']}")
     print(f"{'mcap_bytes_per_s':<22}{figures['mcap_bytes_per_s']:>12.0f}")
     print(f"machine floor (bare sleep schedule, no work): period error p50 {floor['period_err_p50_ms']:.3f} ms, "
           f"p99 {floor['period_err_p99_ms']:.3f} ms; recording p99 / floor p99 = "
