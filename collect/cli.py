@@ -298,6 +298,7 @@ def calibrate_cameras(
     poses: Optional[int] = typer.Option(None, "--poses", min=4, help="Robot poses per fixed camera (default: config)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Calibration file (default: <calibration_root>/<rig>/cameras.json)."),
     yes: bool = typer.Option(False, "--yes", help="Do not wait for Enter before the robot moves (real rigs)."),
+    report: Optional[Path] = typer.Option(None, "--report", help="Also write the figures as JSON (sim: errors against the truth, IoU)."),
 ):
     """Find each camera's pose in the robot base frame from AprilTags: fixed cameras eye-to-hand
     (the end-effector tag over N robot poses), floating cameras from the table tag."""
@@ -334,18 +335,33 @@ def calibrate_cameras(
         sim = the_rig.world is not None
         if sim:
             table.add_column("true error mm / deg")
+        figures = {"file": str(path), "cameras": {}}
         for name, c in cal.cameras.items():
             row = [name, c.method, str(c.views), f"{c.reprojection_rms_px:.2f}"]
+            figures["cameras"][name] = {"method": c.method, "views": c.views, "reprojection_rms_px": c.reprojection_rms_px}
             if sim:
                 cam = next(k for k in the_rig.cameras if k.name == name)
                 e_t, e_r = pose_error(c.pose, cam.T_base_camera)
                 row.append(f"{e_t:.2f} / {e_r:.3f}")
+                figures["cameras"][name].update(trans_err_mm=e_t, rot_err_deg=e_r)
             table.add_row(*row)
         console.print(table)
         if sim:
             ious = sim_overlay_iou(the_rig, cal, sample_arm_qs(the_rig, 5))
+            for k, v in ious.items():
+                figures["cameras"][k]["overlay_iou_min"] = v
+            if cal.T_base_table_tag is not None:
+                import numpy as np
+
+                # pupil's tag frame is our rendered quad turned about its y axis (z into the tag)
+                figures["table_tag_err"] = pose_error(np.asarray(cal.T_base_table_tag) @ np.diag([-1.0, 1.0, -1.0, 1.0]),
+                                                      the_rig.world.T_base_table_tag())
             console.print("  sim closure, preview vs real robot silhouette IoU (worst of 5 poses): "
                           + ", ".join(f"{k} {v:.3f}" for k, v in ious.items()), highlight=False)
+        if report is not None:
+            import json
+
+            report.write_text(json.dumps(figures, indent=1))
     except (CalibrationError, OSError) as exc:
         fail(str(exc))
     finally:
@@ -365,7 +381,8 @@ def calibrate_print_tag(
     from collect.preview.tags import tag_image, tag_svg
 
     try:
-        size = size_mm if size_mm is not None else load_rig(rig).calibration.tag_size_m * 1000
+        cc = load_rig(rig).calibration
+        size = size_mm if size_mm is not None else (cc.table_tag_size_m if tag_id == cc.table_tag_id else cc.tag_size_m) * 1000
     except ConfigError as exc:
         fail(str(exc))
     if not 5 <= size <= 190:

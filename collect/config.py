@@ -179,6 +179,8 @@ class CalibrationConfig:
     tag_size_m: float = spec(0.08, min=0.01, max=1.0, expected="the edge of the tag's black square in m")
     ee_tag_id: int = spec(0, min=0, max=586)  # the tag on the end effector's bracket (fixed cameras)
     table_tag_id: int = spec(1, min=0, max=586)  # the tag on the table (floating cameras)
+    # The table tag is printed larger: a floating camera's pose rests on that one tag's pose.
+    table_tag_size_m: float = spec(0.15, min=0.01, max=1.0)
     poses: int = spec(12, min=4, max=100, expected="robot poses per fixed camera (>= 4)")
     max_age_days: float = spec(30.0, min=0.0)  # an older calibration file loads with a warning
     # Per camera: "fixed" (eye-to-hand, from robot poses) or "floating" (from the table tag).

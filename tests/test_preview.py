@@ -19,6 +19,7 @@ from collect.preview.render import Rendered, RobotRenderer
 from collect.preview.tags import TagDetector, tag_image, tag_svg
 from collect.rig import robot_geometry
 from collect.sim.scene import SimWorld, intrinsics_of, look_at
+from conftest import ROOT
 
 
 def _random_pose(rng, spread=0.3):
@@ -63,7 +64,8 @@ def test_tag_on_the_table_is_detected_with_its_pose(world):
     cam = rig.cameras[0]
     K, T = intrinsics_of(cam), look_at(cam.position_m, cam.look_at_m)
     img = w.render("t", T, K, np.asarray(rig.arm.home_q), np.zeros(16)).color
-    dets = {d.tag_id: d for d in TagDetector(rig.calibration.tag_size_m).detect(img, K)}
+    cc = rig.calibration
+    dets = {d.tag_id: d for d in TagDetector(cc.tag_size_m, sizes={cc.table_tag_id: cc.table_tag_size_m}).detect(img, K)}
     assert rig.calibration.table_tag_id in dets and rig.calibration.ee_tag_id not in dets  # no bracket mounted
     T_true = inv(T) @ w.T_base_table_tag() @ np.diag([-1.0, 1.0, -1.0, 1.0])  # pupil: our quad turned about y, z into the tag
     e_t, e_r = pose_error(dets[rig.calibration.table_tag_id].T_camera_tag, T_true)
@@ -132,27 +134,23 @@ def test_sim_world_depth_hides_the_virtual_robot_behind_a_real_box():
 
 @pytest.mark.slow
 def test_calibration_on_rendered_images_recovers_camera_poses_and_the_overlay_fits(tmp_path):
-    from collect.clock import RealClock
-    from collect.preview.calibrate import CameraCalibrationRun, sample_arm_qs, sim_overlay_iou
-    from collect.rig import build_rig
-    import dataclasses
+    # As a user runs it (its own process: see the closing note on the heap corruption seen when
+    # several GL-rendering rigs shared one test process).
+    from conftest import run_cli
 
-    rig_cfg = load_rig()
-    the_rig = build_rig(rig_cfg, dataclasses.replace(load_task("hang"), scene=()), RealClock(), keyboard=False)
-    try:
-        cal = CameraCalibrationRun(the_rig, log=lambda m: None).run()
-        for cam in the_rig.cameras:
-            e_t, e_r = pose_error(cal.cameras[cam.name].pose, cam.T_base_camera)
-            assert e_t < 5.0 and e_r < 0.3, (cam.name, e_t, e_r)  # millimetres, tenths of a degree
-            assert cal.cameras[cam.name].reprojection_rms_px < 2.0
-        ious = sim_overlay_iou(the_rig, cal, sample_arm_qs(the_rig, 3))
-        assert set(ious) == {"top_down", "third_person"} and min(ious.values()) > 0.95, ious
-        path = cal.save(tmp_path / "sim" / "cameras.json")
-        back = RigCalibration.load(path)
-        assert back.cameras["top_down"].pose == pytest.approx(cal.cameras["top_down"].pose)
-        assert back.warnings("sim", {c.name: c.intrinsics for c in the_rig.cameras}, 30.0) == []
-    finally:
-        the_rig.close()
+    out, rep = tmp_path / "sim" / "cameras.json", tmp_path / "report.json"
+    r = run_cli("calibrate", "cameras", "--out", out, "--report", rep, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    figures = json.loads(rep.read_text())
+    for name in ("top_down", "third_person"):
+        c = figures["cameras"][name]
+        assert c["method"] == "eye_to_hand" and c["views"] == 12
+        assert c["trans_err_mm"] < 5.0 and c["rot_err_deg"] < 0.3, c  # millimetres, tenths of a degree
+        assert c["reprojection_rms_px"] < 2.0 and c["overlay_iou_min"] > 0.95, c
+    back = RigCalibration.load(out)
+    assert set(back.cameras) == {"top_down", "third_person"}
+    K = CameraIntrinsics(640, 480, 600.0, 600.0, 320.0, 240.0)
+    assert back.warnings("sim", {"top_down": K, "third_person": K}, 30.0) == []
 
 
 def test_calibration_file_warns_when_old_or_mismatched_and_refuses_garbage(tmp_path):
@@ -274,3 +272,35 @@ def test_a_user_urdf_renders_with_its_own_meshes():
         finally:
             r.close()
     assert masks[0].mean() > 0.02 and iou(masks[0], masks[1]) > 0.6  # the same robot, drawn two ways
+
+
+def test_align_path_is_drawn_into_the_view():
+    from collect.preview.service import draw_path
+
+    K = CameraIntrinsics(160, 120, 150, 150, 80, 60)
+    T = look_at((0.4, 0.0, 1.2), (0.4, 0.0, 0.0))  # looking straight down at the path
+    path = np.array([[0.3, -0.1, 0.2], [0.4, 0.0, 0.25], [0.5, 0.1, 0.2]])
+    img = np.zeros((120, 160, 3), np.uint8)
+    out = draw_path(img, path, T, K)
+    changed = np.any(out != img, axis=2)
+    assert changed.sum() > 50 and changed[55:65, 75:85].any()  # through the middle of the view
+    behind = draw_path(img, path + np.array([0, 0, 2.0]), T, K)  # behind the camera: nothing drawn
+    assert np.array_equal(behind, img)
+
+
+@pytest.mark.slow
+def test_floating_camera_is_placed_from_the_table_tag(tmp_path):
+    from conftest import run_cli
+
+    rig = tmp_path / "floating.toml"
+    rig.write_text((ROOT / "collect" / "rigs" / "sim.toml").read_text().replace(
+        "poses = 12", 'poses = 8\nfloating_cameras = ["third_person"]'))
+    rep = tmp_path / "report.json"
+    r = run_cli("calibrate", "cameras", "--rig", rig, "--out", tmp_path / "c.json", "--report", rep, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    f = json.loads(rep.read_text())
+    assert f["cameras"]["top_down"]["method"] == "eye_to_hand" and f["cameras"]["third_person"]["method"] == "floating"
+    e_t, e_r = f["table_tag_err"]
+    assert e_t < 5.0 and e_r < 1.0, (e_t, e_r)  # the fixed camera placed the table tag
+    c = f["cameras"]["third_person"]
+    assert c["trans_err_mm"] < 10.0 and c["rot_err_deg"] < 0.5, c  # one 15 cm tag, 1.3 m away, at a slant

@@ -182,6 +182,11 @@ class EpisodeLoop:
         # The robot has been holding still through the preview: restart the filter at rest.
         self.arm_safety.reset(self.cmd_arm)
         self.ee_safety.reset(self.cmd_ee)
+        preview = getattr(self.rig, "preview", None)
+        if preview is not None:  # the viewer draws the planned tool path over the views
+            n = 40
+            preview.set_path(np.array([self.rig.kin.fk(traj.sample(traj.duration_s * k / (n - 1))[0])[0]
+                                       for k in range(n)]))
         self.log.write(L.T_ALIGN, now_ns, {"duration_s": traj.duration_s, "planner": getattr(traj, "planner", "joint-interpolation"),
                                            "waypoints": traj.waypoints(), "timings_ms": getattr(traj, "timings", {})})
 

@@ -67,7 +67,8 @@ class CameraCalibrationRun:
     def __init__(self, rig, log=print, seed: int = 0):
         self.rig, self.log = rig, log
         self.cal_cfg = rig.cfg.calibration
-        self.detector = TagDetector(self.cal_cfg.tag_size_m)
+        self.detector = TagDetector(self.cal_cfg.tag_size_m,
+                                    sizes={self.cal_cfg.table_tag_id: self.cal_cfg.table_tag_size_m})
         self.mover = ArmMover(rig)
         self.rng = np.random.default_rng(seed)
         self.ik = DlsIk(rig.kin, max_iters=100)
@@ -135,10 +136,8 @@ class CameraCalibrationRun:
             raise CalibrationError(f"camera {cam.name!r}: the tag was seen in only {len(tool_poses)} of "
                                    f"{attempts} poses (need {max(4, n_poses // 2)}); is it mounted and in view?")
         T_base_camera, T_tool_tag = solve_eye_to_hand(tool_poses, tag_poses)
-        T_base_camera, T_tool_tag = refine_eye_to_hand(cam.intrinsics, tool_poses, dets, self.detector.tag_size,
-                                                       T_base_camera, T_tool_tag)
-        rms = reprojection_rms(cam.intrinsics, T_base_camera, [Tb @ T_tool_tag for Tb in tool_poses], dets,
-                               self.detector.tag_size)
+        T_base_camera, T_tool_tag = refine_eye_to_hand(cam.intrinsics, tool_poses, dets, T_base_camera, T_tool_tag)
+        rms = reprojection_rms(cam.intrinsics, T_base_camera, [Tb @ T_tool_tag for Tb in tool_poses], dets)
         return T_base_camera, T_tool_tag, len(tool_poses), rms
 
     def run(self, cameras=None, n_poses: int | None = None) -> RigCalibration:
@@ -186,7 +185,7 @@ class CameraCalibrationRun:
                 raise CalibrationError(f"camera {cam.name!r}: table tag {self.cal_cfg.table_tag_id} not in view")
             T_tag = np.asarray(cal.T_base_table_tag)
             T = floating_camera_pose(T_tag, d.T_camera_tag)
-            rms = reprojection_rms(cam.intrinsics, T, [T_tag], [d], self.detector.tag_size)
+            rms = reprojection_rms(cam.intrinsics, T, [T_tag], [d])
             cal.cameras[cam.name] = camera_entry(cam.name, cam.intrinsics, T, "floating", rms, 1)
             self.log(f"camera {cam.name}: floating, from the table tag: reprojection {rms:.2f} px")
         return cal

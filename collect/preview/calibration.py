@@ -82,7 +82,7 @@ def _pose_vec(T) -> np.ndarray:
     return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
 
 
-def refine_eye_to_hand(K, T_base_tool, detections: list[TagDetection], tag_size: float,
+def refine_eye_to_hand(K, T_base_tool, detections: list[TagDetection],
                        T_base_camera0: np.ndarray, T_tool_tag0: np.ndarray):
     """Joint least-squares refinement of (T_base_camera, T_tool_tag) on the tag corners' pixel
     reprojection error, from the closed-form hand-eye solution. The closed form weighs every
@@ -90,7 +90,7 @@ def refine_eye_to_hand(K, T_base_tool, detections: list[TagDetection], tag_size:
     so minimising the error where it is measured, in pixels, is what recovers millimetres."""
     from scipy.optimize import least_squares
 
-    corners = [d.corner_points_tag(tag_size) for d in detections]
+    corners = [d.corner_points_tag() for d in detections]
 
     def residuals(x):
         T_cam_base = inv(_pose_from(x[:6]))
@@ -107,14 +107,13 @@ def floating_camera_pose(T_base_tag: np.ndarray, T_camera_tag: np.ndarray) -> np
     return T_base_tag @ inv(T_camera_tag)
 
 
-def reprojection_rms(K, T_base_camera, T_base_tags: list[np.ndarray], detections: list[TagDetection],
-                     tag_size: float) -> float:
+def reprojection_rms(K, T_base_camera, T_base_tags: list[np.ndarray], detections: list[TagDetection]) -> float:
     """RMS pixel distance between the detected tag corners and the corners predicted by the
     calibration (the camera pose, and the tag pose each observation implies)."""
     errs = []
     T_cam_base = inv(T_base_camera)
     for T_base_tag, det in zip(T_base_tags, detections):
-        uv = project(K, T_cam_base @ T_base_tag, det.corner_points_tag(tag_size))
+        uv = project(K, T_cam_base @ T_base_tag, det.corner_points_tag())
         errs.append(np.sum((uv - det.corners_px) ** 2, axis=1))
     return float(np.sqrt(np.mean(np.concatenate(errs)))) if errs else float("nan")
 

@@ -40,23 +40,18 @@ def gl_setup() -> None:
         if not hasattr(np, "infty"):
             np.infty = np.inf  # pyrender 0.1.45 still uses it (shadows, scene bounds)
         if os.environ["PYOPENGL_PLATFORM"] == "osmesa":
-            import ctypes
+            import types
 
-            import OpenGL.contextdata as contextdata
             import pyrender.platforms.osmesa as osm
+            import pyrender.shader_program as sp
 
             osm.OSMesaPlatform.supports_framebuffers = lambda self: True
             # PyOpenGL's OSMesa context handle is a fresh pointer object on every call, so
             # pyrender's shader cache (keyed by it) missed every time and recompiled the shaders
-            # for every mesh of every frame (about 6 ms per mesh). Key by the address instead.
-            original = contextdata.getContext
-
-            def stable_context(context=None):
-                ctx = original(context)
-                value = ctypes.cast(ctx, ctypes.c_void_p).value if not isinstance(ctx, int) else ctx
-                return value if value is not None else ctx
-
-            contextdata.getContext = stable_context
+            # for every mesh of every frame (about 6 ms per mesh). Each renderer has its own cache
+            # (one context), so the key needs no context at all: pyrender's module alone gets a
+            # constant, and PyOpenGL's own per-context bookkeeping is left as it is.
+            sp.OpenGL = types.SimpleNamespace(contextdata=types.SimpleNamespace(getContext=lambda: 0))
         # pyrender draws into a 4x multisampled framebuffer and resolves it on every read; on a
         # software rasteriser that resolve costs more than drawing the robot. COLLECT_GL_SAMPLES sets the
         # sample count (0: no antialiasing, the default here; the overlay is blended anyway).

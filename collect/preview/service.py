@@ -75,11 +75,30 @@ def camera_poses(rig, log=print) -> dict[str, ViewPose]:
     return out
 
 
+def draw_path(img: np.ndarray, points_base: np.ndarray, T_base_camera: np.ndarray, K,
+              color=(255, 200, 60)) -> np.ndarray:
+    """A polyline of base-frame points (the planned tool path) projected into a camera image."""
+    from collect.preview.calibration import inv
+
+    T = inv(np.asarray(T_base_camera, float))
+    pc = points_base @ T[:3, :3].T + T[:3, 3]
+    front = pc[:, 2] > 0.05
+    if front.sum() < 2:
+        return img
+    uv = pc[front, :2] / pc[front, 2:3] * np.array([K.fx, K.fy]) + np.array([K.cx, K.cy])
+    out = img.copy()
+    pts = np.round(uv).astype(np.int32).reshape(-1, 1, 2)
+    cv2.polylines(out, [pts], False, color, 2, cv2.LINE_AA)
+    cv2.circle(out, tuple(pts[-1, 0]), 5, color, -1, cv2.LINE_AA)  # the goal
+    return out
+
+
 class PreviewService:
     def __init__(self, geometry, cameras: list, poses: dict[str, ViewPose], cfg, status: dict | None = None):
         self.geometry, self.cameras, self.poses, self.cfg = geometry, cameras, poses, cfg
         self.status = status if status is not None else {}
         self._state: tuple | None = None  # (mode, arm_q, ee_q)
+        self._path: np.ndarray | None = None  # the align plan's tool path (N, 3), base frame
         self._renderers: dict[str, RobotRenderer] = {}
         self._last_frame_count: dict[str, int] = {}
         self.stats = PreviewStats()
@@ -92,6 +111,10 @@ class PreviewService:
     # The loop's side: cheap, never blocks.
     def show(self, mode: str, arm_q, ee_q) -> None:
         self._state = (mode, np.array(arm_q, float), np.array(ee_q, float))
+
+    def set_path(self, points_base: np.ndarray | None) -> None:
+        """The planned tool path of the coming align, drawn over every view during ALIGN."""
+        self._path = None if points_base is None else np.asarray(points_base, float)
 
     def robot_visible(self, mode: str) -> bool:
         return mode in ("PREVIEW", "ALIGN") or (self.cfg.show_in_teleop and mode == "TELEOP")
@@ -123,6 +146,8 @@ class PreviewService:
                 t1 = time.perf_counter()
                 depth = frame.depth_m if self.cfg.occlusion else None
                 img = composite(img, rendered, depth, self.cfg.opacity, self.cfg.tint_rgb)
+                if mode == "ALIGN" and self._path is not None:
+                    img = draw_path(img, self._path, vp.T_base_camera, vp.K)
                 t2 = time.perf_counter()
                 self.stats.render_ms = (self.stats.render_ms + [(t1 - t0) * 1e3])[-100:]
                 self.stats.composite_ms = (self.stats.composite_ms + [(t2 - t1) * 1e3])[-100:]

@@ -55,18 +55,21 @@ class TagDetection:
     T_camera_tag: np.ndarray  # 4x4, pupil-apriltags' tag frame (z into the tag)
     corners_px: np.ndarray  # (4, 2), in the detector's order
     margin: float
+    size_m: float  # the black square's edge of this tag
 
-    def corner_points_tag(self, tag_size: float) -> np.ndarray:
+    def corner_points_tag(self) -> np.ndarray:
         """The 4 corners in the tag frame, in the same order as ``corners_px``."""
-        h = tag_size / 2
+        h = self.size_m / 2
         return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
 
 
 class TagDetector:
-    def __init__(self, tag_size_m: float, quad_decimate: float = 1.0, threads: int = 1):
+    def __init__(self, tag_size_m: float, quad_decimate: float = 1.0, threads: int = 1, sizes: dict | None = None):
+        """``sizes``: tag id -> size where a tag differs from ``tag_size_m`` (a bigger table tag)."""
         from pupil_apriltags import Detector
 
         self.tag_size = float(tag_size_m)
+        self.sizes = {int(k): float(v) for k, v in (sizes or {}).items()}
         self.detector = Detector(families=FAMILY, nthreads=threads, quad_decimate=quad_decimate,
                                  refine_edges=True)
 
@@ -78,19 +81,20 @@ class TagDetector:
 
         gray = rgb if rgb.ndim == 2 else cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY)
         dets = self.detector.detect(np.ascontiguousarray(gray), estimate_tag_pose=False)
-        h = self.tag_size / 2
-        # pupil's corner order, which is the order IPPE_SQUARE expects its object points in.
-        obj = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
         Km, dist = K.matrix(), np.asarray(K.distortion, float)
         out = []
         for d in dets:
+            size = self.sizes.get(int(d.tag_id), self.tag_size)
+            h = size / 2
+            # pupil's corner order, which is the order IPPE_SQUARE expects its object points in.
+            obj = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
             corners = np.asarray(d.corners, float)
             ok, rvec, tvec = cv2.solvePnP(obj, corners, Km, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
             if not ok:
                 continue
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], np.ravel(tvec)
-            out.append(TagDetection(int(d.tag_id), T, corners, float(d.decision_margin)))
+            out.append(TagDetection(int(d.tag_id), T, corners, float(d.decision_margin), size))
         return out
 
 

@@ -82,10 +82,10 @@ class SimWorld:
             T[:3, 3] = ob.position_m
             static.append(view.add_static(trimesh.creation.box(extents=ob.size_m), T,
                                           tuple(c / 255.0 for c in ob.color)))
-        side = self.calib.tag_size_m * CELLS / 8.0
         cal = self.calib
-        static.append(view.add_static(textured_quad(tag_image(cal.table_tag_id), side), self.T_base_table_tag()))
-        ee_tag = view.add_static(textured_quad(tag_image(cal.ee_tag_id), side))
+        static.append(view.add_static(textured_quad(tag_image(cal.table_tag_id), cal.table_tag_size_m * CELLS / 8.0),
+                                      self.T_base_table_tag()))
+        ee_tag = view.add_static(textured_quad(tag_image(cal.ee_tag_id), cal.tag_size_m * CELLS / 8.0))
         robot = view.add_posed([p.mesh for p in self.geometry.parts], ROBOT_GREY)
         return {"view": view, "static": static, "robot": robot, "ee_tag": ee_tag, "background": None}
 
