@@ -95,8 +95,19 @@ def record(
     except (ConfigError, OutputError) as exc:
         fail(str(exc))
     status: dict = {}
+    from collect.episode.questionnaire import AnswerError, record_questionnaire
+    from collect.preview.viewer import QUESTIONNAIRE_PAGE
+
+    def submit_questionnaire(body):  # the viewer page's questionnaire, stored in this session
+        try:
+            record_questionnaire(sess, body.get("answers", {}), task_cfg.name, via="viewer page")
+        except AnswerError as exc:
+            return 400, {"error": str(exc)}
+        return 200, {"ok": True}
+
     try:
-        the_rig.start_preview(status, lambda m: console.print(f"  {m}", highlight=False), viewer, viewer_port)
+        the_rig.start_preview(status, lambda m: console.print(f"  {m}", highlight=False), viewer, viewer_port,
+                              {"/questionnaire": submit_questionnaire}, {"/questionnaire": QUESTIONNAIRE_PAGE})
     except OSError as exc:
         the_rig.close()
         fail(f"viewer: cannot listen on {rig_cfg.preview.host}:{viewer_port or rig_cfg.preview.port} ({exc})")

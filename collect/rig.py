@@ -82,7 +82,8 @@ class Rig:
         for cam in self.cameras:
             cam.start()
 
-    def start_preview(self, status: dict, log=print, viewer: bool | None = None, port: int | None = None):
+    def start_preview(self, status: dict, log=print, viewer: bool | None = None, port: int | None = None,
+                      extra_routes: dict | None = None, pages: dict | None = None):
         """The preview thread over the cameras, and the viewer page with its pedal buttons."""
         from collect.preview.service import PreviewService, camera_poses
 
@@ -94,7 +95,7 @@ class Rig:
             from collect.preview.viewer import start_viewer
 
             self.viewer, web = start_viewer(status, self.preview, self.clock, pc.host,
-                                            pc.port if port is None else port, log)
+                                            pc.port if port is None else port, log, extra_routes, pages)
             self.pedal.pedals.append(web)
             self.pedal.description += f"; {web.description}"
 

@@ -7,6 +7,7 @@ import re
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 
 import pytest
@@ -59,6 +60,18 @@ def test_viewer_page_buttons_drive_the_pedal(tmp_path):
         time.sleep(1.0)
         browser.mouse("mouseReleased", x, y)
         browser.wait_for(f"{mode} === 'TELEOP'", 30)  # aligned, then teleop again
+        # The questionnaire on the viewer page: an answer outside 1-5 is refused, a full one stored.
+        bad = urllib.request.Request(url + "questionnaire", method="POST", headers={"Content-Type": "application/json"},
+                                     data=json.dumps({"answers": {"mental_demand": 7}}).encode())
+        try:
+            urllib.request.urlopen(bad, timeout=10)
+            raise AssertionError("a bad questionnaire was accepted")
+        except urllib.error.HTTPError as e:
+            assert e.code == 400
+        good = dict(zip(["mental_demand", "physical_demand", "frustration", "effort", "perceived_success"], [2, 3, 1, 2, 5]))
+        ok = urllib.request.Request(url + "questionnaire", method="POST", headers={"Content-Type": "application/json"},
+                                    data=json.dumps({"answers": good}).encode())
+        assert urllib.request.urlopen(ok, timeout=10).status == 200
         x, y = browser.center_of("success")
         browser.mouse("mouseMoved", x, y)
         browser.mouse("mousePressed", x, y)
@@ -81,3 +94,6 @@ def test_viewer_page_buttons_drive_the_pedal(tmp_path):
     assert [(p["switch"], p["pressed"]) for p in pedal][:2] == [(0, True), (0, False)]
     assert any(m["mode"] == "PREVIEW" for m in ep.modes), ep.modes
     assert ep.metadata["loop"]["preview"]["composited"] > 0
+    (manifest,) = list(tmp_path.glob("*/session.json"))
+    q = json.loads(manifest.read_text())["questionnaires"]
+    assert len(q) == 1 and q[0]["answers"]["perceived_success"] == 5 and q[0]["via"] == "viewer page"

@@ -182,15 +182,15 @@ class Viewer:
         self.server.server_close()
 
 
-def start_viewer(status: dict, preview, clock, host: str, port: int, log=print):
+def start_viewer(status: dict, preview, clock, host: str, port: int, log=print, extra_routes=None, pages=None):
     """The viewer on host:port; a busy port falls back to a free one (and says so)."""
     pedal = WebPedal(clock)
     try:
-        viewer = Viewer(status, preview, pedal, host, port)
+        viewer = Viewer(status, preview, pedal, host, port, extra_routes, pages)
     except OSError as exc:
         if port == 0:
             raise
-        viewer = Viewer(status, preview, pedal, host, 0)
+        viewer = Viewer(status, preview, pedal, host, 0, extra_routes, pages)
         log(f"note: port {port} is busy ({exc.strerror}); the viewer took port {viewer.port}")
     pedal.description = f"web page {viewer.url}"
     return viewer.start(), pedal
