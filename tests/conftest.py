@@ -18,6 +18,18 @@ def run_cli(*args, timeout=300, **kw):
                           text=True, timeout=timeout, cwd=ROOT, env=env, **kw)
 
 
+def wait_until(pred, timeout=3.0) -> bool:
+    """Poll a condition that another thread (or process) makes true; False on timeout."""
+    import time
+
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.005)
+    return False
+
+
 class FakeClock:
     """A clock the test advances by hand."""
 

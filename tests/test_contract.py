@@ -7,7 +7,8 @@ import pytest
 from conftest import FakeClock
 from collect.robots.models import LEAP_LOWER, LEAP_UPPER, ArmKinematics
 from collect.robots.sim import SimArm, SimEndEffector
-from test_drivers import HOME, FakeInputDevice, FakeRealSense, FakeXArmAPI, _wait
+from conftest import wait_until
+from test_drivers import HOME, FakeInputDevice, FakeRealSense, FakeXArmAPI
 from dxl_emulator import DxlBus
 
 
@@ -141,7 +142,7 @@ def test_camera_contract(make, tmp_path):
         assert cam.latest is f and cam.frames == 1
         got = []
         cam.start(lambda fr: got.append(fr) or True)
-        assert _wait(lambda: len(got) >= 2)
+        assert wait_until(lambda: len(got) >= 2)
         cam.stop()
         assert cam.delivered >= 2
     finally:
@@ -170,7 +171,7 @@ def test_pedal_contract(make):
         p = EvdevPedal(dev, ("KEY_A", "KEY_B", "KEY_C"), clock)
         dev.push(evdev.ecodes.KEY_A, 1)
         dev.push(evdev.ecodes.KEY_A, 0)
-        assert _wait(lambda: p._q.qsize() >= 2)
+        assert wait_until(lambda: p._q.qsize() >= 2)
     try:
         events = p.poll()
         assert [(e.switch, e.pressed) for e in events] == [(0, True), (0, False)]

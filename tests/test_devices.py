@@ -5,7 +5,6 @@ import dataclasses
 import json
 import os
 import socket
-import time
 
 import numpy as np
 import pytest
@@ -16,7 +15,7 @@ from scipy.spatial.transform import Rotation
 from collect.devices import udcap
 from collect.devices.body import RebocapSource, VmcSource, amass_replay, mcap_replay
 from collect.teleop.skeleton import JOINT_INDEX
-from conftest import FakeClock
+from conftest import FakeClock, wait_until
 
 
 def _send(port, data):
@@ -24,13 +23,6 @@ def _send(port, data):
         s.sendto(data, ("127.0.0.1", port))
 
 
-def _wait(pred, timeout=2.0):
-    end = time.time() + timeout
-    while time.time() < end:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return False
 
 
 GOOD = np.concatenate([np.linspace(-30, 90, 24), [1.0, 0.0, 0.0, 0.0]])
@@ -56,14 +48,14 @@ def test_udcap_good_packet_then_fuzz_on_a_real_socket():
     try:
         assert src.latest() is None
         _send(src.port, udcap.encode(GOOD, "right"))
-        assert _wait(lambda: src.latest() is not None)
+        assert wait_until(lambda: src.latest() is not None)
         frame = src.latest()
         assert np.allclose(frame.values_deg, GOOD) and frame.side == "right"
         # The left hand's packet does not feed the right hand.
         _send(src.port, udcap.encode(GOOD * 0.5, "left"))
         for data in FUZZ_UDCAP:
             _send(src.port, data)
-        assert _wait(lambda: src.stats.packets == 2 + len(FUZZ_UDCAP))
+        assert wait_until(lambda: src.stats.packets == 2 + len(FUZZ_UDCAP))
         assert src.stats.frames == 1
         assert src.stats.malformed == 1 + len(FUZZ_UDCAP)
         assert np.allclose(src.latest().values_deg, GOOD)  # nothing bad was passed on
@@ -106,7 +98,7 @@ def test_vmc_bones_map_to_smplx_joints_with_mirrored_axes():
     try:
         q_unity = Rotation.from_euler("xyz", [20, 30, 40], degrees=True).as_quat()
         _send(src.port, _vmc([("RightLowerArm", (0, 0, 0), q_unity)], root=(0.1, 0.9, 0.2, 0, 0, 0, 1)))
-        assert _wait(lambda: src.latest() is not None)
+        assert wait_until(lambda: src.latest() is not None)
         f = src.latest()
         expect = Rotation.from_quat([q_unity[0], -q_unity[1], -q_unity[2], q_unity[3]]).as_rotvec()
         assert np.allclose(f.local_rotvec[JOINT_INDEX["right_elbow"]], expect, atol=1e-6)
@@ -120,7 +112,7 @@ def test_vmc_bones_map_to_smplx_joints_with_mirrored_axes():
         fuzz.append(b.build().dgram)  # too few arguments
         for data in fuzz:
             _send(src.port, data)
-        assert _wait(lambda: src.stats.packets == 1 + len(fuzz))
+        assert wait_until(lambda: src.stats.packets == 1 + len(fuzz))
         assert src.stats.frames == 1 and src.stats.malformed == len(fuzz)
         assert np.allclose(src.latest().local_rotvec[JOINT_INDEX["right_wrist"]], 0)
     finally:
@@ -233,7 +225,7 @@ def test_stalled_glove_stream_holds_the_robot():
             if send:
                 n = rig.hand.stats.frames
                 _send(port, udcap.encode(GOOD))
-                assert _wait(lambda: rig.hand.stats.frames > n)
+                assert wait_until(lambda: rig.hand.stats.frames > n)
             clock.advance(10_000_000)
             before = rig.arm.commands_received
             loop.step(clock.now_ns())

@@ -7,18 +7,12 @@ import time
 import numpy as np
 import pytest
 
+from conftest import wait_until
 from dxl_emulator import SYNC_WRITE, DxlBus
 from collect.robots.leap_dynamixel import DynamixelError, LeapDynamixel, to_ticks
 from collect.robots.models import LEAP_LOWER, LEAP_UPPER
 
 
-def _wait(pred, timeout=3.0):
-    t = time.monotonic() + timeout
-    while time.monotonic() < t:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return False
 
 
 @pytest.fixture
@@ -51,7 +45,7 @@ def test_leap_goal_positions_offset_by_pi_in_name_order_and_clipped(bus):
         q = np.linspace(-2.0, 3.0, 16)  # some beyond the limits
         sent = hand.send_q(q)
         clipped = np.clip(q, LEAP_LOWER, LEAP_UPPER)
-        assert _wait(lambda: bus.value(15, 116, 4) != 0)  # the bus emulator has taken the sync write
+        assert wait_until(lambda: bus.value(15, 116, 4) != 0)  # the bus emulator has taken the sync write
         for i in range(16):  # motor id i gets joint '<i>'
             assert bus.value(i, 116, 4) == round((clipped[i] + math.pi) * 4096 / (2 * math.pi))
         assert np.allclose(sent, clipped, atol=2 * math.pi / 4096)
@@ -69,7 +63,7 @@ def test_leap_retries_corrupt_replies_then_holds_and_marks(bus):
     hand.connect()
     try:
         good = hand.send_q(np.full(16, 0.3))
-        assert _wait(lambda: bus.value(15, 116, 4) != 0)
+        assert wait_until(lambda: bus.value(15, 116, 4) != 0)
         bus.corrupt_next = 2  # two bad CRCs: retried, no fault
         assert np.allclose(hand.read_q(), good, atol=1e-3) and hand.fault == "" and hand.comm_errors >= 1
         bus.drop_next = 10_000  # the bus goes silent: timeouts
@@ -250,7 +244,7 @@ def test_xarm_clips_velocity_limits_10mm_and_rate(xarm):
     beyond[2] = 5.0
     clock.advance(10_000_000)
     assert d.send_q(beyond)[2] <= d.upper[2] + 1e-9
-    assert _wait(lambda: len(api.servo_commands()) >= 1)
+    assert wait_until(lambda: len(api.servo_commands()) >= 1)
 
 
 def test_xarm_blocking_sdk_call_never_blocks_the_loop_newest_command_wins(xarm):
@@ -258,14 +252,14 @@ def test_xarm_blocking_sdk_call_never_blocks_the_loop_newest_command_wins(xarm):
     api.block.clear()  # the next set_servo_angle_j blocks (SDK issue 154)
     clock.advance(10_000_000)
     first = d.send_q(HOME + 0.01)
-    assert _wait(api.in_call.is_set)
+    assert wait_until(api.in_call.is_set)
     returned = []
     for k in range(5):  # the loop keeps going while the SDK call is stuck
         clock.advance(10_000_000)
         returned.append(d.send_q(HOME + 0.01 * (k + 2)))
     assert api.in_call.is_set() and len(returned) == 5  # all returned while the call was blocked
     api.block.set()
-    assert _wait(lambda: len(api.servo_commands()) >= 2)
+    assert wait_until(lambda: len(api.servo_commands()) >= 2)
     time.sleep(0.05)
     cmds = api.servo_commands()
     assert np.allclose(cmds[0], first) and np.allclose(cmds[-1], returned[-1]) and len(cmds) == 2
@@ -286,7 +280,7 @@ def test_xarm_error_callback_stops_streaming_and_recovery(xarm):
     assert d.fault == ""
     clock.advance(10_000_000)
     d.send_q(HOME + 0.01)
-    assert _wait(lambda: len(api.servo_commands()) == n + 1)
+    assert wait_until(lambda: len(api.servo_commands()) == n + 1)
 
 
 def test_xarm_emergency_stop_and_bad_return_code(xarm):
@@ -294,7 +288,7 @@ def test_xarm_emergency_stop_and_bad_return_code(xarm):
     api.servo_return = -9
     clock.advance(10_000_000)
     d.send_q(HOME + 0.01)
-    assert _wait(lambda: d.fault != "")
+    assert wait_until(lambda: d.fault != "")
     assert "-9" in d.fault and "emergency stop" in d.fault
     d.recover()
     api.servo_return = 0
@@ -384,7 +378,7 @@ def test_evdev_pedal_maps_keys_to_switches_ignores_repeats():
         for code, value in ((K.KEY_A, 1), (K.KEY_A, 2), (K.KEY_A, 2), (K.KEY_A, 0), (K.KEY_B, 1), (K.KEY_B, 0),
                             (K.KEY_Z, 1)):
             dev.push(code, value)
-        assert _wait(lambda: pedal._q.qsize() >= 4)
+        assert wait_until(lambda: pedal._q.qsize() >= 4)
         events = pedal.poll()
         assert [(e.switch, e.pressed) for e in events] == [(0, True), (0, False), (1, True), (1, False)]
     finally:
@@ -430,7 +424,7 @@ def test_evdev_pedal_on_a_virtual_input_device():
             ui.write(K.EV_KEY, K.KEY_B, 1)
             ui.write(K.EV_KEY, K.KEY_B, 0)
             ui.syn()
-            assert _wait(lambda: pedal._q.qsize() >= 2)
+            assert wait_until(lambda: pedal._q.qsize() >= 2)
             assert [(e.switch, e.pressed) for e in pedal.poll()] == [(1, True), (1, False)]
         finally:
             pedal.close()

@@ -15,7 +15,7 @@ from collect.messages import CameraIntrinsics, CameraFrame
 from collect.preview.calibration import (CalibrationError, RigCalibration, calibration_path, camera_entry, inv,
                                          new_calibration, pose_error, solve_eye_to_hand)
 from collect.preview.composite import composite, iou, layout, visible_mask
-from collect.preview.render import Rendered, RobotRenderer
+from collect.preview.render import RobotRenderer
 from collect.preview.tags import TagDetector, tag_image, tag_svg
 from collect.rig import robot_geometry
 from collect.sim.scene import SimWorld, intrinsics_of, look_at

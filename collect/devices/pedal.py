@@ -120,16 +120,35 @@ class ScriptedPedal:
         pass
 
 
-class TerminalKeys:
+class QueuedPedal:
+    """A pedal whose events arrive from another thread (keys, a web page, an input device) into
+    a queue that ``poll`` drains."""
+
+    def __init__(self):
+        self._q: queue.SimpleQueue[PedalEvent] = queue.SimpleQueue()
+
+    def poll(self) -> list[PedalEvent]:
+        out = []
+        while True:
+            try:
+                out.append(self._q.get_nowait())
+            except queue.Empty:
+                return out
+
+    def close(self) -> None:
+        pass
+
+
+class TerminalKeys(QueuedPedal):
     """Terminal keys as a pedal: space toggles the preview switch, s / f mark success / failure,
     x discards the last episode, q stops the session. Only live when stdin is a terminal."""
 
     KEYS = {"s": SUCCESS, "f": FAILURE, "x": DISCARD, "q": STOP}
 
     def __init__(self, clock, stream=None):
+        super().__init__()
         self.clock = clock
         self.stream = stream if stream is not None else sys.stdin
-        self._q: queue.SimpleQueue[PedalEvent] = queue.SimpleQueue()
         self._down = False
         self._stop = threading.Event()
         self._old_attrs = None
@@ -173,13 +192,6 @@ class TerminalKeys:
             self._q.put(PedalEvent(t, sw, True))
             self._q.put(PedalEvent(t, sw, False))
 
-    def poll(self) -> list[PedalEvent]:
-        out = []
-        while True:
-            try:
-                out.append(self._q.get_nowait())
-            except queue.Empty:
-                return out
 
     def close(self) -> None:
         self._stop.set()
@@ -239,7 +251,7 @@ def find_evdev_device(spec: str, evdev_module=None):
     raise PedalDeviceError(f"no input device {spec}; present: {', '.join(seen) or 'none readable'}")
 
 
-class EvdevPedal:
+class EvdevPedal(QueuedPedal):
     """A USB foot pedal read with evdev (it enumerates as a keyboard): each configured key is a
     switch (press / release; key repeats ignored). ``grab`` keeps its keys from other programs."""
 
@@ -247,6 +259,7 @@ class EvdevPedal:
         evdev = evdev_module
         if evdev is None:
             import evdev
+        super().__init__()
         self.evdev, self.dev, self.clock = evdev, device, clock
         self.codes = {}
         for switch, name in enumerate(keys):
@@ -254,7 +267,6 @@ class EvdevPedal:
             if code is None:
                 raise PedalDeviceError(f"pedal.keys: {name!r} is not an evdev key name (e.g. KEY_B)")
             self.codes[code] = switch
-        self._q: queue.SimpleQueue[PedalEvent] = queue.SimpleQueue()
         self._stop = threading.Event()
         self.grabbed = False
         if grab:
@@ -282,13 +294,6 @@ class EvdevPedal:
                 if e.type == ev_key and e.code in self.codes and e.value in (0, 1):  # 2 = auto-repeat
                     self._q.put(PedalEvent(self.clock.now_ns(), self.codes[e.code], e.value == 1))
 
-    def poll(self) -> list[PedalEvent]:
-        out = []
-        while True:
-            try:
-                out.append(self._q.get_nowait())
-            except queue.Empty:
-                return out
 
     def close(self) -> None:
         self._stop.set()

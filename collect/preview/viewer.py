@@ -14,12 +14,11 @@ headset's browser can open it. It binds to 127.0.0.1 unless the rig config names
 from __future__ import annotations
 
 import json
-import queue
 import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
-from collect.devices.pedal import DISCARD, FAILURE, PREVIEW, STOP, SUCCESS
+from collect.devices.pedal import DISCARD, FAILURE, PREVIEW, STOP, SUCCESS, QueuedPedal
 from collect.messages import PedalEvent
 
 PAGE = Path(__file__).resolve().parent / "static" / "viewer.html"
@@ -27,12 +26,12 @@ QUESTIONNAIRE_PAGE = Path(__file__).resolve().parent / "static" / "questionnaire
 SWITCHES = {PREVIEW, SUCCESS, FAILURE, DISCARD, STOP}
 
 
-class WebPedal:
+class WebPedal(QueuedPedal):
     """Pedal events from the viewer page, merged with the other pedal paths."""
 
     def __init__(self, clock, url: str = ""):
+        super().__init__()
         self.clock = clock
-        self._q: queue.SimpleQueue[PedalEvent] = queue.SimpleQueue()
         self.description = f"web page {url}" if url else "web page"
         self.received = 0
 
@@ -41,17 +40,6 @@ class WebPedal:
             raise ValueError(f"switch {switch}: expected one of {sorted(SWITCHES)}")
         self.received += 1
         self._q.put(PedalEvent(self.clock.now_ns(), int(switch), bool(pressed)))
-
-    def poll(self) -> list[PedalEvent]:
-        out = []
-        while True:
-            try:
-                out.append(self._q.get_nowait())
-            except queue.Empty:
-                return out
-
-    def close(self) -> None:
-        pass
 
 
 class Viewer:
