@@ -87,10 +87,28 @@ class Rig:
         """The preview thread over the cameras, and the viewer page with its pedal buttons."""
         from collect.preview.service import PreviewService, camera_poses
 
+        from collect.sim.scene import RobotRenderProcess
+
         pc = self.cfg.preview
         if pc.enabled and self.cameras:
-            self.preview = PreviewService(self.geometry, self.cameras, camera_poses(self, log), pc, status)
-            self.preview.start()
+            poses = camera_poses(self, log)
+            # The virtual robot renders in child processes: no GL in the control loop's process
+            # (see the closing note on the heap corruption seen with in-process GL + toppra).
+            procs = {}
+            try:
+                for name, vp in poses.items():
+                    procs[name] = RobotRenderProcess(self.cfg, vp.K.width, vp.K.height,
+                                                     tuple(c / 255 for c in pc.tint_rgb))
+                for p in procs.values():
+                    p.wait_ready()
+            except RuntimeError as exc:
+                for p in procs.values():
+                    p.close()
+                log(f"warning: the preview renderer did not start ({exc}); no virtual robot this session")
+                procs = None
+            if procs is not None:
+                self.preview = PreviewService(self.geometry, self.cameras, poses, pc, status, procs)
+                self.preview.start()
         if pc.viewer if viewer is None else viewer:
             from collect.preview.viewer import start_viewer
 

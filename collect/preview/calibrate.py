@@ -195,7 +195,7 @@ def sim_overlay_iou(rig, cal: RigCalibration, arm_qs, ee_q=None) -> dict[str, fl
     """Sim closure: the preview's virtual robot, drawn with the calibrated camera poses, against the
     'real' robot's silhouette drawn with the true poses, at the same q. The worst IoU per view."""
     from collect.preview.composite import iou
-    from collect.preview.render import RobotRenderer
+    from collect.sim.scene import RobotRenderProcess
 
     ee_q = rig.ee.read_q() if ee_q is None else ee_q
     out = {}
@@ -204,7 +204,7 @@ def sim_overlay_iou(rig, cal: RigCalibration, arm_qs, ee_q=None) -> dict[str, fl
         if c is None or cam.T_base_camera is None:
             continue
         K = cam.intrinsics
-        r = RobotRenderer(rig.geometry, K.width, K.height)
+        r = RobotRenderProcess(rig.cfg, K.width, K.height, (0.35, 0.8, 1.0))  # GL out of this process
         try:
             vals = [iou(r.render(q, ee_q, c.pose, K).mask, r.render(q, ee_q, cam.T_base_camera, K).mask)
                     for q in arm_qs]

@@ -94,12 +94,15 @@ def draw_path(img: np.ndarray, points_base: np.ndarray, T_base_camera: np.ndarra
 
 
 class PreviewService:
-    def __init__(self, geometry, cameras: list, poses: dict[str, ViewPose], cfg, status: dict | None = None):
+    def __init__(self, geometry, cameras: list, poses: dict[str, ViewPose], cfg, status: dict | None = None,
+                 renderers: dict | None = None):
+        """``renderers``: camera name -> a renderer made beforehand (e.g. RobotRenderProcess, so the
+        GL work runs out of this process); without one, a RobotRenderer is made in the thread."""
         self.geometry, self.cameras, self.poses, self.cfg = geometry, cameras, poses, cfg
         self.status = status if status is not None else {}
         self._state: tuple | None = None  # (mode, arm_q, ee_q)
         self._path: np.ndarray | None = None  # the align plan's tool path (N, 3), base frame
-        self._renderers: dict[str, RobotRenderer] = {}
+        self._renderers: dict = dict(renderers or {})
         self._last_frame_count: dict[str, int] = {}
         self.stats = PreviewStats()
         self.latest_jpeg: bytes | None = None

@@ -54,7 +54,10 @@ class SimWorld:
     of these per camera in a child process (see there why)."""
 
     def __init__(self, geometry: RobotGeometry, objects: tuple[SceneObject, ...], calib: CalibrationConfig,
-                 table_top_m: float = 0.0, table_xy_m=(-0.3, -0.8, 1.0, 0.8)):
+                 table_top_m: float = 0.0, table_xy_m=(-0.3, -0.8, 1.0, 0.8), robot_only_color=None):
+        """``robot_only_color``: draw nothing but the robot, in that color (the preview's virtual
+        robot, rendered out of the control process)."""
+        self.robot_only_color = robot_only_color
         self.geometry, self.objects = geometry, objects
         self.calib = calib
         self.table_top_m, self.table_xy_m = table_top_m, table_xy_m
@@ -71,6 +74,9 @@ class SimWorld:
         import trimesh
 
         view = ViewRenderer(width, height)
+        if self.robot_only_color is not None:
+            robot = view.add_posed([p.mesh for p in self.geometry.parts], self.robot_only_color)
+            return {"view": view, "static": [], "robot": robot, "ee_tag": None, "background": None}
         static = []
         x0, y0, x1, y1 = self.table_xy_m
         table = trimesh.creation.box(extents=(x1 - x0, y1 - y0, 0.04))
@@ -104,6 +110,9 @@ class SimWorld:
         if e is None:
             e = self._views[k] = self._build_view(K.width, K.height)
         view, robot, ee_tag = e["view"], e["robot"], e["ee_tag"]
+        if self.robot_only_color is not None:
+            view.set_camera(T_base_camera, K)
+            return view.render([(robot, self.geometry.poses(arm_q, ee_q))])
         cam_key = (np.asarray(T_base_camera, float).tobytes(), K)
         if e["background"] is None or e["background"][0] != cam_key:
             view.set_camera(T_base_camera, K)
@@ -157,7 +166,8 @@ def _attach(name: str):
     return shm
 
 
-def _serve_world(conn, rig_cfg, objects, width: int, height: int, color_name: str, depth_name: str):
+def _serve_world(conn, rig_cfg, objects, width: int, height: int, color_name: str, depth_name: str,
+                 robot_only_color=None):
     """Child process: build the world, then render on request into the shared buffers."""
     from collect.rig import robot_geometry
 
@@ -167,7 +177,7 @@ def _serve_world(conn, rig_cfg, objects, width: int, height: int, color_name: st
     world = None
     try:
         world = SimWorld(robot_geometry(rig_cfg), objects, rig_cfg.calibration, rig_cfg.table_top_m,
-                         rig_cfg.table_xy_m)
+                         rig_cfg.table_xy_m, robot_only_color)
         conn.send("ready")
         while True:
             try:
@@ -207,7 +217,7 @@ class WorldProcess:
     shared memory, and the thread waits for it without holding the GIL.
     """
 
-    def __init__(self, rig_cfg, objects, width: int, height: int, timeout_s: float = 60.0):
+    def __init__(self, rig_cfg, objects, width: int, height: int, timeout_s: float = 60.0, robot_only_color=None):
         import socket
         import subprocess
         import sys
@@ -225,7 +235,7 @@ class WorldProcess:
                                      pass_fds=[theirs.fileno()])
         theirs.close()
         self.conn = Connection(mine.detach())
-        self.conn.send((rig_cfg, objects, width, height, self._color.name, self._depth.name))
+        self.conn.send((rig_cfg, objects, width, height, self._color.name, self._depth.name, robot_only_color))
         self._lock = threading.Lock()
         self.timeout_s = timeout_s
         self._ready = False
@@ -274,6 +284,25 @@ class WorldProcess:
                 shm.unlink()
             except FileNotFoundError:
                 pass
+
+
+class RobotRenderProcess:
+    """The preview's virtual robot for one camera, rendered in a child process (the same machinery
+    as a sim camera's, robot only): no GL in the control loop's process. The parent's side has
+    RobotRenderer's interface."""
+
+    def __init__(self, rig_cfg, width: int, height: int, color):
+        self.proc = WorldProcess(rig_cfg, (), width, height, robot_only_color=tuple(color))
+
+    def wait_ready(self) -> None:
+        self.proc.wait_ready()
+
+    def render(self, arm_q, ee_q, T_base_camera, K) -> Rendered:
+        self.proc.wait_ready()
+        return self.proc.render(T_base_camera, K, arm_q, ee_q)
+
+    def close(self) -> None:
+        self.proc.close()
 
 
 class WorldProcesses:
