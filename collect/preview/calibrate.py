@@ -18,9 +18,8 @@ from scipy.spatial.transform import Rotation
 
 from collect.preview.calibration import (CalibrationError, RigCalibration, camera_entry, floating_camera_pose,
                                          inv, mean_pose, new_calibration, refine_eye_to_hand, reprojection_rms,
-                                         solve_eye_to_hand)
+                                         solve_eye_to_hand, tool_tag_pose)
 from collect.preview.tags import TagDetector
-from collect.sim.scene import rpy_matrix
 from collect.teleop.ik import DlsIk
 
 
@@ -78,10 +77,7 @@ class CameraCalibrationRun:
                                       rig.cfg.table_xy_m)
         cfg_cams = {c.name: c for c in rig.cfg.cameras}
         self.cam_cfg = cfg_cams
-        T = np.eye(4)
-        T[:3, :3] = rpy_matrix(self.cal_cfg.ee_tag_rpy_deg)
-        T[:3, 3] = self.cal_cfg.ee_tag_offset_m
-        self.T_tool_tag_guess = T
+        self.T_tool_tag_guess = tool_tag_pose(self.cal_cfg)
         self.samples: dict[str, list] = {}
 
     def _detect(self, cam, tag_id):

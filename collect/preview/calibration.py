@@ -56,6 +56,15 @@ def mean_pose(Ts: list[np.ndarray]) -> np.ndarray:
     return T
 
 
+def tool_tag_pose(calib) -> np.ndarray:
+    """Where the config says the bracket holds the end-effector tag, in the tool frame (the sim
+    rig mounts it exactly there; a real rig's is a guess that aims the calibration poses)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", calib.ee_tag_rpy_deg, degrees=True).as_matrix()
+    T[:3, 3] = calib.ee_tag_offset_m
+    return T
+
+
 def solve_eye_to_hand(T_base_tool: list[np.ndarray], T_camera_tag: list[np.ndarray]):
     """T_base_camera and T_tool_tag from paired robot poses and tag detections (>= 3, varied)."""
     import cv2

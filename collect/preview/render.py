@@ -63,12 +63,6 @@ def gl_setup() -> None:
         _GL_READY = True
 
 
-def _se3_to_matrix(m) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = m.rotation, m.translation
-    return T
-
-
 def shape_mesh(geom_obj, sections: int = 20):
     """A trimesh for one pinocchio GeometryObject: coal primitives, or the mesh file it names."""
     import coal
@@ -119,7 +113,7 @@ class RobotGeometry:
         self.arm_geom = pin.buildGeomFromUrdfString(kin.model, arm_urdf or xarm6_urdf(), gtype)
         self.parts: list[Part] = []
         for g in self.arm_geom.geometryObjects:
-            self.parts.append(Part("arm", g.parentJoint, _se3_to_matrix(g.placement), shape_mesh(g)))
+            self.parts.append(Part("arm", g.parentJoint, g.placement.homogeneous, shape_mesh(g)))
         self.hand_geom = None
         if hand_model is not None:
             self.hand_data = hand_model.model.createData()
@@ -128,7 +122,7 @@ class RobotGeometry:
                 self.hand_geom = pin.buildGeomFromUrdf(hand_model.model, str(hand_urdf_path), pin.GeometryType.VISUAL,
                                                        package_dirs=[str(Path(hand_urdf_path).parent)])
             for g in self.hand_geom.geometryObjects:
-                self.parts.append(Part("hand", g.parentJoint, _se3_to_matrix(g.placement), shape_mesh(g)))
+                self.parts.append(Part("hand", g.parentJoint, g.placement.homogeneous, shape_mesh(g)))
         else:  # a gripper or vacuum tool: its bounding box below the flange
             import trimesh
 
@@ -144,13 +138,13 @@ class RobotGeometry:
         kin = self.kin
         pin.forwardKinematics(kin.model, self.arm_data, np.asarray(arm_q, float))
         pin.updateFramePlacement(kin.model, self.arm_data, kin.ee_frame_id)
-        arm_joint = [_se3_to_matrix(m) for m in self.arm_data.oMi]
-        T_tool = _se3_to_matrix(self.arm_data.oMf[kin.ee_frame_id])
+        arm_joint = [m.homogeneous for m in self.arm_data.oMi]
+        T_tool = self.arm_data.oMf[kin.ee_frame_id].homogeneous
         hand_joint = None
         if self.hand is not None:
             q = self.hand.to_pin(np.asarray(ee_q if ee_q is not None else np.zeros(16), float))
             pin.forwardKinematics(self.hand.model, self.hand_data, q)
-            hand_joint = [T_tool @ _se3_to_matrix(m) for m in self.hand_data.oMi]
+            hand_joint = [T_tool @ m.homogeneous for m in self.hand_data.oMi]
         out = []
         for p in self.parts:
             base = arm_joint[p.joint] if p.owner == "arm" else hand_joint[p.joint]

@@ -79,13 +79,14 @@ def draw_path(img: np.ndarray, points_base: np.ndarray, T_base_camera: np.ndarra
               color=(255, 200, 60)) -> np.ndarray:
     """A polyline of base-frame points (the planned tool path) projected into a camera image."""
     from collect.preview.calibration import inv
+    from collect.preview.tags import project
 
     T = inv(np.asarray(T_base_camera, float))
     pc = points_base @ T[:3, :3].T + T[:3, 3]
     front = pc[:, 2] > 0.05
     if front.sum() < 2:
         return img
-    uv = pc[front, :2] / pc[front, 2:3] * np.array([K.fx, K.fy]) + np.array([K.cx, K.cy])
+    uv = project(K, np.eye(4), pc[front])
     out = img.copy()
     pts = np.round(uv).astype(np.int32).reshape(-1, 1, 2)
     cv2.polylines(out, [pts], False, color, 2, cv2.LINE_AA)

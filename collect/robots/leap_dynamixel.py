@@ -118,7 +118,6 @@ class LeapDynamixel:
             raise DynamixelError(f"{self.port_name}: the first state read failed ({self.last_error})")
 
     def _read_bus(self) -> np.ndarray | None:
-        sdk = self.sdk
         for _ in range(self.retries + 1):
             result = self.sync_read.txRxPacket()
             if not self._check("sync read", result):
@@ -136,7 +135,6 @@ class LeapDynamixel:
             self.velocity = vel * VELOCITY_UNIT_RAD_S
             self.current_ma = cur.astype(float)
             return from_ticks(pos)
-        del sdk
         return None
 
     def read_q(self) -> np.ndarray:

@@ -14,6 +14,7 @@ import numpy as np
 
 from collect.config import CameraConfig, CalibrationConfig, SceneObject
 from collect.messages import CameraIntrinsics
+from collect.preview.calibration import tool_tag_pose
 from collect.preview.render import Rendered, RobotGeometry, ViewRenderer, textured_quad
 from collect.preview.tags import CELLS, tag_image
 
@@ -140,13 +141,6 @@ class SimWorld:
         for e in self._views.values():
             e["view"].close()
         self._views.clear()
-
-
-def tool_tag_pose(calib: CalibrationConfig) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = rpy_matrix(calib.ee_tag_rpy_deg)
-    T[:3, 3] = calib.ee_tag_offset_m
-    return T
 
 
 def table_tag_pose(calib: CalibrationConfig, table_top_m: float) -> np.ndarray:
