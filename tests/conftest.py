@@ -30,6 +30,26 @@ def wait_until(pred, timeout=3.0) -> bool:
     return False
 
 
+def in_own_process(test):
+    """Run a test that renders with GL in this process in a fresh pytest process instead.
+
+    In-process OSMesa together with toppra (which other tests run) corrupted the heap of a shared
+    test process (see the closing note); alone in its own process the test is safe. The test
+    takes no fixtures (they would be set up in the parent)."""
+    import functools
+
+    @functools.wraps(test)
+    def run():
+        if os.environ.get("COLLECT_TEST_CHILD") == test.__name__:
+            return test()
+        path = sys.modules[test.__module__].__file__
+        env = {**os.environ, "COLLECT_TEST_CHILD": test.__name__}
+        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", f"{path}::{test.__name__}"],
+                           capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
+        assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
+    return run
+
+
 class FakeClock:
     """A clock the test advances by hand."""
 

@@ -19,7 +19,7 @@ from collect.preview.render import RobotRenderer
 from collect.preview.tags import TagDetector, tag_image, tag_svg
 from collect.rig import robot_geometry
 from collect.sim.scene import SimWorld, intrinsics_of, look_at
-from conftest import ROOT
+from conftest import ROOT, in_own_process
 
 
 def _random_pose(rng, spread=0.3):
@@ -51,16 +51,14 @@ def test_printable_tag_has_its_true_size():
         tag_image(10_000)
 
 
-@pytest.fixture(scope="module")
-def world():
+def _world():
     rig = load_rig()
-    w = SimWorld(robot_geometry(rig), load_task("hang").scene, rig.calibration)
-    yield rig, w
-    w.close()
+    return rig, SimWorld(robot_geometry(rig), load_task("hang").scene, rig.calibration)
 
 
-def test_tag_on_the_table_is_detected_with_its_pose(world):
-    rig, w = world
+@in_own_process
+def test_tag_on_the_table_is_detected_with_its_pose():
+    rig, w = _world()
     cam = rig.cameras[0]
     K, T = intrinsics_of(cam), look_at(cam.position_m, cam.look_at_m)
     img = w.render("t", T, K, np.asarray(rig.arm.home_q), np.zeros(16)).color
@@ -72,8 +70,9 @@ def test_tag_on_the_table_is_detected_with_its_pose(world):
     assert e_t < 3.0 and e_r < 1.0
 
 
-def test_depth_occlusion_real_object_in_front_hides_the_robot(world):
-    rig, w = world
+@in_own_process
+def test_depth_occlusion_real_object_in_front_hides_the_robot():
+    rig, w = _world()
     cam = rig.cameras[1]
     K, T = intrinsics_of(cam), look_at(cam.position_m, cam.look_at_m)
     q = np.asarray(rig.arm.home_q)
@@ -105,6 +104,7 @@ def test_depth_occlusion_real_object_in_front_hides_the_robot(world):
         visible_mask(r, np.zeros((10, 10), np.float32))
 
 
+@in_own_process
 def test_sim_world_depth_hides_the_virtual_robot_behind_a_real_box():
     rig = load_rig()
     from collect.config import SceneObject
@@ -191,10 +191,11 @@ class _Cam:
         self.latest = CameraFrame(self.frames, self.name, color=np.zeros((self.intrinsics.height, self.intrinsics.width, 3), np.uint8))
 
 
-def test_preview_service_counts_camera_frames_it_never_composited(world):
+@in_own_process
+def test_preview_service_counts_camera_frames_it_never_composited():
     from collect.preview.service import PreviewService, ViewPose
 
-    rig, w = world
+    rig, w = _world()
     K = CameraIntrinsics(160, 120, 150, 150, 80, 60)
     cam = _Cam("c", K)
     T = look_at((1.2, 0, 0.8), (0.3, 0, 0.1))
@@ -252,6 +253,7 @@ VENDOR_LEAP = __import__("pathlib").Path(__file__).resolve().parents[2] / "share
 
 @pytest.mark.slow
 @pytest.mark.skipif(not VENDOR_LEAP.exists(), reason="../shared/robots (vendor LEAP URDF) not on this machine")
+@in_own_process
 def test_a_user_urdf_renders_with_its_own_meshes():
     from collect.preview.render import RobotGeometry
     from collect.robots.leap import HandModel
