@@ -504,6 +504,10 @@ def export_cmd(
     operator: Optional[list[str]] = typer.Option(None, "--operator", help="Only these operators (repeatable)."),
     task: Optional[list[str]] = typer.Option(None, "--task", help="Only these tasks (repeatable)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace --out if it exists."),
+    vcodec: str = typer.Option("h264", "--vcodec",
+                               help="lerobot's video codec: h264 (fast), libsvtav1 (lerobot's default, smaller files), hevc."),
+    video_preset: Optional[str] = typer.Option(None, "--video-preset",
+                                               help="Encoder speed preset: x264 names (default superfast; ultrafast: larger files) or 0-13 for libsvtav1 (default 12)."),
 ):
     """Sessions -> a LeRobot v3.0 dataset of the included segments, with success labels and timings."""
     import time
@@ -521,7 +525,7 @@ def export_cmd(
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                       console=console, transient=True) as progress:
             rep = export_lerobot(sessions, out, fps, repo_id, only_success, condition, operator, task, overwrite,
-                                 progress)
+                                 progress, vcodec=vcodec, video_preset=video_preset)
     except ExportError as exc:
         fail(str(exc))
     dt = time.perf_counter() - t0

@@ -24,8 +24,12 @@ def test_labels_agree_with_the_exact_check_and_the_mix_is_balanced(tmp_path):
     ds.save(tmp_path / "d.npz")
     back = Dataset.load(tmp_path / "d.npz")
     assert np.array_equal(back.labels, ds.labels) and back.links == ds.links
-    lab, dist = label_batch(HAND, ds.q[:20], with_distance=True)
+    lab, dist, link_dist = label_batch(HAND, ds.q[:20], with_distance=True)
     assert np.all((dist <= 1e-9) == lab.any(axis=1))  # signed distance <= 0 exactly when colliding
+    # Per link: the smallest distance of its pairs; the overall minimum is the links' minimum, and a
+    # link is labelled colliding exactly when its own distance is <= 0.
+    assert link_dist.shape == lab.shape and np.allclose(link_dist.min(axis=1), dist)
+    assert np.array_equal(link_dist <= 1e-9, lab)
 
 
 def test_tiny_training_learns_something_measurable(tmp_path):

@@ -2,6 +2,7 @@
 
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -223,6 +224,23 @@ def test_export_lerobot_from_included_segments_only(recorded, tmp_path):
     item = ds[0]
     assert item["observation.images.top_down"].shape == (3, 120, 160)
     assert item["observation.state"].shape == (22,) and item["task"] == "Move the hand forward and back."
+    # The videos hold every frame, in order: the last frame of each episode decodes, and decoded
+    # frames match what was fed from the MCAP (lossy codec: a small mean error; a dropped or
+    # shifted frame, or swapped colour channels, gives a large one).
+    from collect.export.lerobot_export import EpisodeData
+
+    cams = ["third_person", "top_down"]
+    for e in kept:
+        i = e["lerobot_episode_index"]
+        rows = np.flatnonzero(data["episode_index"].to_numpy() == i)
+        fed = [imgs for _t, _s, _a, imgs in EpisodeData(Path(e["file"]), cams).frames(10, cams)]
+        assert len(fed) == len(rows)
+        for k in (0, len(rows) // 2, len(rows) - 1):
+            got = ds[int(rows[k])]
+            for cam in cams:
+                img = (got[f"observation.images.{cam}"].numpy().transpose(1, 2, 0) * 255).astype(np.float32)
+                err = np.abs(img - fed[k][cam].astype(np.float32)).mean()
+                assert err < 6.0, (e["file"], k, cam, err)
 
 
 @pytest.mark.slow
@@ -238,3 +256,73 @@ def test_export_filters_and_says_why(recorded, tmp_path):
     assert r.returncode == 2 and "--overwrite" in r.stderr
     r = run_cli("export", "--out", tmp_path / "none", *sessions, "--operator", "nobody")
     assert r.returncode == 2 and "nothing to export" in r.stderr and "operator u1 not selected" in r.stderr
+
+
+def test_export_never_lets_lerobots_encoder_drop_a_frame():
+    """lerobot's streaming encoder drops a frame after 0.1 s on a full queue; the export waits for
+    room instead, and refuses an episode whose encoder did drop one."""
+    import queue
+    import threading
+    import time
+
+    from collect.export.lerobot_export import ExportError, _check_no_frames_dropped, _wait_for_encoders
+
+    class Encoder:
+        def __init__(self):
+            self._frame_queues = {"cam": queue.Queue(maxsize=2)}
+            self._frame_queues["cam"].put(1)
+            self._frame_queues["cam"].put(2)
+            self._threads = {"cam": threading.Thread(target=self._drain_later)}
+            self._dropped_frames = {}
+            self._threads["cam"].start()
+
+        def _drain_later(self):
+            time.sleep(0.3)  # a slow encoder: longer than lerobot's 0.1 s put timeout
+            self._frame_queues["cam"].get()
+            time.sleep(0.2)
+
+    class DS:
+        _streaming_encoder = Encoder()
+
+    ds = DS()
+    t0 = time.perf_counter()
+    _wait_for_encoders(ds)
+    assert time.perf_counter() - t0 >= 0.25 and not ds._streaming_encoder._frame_queues["cam"].full()
+    ds._streaming_encoder._threads["cam"].join()
+    _check_no_frames_dropped(ds, Path("x.mcap"))  # nothing dropped: no error
+    ds._streaming_encoder._dropped_frames = {"observation.images.cam": 3}
+    with pytest.raises(ExportError, match="x.mcap.*dropped frames"):
+        _check_no_frames_dropped(ds, Path("x.mcap"))
+    # A dead encoder thread with a full queue: no endless wait (lerobot's add_frame then says why).
+    ds._streaming_encoder._frame_queues["cam"].put(3)  # full again (2 of 2)
+    assert ds._streaming_encoder._frame_queues["cam"].full()
+    _wait_for_encoders(ds)
+
+
+def test_fast_video_encoder_keeps_every_frame_and_reports_failures(tmp_path):
+    import av
+
+    from collect.export.video import FastVideoEncoder
+
+    enc = FastVideoEncoder(10, "h264", queue_maxsize=2)  # a tiny queue: the producer must wait, not drop
+    enc.episode_length = 25
+    enc.start_episode(["observation.images.cam"], tmp_path)
+    frames = [np.full((48, 64, 3), (10 * k, 255 - 10 * k, 128), np.uint8) for k in range(25)]
+    for f in frames:
+        enc.feed_frame("observation.images.cam", f)
+    (path, stats), = enc.finish_episode().values()
+    with av.open(str(path)) as c:
+        decoded = [fr.to_ndarray(format="rgb24") for fr in c.decode(video=0)]
+    assert len(decoded) == 25
+    # Colours survive (RGB order and range): the red channel rises, the green one falls.
+    assert abs(float(decoded[0][..., 0].mean()) - 0) < 8 and abs(float(decoded[-1][..., 0].mean()) - 240) < 8
+    assert abs(float(decoded[-1][..., 1].mean()) - 15) < 8
+    assert {"mean", "std", "min", "max"} <= set(stats) and stats["mean"].shape == (3,)
+    # A frame the encoder cannot take (4 channels): it fails, and says so instead of hanging.
+    enc.start_episode(["observation.images.cam"], tmp_path)
+    enc.feed_frame("observation.images.cam", frames[0])
+    with pytest.raises(RuntimeError, match="video encoder for observation.images.cam"):
+        for _ in range(50):
+            enc.feed_frame("observation.images.cam", np.zeros((48, 64, 4), np.uint8))
+        enc.finish_episode()
+    enc.close()

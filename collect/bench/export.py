@@ -4,7 +4,8 @@ Records a session on the default sim rig (2 cameras at 640x480, 15 fps; real tim
 it through lerobot's writer, timing it: seconds of recorded episode per second of export
 (``realtime_factor``, the lerobot import excluded and shown apart). Baseline in the same run:
 lerobot's default path, frames written as PNG files and encoded at save time (ours streams frames
-to the encoder threads). ``ready_after_episode_s``: from the end of an episode (its outcome) to
+to the encoder threads, in h264 by default; the libsvtav1 streaming export is shown too).
+``ready_after_episode_s``: from the end of an episode (its outcome) to
 its file being complete on disk (summary written, fsynced), from the session manifest; the
 export reads it then. Last line: one JSON object with realtime_factor, ready_after_episode_s.
 """
@@ -43,20 +44,27 @@ def main(episodes: int = 2, task: str = "hang", session: Path | None = None) -> 
     from collect.export.lerobot_export import export_lerobot
 
     results = {}
-    for name, streaming in (("ours: frames streamed to the encoders", True),
-                            ("baseline: lerobot default (PNG files, encode at save)", False)):
+    runs = (("ours: h264 superfast (default)", True, "h264", True, None),
+            ("ours: h264 ultrafast (--video-preset)", True, "h264", True, "ultrafast"),
+            ("ours: libsvtav1 preset 12 (--vcodec)", True, "libsvtav1", True, None),
+            ("lerobot's streaming encoder, h264 (its preset: medium)", True, "h264", False, None),
+            ("lerobot's streaming encoder, libsvtav1", True, "libsvtav1", False, None),
+            ("baseline: lerobot default (PNG files, libsvtav1 at save)", False, "libsvtav1", False, None))
+    for k, (name, streaming, vcodec, fast, preset) in enumerate(runs):
         t = time.perf_counter()
-        rep = export_lerobot([session], tmp / f"ds-{int(streaming)}", overwrite=True, streaming=streaming)
+        rep = export_lerobot([session], tmp / f"ds-{k}", overwrite=True, streaming=streaming, vcodec=vcodec,
+                             fast_encoder=fast, video_preset=preset)
         dt = time.perf_counter() - t
-        results[name] = (dt, rep)
-    ours_dt, rep = results["ours: frames streamed to the encoders"]
-    base_dt, _ = results["baseline: lerobot default (PNG files, encode at save)"]
+        video_mb = sum(f.stat().st_size for f in (tmp / f"ds-{k}" / "videos").rglob("*.mp4")) / 1e6
+        results[name] = (dt, rep, video_mb)
+    ours_dt, rep, _ = results[runs[0][0]]
+    base_dt = results[runs[-1][0]][0]
     print(f"export benchmark: {len([c for c in rep.episodes if c.included])} episodes, {rep.recorded_s:.1f} s recorded, "
           f"{rep.included_s:.1f} s included, {rep.frames} frames at {rep.fps} fps, "
-          f"{len([k for k in json.loads((tmp / 'ds-1' / 'meta' / 'info.json').read_text())['features'] if k.startswith('observation.images')])} cameras")
-    print(f"{'path':<56}{'export s':>10}{'x real time':>13}")
-    for name, (dt, _) in results.items():
-        print(f"{name:<56}{dt:>10.2f}{rep.recorded_s / dt:>13.2f}")
+          f"{len([k for k in json.loads((tmp / 'ds-0' / 'meta' / 'info.json').read_text())['features'] if k.startswith('observation.images')])} cameras")
+    print(f"{'path':<60}{'export s':>10}{'x real time':>13}{'vs ours':>9}{'video MB':>10}")
+    for name, (dt, _, mb) in results.items():
+        print(f"{name:<60}{dt:>10.2f}{rep.recorded_s / dt:>13.2f}{dt / ours_dt:>9.2f}{mb:>10.1f}")
     print(f"ratio baseline / ours: {base_dt / ours_dt:.2f}; lerobot import (once per command): {import_s:.1f} s")
     print(f"episode end -> file complete: {', '.join(f'{r * 1000:.0f} ms' for r in ready)}")
     figures = {"realtime_factor": round(rep.recorded_s / ours_dt, 3),

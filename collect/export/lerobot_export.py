@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,6 +28,16 @@ import numpy as np
 from collect.episode.reader import EpisodeFileError, read_episode
 
 STATE_TOPIC, COMMAND_TOPIC = "/robot/state", "/robot/command"
+
+# lerobot's software codecs. The default is h264 rather than lerobot's libsvtav1: with lerobot's
+# GOP of 2 (a keyframe every second frame, for fast random access in training), kept here, AV1 at
+# its fastest preset costs ~12 ms per 640x480 frame on a 2-core machine and an export ran at 2x
+# real time. h264 at x264's "superfast" preset (video.FastVideoEncoder) costs ~3.3 ms, decodes in
+# every LeRobot reader (torchcodec, pyav), and on the sim cameras gave 41.9 dB PSNR at about the
+# size of lerobot's AV1 (43.6 dB). --vcodec libsvtav1 gives lerobot's own encoding (slower);
+# --video-preset ultrafast is slightly faster alone, with 20% larger files. Figures: `collect bench export`.
+VCODECS = ("h264", "libsvtav1", "hevc")
+DEFAULT_VCODEC = "h264"
 
 
 class ExportError(RuntimeError):
@@ -165,31 +176,59 @@ class EpisodeData:
     def _latest(ts: np.ndarray, t: np.ndarray) -> np.ndarray:
         return np.clip(np.searchsorted(ts, t, side="right") - 1, 0, max(len(ts) - 1, 0))
 
-    def frames(self, fps: int, cameras: list[str]):
-        """Yield (t_log_ns, state, action, {camera: rgb}) per sample time of every included segment."""
+    def frames(self, fps: int, cameras: list[str], lookahead: int = 12):
+        """Yield (t_log_ns, state, action, {camera: rgb}) per sample time of every included segment.
+        The JPEGs are decoded ``lookahead`` frames ahead on a thread pool (OpenCV's decoder releases
+        the GIL, so decoding overlaps the encoders)."""
+        from collections import deque
+        from concurrent.futures import ThreadPoolExecutor
+
         import cv2
 
-        decoded: dict[tuple[str, int], np.ndarray] = {}
-        for times in self.sample_times(fps):
-            si = self._latest(self.state_t, times)
-            ai = self._latest(self.cmd_t, times) if len(self.cmd_t) else None
-            cam_idx = {c: self._latest(np.array(self.images[c][0]), times) for c in cameras}
-            for k, t in enumerate(times):
-                state = self.state[si[k]]
-                if ai is None or self.cmd_t[ai[k]] > t:
-                    action = state  # nothing sent yet: the robot holds where it is
-                else:
-                    action = self.actions[ai[k]]
-                imgs = {}
-                for c in cameras:
-                    j = int(cam_idx[c][k])
-                    key = (c, j)
-                    if key not in decoded:
-                        if len(decoded) > 8:  # frames only move forward: keep a few
-                            decoded.clear()
-                        bgr = cv2.imdecode(np.frombuffer(self.images[c][1][j], np.uint8), cv2.IMREAD_COLOR)
-                        decoded[key] = bgr[:, :, ::-1]
-                    imgs[c] = decoded[key]
+        def decode(c: str, j: int) -> np.ndarray:
+            bgr = cv2.imdecode(np.frombuffer(self.images[c][1][j], np.uint8), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise EpisodeFileError(f"{self.ep.path}: camera {c} frame {j} is not a decodable image")
+            return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+        def samples():
+            for times in self.sample_times(fps):
+                si = self._latest(self.state_t, times)
+                ai = self._latest(self.cmd_t, times) if len(self.cmd_t) else None
+                cam_idx = {c: self._latest(np.array(self.images[c][0]), times) for c in cameras}
+                for k, t in enumerate(times):
+                    state = self.state[si[k]]
+                    if ai is None or self.cmd_t[ai[k]] > t:
+                        action = state  # nothing sent yet: the robot holds where it is
+                    else:
+                        action = self.actions[ai[k]]
+                    yield t, state, action, {c: int(cam_idx[c][k]) for c in cameras}
+
+        with ThreadPoolExecutor(max(1, min(4, os.cpu_count() or 1))) as pool:
+            futures: dict[tuple[str, int], object] = {}  # frames repeat when the camera is slower than fps
+            window: deque = deque()
+
+            def submit(item):
+                for c, j in item[3].items():
+                    if (c, j) not in futures:
+                        futures[(c, j)] = pool.submit(decode, c, j)
+                window.append(item)
+
+            it = samples()
+            for item in it:
+                submit(item)
+                if len(window) >= lookahead:
+                    break
+            while window:
+                t, state, action, idx = window.popleft()
+                imgs = {c: futures[(c, j)].result() for c, j in idx.items()}
+                nxt = next(it, None)
+                if nxt is not None:
+                    submit(nxt)
+                # Forget decoded frames no queued sample needs (frames only move forward).
+                keep = {(c, j) for w in window for c, j in w[3].items()}
+                for key in [k for k in futures if k not in keep and k not in idx.items()]:
+                    del futures[key]
                 yield t, state, action, imgs
 
 
@@ -207,9 +246,17 @@ def _rig_of(ep) -> dict:
 def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo_id: str | None = None,
                    only_success: bool = False, conditions: list[str] | None = None,
                    operators: list[str] | None = None, tasks: list[str] | None = None,
-                   overwrite: bool = False, progress=None, streaming: bool = True) -> ExportReport:
-    """``streaming``: frames go straight to lerobot's video encoder threads (no PNG files on the
-    way; the benchmark compares both)."""
+                   overwrite: bool = False, progress=None, streaming: bool = True,
+                   vcodec: str = DEFAULT_VCODEC, fast_encoder: bool = True,
+                   video_preset: str | None = None) -> ExportReport:
+    """``streaming``: frames go straight to video encoder threads (no PNG files on the way; the
+    benchmark compares both). ``fast_encoder``: those threads are ``video.FastVideoEncoder``
+    rather than lerobot's own ``StreamingVideoEncoder`` (same interface and output; see there).
+    ``vcodec``: one of lerobot's codecs (``VCODECS``); see ``DEFAULT_VCODEC`` for why h264 is the
+    default. ``video_preset``: the encoder's speed preset (x264's names for h264/hevc, 0-13 for
+    libsvtav1; default ``video.H264_PRESET`` / 12), with ``fast_encoder`` only."""
+    if vcodec not in VCODECS:
+        raise ExportError(f"unknown video codec {vcodec!r}; choose one of {', '.join(VCODECS)}")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # local only: never reach for the Hub
     os.environ.setdefault("SVT_LOG", "1")  # the AV1 encoder's banner: errors only
     try:
@@ -305,13 +352,29 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
     robot_type = f"{rig.get('arm', {}).get('model', 'xarm6')}_{rig.get('end_effector', {}).get('kind', 'leap')}"
     ds = LeRobotDataset.create(repo_id or f"local/{out.name}", fps, features, root=out, robot_type=robot_type,
                                use_videos=bool(cameras), streaming_encoding=streaming and bool(cameras),
-                               image_writer_threads=0 if streaming else 4)
+                               image_writer_threads=0 if streaming else 4, vcodec=vcodec)
+    fast = None
+    if streaming and cameras and fast_encoder:
+        from collect.export.video import FastVideoEncoder
+
+        fast = FastVideoEncoder(fps, vcodec, preset=video_preset,
+                                threads=max(1, (os.cpu_count() or 1) // len(cameras)))
+        ds._streaming_encoder = fast  # lerobot's writer calls it exactly as its own
     report = ExportReport(out, fps, candidates)
     episode_rows = []
+    # The next episode's MCAP is parsed on a thread while this one encodes (the parse is Python and
+    # holds the GIL, but the main thread mostly waits for the encoders then).
+    from concurrent.futures import ThreadPoolExecutor
+
+    reader = ThreadPoolExecutor(1, thread_name_prefix="mcap-read")
+    pending = {chosen[1].path: reader.submit(EpisodeData, chosen[1].path, cameras)} if len(chosen) > 1 else {}
     try:
-        for c in chosen:
+        for k_ep, c in enumerate(chosen):
+            if k_ep + 2 < len(chosen):
+                nxt = chosen[k_ep + 2].path
+                pending[nxt] = reader.submit(EpisodeData, nxt, cameras)
             try:
-                data = probe if c is chosen[0] else EpisodeData(c.path, cameras)
+                data = probe if c is chosen[0] else pending.pop(c.path).result()
             except EpisodeFileError as exc:
                 c.included, c.reason = False, f"unreadable: {exc}"
                 continue
@@ -322,6 +385,8 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
             n = sum(len(t) for t in data.sample_times(fps))
             success = data.ep.outcome.get("outcome") == "success"
             bar = progress.add_task(f"{c.session}/{c.path.name}", total=n) if progress else None
+            if fast is not None:
+                fast.episode_length = n  # image statistics on lerobot's sample of the episode's frames
             t0 = data.ep.outcome.get("start_ns", data.ep.segments[0]["start_ns"]) + data.offset
             for k, (t, state, action, imgs) in enumerate(data.frames(fps, cameras)):
                 last = k == n - 1
@@ -332,9 +397,11 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
                     if imgs[cam].shape != shapes[cam]:
                         raise ExportError(f"{c.path}: camera {cam} changed size to {imgs[cam].shape}")
                     frame[f"observation.images.{cam}"] = imgs[cam]
+                _wait_for_encoders(ds)
                 ds.add_frame(frame)
                 if bar is not None and k % 10 == 0:
                     progress.update(bar, completed=k + 1)
+            _check_no_frames_dropped(ds, c.path)
             ds.save_episode()
             if bar is not None:
                 progress.update(bar, completed=n)
@@ -349,11 +416,37 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
             report.recorded_s += float(o.get("wall_time_s", 0.0))
             report.included_s += float(o.get("included_time_s", 0.0))
     finally:
+        for f in pending.values():
+            f.cancel()
+        reader.shutdown(wait=True)
         ds.finalize()
     _add_episode_columns(out, episode_rows)
     _write_study_tables(out, manifests)
     (out / "meta" / "collect_export.json").write_text(json.dumps(report.to_dict(), indent=1))
     return report
+
+
+def _wait_for_encoders(ds) -> None:
+    """lerobot's streaming encoder drops a frame when its queue stays full for 0.1 s (right for a
+    live recording, which must not stall; wrong for an export, which must not lose a frame). So
+    the export waits until every camera's queue has room before handing over the next frame."""
+    enc = getattr(ds, "_streaming_encoder", None)
+    if enc is None:
+        return
+    for key, q in getattr(enc, "_frame_queues", {}).items():
+        thread = enc._threads.get(key)
+        while q.full() and thread is not None and thread.is_alive():
+            time.sleep(0.001)
+
+
+def _check_no_frames_dropped(ds, path: Path) -> None:
+    """Refuse to save an episode whose video lost frames (its frames would no longer match the
+    table's rows)."""
+    enc = getattr(ds, "_streaming_encoder", None)
+    dropped = {k: v for k, v in (getattr(enc, "_dropped_frames", None) or {}).items() if v}
+    if dropped:
+        raise ExportError(f"{path}: lerobot's video encoder dropped frames {dropped}; nothing of this "
+                          "episode was saved (the recording is untouched)")
 
 
 def _add_episode_columns(root: Path, rows: list[dict]) -> None:

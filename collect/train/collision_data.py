@@ -4,7 +4,9 @@ Every sample is a hand configuration q (16, by joint name) with
 - ``labels`` (17,): link l collides with some other link (pairs of adjacent links and pairs in
   contact at rest are excluded by the hand model), from the all-pairs narrow phase;
 - ``any``: any link collides;
-- ``distance`` (optional, slower): the smallest signed distance over the checked pairs (m).
+- ``distance`` (optional, slower): the smallest signed distance over the checked pairs (m);
+- ``link_distance`` (with ``distance``): per link, the smallest signed distance of its pairs (m),
+  the CPN's regression target beside the labels.
 
 Uniform samples alone are mostly colliding (83% on the vendor model), so the generator mixes
 three kinds: ``uniform`` over the joint ranges; ``boundary``: points found by bisection on the
@@ -52,6 +54,8 @@ def label_batch(hand, qs: np.ndarray, with_distance: bool = False):
     pairs = np.array([(cp.first, cp.second) for cp in hand.geom_model.collisionPairs])
     labels = np.zeros((len(qs), len(links)), bool)
     dist = np.full(len(qs), np.nan)
+    link_dist = np.full((len(qs), len(links)) if with_distance else (0, len(links)), np.nan)
+    pair_links = link_of_geom[pairs]  # (P, 2)
     for i, q in enumerate(qs):
         qp = hand.to_pin(q)
         if not with_distance and not hand.in_collision(q):
@@ -63,8 +67,13 @@ def label_batch(hand, qs: np.ndarray, with_distance: bool = False):
             labels[i, link_of_geom[pairs[hit, 1]]] = True
         if with_distance:
             pin.computeDistances(hand.model, hand.data, hand.geom_model, hand.geom_data, qp)
-            dist[i] = min(r.min_distance for r in hand.geom_data.distanceResults)
-    return labels, dist
+            d = np.array([r.min_distance for r in hand.geom_data.distanceResults])
+            dist[i] = d.min()
+            row = np.full(len(links), np.inf)
+            np.minimum.at(row, pair_links[:, 0], d)
+            np.minimum.at(row, pair_links[:, 1], d)
+            link_dist[i] = row
+    return labels, dist, link_dist
 
 
 def _label_chunk(args):
@@ -121,19 +130,22 @@ class Dataset:
     distance: np.ndarray
     links: list
     seed: int
+    link_distance: np.ndarray | None = None  # (N, links) or None when generated without distances
 
     @property
     def any(self) -> np.ndarray:
         return self.labels.any(axis=1)
 
     def save(self, path) -> None:
+        extra = {} if self.link_distance is None else {"link_distance": self.link_distance}
         np.savez_compressed(path, q=self.q, labels=self.labels, kind=self.kind, distance=self.distance,
-                            links=np.array(self.links), seed=self.seed)
+                            links=np.array(self.links), seed=self.seed, **extra)
 
     @classmethod
     def load(cls, path) -> "Dataset":
         with np.load(path, allow_pickle=False) as z:
-            return cls(z["q"], z["labels"], z["kind"], z["distance"], [str(s) for s in z["links"]], int(z["seed"]))
+            ld = z["link_distance"] if "link_distance" in z.files else None
+            return cls(z["q"], z["labels"], z["kind"], z["distance"], [str(s) for s in z["links"]], int(z["seed"]), ld)
 
     def digest(self) -> str:
         return hashlib.sha256(self.q.tobytes() + self.labels.tobytes()).hexdigest()[:16]
@@ -145,9 +157,10 @@ KINDS = {"uniform": 0, "boundary": 1, "glove": 2}
 def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_path: str | None = None,
              with_distance: bool = False, workers: int | None = None, boundary_sigma=0.04,
              progress=None) -> Dataset:
-    """``boundary_sigma``: the jitter (rad) around boundary points; a tuple splits the boundary
+    """Exact labels for a mix of sample kinds, on ``workers`` processes (default: all cores).
+
+    ``boundary_sigma``: the jitter (rad) around boundary points; a tuple splits the boundary
     samples evenly over several jitters (the training recipe mixes 0.02, 0.05 and 0.1)."""
-    """Exact labels for a mix of sample kinds, on ``workers`` processes (default: all cores)."""
     from collect.robots.leap import HandModel
 
     workers = workers or max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count())
@@ -169,11 +182,13 @@ def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_
         q_g = glove_like(rng, n_glove, hand.lower, hand.upper)
         q = np.concatenate([q_u, q_b, q_g])
         kind = np.concatenate([np.zeros(n_uniform, int), np.ones(len(q_b), int), np.full(n_glove, 2)])
-        labels, dist = [], []
-        for lab, d in pool.map(_label_chunk, [(q[i:i + chunk], with_distance) for i in range(0, len(q), chunk)]):
+        labels, dist, link_dist = [], [], []
+        for lab, d, ld in pool.map(_label_chunk, [(q[i:i + chunk], with_distance) for i in range(0, len(q), chunk)]):
             labels.append(lab)
             dist.append(d)
+            link_dist.append(ld)
             if progress:
                 progress(len(lab))
     return Dataset(q, np.concatenate(labels) if labels else np.zeros((0, len(links)), bool), kind,
-                   np.concatenate(dist) if dist else np.zeros(0), links, seed)
+                   np.concatenate(dist) if dist else np.zeros(0), links, seed,
+                   (np.concatenate(link_dist) if link_dist else np.zeros((0, len(links)))) if with_distance else None)
