@@ -221,6 +221,10 @@ def test_export_lerobot_from_included_segments_only(recorded, tmp_path):
         done = np.array([bool(np.ravel(v)[0]) for v in frames["next.done"]])
         assert done[-1] and not done[:-1].any()
         assert succ[-1] == (src.outcome["outcome"] == "success") and not succ[:-1].any()
+    stats = json.loads((out / "meta" / "stats.json").read_text())
+    for cam in ("top_down", "third_person"):
+        std = np.ravel(stats[f"observation.images.{cam}"]["std"])
+        assert np.all((std > 0.02) & (std < 0.5)), (cam, std)  # pixel spread of a real scene, in [0, 1] units
     item = ds[0]
     assert item["observation.images.top_down"].shape == (3, 120, 160)
     assert item["observation.state"].shape == (22,) and item["task"] == "Move the hand forward and back."
@@ -318,6 +322,11 @@ def test_fast_video_encoder_keeps_every_frame_and_reports_failures(tmp_path):
     assert abs(float(decoded[0][..., 0].mean()) - 0) < 8 and abs(float(decoded[-1][..., 0].mean()) - 240) < 8
     assert abs(float(decoded[-1][..., 1].mean()) - 15) < 8
     assert {"mean", "std", "min", "max"} <= set(stats) and stats["mean"].shape == (3,)
+    # The statistics are those of the frames (lerobot's own streaming encoder squares uint8 pixels,
+    # which wraps around and gave a std of ~1e-6 in the exported dataset's stats).
+    raw = np.stack(frames).reshape(-1, 3).astype(np.float64)
+    assert np.allclose(stats["mean"], raw.mean(axis=0), atol=0.5)
+    assert np.allclose(stats["std"], raw.std(axis=0), rtol=0.02, atol=0.5)
     # A frame the encoder cannot take (4 channels): it fails, and says so instead of hanging.
     enc.start_episode(["observation.images.cam"], tmp_path)
     enc.feed_frame("observation.images.cam", frames[0])

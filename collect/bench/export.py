@@ -38,24 +38,37 @@ def main(episodes: int = 2, task: str = "hang", session: Path | None = None) -> 
              if "closed_wall_ns" in e and "finished_wall_ns" in e]
 
     t = time.perf_counter()
-    import lerobot.datasets.lerobot_dataset  # noqa: F401  (one-time import, timed apart)
+    # One-time imports of a command (lerobot, PyAV, OpenCV, pandas, the MCAP reader), timed apart.
+    import av  # noqa: F401
+    import cv2  # noqa: F401
+    import foxglove_schemas_protobuf.CompressedImage_pb2  # noqa: F401
+    import lerobot.datasets.compute_stats  # noqa: F401
+    import lerobot.datasets.lerobot_dataset  # noqa: F401
+    import mcap.reader  # noqa: F401
+    import pandas  # noqa: F401
 
     import_s = time.perf_counter() - t
     from collect.export.lerobot_export import export_lerobot
 
     results = {}
-    runs = (("ours: h264 superfast (default)", True, "h264", True, None),
-            ("ours: h264 ultrafast (--video-preset)", True, "h264", True, "ultrafast"),
+    runs = (("ours: h264 ultrafast (default)", True, "h264", True, None),
+            ("ours: h264 superfast (--video-preset)", True, "h264", True, "superfast"),
             ("ours: libsvtav1 preset 12 (--vcodec)", True, "libsvtav1", True, None),
             ("lerobot's streaming encoder, h264 (its preset: medium)", True, "h264", False, None),
             ("lerobot's streaming encoder, libsvtav1", True, "libsvtav1", False, None),
             ("baseline: lerobot default (PNG files, libsvtav1 at save)", False, "libsvtav1", False, None))
-    for k, (name, streaming, vcodec, fast, preset) in enumerate(runs):
+    # The default runs first and again last; its figure is the mean of both (the first export in a
+    # process is slower, and the machine's load drifts over the run).
+    order = list(runs) + [runs[0]]
+    for k, (name, streaming, vcodec, fast, preset) in enumerate(order):
         t = time.perf_counter()
         rep = export_lerobot([session], tmp / f"ds-{k}", overwrite=True, streaming=streaming, vcodec=vcodec,
                              fast_encoder=fast, video_preset=preset)
         dt = time.perf_counter() - t
         video_mb = sum(f.stat().st_size for f in (tmp / f"ds-{k}" / "videos").rglob("*.mp4")) / 1e6
+        if name in results:
+            print(f"{name}: {results[name][0]:.2f} s first, {dt:.2f} s last")
+            dt = (results[name][0] + dt) / 2
         results[name] = (dt, rep, video_mb)
     ours_dt, rep, _ = results[runs[0][0]]
     base_dt = results[runs[-1][0]][0]
@@ -65,7 +78,7 @@ def main(episodes: int = 2, task: str = "hang", session: Path | None = None) -> 
     print(f"{'path':<60}{'export s':>10}{'x real time':>13}{'vs ours':>9}{'video MB':>10}")
     for name, (dt, _, mb) in results.items():
         print(f"{name:<60}{dt:>10.2f}{rep.recorded_s / dt:>13.2f}{dt / ours_dt:>9.2f}{mb:>10.1f}")
-    print(f"ratio baseline / ours: {base_dt / ours_dt:.2f}; lerobot import (once per command): {import_s:.1f} s")
+    print(f"ratio baseline / ours: {base_dt / ours_dt:.2f}; one-time imports (lerobot, PyAV, OpenCV, pandas, MCAP; once per command): {import_s:.1f} s")
     print(f"episode end -> file complete: {', '.join(f'{r * 1000:.0f} ms' for r in ready)}")
     figures = {"realtime_factor": round(rep.recorded_s / ours_dt, 3),
                "ready_after_episode_s": round(max(ready), 4) if ready else None}

@@ -36,6 +36,7 @@ from collect.teleop.wrist import WristMapper
 ROBOTS = Path(__file__).resolve().parents[3] / "shared" / "robots"
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
 GLOVE_PITCH = {"thumb": (2, 1, 0), "index": (6, 5, 4), "middle": (10, 9, 8), "ring": (14, 13, 12), "pinky": (18, 17, 16)}
+BANDS_MM = ((0, 0.5), (0.5, 1), (1, 2), (2, 5), (5, 1e9))
 GLOVE_YAW = {"thumb": 3, "index": 7, "middle": 11, "ring": 15, "pinky": 19}
 
 
@@ -173,11 +174,20 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         results[label] = {"times": times, "collision_frac": float(np.mean([hand.in_collision(q) for q in outs]))}
 
     # CPN on fresh near-boundary and uniform samples; CCN before the fallback on colliding inputs.
-    fresh_b = generate(0, 3000, 0, seed=777, workers=1)
+    fresh_b = generate(0, 3000, 0, seed=777, workers=1, with_distance=True)
     fresh_u = generate(3000, 0, 0, seed=778, workers=1)
     nets = corrector.nets
     cpn_b = binary_metrics([nets.predicts_collision(q) for q in fresh_b.q], fresh_b.any)
     cpn_u = binary_metrics([nets.predicts_collision(q) for q in fresh_u.q], fresh_u.any)
+    # The same near-boundary set split by the exact distance to contact (|signed distance|): how
+    # the CPN's accuracy depends on how close to the boundary a hand is.
+    pred_b = np.array([nets.predicts_collision(q) for q in fresh_b.q])
+    depth_mm = np.abs(fresh_b.distance) * 1e3
+    bands = {}
+    for lo, hi in BANDS_MM:
+        m = (depth_mm >= lo) & (depth_mm < hi)
+        bands[(lo, hi)] = (int(m.sum()), binary_metrics(pred_b[m], fresh_b.any[m])["balanced_accuracy"] if m.any() else float("nan"))
+    beyond = {b: binary_metrics(pred_b[depth_mm >= b], fresh_b.any[depth_mm >= b])["balanced_accuracy"] for b in (1, 2, 5)}
     colliding = np.concatenate([raw[[hand.in_collision(q) for q in raw]], fresh_b.q[fresh_b.any]])
     ccn_out = np.array([nets.correct(q) for q in colliding])
     ccn_free = float(np.mean([not hand.in_collision(q) for q in ccn_out]))
@@ -235,6 +245,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         "runtime_deviation_ratio_vs_optimal": round(run_ratio, 3),
         "runtime_deviation_ratio_same_margin": round(fair_ratio, 3),
         "ours_p99_cpu_ms": round(_pct(ours_cpu, 99), 4),
+        **{f"cpn_balanced_accuracy_beyond_{b}mm": round(v, 4) for b, v in beyond.items()},
     }
     print(f"retarget benchmark: {len(stream)} glove frames (tasks, calibration motion, random hands); "
           f"raw glove map output in collision: {raw_col:.3f}")
@@ -247,6 +258,12 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
           f"p50 {_pct(ours_cpu, 50):.3f} ms, p99 {_pct(ours_cpu, 99):.3f} ms")
     print(f"CPN 'any collision' near the boundary: {cpn_b}")
     print(f"CPN 'any collision' uniform: {cpn_u}")
+    print(f"near-boundary set by exact distance to contact (median {np.median(depth_mm):.2f} mm):")
+    print(f"{'|distance| mm':<16}{'n':>7}{'balanced acc':>14}")
+    for (lo, hi), (n, acc) in bands.items():
+        label = f"{lo}-{hi}" if hi < 1e9 else f">= {lo}"
+        print(f"{label:<16}{n:>7}{acc:>14.4f}")
+    print("  at least 1 / 2 / 5 mm from contact: " + " / ".join(f"{v:.4f}" for v in beyond.values()))
     print(f"CCN on {len(colliding)} colliding inputs: {ccn_free:.4f} collision-free before the fallback; "
           f"deviation {np.mean(dev_ccn) if dev_ccn else float('nan'):.4f} rad vs optimal projection "
           f"{np.mean(dev_opt) if dev_opt else float('nan'):.4f} rad over {len(dev_opt)} inputs (ratio {dev_ratio:.2f}); "

@@ -7,9 +7,10 @@ and ~6 ms in libx264 at its default preset (or ~10 ms in AV1 at preset 12): an e
 changes three things, each measured by `collect bench export`:
 - RGB -> YUV 4:2:0 with OpenCV (0.4 ms) instead of PIL + swscale;
 - the image statistics on lerobot's own sample of frames (``compute_stats.sample_indices``, the
-  sample its non-streaming path uses) instead of every frame, when the episode length is known;
-- libx264's ``superfast`` preset (``H264_PRESET``): 3.3 ms per frame against 6.4 ms for the
-  default ``medium``; files about the size of lerobot's AV1, no lower PSNR on this content.
+  sample its non-streaming path uses) instead of every frame, when the episode length is known,
+  and in batches of frames (one histogram pass per batch instead of one per frame);
+- libx264's ``ultrafast`` preset (``H264_PRESET``): 2.4 ms per frame against 6.4 ms for the
+  default ``medium``; files ~20% larger than lerobot's AV1, no lower PSNR on this content.
 It never drops a frame: a full queue blocks the producer (an export must not lose frames; a live
 recorder would rather drop, which is why lerobot's does). lerobot's writer does everything else
 (the MP4 files' concatenation into its chunk files, the parquet data, metadata and stats).
@@ -27,11 +28,10 @@ from pathlib import Path
 import numpy as np
 
 # On the sim cameras (640x480, GOP 2, crf 30), one encoder alone: ultrafast 2.4 ms per frame,
-# 42.3 dB PSNR; superfast 3.3 ms, 41.9 dB, 25% smaller files (about lerobot's AV1 size); veryfast
-# 6.6 ms; lerobot's default (medium) 6.4 ms, 40.0 dB, half the size. In a whole export (two cameras
-# at once, decoding and the writer beside them) ultrafast and superfast ran equally fast, so the
-# smaller files win.
-H264_PRESET = "superfast"
+# 42.3 dB PSNR; superfast 3.3 ms, 41.9 dB, 17% smaller files; veryfast 6.6 ms; lerobot's default
+# (medium) 6.4 ms, 40.0 dB, half the size; lerobot's AV1 (preset 12) 12.5 ms, 43.6 dB, 17% smaller
+# than ultrafast. In whole exports ultrafast ran 1.2-1.3x faster than superfast.
+H264_PRESET = "ultrafast"
 
 
 class _CameraThread(threading.Thread):
@@ -50,6 +50,7 @@ class _CameraThread(threading.Thread):
 
         container = stream = None
         stats = RunningQuantileStats()
+        sampled = []  # the sampled frames, downsampled as lerobot does; one stats update at the end
         n = 0
         try:
             while not self.cancelled.is_set():
@@ -68,8 +69,14 @@ class _CameraThread(threading.Thread):
                     container.mux(packet)
                 if self.stats_at is None or n in self.stats_at:
                     small = auto_downsample_height_width(img.transpose(2, 0, 1))
-                    stats.update(small.transpose(1, 2, 0).reshape(-1, small.shape[0]))
+                    # float: lerobot squares the batch, which would wrap around in uint8
+                    sampled.append(small.transpose(1, 2, 0).reshape(-1, small.shape[0]).astype(np.float32))
+                    if len(sampled) >= 64:  # bounded memory when every frame is sampled
+                        stats.update(np.concatenate(sampled))
+                        sampled.clear()
                 n += 1
+            if sampled:
+                stats.update(np.concatenate(sampled))
             if stream is not None:
                 for packet in stream.encode():
                     container.mux(packet)
