@@ -99,3 +99,18 @@ def test_exact_line_search_pulls_the_ccn_output_back_and_stays_free():
         assert np.linalg.norm(b - q) <= np.linalg.norm(a - q) + 1e-12
         closer += np.linalg.norm(b - q) < 0.8 * np.linalg.norm(a - q)
     assert closer > 10 and refined.refined > 0
+
+
+def test_exact_check_memo_answers_only_for_the_same_configuration():
+    """The one-entry memo of the last free configuration must never change an answer."""
+    hand = HandModel.project_right()
+    rng = np.random.default_rng(3)
+    qs = rng.uniform(hand.lower, hand.upper, (300, 16))
+    free = next(q for q in qs if not hand.in_collision_all_pairs(q))
+    for q in qs:
+        for probe in (q, free, q, free + 1e-12, q.copy()):
+            assert hand.in_collision(probe) == hand.in_collision_all_pairs(probe)
+    assert hand.in_collision(free) is False and hand._last_free is not None
+    # A colliding configuration right after the free one is checked for real.
+    bad = next(q for q in qs if hand.in_collision_all_pairs(q))
+    assert hand.in_collision(bad) is True

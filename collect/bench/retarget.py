@@ -145,6 +145,18 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         ours_out.append(q)
         raw.append(q_raw)
     ours_out, raw = np.array(ours_out), np.array(raw)
+    # Two more passes over the same stream (the pipeline is deterministic: the same work per frame);
+    # the per-frame minimum of the three separates what the work costs from this VM's stalls.
+    passes = [np.array(ours_t)]
+    for _ in range(2):
+        safety.reset(adapter.open_q)
+        t_pass = []
+        for v in stream:
+            t0 = time.perf_counter()
+            safety(corrector(adapter(v)))
+            t_pass.append(time.perf_counter() - t0)
+        passes.append(np.array(t_pass))
+    ours_min3 = np.min(passes, axis=0)
     ours_col = np.mean([hand.in_collision(q) for q in ours_out])
     raw_col = np.mean([hand.in_collision(q) for q in raw])
 
@@ -245,6 +257,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         "runtime_deviation_ratio_vs_optimal": round(run_ratio, 3),
         "runtime_deviation_ratio_same_margin": round(fair_ratio, 3),
         "ours_p99_cpu_ms": round(_pct(ours_cpu, 99), 4),
+        "ours_p99_min_of_3_ms": round(_pct(ours_min3, 99), 4),
         **{f"cpn_balanced_accuracy_beyond_{b}mm": round(v, 4) for b, v in beyond.items()},
     }
     print(f"retarget benchmark: {len(stream)} glove frames (tasks, calibration motion, random hands); "
@@ -255,7 +268,8 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
                           ("dex-retargeting DexPilot", results["dexpilot"]["times"], results["dexpilot"]["collision_frac"])):
         print(f"{label:<34}{_pct(t, 50):>9.3f}{_pct(t, 99):>9.3f}{col:>16.4f}{_pct(t, 99) / _pct(ours_t, 99):>12.1f}")
     print(f"ours, thread CPU time instead of wall time (excludes this shared VM's stalls): "
-          f"p50 {_pct(ours_cpu, 50):.3f} ms, p99 {_pct(ours_cpu, 99):.3f} ms")
+          f"p50 {_pct(ours_cpu, 50):.3f} ms, p99 {_pct(ours_cpu, 99):.3f} ms; per-frame minimum of 3 passes: "
+          f"p50 {_pct(ours_min3, 50):.3f} ms, p99 {_pct(ours_min3, 99):.3f} ms")
     print(f"CPN 'any collision' near the boundary: {cpn_b}")
     print(f"CPN 'any collision' uniform: {cpn_u}")
     print(f"near-boundary set by exact distance to contact (median {np.median(depth_mm):.2f} mm):")

@@ -110,11 +110,11 @@ def _stream(reader, topics):
 class EpisodeData:
     """The streams of one episode file that a dataset needs, as arrays on one time axis (clock ns)."""
 
-    def __init__(self, path: Path, cameras: list[str]):
+    def __init__(self, path: Path, cameras: list[str], episode=None):
         from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
         from mcap.reader import make_reader
 
-        self.ep = read_episode(path)
+        self.ep = episode if episode is not None else read_episode(path)
         offset = None
         state_t, state, cmd_t, cmd_arm, cmd_ee = [], [], [], [], []
         self.images: dict[str, tuple[list, list]] = {c: ([], []) for c in cameras}
@@ -279,6 +279,7 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
     candidates, manifests = discover([Path(s) for s in sessions])
 
     # Decide per episode, with a reason either way.
+    read = {}  # path -> its Episode (metadata, segments): read once
     for c in candidates:
         e = c.manifest_entry
         if e is not None and e.get("status") == "discarded":
@@ -295,6 +296,7 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
             continue
         try:
             ep = read_episode(c.path)
+            read[c.path] = ep
         except EpisodeFileError as exc:
             c.reason = f"unreadable: {exc}"
             continue
@@ -315,13 +317,13 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
         raise ExportError("nothing to export:\n" + "\n".join(f"  {c.path}: {c.reason}" for c in candidates))
 
     # The dataset's shape from the first episode; every other must match it.
-    first = read_episode(chosen[0].path)
+    first = read[chosen[0].path]
     rig = _rig_of(first)
     cameras = sorted(t.split("/")[2] for t in first.counts if t.startswith("/camera/") and t.endswith("/image"))
     cam_fps = [float(c.get("fps", 30)) for c in rig.get("cameras", [])] or [30.0]
     fps = int(fps or round(min(cam_fps)))
     arm_names, ee_names = _names(rig)
-    probe = EpisodeData(chosen[0].path, cameras)
+    probe = EpisodeData(chosen[0].path, cameras, read[chosen[0].path])
     dim = probe.state.shape[1]
     if dim != len(arm_names) + len(ee_names):
         arm_names, ee_names = arm_names[:6], [f"ee_joint{i}" for i in range(dim - 6)]
@@ -367,12 +369,13 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
     from concurrent.futures import ThreadPoolExecutor
 
     reader = ThreadPoolExecutor(1, thread_name_prefix="mcap-read")
-    pending = {chosen[1].path: reader.submit(EpisodeData, chosen[1].path, cameras)} if len(chosen) > 1 else {}
+    pending = ({chosen[1].path: reader.submit(EpisodeData, chosen[1].path, cameras, read[chosen[1].path])}
+               if len(chosen) > 1 else {})
     try:
         for k_ep, c in enumerate(chosen):
             if k_ep + 2 < len(chosen):
                 nxt = chosen[k_ep + 2].path
-                pending[nxt] = reader.submit(EpisodeData, nxt, cameras)
+                pending[nxt] = reader.submit(EpisodeData, nxt, cameras, read[nxt])
             try:
                 data = probe if c is chosen[0] else pending.pop(c.path).result()
             except EpisodeFileError as exc:

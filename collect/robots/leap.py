@@ -9,7 +9,7 @@ are mapped through ``HandModel.index`` and never by position.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -94,6 +94,10 @@ class HandModel:
     lower: np.ndarray
     upper: np.ndarray
     broad_phase: object | None = None
+    # The last configuration the exact check found free. The hand step checks its result and the
+    # safety chain then checks the same array again (when the joint filter left it as it was):
+    # the second answer is known. The check is deterministic, so bit-equal input, same answer.
+    _last_free: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def from_urdf_string(cls, urdf: str, with_collision: bool = True) -> "HandModel":
@@ -154,9 +158,16 @@ class HandModel:
     def in_collision(self, q_named: np.ndarray) -> bool:
         import pinocchio as pin
 
+        q = np.asarray(q_named, dtype=float)
+        if self._last_free is not None and q.shape == self._last_free.shape and np.array_equal(q, self._last_free):
+            return False
         if self.broad_phase is not None:
-            return bool(pin.computeCollisions(self.model, self.data, self.broad_phase, self.to_pin(q_named), True))
-        return self.in_collision_all_pairs(q_named)
+            hit = bool(pin.computeCollisions(self.model, self.data, self.broad_phase, self.to_pin(q), True))
+        else:
+            hit = self.in_collision_all_pairs(q)
+        if not hit:
+            self._last_free = q.copy()
+        return hit
 
     def in_collision_all_pairs(self, q_named: np.ndarray) -> bool:
         """Every active pair through the narrow phase: the reference the broad phase must match."""

@@ -27,21 +27,9 @@ class TrainConfig:
     seed: int = 0
     grid: tuple = ((1.0, 0.003), (1.0, 0.01), (1.0, 0.03))  # (alpha, beta)
     ccn_margin_logit: float = 1.0
-    # "softplus": softplus(logit + margin), the non-saturating form of the collision probability;
-    # "hinge": relu(logit + margin)^2, which with distance-calibrated logits (see distance_*) makes
-    # the CCN's loss the projection problem itself: the least move that puts every link's predicted
-    # distance at least margin x distance_scale_m away from contact.
-    ccn_penalty: str = "hinge"
     ccn_steps: int = 3  # runtime: CCN re-applied while the CPN still predicts a collision
     min_free_frac: float = 0.99  # grid choice: least deviation among those at least this collision-free
     threads: int = 2
-    # The CPN's logits are also regressed on the exact per-link signed distance (when the data has
-    # it): target logit = clip(-d / distance_scale_m, +-distance_clip). The labels alone say which
-    # side of the boundary a sample is on; the distance says how far, on every sample, which is
-    # what places the learned boundary precisely.
-    distance_weight: float = 1.0
-    distance_scale_m: float = 0.001
-    distance_clip: float = 15.0
 
 
 def binary_metrics(pred: np.ndarray, truth: np.ndarray) -> dict:
@@ -103,32 +91,9 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, show: bool = T
     y = torch.tensor(train.labels.astype(np.float32))
     net = build_mlp(16, y.shape[1], cfg.hidden, cfg.layers)
     bce = torch.nn.BCEWithLogitsLoss()
-    target = distance_logits(train, cfg)
-    if target is None:
-        loss = lambda idx: bce(net(x[idx]), y[idx])  # noqa: E731
-        how = "BCE"
-    else:
-        t = torch.tensor(target)
-
-        def loss(idx):
-            z = net(x[idx])
-            return bce(z, y[idx]) + cfg.distance_weight * torch.nn.functional.smooth_l1_loss(z, t[idx])
-        how = f"BCE + {cfg.distance_weight} x signed-distance regression"
-    losses = _fit(net, len(x), loss, cfg.cpn_epochs, cfg.lr, cfg.batch, "CPN", show)
-    log(f"CPN ({how}): loss {losses[0]:.4f} -> {losses[-1]:.4f} over {cfg.cpn_epochs} epochs")
+    losses = _fit(net, len(x), lambda idx: bce(net(x[idx]), y[idx]), cfg.cpn_epochs, cfg.lr, cfg.batch, "CPN", show)
+    log(f"CPN: loss {losses[0]:.4f} -> {losses[-1]:.4f} over {cfg.cpn_epochs} epochs")
     return net, losses
-
-
-def distance_logits(ds: Dataset, cfg: TrainConfig) -> np.ndarray | None:
-    """The CPN's regression target from the per-link signed distances, or None without them. The
-    sign agrees with the labels (a label wins where coal's distance and collision disagree by a
-    hair at contact)."""
-    if ds.link_distance is None or cfg.distance_weight <= 0 or len(ds.link_distance) != len(ds.q):
-        return None
-    t = np.clip(-np.nan_to_num(ds.link_distance, nan=0.0, posinf=1.0, neginf=-1.0) / cfg.distance_scale_m,
-                -cfg.distance_clip, cfg.distance_clip)
-    t = np.where(ds.labels, np.maximum(t, 0.05), np.minimum(t, -0.05))
-    return t.astype(np.float32)
 
 
 def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, alpha: float, beta: float, show: bool = True):
@@ -151,11 +116,7 @@ def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, alpha: fl
         # inside collision (no gradient where the correction is needed most), so the same quantity
         # is used in its non-saturating form, -log(1 - p) = softplus(logit), for the most likely
         # link, with a margin so that the correction aims clearly inside free space.
-        z = cpn(u_hat) + cfg.ccn_margin_logit
-        if cfg.ccn_penalty == "hinge":
-            pen = (torch.relu(z) ** 2).sum(dim=1).mean()
-        else:
-            pen = torch.nn.functional.softplus(z).amax(dim=1).mean()
+        pen = torch.nn.functional.softplus(cpn(u_hat) + cfg.ccn_margin_logit).amax(dim=1).mean()
         return alpha * mse + beta * pen
 
     losses = _fit(net, len(x), batch_loss, cfg.ccn_epochs, cfg.lr / 2, cfg.batch, f"CCN a={alpha} b={beta}", show)
