@@ -401,11 +401,17 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
                         raise ExportError(f"{c.path}: camera {cam} changed size to {imgs[cam].shape}")
                     frame[f"observation.images.{cam}"] = imgs[cam]
                 _wait_for_encoders(ds)
-                ds.add_frame(frame)
+                try:
+                    ds.add_frame(frame)
+                except RuntimeError as exc:  # an encoder thread failed: say which episode, stop cleanly
+                    raise ExportError(f"{c.path}: video encoding failed ({exc}); the recording is untouched") from None
                 if bar is not None and k % 10 == 0:
                     progress.update(bar, completed=k + 1)
             _check_no_frames_dropped(ds, c.path)
-            ds.save_episode()
+            try:
+                ds.save_episode()
+            except RuntimeError as exc:
+                raise ExportError(f"{c.path}: video encoding failed ({exc}); the recording is untouched") from None
             if bar is not None:
                 progress.update(bar, completed=n)
             c.frames, c.episode_index = n, len(episode_rows)
