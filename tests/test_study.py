@@ -335,3 +335,41 @@ def test_fast_video_encoder_keeps_every_frame_and_reports_failures(tmp_path):
             enc.feed_frame("observation.images.cam", np.zeros((48, 64, 4), np.uint8))
         enc.finish_episode()
     enc.close()
+
+
+def test_skipping_lerobots_image_embedding_changes_nothing_for_a_video_dataset():
+    """The export skips lerobot's per-row ``embed_images`` while saving a dataset without image
+    features; on such a table lerobot's function must be the identity (else the skip would
+    change the data), and with an image feature it must stay in place."""
+    import datasets
+    import lerobot.datasets.lerobot_dataset as lds
+    from lerobot.datasets.utils import embed_images, get_hf_features_from_features
+
+    from collect.export.lerobot_export import _no_image_embedding
+
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (3,), "names": None},
+        "next.success": {"dtype": "bool", "shape": (1,), "names": None},
+        "source_time_s": {"dtype": "float32", "shape": (1,), "names": None},
+        "observation.images.cam": {"dtype": "video", "shape": (4, 4, 3), "names": ["height", "width", "channels"]},
+        "timestamp": {"dtype": "float32", "shape": (1,), "names": None},
+        "frame_index": {"dtype": "int64", "shape": (1,), "names": None},
+        "episode_index": {"dtype": "int64", "shape": (1,), "names": None},
+        "index": {"dtype": "int64", "shape": (1,), "names": None},
+        "task_index": {"dtype": "int64", "shape": (1,), "names": None},
+    }
+    hf = get_hf_features_from_features(features)
+    n = 5
+    rows = {"observation.state": np.arange(3 * n, dtype=np.float32).reshape(n, 3),
+            "next.success": np.array([[False]] * (n - 1) + [[True]]),
+            "source_time_s": np.linspace(0, 1, n, dtype=np.float32)[:, None],
+            "timestamp": np.linspace(0, 1, n, dtype=np.float32), "frame_index": np.arange(n),
+            "episode_index": np.zeros(n, int), "index": np.arange(n), "task_index": np.zeros(n, int)}
+    table = datasets.Dataset.from_dict({k: rows[k] for k in hf}, features=hf, split="train")
+    assert embed_images(table).data.table.equals(table.data.table)
+    original = lds.embed_images
+    with _no_image_embedding(features):
+        assert lds.embed_images is not original and lds.embed_images(table) is table
+    assert lds.embed_images is original
+    with _no_image_embedding({**features, "observation.images.png": {"dtype": "image", "shape": (4, 4, 3)}}):
+        assert lds.embed_images is original

@@ -38,7 +38,8 @@ def main(episodes: int = 2, task: str = "hang", session: Path | None = None) -> 
              if "closed_wall_ns" in e and "finished_wall_ns" in e]
 
     t = time.perf_counter()
-    # One-time imports of a command (lerobot, PyAV, OpenCV, pandas, the MCAP reader), timed apart.
+    # One-time imports of a command (lerobot, PyAV, OpenCV, pandas, pyarrow, the MCAP reader, the
+    # session and export modules), timed apart.
     import av  # noqa: F401
     import cv2  # noqa: F401
     import foxglove_schemas_protobuf.CompressedImage_pb2  # noqa: F401
@@ -46,6 +47,10 @@ def main(episodes: int = 2, task: str = "hang", session: Path | None = None) -> 
     import lerobot.datasets.lerobot_dataset  # noqa: F401
     import mcap.reader  # noqa: F401
     import pandas  # noqa: F401
+    import pyarrow.parquet  # noqa: F401
+
+    import collect.episode.manager  # noqa: F401
+    import collect.export.video  # noqa: F401
 
     import_s = time.perf_counter() - t
     from collect.export.lerobot_export import export_lerobot
@@ -78,7 +83,7 @@ def main(episodes: int = 2, task: str = "hang", session: Path | None = None) -> 
     print(f"{'path':<60}{'export s':>10}{'x real time':>13}{'vs ours':>9}{'video MB':>10}")
     for name, (dt, _, mb) in results.items():
         print(f"{name:<60}{dt:>10.2f}{rep.recorded_s / dt:>13.2f}{dt / ours_dt:>9.2f}{mb:>10.1f}")
-    print(f"ratio baseline / ours: {base_dt / ours_dt:.2f}; one-time imports (lerobot, PyAV, OpenCV, pandas, MCAP; once per command): {import_s:.1f} s")
+    print(f"ratio baseline / ours: {base_dt / ours_dt:.2f}; one-time imports (once per command): {import_s:.1f} s")
     print(f"episode end -> file complete: {', '.join(f'{r * 1000:.0f} ms' for r in ready)}")
     figures = {"realtime_factor": round(rep.recorded_s / ours_dt, 3),
                "ready_after_episode_s": round(max(ready), 4) if ready else None}

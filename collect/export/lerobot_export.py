@@ -20,6 +20,7 @@ import json
 import os
 import shutil
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -409,7 +410,8 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
                     progress.update(bar, completed=k + 1)
             _check_no_frames_dropped(ds, c.path)
             try:
-                ds.save_episode()
+                with _no_image_embedding(features):
+                    ds.save_episode()
             except RuntimeError as exc:
                 raise ExportError(f"{c.path}: video encoding failed ({exc}); the recording is untouched") from None
             if bar is not None:
@@ -433,6 +435,26 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
     _write_study_tables(out, manifests)
     (out / "meta" / "collect_export.json").write_text(json.dumps(report.to_dict(), indent=1))
     return report
+
+
+@contextmanager
+def _no_image_embedding(features: dict):
+    """lerobot's ``save_episode`` runs ``embed_images`` (a row-by-row ``datasets.map`` that embeds
+    the bytes of image features) on every episode's table, ~2 ms per frame in the main thread while
+    the encoders wait: 1.4 s of a 6 s export here. A dataset with no ``image`` features (ours
+    hold videos) has nothing to embed, so the call is skipped while it saves; with image features
+    lerobot's own function runs. (tests: the call leaves such a table unchanged.)"""
+    import lerobot.datasets.lerobot_dataset as lds
+
+    if any(ft.get("dtype") == "image" for ft in features.values()) or not hasattr(lds, "embed_images"):
+        yield
+        return
+    original = lds.embed_images
+    lds.embed_images = lambda dataset: dataset
+    try:
+        yield
+    finally:
+        lds.embed_images = original
 
 
 def _wait_for_encoders(ds) -> None:
