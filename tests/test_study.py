@@ -373,3 +373,15 @@ def test_skipping_lerobots_image_embedding_changes_nothing_for_a_video_dataset()
     assert lds.embed_images is original
     with _no_image_embedding({**features, "observation.images.png": {"dtype": "image", "shape": (4, 4, 3)}}):
         assert lds.embed_images is original
+
+
+def test_export_refuses_a_bad_codec_or_preset_before_touching_anything(tmp_path):
+    from collect.export.lerobot_export import ExportError, export_lerobot
+
+    for kw, match in (({"vcodec": "mjpeg"}, "unknown video codec"),
+                      ({"vcodec": "libsvtav1", "video_preset": "superfast"}, "libsvtav1 takes 0"),
+                      ({"vcodec": "h264", "video_preset": "12"}, "h264 takes one of"),
+                      ({"vcodec": "h264", "video_preset": "superfast", "fast_encoder": False}, "needs our encoder")):
+        with pytest.raises(ExportError, match=match):
+            export_lerobot([tmp_path / "no-session"], tmp_path / "out", **kw)
+    assert not (tmp_path / "out").exists()

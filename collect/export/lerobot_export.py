@@ -38,6 +38,7 @@ STATE_TOPIC, COMMAND_TOPIC = "/robot/state", "/robot/command"
 # larger than lerobot's AV1 (43.6 dB). --vcodec libsvtav1 gives lerobot's codec (2.5x slower);
 # --video-preset superfast files 17% smaller, ~1.25x slower. Figures: `collect bench export`.
 VCODECS = ("h264", "libsvtav1", "hevc")
+X264_PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow")
 DEFAULT_VCODEC = "h264"
 
 
@@ -258,6 +259,13 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
     libsvtav1; default ``video.H264_PRESET`` / 12), with ``fast_encoder`` only."""
     if vcodec not in VCODECS:
         raise ExportError(f"unknown video codec {vcodec!r}; choose one of {', '.join(VCODECS)}")
+    if video_preset is not None:
+        if vcodec == "libsvtav1" and not (str(video_preset).isdigit() and 0 <= int(video_preset) <= 13):
+            raise ExportError(f"--video-preset {video_preset!r}: libsvtav1 takes 0 (slowest) .. 13 (fastest)")
+        if vcodec in ("h264", "hevc") and video_preset not in X264_PRESETS:
+            raise ExportError(f"--video-preset {video_preset!r}: {vcodec} takes one of {', '.join(X264_PRESETS)}")
+        if not fast_encoder:
+            raise ExportError("--video-preset needs our encoder (lerobot's own sets its preset itself)")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # local only: never reach for the Hub
     os.environ.setdefault("SVT_LOG", "1")  # the AV1 encoder's banner: errors only
     try:
