@@ -86,7 +86,6 @@ class Rig:
                       extra_routes: dict | None = None, pages: dict | None = None):
         """The preview thread over the cameras, and the viewer page with its pedal buttons."""
         from collect.preview.service import PreviewService, camera_poses
-
         from collect.sim.scene import RobotRenderProcess
 
         pc = self.cfg.preview

@@ -36,8 +36,8 @@ from collect.teleop.wrist import WristMapper
 ROBOTS = Path(__file__).resolve().parents[3] / "shared" / "robots"
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
 GLOVE_PITCH = {"thumb": (2, 1, 0), "index": (6, 5, 4), "middle": (10, 9, 8), "ring": (14, 13, 12), "pinky": (18, 17, 16)}
-BANDS_MM = ((0, 0.5), (0.5, 1), (1, 2), (2, 5), (5, 1e9))
 GLOVE_YAW = {"thumb": 3, "index": 7, "middle": 11, "ring": 15, "pinky": 19}
+BANDS_MM = ((0, 0.5), (0.5, 1), (1, 2), (2, 5), (5, 1e9))  # |distance to contact| bands of the CPN report
 
 
 def glove_stream(n_random: int = 800, seed: int = 0) -> np.ndarray:
@@ -189,11 +189,11 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     fresh_b = generate(0, 3000, 0, seed=777, workers=1, with_distance=True)
     fresh_u = generate(3000, 0, 0, seed=778, workers=1)
     nets = corrector.nets
-    cpn_b = binary_metrics([nets.predicts_collision(q) for q in fresh_b.q], fresh_b.any)
+    pred_b = np.array([nets.predicts_collision(q) for q in fresh_b.q])
+    cpn_b = binary_metrics(pred_b, fresh_b.any)
     cpn_u = binary_metrics([nets.predicts_collision(q) for q in fresh_u.q], fresh_u.any)
     # The same near-boundary set split by the exact distance to contact (|signed distance|): how
     # the CPN's accuracy depends on how close to the boundary a hand is.
-    pred_b = np.array([nets.predicts_collision(q) for q in fresh_b.q])
     depth_mm = np.abs(fresh_b.distance) * 1e3
     bands = {}
     for lo, hi in BANDS_MM:

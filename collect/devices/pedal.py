@@ -192,7 +192,6 @@ class TerminalKeys(QueuedPedal):
             self._q.put(PedalEvent(t, sw, True))
             self._q.put(PedalEvent(t, sw, False))
 
-
     def close(self) -> None:
         self._stop.set()
         if self._old_attrs is not None:
@@ -293,7 +292,6 @@ class EvdevPedal(QueuedPedal):
             for e in events:
                 if e.type == ev_key and e.code in self.codes and e.value in (0, 1):  # 2 = auto-repeat
                     self._q.put(PedalEvent(self.clock.now_ns(), self.codes[e.code], e.value == 1))
-
 
     def close(self) -> None:
         self._stop.set()

@@ -229,7 +229,7 @@ class EpisodeData:
                     submit(nxt)
                 # Forget decoded frames no queued sample needs (frames only move forward).
                 keep = {(c, j) for w in window for c, j in w[3].items()}
-                for key in [k for k in futures if k not in keep and k not in idx.items()]:
+                for key in [k for k in futures if k not in keep]:
                     del futures[key]
                 yield t, state, action, imgs
 
@@ -409,7 +409,8 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
                     if imgs[cam].shape != shapes[cam]:
                         raise ExportError(f"{c.path}: camera {cam} changed size to {imgs[cam].shape}")
                     frame[f"observation.images.{cam}"] = imgs[cam]
-                _wait_for_encoders(ds)
+                if fast is None:  # lerobot's encoder drops frames on a full queue; ours blocks
+                    _wait_for_encoders(ds)
                 try:
                     ds.add_frame(frame)
                 except RuntimeError as exc:  # an encoder thread failed: say which episode, stop cleanly

@@ -130,10 +130,9 @@ class FastVideoEncoder:
 
     def _raise_if_failed(self, key: str) -> None:
         t = self._threads[key]
-        if not t.is_alive() and t.result is not None and t.result[0] == "error":
-            raise RuntimeError(f"video encoder for {key} failed: {t.result[1]}")
         if not t.is_alive():
-            raise RuntimeError(f"video encoder for {key} is not running")
+            why = t.result[1] if t.result is not None and t.result[0] == "error" else "it is not running"
+            raise RuntimeError(f"video encoder for {key} failed: {why}")
 
     def feed_frame(self, video_key: str, image: np.ndarray) -> None:
         if video_key not in self._threads:

@@ -159,7 +159,7 @@ class HandModel:
         import pinocchio as pin
 
         q = np.asarray(q_named, dtype=float)
-        if self._last_free is not None and q.shape == self._last_free.shape and np.array_equal(q, self._last_free):
+        if self._last_free is not None and np.array_equal(q, self._last_free):
             return False
         if self.broad_phase is not None:
             hit = bool(pin.computeCollisions(self.model, self.data, self.broad_phase, self.to_pin(q), True))

@@ -5,8 +5,7 @@ Every sample is a hand configuration q (16, by joint name) with
   contact at rest are excluded by the hand model), from the all-pairs narrow phase;
 - ``any``: any link collides;
 - ``distance`` (optional, slower): the smallest signed distance over the checked pairs (m);
-- ``link_distance`` (with ``distance``): per link, the smallest signed distance of its pairs (m),
-  the CPN's regression target beside the labels.
+- ``link_distance`` (with ``distance``): per link, the smallest signed distance of its pairs (m).
 
 Uniform samples alone are mostly colliding (83% on the vendor model), so the generator mixes
 three kinds: ``uniform`` over the joint ranges; ``boundary``: points found by bisection on the
@@ -63,8 +62,7 @@ def label_batch(hand, qs: np.ndarray, with_distance: bool = False):
         pin.computeCollisions(hand.model, hand.data, hand.geom_model, hand.geom_data, qp, False)
         hit = np.array([r.isCollision() for r in hand.geom_data.collisionResults])
         if hit.any():
-            labels[i, link_of_geom[pairs[hit, 0]]] = True
-            labels[i, link_of_geom[pairs[hit, 1]]] = True
+            labels[i, pair_links[hit].ravel()] = True
         if with_distance:
             pin.computeDistances(hand.model, hand.data, hand.geom_model, hand.geom_data, qp)
             d = np.array([r.min_distance for r in hand.geom_data.distanceResults])
