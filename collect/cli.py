@@ -592,43 +592,79 @@ train_app = typer.Typer(no_args_is_help=True, help="Self-collision networks (CPN
 app.add_typer(train_app, name="train-collision")
 
 
-def _generate(out: Path, uniform: int, boundary: int, glove: int, seed: int, urdf: Optional[Path], distance: bool):
+def _generate(out: Path, uniform: int, boundary: int, glove: int, seed: int, urdf: Optional[Path], distance: bool,
+              group_boundary: int = 0):
     from rich.progress import Progress
 
     from collect.train.collision_data import generate
 
-    total = uniform + glove + 2 * boundary
+    total = uniform + glove + 2 * (boundary + group_boundary)
     with Progress(console=console, transient=True) as progress:
-        bar = progress.add_task(f"exact labels ({uniform} uniform, {boundary} boundary, {glove} glove)", total=total)
+        bar = progress.add_task(f"exact labels ({uniform} uniform, {boundary} boundary, {glove} glove, "
+                                f"{group_boundary} group boundary)", total=total)
         ds = generate(uniform, boundary, glove, seed=seed, urdf_path=str(urdf) if urdf else None,
-                      with_distance=distance, boundary_sigma=(0.02, 0.05, 0.1),
+                      with_distance=distance, boundary_sigma=(0.02, 0.05, 0.1), n_group_boundary=group_boundary,
                       progress=lambda n: progress.advance(bar, n))
     out.parent.mkdir(parents=True, exist_ok=True)
     ds.save(out)
     console.print(f"{len(ds.q)} samples -> {out}; collide: {ds.any.mean():.3f} "
                   f"(uniform {ds.any[ds.kind == 0].mean() if uniform else float('nan'):.3f}, "
                   f"boundary {ds.any[ds.kind == 1].mean() if boundary else float('nan'):.3f}, "
-                  f"glove {ds.any[ds.kind == 2].mean() if glove else float('nan'):.3f})")
+                  f"glove {ds.any[ds.kind == 2].mean() if glove else float('nan'):.3f}, "
+                  f"group boundary {ds.any[ds.kind == 3].mean() if group_boundary else float('nan'):.3f})")
     return ds
 
 
 @train_app.command("generate")
 def train_generate(out: Path = typer.Option(Path("datasets/collision/train.npz"), "--out"),
                    uniform: int = typer.Option(60000, "--uniform"), boundary: int = typer.Option(160000, "--boundary"),
-                   glove: int = typer.Option(60000, "--glove"), seed: int = typer.Option(0, "--seed"),
+                   glove: int = typer.Option(60000, "--glove"),
+                   group_boundary: int = typer.Option(300000, "--group-boundary",
+                                                      help="Samples near one pair group's boundary at a time."),
+                   seed: int = typer.Option(0, "--seed"),
                    urdf: Optional[Path] = typer.Option(None, "--urdf", help="Another hand URDF (default: the project's LEAP)."),
                    distance: bool = typer.Option(False, "--distance", help="Also the signed distance (slower).")):
-    """Exact self-collision labels (pinocchio + coal) for uniform, near-boundary and glove-like hands."""
-    _generate(out, uniform, boundary, glove, seed, urdf, distance)
+    """Exact self-collision labels (pinocchio + coal) for uniform, near-boundary, glove-like and
+    per-group near-boundary hands."""
+    _generate(out, uniform, boundary, glove, seed, urdf, distance, group_boundary)
+
+
+def _load_cpn(path: Path, hand, links):
+    """The CPN of a weights file written by `train-collision train`, and its record for the manifest."""
+    import json
+
+    import torch
+
+    from collect.teleop.collision.structure import PairGroup, pair_groups
+    from collect.train.collision_train import model_hash
+    from collect.train.grouped_mlp import build_cpn
+
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        meta = payload["meta"]
+        manifest = json.loads(path.with_suffix(".json").read_text())
+    except Exception as exc:
+        fail(f"{path}: not a collision weights file with its manifest ({type(exc).__name__}: {exc})")
+    groups, _ = pair_groups(hand, links)
+    if manifest.get("model_hash") != model_hash(hand) or meta.get("groups") != [
+            {"joints": list(g.joints), "links": list(g.links)} for g in groups]:
+        fail(f"{path}: its CPN was trained for another hand model")
+    cpn = build_cpn([PairGroup(tuple(g["joints"]), tuple(g["links"])) for g in meta["groups"]],
+                    meta["hidden"], meta["layers"], hand.lower, hand.upper)
+    cpn.load_state_dict(payload["cpn"])
+    return cpn, {**manifest["cpn"], "from": str(path), "from_train_digest": manifest.get("train_digest")}
 
 
 @train_app.command("train")
 def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), "--data"),
                 out: Optional[Path] = typer.Option(None, "--out", help="Weights file (default: the shipped one)."),
                 urdf: Optional[Path] = typer.Option(None, "--urdf"),
-                cpn_epochs: int = typer.Option(40, "--cpn-epochs"), ccn_epochs: int = typer.Option(10, "--ccn-epochs"),
-                hidden: int = typer.Option(192, "--hidden"), layers: int = typer.Option(3, "--layers"),
-                seed: int = typer.Option(0, "--seed")):
+                cpn_epochs: int = typer.Option(20, "--cpn-epochs"), ccn_epochs: int = typer.Option(8, "--ccn-epochs"),
+                hidden: int = typer.Option(128, "--hidden", help="Hidden width of each pair group's MLP."),
+                layers: int = typer.Option(3, "--layers"),
+                seed: int = typer.Option(0, "--seed"),
+                cpn_from: Optional[Path] = typer.Option(None, "--cpn-from",
+                                                        help="Keep the CPN of this weights file; train the CCN only.")):
     """Train the CPN (BCE) and the CCN (alpha * MSE + beta * CPN, grid over alpha/beta); write the
     weights and their manifest (model hash, data seed, metrics)."""
     from collect.robots.leap import HandModel
@@ -644,6 +680,9 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
     hand = HandModel.project_right() if urdf is None else HandModel.from_urdf_file(str(urdf), with_collision=True)
     if urdf is not None and out is None:
         fail("--urdf needs --out: the shipped weights belong to the project's LEAP model")
+    if ds.group_labels is None and cpn_from is None:
+        fail(f"{data}: no per-group labels (made by an older generator); run: collect train-collision generate --out {data}")
+    cpn, cpn_record = _load_cpn(cpn_from, hand, ds.links) if cpn_from is not None else (None, None)
     console.print("validation sets: fresh near-boundary and uniform samples")
     u = str(urdf) if urdf else None
     val = {"boundary": generate(0, 4000, 0, seed=seed + 101, urdf_path=u),
@@ -651,7 +690,12 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
            "glove": generate(0, 0, 4000, seed=seed + 103, urdf_path=u)}
     cfg = TrainConfig(hidden=hidden, layers=layers, cpn_epochs=cpn_epochs, ccn_epochs=ccn_epochs, seed=seed)
     target = out or DEFAULT_WEIGHTS
-    manifest = train_all(ds, val, hand, cfg, target, show=True, log=console.print)
+    if cpn is not None:
+        cfg.hidden, cfg.layers = cpn_record["hidden"], cpn_record["layers"]
+    try:
+        manifest = train_all(ds, val, hand, cfg, target, show=True, log=console.print, cpn=cpn, cpn_record=cpn_record)
+    except ValueError as exc:
+        fail(f"{data}: {exc}")
     m = manifest["metrics"]
     console.print(f"saved {target} and {target.with_suffix('.json')}")
     console.print(f"CPN balanced accuracy: boundary {m['cpn_boundary']['balanced_accuracy']:.4f}, "

@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from collect.robots.leap import HandModel
-from collect.train.collision_data import Dataset, generate, hand_links, label_batch
-from collect.teleop.collision.nets import CollisionNets
+from collect.train.collision_data import KINDS, Dataset, generate, hand_links, label_batch
+from collect.teleop.collision.nets import CollisionNets, Normaliser
+from collect.teleop.collision.structure import link_labels_from_groups, pair_groups
 from collect.teleop.collision.runtime import CollisionCorrector
 from collect.train.collision_train import DEFAULT_WEIGHTS, TrainConfig, binary_metrics, train_all
 from collect.teleop.safety import CommandSafety, HoldIfUnsafe, JointSafetyFilter
@@ -24,7 +25,7 @@ def test_labels_agree_with_the_exact_check_and_the_mix_is_balanced(tmp_path):
     ds.save(tmp_path / "d.npz")
     back = Dataset.load(tmp_path / "d.npz")
     assert np.array_equal(back.labels, ds.labels) and back.links == ds.links
-    lab, dist, link_dist = label_batch(HAND, ds.q[:20], with_distance=True)
+    lab, dist, link_dist, _ = label_batch(HAND, ds.q[:20], with_distance=True)
     assert np.all((dist <= 1e-9) == lab.any(axis=1))  # signed distance <= 0 exactly when colliding
     # Per link: the smallest distance of its pairs; the overall minimum is the links' minimum, and a
     # link is labelled colliding exactly when its own distance is <= 0.
@@ -32,13 +33,81 @@ def test_labels_agree_with_the_exact_check_and_the_mix_is_balanced(tmp_path):
     assert np.array_equal(link_dist <= 1e-9, lab)
 
 
+def test_pair_groups_cover_every_pair_and_depend_only_on_their_joints():
+    links = hand_links(HAND)
+    groups, slots = pair_groups(HAND, links)
+    # LEAP: one group per finger (against the palm or itself) and one per pair of fingers.
+    assert len(groups) == 10 and sorted(len(g.joints) for g in groups) == [4] * 4 + [8] * 6
+    assert len(slots) == len(HAND.geom_model.collisionPairs)
+    ds = generate(0, 300, 300, seed=8, workers=2, n_group_boundary=300)
+    assert ds.group_labels.shape == (900, 10, max(len(g.links) for g in groups))
+    # The per-link labels are the groups' labels, merged.
+    assert np.array_equal(link_labels_from_groups(ds.group_labels, groups, links), ds.labels)
+    # A group's labels stay the same whatever the joints outside it do. (Up to coal's contact
+    # tolerance: at a penetration of ~1e-5 m its GJK answers either way, depending on its warm start
+    # from the previous query; one sample of these 1200 sits there.)
+    rng = np.random.default_rng(0)
+    changed = 0
+    for g, grp in enumerate(groups):
+        q = ds.q[:120].copy()
+        other = [j for j in range(16) if j not in grp.joints]
+        q[:, other] = rng.uniform(HAND.lower[other], HAND.upper[other], (len(q), len(other)))
+        changed += int((label_batch(HAND, q)[3][:, g] != ds.group_labels[:120, g]).any(axis=1).sum())
+    assert changed <= 2, changed
+    # The group-boundary kind reaches the groups a whole-hand bisection rarely meets first: a finger
+    # against the palm collides in several times as many of them.
+    gb = ds.group_labels[ds.kind == KINDS["group_boundary"]].any(axis=2).mean(axis=0)
+    whole = ds.group_labels[ds.kind == KINDS["boundary"]].any(axis=2).mean(axis=0)
+    single = [g for g, grp in enumerate(groups) if len(grp.joints) == 4]
+    assert np.all(gb[single] > 2 * whole[single] + 0.02), (gb, whole)
+
+
+def test_numpy_runtime_matches_the_torch_nets():
+    import torch
+
+    from collect.train.grouped_mlp import apply_correction, build_ccn, build_cpn
+    from collect.train.collision_train import _payload
+
+    links = hand_links(HAND)
+    groups, _ = pair_groups(HAND, links)
+    torch.manual_seed(0)
+    cpn, ccn = build_cpn(groups, 32, 2, HAND.lower, HAND.upper), build_ccn(groups, 32, 2, HAND.lower, HAND.upper)
+    torch.nn.init.normal_(ccn.weights[-1], std=0.05)  # not the identity, so the correction is exercised
+    meta = {"links": links, "lower": list(map(float, HAND.lower)), "upper": list(map(float, HAND.upper)),
+            "ccn_steps": 1, "groups": [{"joints": list(g.joints), "links": list(g.links)} for g in groups]}
+    nets = CollisionNets(_payload(cpn, ccn, meta))
+    norm = Normaliser(HAND.lower, HAND.upper)
+    q = np.random.default_rng(1).uniform(HAND.lower, HAND.upper, (20, 16))
+    u = torch.tensor(norm.to_unit(q.astype(np.float32)))
+    with torch.no_grad():
+        z = cpn(u)
+        u_hat = apply_correction(ccn, u, torch.sigmoid(z.amax(dim=2)))
+    for i in range(len(q)):
+        assert np.allclose(nets.group_logits(q[i]), z[i].numpy(), atol=1e-4)
+        assert np.allclose(nets.correct(q[i]), norm.from_unit(u_hat[i].numpy()), atol=1e-4)
+        # Per link: its largest logit over the groups it is in.
+        zl = [max(float(z[i, g, grp.links.index(lk)]) for g, grp in enumerate(groups) if lk in grp.links) for lk in links]
+        assert np.allclose(nets.link_probabilities(q[i]), 1 / (1 + np.exp(-np.array(zl))), atol=1e-5)
+    assert not np.allclose(u_hat.numpy(), u.numpy())
+
+
+def test_training_refuses_data_without_group_labels():
+    from collect.train.collision_train import train_cpn
+
+    ds = generate(50, 0, 0, seed=2, workers=1)
+    old = Dataset(ds.q, ds.labels, ds.kind, ds.distance, ds.links, ds.seed)  # as an older generator wrote it
+    with pytest.raises(ValueError, match="generate"):
+        train_cpn(old, TrainConfig(cpn_epochs=1), Normaliser(HAND.lower, HAND.upper), pair_groups(HAND, ds.links)[0],
+                  show=False)
+
+
 def test_tiny_training_learns_something_measurable(tmp_path):
     train = generate(3000, 5000, 2000, seed=1, workers=2)
     val = {"boundary": generate(0, 1000, 0, seed=2, workers=2), "uniform": generate(1000, 0, 0, seed=3, workers=2)}
-    cfg = TrainConfig(hidden=128, layers=3, cpn_epochs=40, ccn_epochs=3, batch=128, grid=((1.0, 0.01),))
+    cfg = TrainConfig(hidden=64, layers=3, cpn_epochs=40, ccn_epochs=3, batch=128, grid=((1.0, 0.01),))
     out = tmp_path / "w.pt"
     manifest = train_all(train, val, HAND, cfg, out, show=False, log=lambda *a: None)
-    first, last = manifest["cpn_loss_first_last"]
+    first, last = manifest["cpn"]["loss_first_last"]
     assert last < 0.8 * first
     for name in ("cpn_boundary", "cpn_uniform"):
         m = manifest["metrics"][name]
@@ -114,3 +183,18 @@ def test_exact_check_memo_answers_only_for_the_same_configuration():
     # A colliding configuration right after the free one is checked for real.
     bad = next(q for q in qs if hand.in_collision_all_pairs(q))
     assert hand.in_collision(bad) is True
+
+
+def test_train_cli_refuses_old_data_and_a_bad_cpn_file_in_one_line(tmp_path):
+    from conftest import run_cli
+
+    ds = generate(50, 0, 0, seed=2, workers=1)
+    old = tmp_path / "old.npz"
+    Dataset(ds.q, ds.labels, ds.kind, ds.distance, ds.links, ds.seed).save(old)  # no group labels
+    r = run_cli("train-collision", "train", "--data", old, "--out", tmp_path / "w.pt")
+    assert r.returncode == 2 and "per-group labels" in r.stderr and "Traceback" not in r.stderr
+    bogus = tmp_path / "bogus.pt"
+    bogus.write_bytes(b"not a weights file")
+    r = run_cli("train-collision", "train", "--data", old, "--out", tmp_path / "w.pt", "--cpn-from", bogus)
+    assert r.returncode == 2 and "not a collision weights file" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "w.pt").exists()

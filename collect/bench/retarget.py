@@ -227,9 +227,12 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
 
     torch.set_num_threads(1)
     payload = torch.load(weights, map_location="cpu", weights_only=True)
-    from collect.teleop.collision.nets import build_mlp
+    from collect.teleop.collision.structure import PairGroup
+    from collect.train.grouped_mlp import build_cpn
 
-    tnet = build_mlp(16, len(nets.links), payload["meta"]["hidden"], payload["meta"]["layers"])
+    meta = payload["meta"]
+    tnet = build_cpn([PairGroup(tuple(g["joints"]), tuple(g["links"])) for g in meta["groups"]],
+                     meta["hidden"], meta["layers"], meta["lower"], meta["upper"])
     tnet.load_state_dict(payload["cpn"])
     x = torch.zeros(1, 16)
     with torch.inference_mode():

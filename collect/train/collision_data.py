@@ -5,13 +5,17 @@ Every sample is a hand configuration q (16, by joint name) with
   contact at rest are excluded by the hand model), from the all-pairs narrow phase;
 - ``any``: any link collides;
 - ``distance`` (optional, slower): the smallest signed distance over the checked pairs (m);
-- ``link_distance`` (with ``distance``): per link, the smallest signed distance of its pairs (m).
+- ``link_distance`` (with ``distance``): per link, the smallest signed distance of its pairs (m);
+- ``group_labels`` (groups, slots): per pair group (``structure.pair_groups``), which of its links
+  collide within the group: the CPN's targets.
 
 Uniform samples alone are mostly colliding (83% on the vendor model), so the generator mixes
-three kinds: ``uniform`` over the joint ranges; ``boundary``: points found by bisection on the
+four kinds: ``uniform`` over the joint ranges; ``boundary``: points found by bisection on the
 segment between a free and a colliding configuration, then jittered, so both classes sit within a
 few degrees of the collision boundary; ``glove``: configurations a glove produces (independent
-finger closures and spreads through the glove map, with noise). Work is split over processes
+finger closures and spreads through the glove map, with noise); ``group_boundary``: the same
+bisection for one pair group's joints at a time, so that every group, not only the one a
+whole-hand segment meets first, has samples near its own boundary. Work is split over processes
 (both cores), each with its own hand model.
 """
 
@@ -24,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from collect.teleop.collision.structure import pair_groups
+
 _WORKER = {}
 
 
@@ -32,6 +38,7 @@ def _init_worker(urdf_path: str | None):
 
     _WORKER["hand"] = (HandModel.project_right() if urdf_path is None
                        else HandModel.from_urdf_file(urdf_path, with_collision=True))
+    _WORKER["groups"] = pair_groups(_WORKER["hand"], hand_links(_WORKER["hand"]))[0]
 
 
 def hand_links(hand) -> list[str]:
@@ -45,9 +52,13 @@ def hand_links(hand) -> list[str]:
 
 
 def label_batch(hand, qs: np.ndarray, with_distance: bool = False):
+    """Per-link labels, per-group labels (N, groups, slots; see ``structure.pair_groups``), and
+    with ``with_distance`` the smallest signed distance, overall and per link."""
     import pinocchio as pin
 
     links = hand_links(hand)
+    groups, slots = pair_groups(hand, links)
+    glabels = np.zeros((len(qs), len(groups), max(len(g.links) for g in groups)), bool)
     link_of_geom = np.array([links.index(hand.model.frames[g.parentFrame].name)
                              for g in hand.geom_model.geometryObjects])
     pairs = np.array([(cp.first, cp.second) for cp in hand.geom_model.collisionPairs])
@@ -63,6 +74,9 @@ def label_batch(hand, qs: np.ndarray, with_distance: bool = False):
         hit = np.array([r.isCollision() for r in hand.geom_data.collisionResults])
         if hit.any():
             labels[i, pair_links[hit].ravel()] = True
+            sl = slots[hit]
+            glabels[i, sl[:, 0], sl[:, 1]] = True
+            glabels[i, sl[:, 0], sl[:, 2]] = True
         if with_distance:
             pin.computeDistances(hand.model, hand.data, hand.geom_model, hand.geom_data, qp)
             d = np.array([r.min_distance for r in hand.geom_data.distanceResults])
@@ -71,7 +85,7 @@ def label_batch(hand, qs: np.ndarray, with_distance: bool = False):
             np.minimum.at(row, pair_links[:, 0], d)
             np.minimum.at(row, pair_links[:, 1], d)
             link_dist[i] = row
-    return labels, dist, link_dist
+    return labels, dist, link_dist, glabels
 
 
 def _label_chunk(args):
@@ -105,6 +119,38 @@ def _boundary_chunk(args):
     return np.array(out)
 
 
+def _group_boundary_chunk(args):
+    """Near one pair group's boundary: that group's joints bisected between a colliding and a free
+    setting (the other joints open), then jittered; the other joints then set as a glove would.
+    A group's label depends on its own joints only, so each group gets near-boundary samples in
+    proportion, not only the groups that a whole-hand bisection happens to meet first."""
+    seed, n, sigma = args
+    hand, groups = _WORKER["hand"], _WORKER["groups"]
+    rng = np.random.default_rng(seed)
+    open_q = np.clip(np.zeros(len(hand.lower)), hand.lower, hand.upper)
+    out = []
+    while len(out) < n:
+        J = list(groups[rng.integers(len(groups))].joints)
+        q_col = open_q.copy()
+        q_col[J] = rng.uniform(hand.lower[J], hand.upper[J])
+        if not hand.in_collision(q_col):
+            continue
+        q_free = open_q + (q_col - open_q) * rng.uniform(0.0, 0.3)
+        if hand.in_collision(q_free):
+            continue
+        a, b = 0.0, 1.0
+        for _ in range(10):
+            m = (a + b) / 2
+            if hand.in_collision(q_free + m * (q_col - q_free)):
+                b = m
+            else:
+                a = m
+        q = glove_like(rng, 1, hand.lower, hand.upper)[0]
+        q[J] = q_free[J] + (a + b) / 2 * (q_col[J] - q_free[J]) + rng.normal(0.0, sigma, len(J))
+        out.append(np.clip(q, hand.lower, hand.upper))
+    return np.array(out)
+
+
 def glove_like(rng, n: int, lower, upper, noise: float = 0.05) -> np.ndarray:
     """Hands a person makes: per-finger closure and spread, mapped as the glove map would."""
     close = rng.beta(0.7, 0.7, (n, 4))  # index, middle, ring, thumb closure; often near open/closed
@@ -124,11 +170,12 @@ def glove_like(rng, n: int, lower, upper, noise: float = 0.05) -> np.ndarray:
 class Dataset:
     q: np.ndarray
     labels: np.ndarray
-    kind: np.ndarray  # 0 uniform, 1 boundary, 2 glove
+    kind: np.ndarray  # 0 uniform, 1 boundary, 2 glove, 3 group boundary
     distance: np.ndarray
     links: list
     seed: int
     link_distance: np.ndarray | None = None  # (N, links) or None when generated without distances
+    group_labels: np.ndarray | None = None  # (N, groups, slots): the CPN's targets (structure.pair_groups)
 
     @property
     def any(self) -> np.ndarray:
@@ -136,6 +183,8 @@ class Dataset:
 
     def save(self, path) -> None:
         extra = {} if self.link_distance is None else {"link_distance": self.link_distance}
+        if self.group_labels is not None:
+            extra["group_labels"] = self.group_labels
         np.savez_compressed(path, q=self.q, labels=self.labels, kind=self.kind, distance=self.distance,
                             links=np.array(self.links), seed=self.seed, **extra)
 
@@ -143,18 +192,20 @@ class Dataset:
     def load(cls, path) -> "Dataset":
         with np.load(path, allow_pickle=False) as z:
             ld = z["link_distance"] if "link_distance" in z.files else None
-            return cls(z["q"], z["labels"], z["kind"], z["distance"], [str(s) for s in z["links"]], int(z["seed"]), ld)
+            gl = z["group_labels"] if "group_labels" in z.files else None
+            return cls(z["q"], z["labels"], z["kind"], z["distance"], [str(s) for s in z["links"]], int(z["seed"]),
+                       ld, gl)
 
     def digest(self) -> str:
         return hashlib.sha256(self.q.tobytes() + self.labels.tobytes()).hexdigest()[:16]
 
 
-KINDS = {"uniform": 0, "boundary": 1, "glove": 2}
+KINDS = {"uniform": 0, "boundary": 1, "glove": 2, "group_boundary": 3}
 
 
 def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_path: str | None = None,
              with_distance: bool = False, workers: int | None = None, boundary_sigma=0.04,
-             progress=None) -> Dataset:
+             progress=None, n_group_boundary: int = 0) -> Dataset:
     """Exact labels for a mix of sample kinds, on ``workers`` processes (default: all cores).
 
     ``boundary_sigma``: the jitter (rad) around boundary points; a tuple splits the boundary
@@ -176,17 +227,30 @@ def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_
             if progress:
                 progress(len(part))
         q_b = np.concatenate(parts) if parts else np.zeros((0, 16))
+        jobs = [(seed * 1000 + 500 + i, min(chunk, n_group_boundary - i * chunk), sigmas[i % len(sigmas)])
+                for i in range((n_group_boundary + chunk - 1) // chunk)]
+        parts = []
+        for part in pool.map(_group_boundary_chunk, jobs):
+            parts.append(part)
+            if progress:
+                progress(len(part))
+        q_gb = np.concatenate(parts) if parts else np.zeros((0, 16))
         q_u = rng.uniform(hand.lower, hand.upper, (n_uniform, 16))
         q_g = glove_like(rng, n_glove, hand.lower, hand.upper)
-        q = np.concatenate([q_u, q_b, q_g])
-        kind = np.concatenate([np.zeros(n_uniform, int), np.ones(len(q_b), int), np.full(n_glove, 2)])
-        labels, dist, link_dist = [], [], []
-        for lab, d, ld in pool.map(_label_chunk, [(q[i:i + chunk], with_distance) for i in range(0, len(q), chunk)]):
+        q = np.concatenate([q_u, q_b, q_g, q_gb])
+        kind = np.concatenate([np.zeros(n_uniform, int), np.ones(len(q_b), int), np.full(n_glove, 2),
+                               np.full(len(q_gb), 3)])
+        labels, dist, link_dist, group_labels = [], [], [], []
+        for lab, d, ld, gl in pool.map(_label_chunk, [(q[i:i + chunk], with_distance) for i in range(0, len(q), chunk)]):
             labels.append(lab)
             dist.append(d)
             link_dist.append(ld)
+            group_labels.append(gl)
             if progress:
                 progress(len(lab))
+    groups, _ = pair_groups(hand, links)
     return Dataset(q, np.concatenate(labels) if labels else np.zeros((0, len(links)), bool), kind,
                    np.concatenate(dist) if dist else np.zeros(0), links, seed,
-                   (np.concatenate(link_dist) if link_dist else np.zeros((0, len(links)))) if with_distance else None)
+                   (np.concatenate(link_dist) if link_dist else np.zeros((0, len(links)))) if with_distance else None,
+                   np.concatenate(group_labels) if group_labels
+                   else np.zeros((0, len(groups), max(len(g.links) for g in groups)), bool))

@@ -11,23 +11,30 @@ from pathlib import Path
 import numpy as np
 
 from collect.train.collision_data import KINDS, Dataset
-from collect.teleop.collision.nets import CollisionNets, Normaliser, build_mlp
+from collect.teleop.collision.nets import CollisionNets, Normaliser
+from collect.teleop.collision.structure import pair_groups
 from collect.teleop.collision.runtime import DEFAULT_WEIGHTS  # noqa: F401  (re-exported for the CLI)
 
 
 
 @dataclass
 class TrainConfig:
-    hidden: int = 256
+    hidden: int = 128  # per group
     layers: int = 3
-    cpn_epochs: int = 30
-    ccn_epochs: int = 15
+    cpn_epochs: int = 20
+    ccn_epochs: int = 8
     batch: int = 1024
     lr: float = 2e-3
     seed: int = 0
-    grid: tuple = ((1.0, 0.003), (1.0, 0.01), (1.0, 0.03))  # (alpha, beta)
+    grid: tuple = ((1.0, 0.001), (1.0, 0.003), (1.0, 0.01))  # (alpha, beta)
     ccn_margin_logit: float = 1.0
     ccn_steps: int = 3  # runtime: CCN re-applied while the CPN still predicts a collision
+    # Each group's correction is scaled by sigmoid(its CPN logit + offset): a group far inside free
+    # space moves nothing, one near its boundary (where the CPN is least sure) still moves. Measured
+    # on the retarget benchmark's near-boundary set (beta 0.003): offset 0 left 98.0% collision-free, 2 99.3%
+    # at the same deviation; no gate 98.7% at 1.2x the deviation.
+    ccn_gate_offset: float | None = 2.0  # None: no gate
+    ccn_samples: int = 150000  # the CCN's training subset of colliding and near-boundary samples
     min_free_frac: float = 0.99  # grid choice: least deviation among those at least this collision-free
     threads: int = 2
 
@@ -83,40 +90,61 @@ def _fit(net, n: int, batch_loss, epochs: int, lr: float, batch: int, desc: str,
     return losses
 
 
-def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, show: bool = True, log=print):
+def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: bool = True, log=print):
+    """BCE on each group's link labels (``Dataset.group_labels``)."""
     import torch
 
+    from collect.train.grouped_mlp import build_cpn
+
+    if train.group_labels is None:
+        raise ValueError("the training data has no per-group labels (made by an older generator); "
+                         "run `collect train-collision generate` again")
     torch.manual_seed(cfg.seed)
     x = torch.tensor(norm.to_unit(train.q.astype(np.float32)))
-    y = torch.tensor(train.labels.astype(np.float32))
-    net = build_mlp(16, y.shape[1], cfg.hidden, cfg.layers)
-    bce = torch.nn.BCEWithLogitsLoss()
-    losses = _fit(net, len(x), lambda idx: bce(net(x[idx]), y[idx]), cfg.cpn_epochs, cfg.lr, cfg.batch, "CPN", show)
+    y = torch.tensor(train.group_labels.astype(np.float32))
+    net = build_cpn(groups, cfg.hidden, cfg.layers, norm.lower, norm.upper)
+    if tuple(y.shape[1:]) != tuple(net.valid.shape):
+        raise ValueError(f"the training data's group labels {tuple(y.shape[1:])} do not fit this hand's groups "
+                         f"{tuple(net.valid.shape)}: generate the data for this model")
+    valid = net.valid.float()
+
+    def batch_loss(idx):
+        bce = torch.nn.functional.binary_cross_entropy_with_logits(net(x[idx]), y[idx], reduction="none")
+        return (bce * valid).sum() / (valid.sum() * len(idx))
+
+    losses = _fit(net, len(x), batch_loss, cfg.cpn_epochs, cfg.lr, cfg.batch, "CPN", show)
     log(f"CPN: loss {losses[0]:.4f} -> {losses[-1]:.4f} over {cfg.cpn_epochs} epochs")
     return net, losses
 
 
-def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, alpha: float, beta: float, show: bool = True):
+def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, alpha: float, beta: float,
+              show: bool = True):
     import torch
+
+    from collect.train.grouped_mlp import apply_correction, build_ccn
 
     torch.manual_seed(cfg.seed + 1)
     for p in cpn.parameters():
         p.requires_grad_(False)
     x = torch.tensor(norm.to_unit(train.q.astype(np.float32)))
-    net = build_mlp(16, 16, cfg.hidden, cfg.layers)
-    torch.nn.init.zeros_(net[-1].weight)
-    torch.nn.init.zeros_(net[-1].bias)  # starts as the identity
+    if cfg.ccn_gate_offset is None:
+        gate = torch.ones(len(x), cpn.valid.shape[0])
+    else:
+        with torch.no_grad():  # each group's gate: the CPN's collision probability at the input
+            gate = torch.cat([torch.sigmoid(cpn(x[i:i + 8192]).amax(dim=2) + cfg.ccn_gate_offset)
+                              for i in range(0, len(x), 8192)])
+    net = build_ccn(groups, cfg.hidden, cfg.layers, norm.lower, norm.upper)
     half = torch.tensor(norm.half)
 
     def batch_loss(idx):
         u = x[idx]
-        u_hat = torch.clamp(u + net(u), -1.0, 1.0)
+        u_hat = apply_correction(net, u, gate[idx])
         mse = (((u_hat - u) * half) ** 2).mean()  # in rad^2
         # The paper's penalty is the CPN's collision probability of q_hat. Its sigmoid saturates deep
         # inside collision (no gradient where the correction is needed most), so the same quantity
         # is used in its non-saturating form, -log(1 - p) = softplus(logit), for the most likely
         # link, with a margin so that the correction aims clearly inside free space.
-        pen = torch.nn.functional.softplus(cpn(u_hat) + cfg.ccn_margin_logit).amax(dim=1).mean()
+        pen = torch.nn.functional.softplus(cpn(u_hat).amax(dim=(1, 2)) + cfg.ccn_margin_logit).mean()
         return alpha * mse + beta * pen
 
     losses = _fit(net, len(x), batch_loss, cfg.ccn_epochs, cfg.lr / 2, cfg.batch, f"CCN a={alpha} b={beta}", show)
@@ -158,29 +186,36 @@ def model_hash(hand) -> str:
 
 
 def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, out: Path, show: bool = True,
-              log=print, cpn=None) -> dict:
-    """Train the CPN (unless a trained one is given) and the CCN grid; save weights + manifest."""
+              log=print, cpn=None, cpn_record: dict | None = None) -> dict:
+    """Train the CPN (unless a trained one is given, with ``cpn_record``: how it was trained, for
+    the manifest) and the CCN grid; save weights + manifest."""
     import torch
 
     torch.set_num_threads(cfg.threads)
     t0 = time.time()
     norm = Normaliser(hand.lower, hand.upper)
+    groups, _ = pair_groups(hand, train.links)
     if cpn is None:
-        cpn, cpn_losses = train_cpn(train, cfg, norm, show, log)
-    else:
-        cpn_losses = [float("nan"), float("nan")]
+        cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log)
+        cpn_record = {"loss_first_last": [cpn_losses[0], cpn_losses[-1]], "trained_here": True,
+                      **{k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_epochs", "batch", "lr", "seed")}}
+    elif cpn_record is None:
+        raise ValueError("a given CPN needs its training record for the manifest")
     meta = {"links": train.links, "lower": [float(v) for v in hand.lower], "upper": [float(v) for v in hand.upper],
-            "threshold": 0.5, "hidden": cfg.hidden, "layers": cfg.layers, "ccn_steps": cfg.ccn_steps}
+            "threshold": 0.5, "hidden": cfg.hidden, "layers": cfg.layers, "ccn_steps": cfg.ccn_steps,
+            "ccn_gate_offset": cfg.ccn_gate_offset,
+            "groups": [{"joints": list(g.joints), "links": list(g.links)} for g in groups]}
     # Grid over (alpha, beta), judged on validation by the exact collision-free rate first, then deviation.
-    colliding_train = Dataset(train.q[train.any | (train.kind == KINDS["boundary"])],
-                              train.labels[train.any | (train.kind == KINDS["boundary"])],
-                              train.kind[train.any | (train.kind == KINDS["boundary"])],
-                              train.distance[train.any | (train.kind == KINDS["boundary"])] if len(train.distance) else train.distance,
-                              train.links, train.seed)
+    keep = train.any | (train.kind == KINDS["boundary"])  # what the CCN learns from: colliding and near-boundary
+    keep = np.flatnonzero(keep)
+    if len(keep) > cfg.ccn_samples:
+        keep = np.sort(np.random.default_rng(cfg.seed).choice(keep, cfg.ccn_samples, replace=False))
+    colliding_train = Dataset(train.q[keep], train.labels[keep], train.kind[keep],
+                              train.distance[keep] if len(train.distance) else train.distance, train.links, train.seed)
     grid = []
     best = None
     for alpha, beta in cfg.grid:
-        ccn, losses = train_ccn(colliding_train, cpn, cfg, norm, alpha, beta, show)
+        ccn, losses = train_ccn(colliding_train, cpn, cfg, norm, groups, alpha, beta, show)
         nets = CollisionNets(_payload(cpn, ccn, meta))
         ev = evaluate(nets, hand, val, cpn=False)["ccn"]
         grid.append({"alpha": alpha, "beta": beta, **ev, "final_loss": losses[-1]})
@@ -199,9 +234,10 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
     metrics = evaluate(nets, hand, val)
     manifest = {
         "model_hash": model_hash(hand), "data_seed": train.seed, "train_samples": int(len(train.q)),
-        "train_digest": train.digest(), "cpn_loss_first_last": [cpn_losses[0], cpn_losses[-1]],
+        "train_digest": train.digest(), "cpn": cpn_record,
         "ccn_grid": grid, "chosen": {"alpha": alpha, "beta": beta}, "metrics": metrics,
-        "train_config": {k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_epochs", "ccn_epochs", "batch", "lr", "seed")},
+        "train_config": {k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_epochs", "ccn_epochs", "batch", "lr", "seed",
+                                                      "ccn_margin_logit", "ccn_gate_offset", "ccn_samples", "ccn_steps")},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
     }
     payload["meta"]["manifest_hash"] = hashlib.sha256(json.dumps(manifest, sort_keys=True, default=str).encode()).hexdigest()[:16]

@@ -1,8 +1,14 @@
 """The collision prediction network (CPN) and correction network (CCN), and their batch-1 runtime.
 
-CPN: q (16, normalised to [-1, 1] by the joint limits) -> per-link collision logits (17).
-CCN: q -> q_hat = clip(q + residual(q)), trained to move colliding hands to the nearest
-     collision-free one (L = alpha * MSE(q_hat, q) + beta * mean CPN(q_hat), CPN frozen).
+Both are grouped MLPs (``collect/train/grouped_mlp.py``): one small MLP per group of checked link
+pairs (``structure.pair_groups``: a finger against the palm, or two fingers), reading only the
+joints that move that group, with sin and cos of their angles.
+CPN: q (16, normalised to [-1, 1] by the joint limits) -> per group, its links' collision logits;
+     a link's logit is its largest over the groups it is in.
+CCN: q -> q_hat = clip(q + sum over groups of p_g(q) * correction_g(q)), where p_g is the CPN's
+     collision probability of group g: a group the CPN calls free moves nothing. Trained to move
+     colliding hands to the nearest collision-free one (L = alpha * MSE(q_hat, q) + beta * CPN
+     penalty(q_hat), CPN frozen).
 
 Training uses torch; the control loop runs the same weights in numpy, which at batch 1 is several
 times faster than a torch call (measured by the retarget benchmark).
@@ -11,17 +17,6 @@ times faster than a torch call (measured by the retarget benchmark).
 from __future__ import annotations
 
 import numpy as np
-
-
-def build_mlp(n_in: int, n_out: int, hidden: int, layers: int):
-    import torch.nn as nn
-
-    mods, d = [], n_in
-    for _ in range(layers):
-        mods += [nn.Linear(d, hidden), nn.SiLU()]
-        d = hidden
-    mods.append(nn.Linear(d, n_out))
-    return nn.Sequential(*mods)
 
 
 class Normaliser:
@@ -37,25 +32,35 @@ class Normaliser:
         return u * self.half + self.mid
 
 
-class NumpyMLP:
-    """The torch MLP's weights, evaluated with numpy (SiLU hidden layers, linear output), in
-    float32 as trained: at batch 1 that is 1.7x faster than float64 here (20 vs 34 us)."""
-
-    def __init__(self, state_dict: dict):
-        keys = sorted({k.rsplit(".", 1)[0] for k in state_dict}, key=lambda k: int(k))
-        self.W = [np.ascontiguousarray(state_dict[f"{k}.weight"].T, dtype=np.float32) for k in keys]
-        self.b = [np.asarray(state_dict[f"{k}.bias"], dtype=np.float32) for k in keys]
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        h = np.asarray(x, np.float32)
-        for W, b in zip(self.W[:-1], self.b[:-1]):
-            h = h @ W + b
-            h = h / (1.0 + np.exp(np.minimum(-h, 80.0)))  # SiLU (exp capped: no float32 overflow)
-        return h @ self.W[-1] + self.b[-1]
-
-
 def sigmoid(x):
     return 1.0 / (1.0 + np.exp(np.minimum(-x, 80.0)))
+
+
+class NumpyGroupedMLP:
+    """A ``GroupedMLP``'s weights evaluated with numpy for one configuration, in float32 as trained
+    (SiLU hidden layers, linear output): (groups, slots)."""
+
+    def __init__(self, state_dict: dict, pad_value: float):
+        n = len([k for k in state_dict if k.startswith("weights.")])
+        self.W = [np.ascontiguousarray(state_dict[f"weights.{k}"], dtype=np.float32) for k in range(n)]
+        self.b = [np.asarray(state_dict[f"biases.{k}"], dtype=np.float32)[:, None, :] for k in range(n)]
+        self.gather = np.asarray(state_dict["gather"], dtype=np.int64)
+        self.invalid = ~np.asarray(state_dict["valid"], bool)
+        self.mid = np.asarray(state_dict["q_mid"], np.float32)
+        self.half = np.asarray(state_dict["q_half"], np.float32)
+        self.pad_value = np.float32(pad_value)
+
+    def __call__(self, u: np.ndarray) -> np.ndarray:
+        x = np.append(np.asarray(u, np.float32), np.float32(0.0))
+        a = x * self.half + self.mid
+        g = self.gather
+        h = np.concatenate([x[g], np.sin(a)[g], np.cos(a)[g]], axis=1)[:, None, :]  # (G, 1, 3 n_in)
+        for W, b in zip(self.W[:-1], self.b[:-1]):
+            h = np.matmul(h, W) + b
+            h = h / (1.0 + np.exp(np.minimum(-h, 80.0)))  # SiLU (exp capped: no float32 overflow)
+        out = (np.matmul(h, self.W[-1]) + self.b[-1])[:, 0, :]
+        out[self.invalid] = self.pad_value
+        return out
 
 
 class CollisionNets:
@@ -64,11 +69,17 @@ class CollisionNets:
     def __init__(self, payload: dict):
         self.meta = payload["meta"]
         self.norm = Normaliser(self.meta["lower"], self.meta["upper"])
-        self.cpn = NumpyMLP({k: v.numpy() for k, v in payload["cpn"].items()})
-        self.ccn = NumpyMLP({k: v.numpy() for k, v in payload["ccn"].items()})
+        self.cpn = NumpyGroupedMLP({k: v.numpy() for k, v in payload["cpn"].items()}, -30.0)
+        self.ccn = NumpyGroupedMLP({k: v.numpy() for k, v in payload["ccn"].items()}, 0.0)
         self.threshold = float(self.meta.get("threshold", 0.5))
+        self.logit_threshold = float(np.log(self.threshold / (1.0 - self.threshold)))
         self.max_steps = int(self.meta.get("ccn_steps", 1))
         self.links = list(self.meta["links"])
+        # (link, group, slot) of every group output, for the per-link view.
+        self._link_slots = [[(g, grp["links"].index(lk)) for g, grp in enumerate(self.meta["groups"]) if lk in grp["links"]]
+                            for lk in self.links]
+        self._scatter = self.ccn.gather.ravel()
+        self.gate_offset = self.meta.get("ccn_gate_offset", 0.0)
 
     @classmethod
     def load(cls, path) -> "CollisionNets":
@@ -76,11 +87,20 @@ class CollisionNets:
 
         return cls(torch.load(path, map_location="cpu", weights_only=True))
 
+    def group_logits(self, q: np.ndarray) -> np.ndarray:
+        return self.cpn(self.norm.to_unit(np.asarray(q, np.float32)))
+
     def link_probabilities(self, q: np.ndarray) -> np.ndarray:
-        return sigmoid(self.cpn(self.norm.to_unit(np.asarray(q, np.float32))))
+        z = self.group_logits(q)
+        return sigmoid(np.array([max(z[g, s] for g, s in slots) for slots in self._link_slots]))
 
     def predicts_collision(self, q: np.ndarray) -> bool:
-        return bool(np.max(self.link_probabilities(q)) > self.threshold)
+        return bool(self.group_logits(q).max() > self.logit_threshold)
+
+    def _step(self, u: np.ndarray, z: np.ndarray) -> np.ndarray:
+        gate = 1.0 if self.gate_offset is None else sigmoid(z.max(axis=1) + self.gate_offset)[:, None]
+        delta = np.bincount(self._scatter, weights=(gate * self.ccn(u)).ravel(), minlength=len(u) + 1)
+        return np.clip(u + delta[:len(u)].astype(np.float32), -1.0, 1.0)
 
     def correct(self, q: np.ndarray, max_steps: int | None = None) -> np.ndarray:
         """CCN, applied again (up to ``max_steps`` in all) while the CPN still predicts a collision:
@@ -88,8 +108,11 @@ class CollisionNets:
         free configuration instead of one large jump."""
         steps = self.max_steps if max_steps is None else max_steps
         u = self.norm.to_unit(np.asarray(q, np.float32))
+        z = self.cpn(u)
         for k in range(steps):
-            u = np.clip(u + self.ccn(u), -1.0, 1.0)
-            if k + 1 < steps and np.max(sigmoid(self.cpn(u))) <= self.threshold:
-                break
+            u = self._step(u, z)
+            if k + 1 < steps:
+                z = self.cpn(u)
+                if z.max() <= self.logit_threshold:
+                    break
         return self.norm.from_unit(u).astype(np.float64)

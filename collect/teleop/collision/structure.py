@@ -1,0 +1,76 @@
+"""Which joints can move which checked link pair: the structure the collision networks are built on.
+
+The relative pose of two links depends only on the joints on the kinematic path between them
+(the symmetric difference of their ancestor chains). For a hand that is at most two fingers' joints:
+index against middle moves with joints 0-7 and nothing else, a fingertip against the palm with its
+own finger's 4. So the checked link pairs fall into a few groups, each a function of at most 8 of
+the 16 joints, and the CPN learns each group's collision boundary in its own low-dimensional space
+instead of one 16-D boundary for everything (measured by the retarget benchmark).
+
+A group is the set of branches (the subtrees below the root link: the fingers) that the pair's
+path joints lie in, and its joints are all of those branches' joints: one group per finger (against
+the palm or itself, 4 joints) and one per pair of fingers (8 joints). Nothing here is specific to
+the LEAP hand; a model from another URDF gets its own groups.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PairGroup:
+    joints: tuple[int, ...]  # named joint indices (q order), sorted
+    links: tuple[str, ...]   # the links that occur in this group's pairs, in the hand's link order
+
+
+def _ancestors(model, joint_id: int) -> frozenset[int]:
+    out = set()
+    while joint_id > 0:
+        out.add(joint_id)
+        joint_id = model.parents[joint_id]
+    return frozenset(out)
+
+
+def pair_groups(hand, links: list[str]):
+    """The hand's checked geometry pairs grouped by the joints that move them.
+
+    Returns ``(groups, pair_slots)``: ``groups`` a list of ``PairGroup``; ``pair_slots`` (P, 3) int,
+    for each collision pair of ``hand.geom_model`` its group and the slots (index into that group's
+    ``links``) of its two links."""
+    model, geom = hand.model, hand.geom_model
+    named = {j: int(model.names[j]) for j in range(1, model.njoints)}
+    link_of = [model.frames[g.parentFrame].name for g in geom.geometryObjects]
+    branch = {}
+    for j in range(1, model.njoints):  # the root's child joint that each joint descends from
+        k = j
+        while model.parents[k] > 0:
+            k = model.parents[k]
+        branch[j] = k
+    pair_branches = []
+    for cp in geom.collisionPairs:
+        a = _ancestors(model, geom.geometryObjects[cp.first].parentJoint)
+        b = _ancestors(model, geom.geometryObjects[cp.second].parentJoint)
+        pair_branches.append(frozenset(branch[j] for j in a ^ b))
+    keys = sorted(set(pair_branches), key=lambda s: (len(s), sorted(s)))
+    group_of = [keys.index(s) for s in pair_branches]
+    joints_of = [sorted(named[j] for j in range(1, model.njoints) if branch[j] in k) for k in keys]
+    members = [set() for _ in keys]
+    for cp, g in zip(geom.collisionPairs, group_of):
+        members[g].update((link_of[cp.first], link_of[cp.second]))
+    groups = [PairGroup(tuple(joints_of[g]), tuple(lk for lk in links if lk in members[g]))
+              for g in range(len(keys))]
+    slots = np.array([(g, groups[g].links.index(link_of[cp.first]), groups[g].links.index(link_of[cp.second]))
+                      for cp, g in zip(geom.collisionPairs, group_of)], dtype=np.int64).reshape(-1, 3)
+    return groups, slots
+
+
+def link_labels_from_groups(group_labels: np.ndarray, groups: list[PairGroup], links: list[str]) -> np.ndarray:
+    """Per-link labels (N, links) from per-group ones (N, G, slots): a link collides if it does in any group."""
+    out = np.zeros((len(group_labels), len(links)), bool)
+    for g, grp in enumerate(groups):
+        for s, lk in enumerate(grp.links):
+            out[:, links.index(lk)] |= group_labels[:, g, s]
+    return out

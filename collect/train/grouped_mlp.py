@@ -1,0 +1,81 @@
+"""The torch side of the collision networks: one small MLP per pair group, batched.
+
+``structure.pair_groups`` splits the hand's checked link pairs into groups that each move with at
+most 8 joints (a finger against the palm, or two fingers). A ``GroupedMLP`` holds one MLP per group,
+each reading only its group's joints, all evaluated as one batched matmul per layer:
+- as the CPN, each group's MLP gives the collision logits of its links;
+- as the CCN, each gives a correction of its own joints, summed over the groups (see
+  ``nets.CollisionNets.correct``).
+The runtime evaluates the same weights in numpy (``nets.NumpyGroupedMLP``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+
+class GroupedMLP(nn.Module):
+    def __init__(self, gather: list[list[int]], n_out: list[int], hidden: int, layers: int, lower, upper,
+                 pad_value: float):
+        """``gather``: per group, the joint indices it reads; ``n_out``: per group, its outputs;
+        ``lower``/``upper``: joint limits, for the sin/cos features of the joint angles;
+        ``pad_value``: what a group's unused output slots read (-30 logits, or a 0 correction)."""
+        super().__init__()
+        n_in, n_slots = max(len(g) for g in gather), max(n_out)
+        n_joints = len(lower)
+        # A group with fewer joints reads index n_joints (a constant) as padding.
+        self.register_buffer("gather", torch.tensor([list(g) + [n_joints] * (n_in - len(g)) for g in gather]))
+        self.register_buffer("valid", torch.tensor([[s < n for s in range(n_slots)] for n in n_out]))
+        lo, hi = np.asarray(lower, np.float32), np.asarray(upper, np.float32)
+        self.register_buffer("q_mid", torch.tensor(np.append((lo + hi) / 2, 0.0).astype(np.float32)))
+        self.register_buffer("q_half", torch.tensor(np.append((hi - lo) / 2, 0.0).astype(np.float32)))
+        self.pad_value = float(pad_value)
+        dims = [3 * n_in] + [hidden] * layers + [n_slots]
+        self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
+        for a, b in zip(dims[:-1], dims[1:]):  # nn.Linear's default initialisation, per group
+            bound = 1.0 / np.sqrt(a)
+            self.weights.append(nn.Parameter(torch.empty(len(gather), a, b).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(len(gather), b).uniform_(-bound, bound)))
+
+    def features(self, u: torch.Tensor) -> torch.Tensor:
+        """(B, joints) normalised -> (B, groups, 3 * n_in): each group's joints, with sin and cos of
+        their angles (the terms its links' relative pose is made of)."""
+        x = torch.cat([u, torch.zeros_like(u[:, :1])], dim=1)
+        a = x * self.q_half + self.q_mid
+        return torch.cat([x[:, self.gather], torch.sin(a)[:, self.gather], torch.cos(a)[:, self.gather]], dim=2)
+
+    def forward(self, u: torch.Tensor) -> torch.Tensor:
+        x = self.features(u)
+        last = len(self.weights) - 1
+        for k, (W, b) in enumerate(zip(self.weights, self.biases)):
+            x = torch.einsum("bgi,gio->bgo", x, W) + b
+            if k < last:
+                x = nn.functional.silu(x)
+        return torch.where(self.valid, x, torch.full_like(x, self.pad_value))
+
+    def zero_output(self) -> None:
+        """Start as a zero map (the CCN starts as the identity)."""
+        nn.init.zeros_(self.weights[-1])
+        nn.init.zeros_(self.biases[-1])
+
+
+def build_cpn(groups, hidden: int, layers: int, lower, upper) -> GroupedMLP:
+    return GroupedMLP([g.joints for g in groups], [len(g.links) for g in groups], hidden, layers, lower, upper, -30.0)
+
+
+def build_ccn(groups, hidden: int, layers: int, lower, upper) -> GroupedMLP:
+    net = GroupedMLP([g.joints for g in groups], [len(g.joints) for g in groups], hidden, layers, lower, upper, 0.0)
+    net.zero_output()
+    return net
+
+
+def apply_correction(ccn: GroupedMLP, u: torch.Tensor, gate: torch.Tensor) -> torch.Tensor:
+    """u_hat = clip(u + sum over groups of gate_g * correction_g on the group's joints), (B, joints).
+    ``gate`` (B, groups): the CPN's collision probability of each group at u, so that a group the
+    CPN calls free moves nothing."""
+    r = ccn(u) * gate[:, :, None]  # (B, G, n_in)
+    B, n = u.shape
+    delta = torch.zeros(B, n + 1, dtype=u.dtype).index_add_(1, ccn.gather.reshape(-1), r.reshape(B, -1))
+    return torch.clamp(u + delta[:, :n], -1.0, 1.0)
