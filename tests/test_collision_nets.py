@@ -89,6 +89,12 @@ def test_numpy_runtime_matches_the_torch_nets():
         zl = [max(float(z[i, g, grp.links.index(lk)]) for g, grp in enumerate(groups) if lk in grp.links) for lk in links]
         assert np.allclose(nets.link_probabilities(q[i]), 1 / (1 + np.exp(-np.array(zl))), atol=1e-5)
     assert not np.allclose(u_hat.numpy(), u.numpy())
+    # The last-input memo: asking again gives the same answer, and a caller changing what it got
+    # back does not change the next answer.
+    first = nets.group_logits(q[3])
+    first[:] = 123.0
+    assert np.allclose(nets.group_logits(q[3]), z[3].numpy(), atol=1e-4)
+    assert np.allclose(nets.group_logits(q[4]), z[4].numpy(), atol=1e-4)
 
 
 def test_training_refuses_data_without_group_labels():

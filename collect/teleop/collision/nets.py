@@ -38,29 +38,53 @@ def sigmoid(x):
 
 class NumpyGroupedMLP:
     """A ``GroupedMLP``'s weights evaluated with numpy for one configuration, in float32 as trained
-    (SiLU hidden layers, linear output): (groups, slots)."""
+    (SiLU hidden layers, linear output): (groups, slots). Written for batch 1, where numpy's call
+    overhead is most of the cost: one gather builds every group's features, each layer works in
+    place in preallocated buffers, and the last input's answer is kept (the runtime asks for the
+    same configuration more than once per frame: the gate, then the corrector)."""
 
     def __init__(self, state_dict: dict, pad_value: float):
         n = len([k for k in state_dict if k.startswith("weights.")])
         self.W = [np.ascontiguousarray(state_dict[f"weights.{k}"], dtype=np.float32) for k in range(n)]
-        self.b = [np.asarray(state_dict[f"biases.{k}"], dtype=np.float32)[:, None, :] for k in range(n)]
+        self.b = [np.asarray(state_dict[f"biases.{k}"], dtype=np.float32)[:, None, :].copy() for k in range(n)]
         self.gather = np.asarray(state_dict["gather"], dtype=np.int64)
         self.invalid = ~np.asarray(state_dict["valid"], bool)
         self.mid = np.asarray(state_dict["q_mid"], np.float32)
         self.half = np.asarray(state_dict["q_half"], np.float32)
         self.pad_value = np.float32(pad_value)
+        m = len(self.mid)  # joints + the padding column
+        # Features of every group from one vector [u, sin(q), cos(q)] (3 m) by one gather.
+        self._feature_index = np.concatenate([self.gather, self.gather + m, self.gather + 2 * m], axis=1)
+        self._x = np.zeros(m, np.float32)
+        self._h = [np.empty((len(self.gather), 1, W.shape[2]), np.float32) for W in self.W]
+        self._t = [np.empty_like(h) for h in self._h]
+        self._last_u = None
+        self._last_out = None
 
     def __call__(self, u: np.ndarray) -> np.ndarray:
-        x = np.append(np.asarray(u, np.float32), np.float32(0.0))
+        u = np.asarray(u, np.float32)
+        if self._last_u is not None and np.array_equal(u, self._last_u):
+            return self._last_out.copy()
+        x = self._x
+        x[:-1] = u
         a = x * self.half + self.mid
-        g = self.gather
-        h = np.concatenate([x[g], np.sin(a)[g], np.cos(a)[g]], axis=1)[:, None, :]  # (G, 1, 3 n_in)
-        for W, b in zip(self.W[:-1], self.b[:-1]):
-            h = np.matmul(h, W) + b
-            h = h / (1.0 + np.exp(np.minimum(-h, 80.0)))  # SiLU (exp capped: no float32 overflow)
-        out = (np.matmul(h, self.W[-1]) + self.b[-1])[:, 0, :]
-        out[self.invalid] = self.pad_value
-        return out
+        h = np.concatenate([x, np.sin(a), np.cos(a)])[self._feature_index][:, None, :]  # (G, 1, 3 n_in)
+        last = len(self.W) - 1
+        for k, (W, b) in enumerate(zip(self.W, self.b)):
+            out, t = self._h[k], self._t[k]
+            np.matmul(h, W, out=out)
+            out += b
+            if k < last:  # SiLU in place: out / (1 + exp(-out)), exp capped (no float32 overflow)
+                np.negative(out, out=t)
+                np.minimum(t, 80.0, out=t)
+                np.exp(t, out=t)
+                t += 1.0
+                out /= t
+            h = out
+        res = h[:, 0, :].copy()
+        res[self.invalid] = self.pad_value
+        self._last_u, self._last_out = u.copy(), res
+        return res.copy()
 
 
 class CollisionNets:
@@ -78,7 +102,9 @@ class CollisionNets:
         # (link, group, slot) of every group output, for the per-link view.
         self._link_slots = [[(g, grp["links"].index(lk)) for g, grp in enumerate(self.meta["groups"]) if lk in grp["links"]]
                             for lk in self.links]
-        self._scatter = self.ccn.gather.ravel()
+        # The groups' corrections summed onto the joints: one (G * n_in, joints + 1) matmul.
+        self._scatter = np.zeros((self.ccn.gather.size, len(self.norm.mid) + 1), np.float32)
+        self._scatter[np.arange(self.ccn.gather.size), self.ccn.gather.ravel()] = 1.0
         self.gate_offset = self.meta.get("ccn_gate_offset", 0.0)
 
     @classmethod
@@ -99,8 +125,8 @@ class CollisionNets:
 
     def _step(self, u: np.ndarray, z: np.ndarray) -> np.ndarray:
         gate = 1.0 if self.gate_offset is None else sigmoid(z.max(axis=1) + self.gate_offset)[:, None]
-        delta = np.bincount(self._scatter, weights=(gate * self.ccn(u)).ravel(), minlength=len(u) + 1)
-        return np.clip(u + delta[:len(u)].astype(np.float32), -1.0, 1.0)
+        delta = (gate * self.ccn(u)).ravel() @ self._scatter
+        return np.clip(u + delta[:len(u)], -1.0, 1.0)
 
     def correct(self, q: np.ndarray, max_steps: int | None = None) -> np.ndarray:
         """CCN, applied again (up to ``max_steps`` in all) while the CPN still predicts a collision:
