@@ -66,6 +66,9 @@ def _fit(net, n: int, batch_loss, epochs: int, lr: float, batch: int, desc: str,
     """AdamW + one-cycle schedule over shuffled mini-batches; ``batch_loss(indices)`` gives the loss."""
     import torch
 
+    # Saturated SiLU units give denormal floats, which the CPU computes slowly: flushing them to
+    # zero made an epoch of the trained CPN 1.4x faster (10.5 -> 7.4 s per 60k samples).
+    torch.set_flush_denormal(True)
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-5)
     steps = epochs * ((n + batch - 1) // batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=max(1, steps))
