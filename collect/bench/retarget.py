@@ -234,17 +234,18 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     tnet = build_cpn([PairGroup(tuple(g["joints"]), tuple(g["links"])) for g in meta["groups"]],
                      meta["hidden"], meta["layers"], meta["lower"], meta["upper"])
     tnet.load_state_dict(payload["cpn"])
-    x = torch.zeros(1, 16)
+    # Distinct configurations (the numpy nets remember their last input), one at a time.
+    us = nets.norm.to_unit(fresh_b.q[:500].astype(np.float32))
+    xs = torch.tensor(us)[:, None, :]
     with torch.inference_mode():
         t0 = time.perf_counter()
-        for _ in range(500):
+        for x in xs:
             tnet(x)
-        torch_us = (time.perf_counter() - t0) / 500 * 1e6
-    u = np.zeros(16)
+        torch_us = (time.perf_counter() - t0) / len(xs) * 1e6
     t0 = time.perf_counter()
-    for _ in range(500):
+    for u in us:
         nets.cpn(u)
-    numpy_us = (time.perf_counter() - t0) / 500 * 1e6
+    numpy_us = (time.perf_counter() - t0) / len(us) * 1e6
 
     figures = {
         "ours_p50_ms": round(_pct(ours_t, 50), 4), "ours_p99_ms": round(_pct(ours_t, 99), 4),
