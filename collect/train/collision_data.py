@@ -93,6 +93,18 @@ def _label_chunk(args):
     return label_batch(_WORKER["hand"], qs, with_distance)
 
 
+def _bisect(hand, q_free: np.ndarray, q_col: np.ndarray, steps: int = 10) -> np.ndarray:
+    """The collision boundary on the segment from a free to a colliding configuration."""
+    a, b = 0.0, 1.0
+    for _ in range(steps):
+        m = (a + b) / 2
+        if hand.in_collision(q_free + m * (q_col - q_free)):
+            b = m
+        else:
+            a = m
+    return q_free + (a + b) / 2 * (q_col - q_free)
+
+
 def _boundary_chunk(args):
     """Bisect free -> colliding segments to the boundary, then jitter."""
     seed, n, sigma = args
@@ -107,14 +119,7 @@ def _boundary_chunk(args):
         q_free = np.clip(q_free, hand.lower, hand.upper)
         if hand.in_collision(q_free):
             continue
-        a, b = 0.0, 1.0
-        for _ in range(10):
-            m = (a + b) / 2
-            if hand.in_collision(q_free + m * (q_col - q_free)):
-                b = m
-            else:
-                a = m
-        q_b = q_free + (a + b) / 2 * (q_col - q_free)
+        q_b = _bisect(hand, q_free, q_col)
         out.append(np.clip(q_b + rng.normal(0.0, sigma, 16), hand.lower, hand.upper))
     return np.array(out)
 
@@ -138,15 +143,8 @@ def _group_boundary_chunk(args):
         q_free = open_q + (q_col - open_q) * rng.uniform(0.0, 0.3)
         if hand.in_collision(q_free):
             continue
-        a, b = 0.0, 1.0
-        for _ in range(10):
-            m = (a + b) / 2
-            if hand.in_collision(q_free + m * (q_col - q_free)):
-                b = m
-            else:
-                a = m
         q = glove_like(rng, 1, hand.lower, hand.upper)[0]
-        q[J] = q_free[J] + (a + b) / 2 * (q_col[J] - q_free[J]) + rng.normal(0.0, sigma, len(J))
+        q[J] = _bisect(hand, q_free, q_col)[J] + rng.normal(0.0, sigma, len(J))
         out.append(np.clip(q, hand.lower, hand.upper))
     return np.array(out)
 
