@@ -204,3 +204,17 @@ def test_train_cli_refuses_old_data_and_a_bad_cpn_file_in_one_line(tmp_path):
     r = run_cli("train-collision", "train", "--data", old, "--out", tmp_path / "w.pt", "--cpn-from", bogus)
     assert r.returncode == 2 and "not a collision weights file" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "w.pt").exists()
+
+
+def test_training_leaves_the_processor_able_to_represent_subnormal_floats():
+    """Training flushes denormals to zero for speed; the flag is process-wide, and left set it
+    breaks any later float code that needs IEEE subnormals (it did: hypothesis refused to run)."""
+    from collect.train.collision_train import _fit
+    import torch
+
+    net = torch.nn.Linear(2, 1)
+    x = torch.randn(64, 2)
+    _fit(net, 64, lambda idx: (net(x[idx]) ** 2).mean(), 1, 1e-3, 32, "t", False)
+    tiny = np.array([np.finfo(np.float64).tiny], np.float64)
+    assert (tiny / 2)[0] > 0.0  # a subnormal, not flushed to zero
+    assert float(torch.tensor([1e-40], dtype=torch.float32)[0]) > 0.0

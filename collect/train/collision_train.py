@@ -67,8 +67,18 @@ def _fit(net, n: int, batch_loss, epochs: int, lr: float, batch: int, desc: str,
     import torch
 
     # Saturated SiLU units give denormal floats, which the CPU computes slowly: flushing them to
-    # zero made an epoch of the trained CPN 1.4x faster (10.5 -> 7.4 s per 60k samples).
+    # zero made an epoch of the trained CPN 1.4x faster (10.5 -> 7.4 s per 60k samples). The flag
+    # is the processor's, for the whole process, so it is cleared again when training ends.
     torch.set_flush_denormal(True)
+    try:
+        return _fit_loop(net, n, batch_loss, epochs, lr, batch, desc, show)
+    finally:
+        torch.set_flush_denormal(False)
+
+
+def _fit_loop(net, n, batch_loss, epochs, lr, batch, desc, show) -> list[float]:
+    import torch
+
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-5)
     steps = epochs * ((n + batch - 1) // batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=max(1, steps))
