@@ -635,9 +635,9 @@ def _load_cpn(path: Path, hand, links):
 
     import torch
 
-    from collect.teleop.collision.structure import PairGroup, pair_groups
+    from collect.teleop.collision.structure import groups_to_meta, pair_groups
     from collect.train.collision_train import model_hash
-    from collect.train.grouped_mlp import build_cpn
+    from collect.train.grouped_mlp import cpn_from_payload
 
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
@@ -645,13 +645,9 @@ def _load_cpn(path: Path, hand, links):
         manifest = json.loads(path.with_suffix(".json").read_text())
     except Exception as exc:
         fail(f"{path}: not a collision weights file with its manifest ({type(exc).__name__}: {exc})")
-    groups, _ = pair_groups(hand, links)
-    if manifest.get("model_hash") != model_hash(hand) or meta.get("groups") != [
-            {"joints": list(g.joints), "links": list(g.links)} for g in groups]:
+    if manifest.get("model_hash") != model_hash(hand) or meta.get("groups") != groups_to_meta(pair_groups(hand, links)[0]):
         fail(f"{path}: its CPN was trained for another hand model")
-    cpn = build_cpn([PairGroup(tuple(g["joints"]), tuple(g["links"])) for g in meta["groups"]],
-                    meta["hidden"], meta["layers"], hand.lower, hand.upper)
-    cpn.load_state_dict(payload["cpn"])
+    cpn = cpn_from_payload(payload)
     return cpn, {**manifest["cpn"], "from": str(path), "from_train_digest": manifest.get("train_digest")}
 
 

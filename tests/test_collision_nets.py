@@ -7,7 +7,7 @@ import pytest
 from collect.robots.leap import HandModel
 from collect.train.collision_data import KINDS, Dataset, generate, hand_links, label_batch
 from collect.teleop.collision.nets import CollisionNets, Normaliser
-from collect.teleop.collision.structure import link_labels_from_groups, pair_groups
+from collect.teleop.collision.structure import groups_to_meta, link_labels_from_groups, pair_groups
 from collect.teleop.collision.runtime import CollisionCorrector
 from collect.train.collision_train import DEFAULT_WEIGHTS, TrainConfig, binary_metrics, train_all
 from collect.teleop.safety import CommandSafety, HoldIfUnsafe, JointSafetyFilter
@@ -74,7 +74,7 @@ def test_numpy_runtime_matches_the_torch_nets():
     cpn, ccn = build_cpn(groups, 32, 2, HAND.lower, HAND.upper), build_ccn(groups, 32, 2, HAND.lower, HAND.upper)
     torch.nn.init.normal_(ccn.weights[-1], std=0.05)  # not the identity, so the correction is exercised
     meta = {"links": links, "lower": list(map(float, HAND.lower)), "upper": list(map(float, HAND.upper)),
-            "ccn_steps": 1, "groups": [{"joints": list(g.joints), "links": list(g.links)} for g in groups]}
+            "ccn_steps": 1, "groups": groups_to_meta(groups)}
     nets = CollisionNets(_payload(cpn, ccn, meta))
     norm = Normaliser(HAND.lower, HAND.upper)
     q = np.random.default_rng(1).uniform(HAND.lower, HAND.upper, (20, 16))

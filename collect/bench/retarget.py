@@ -227,13 +227,9 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
 
     torch.set_num_threads(1)
     payload = torch.load(weights, map_location="cpu", weights_only=True)
-    from collect.teleop.collision.structure import PairGroup
-    from collect.train.grouped_mlp import build_cpn
+    from collect.train.grouped_mlp import cpn_from_payload
 
-    meta = payload["meta"]
-    tnet = build_cpn([PairGroup(tuple(g["joints"]), tuple(g["links"])) for g in meta["groups"]],
-                     meta["hidden"], meta["layers"], meta["lower"], meta["upper"])
-    tnet.load_state_dict(payload["cpn"])
+    tnet = cpn_from_payload(payload)
     # Distinct configurations (the numpy nets remember their last input), one at a time.
     us = nets.norm.to_unit(fresh_b.q[:500].astype(np.float32))
     xs = torch.tensor(us)[:, None, :]

@@ -198,6 +198,18 @@ class Dataset:
         return hashlib.sha256(self.q.tobytes() + self.labels.tobytes()).hexdigest()[:16]
 
 
+def _sample_chunks(pool, sampler, n: int, seed0: int, sigmas, chunk: int, progress) -> np.ndarray:
+    """``n`` samples from ``sampler`` in chunks over the pool: chunk i has seed ``seed0 + i`` and
+    the i-th jitter of ``sigmas`` in turn."""
+    jobs = [(seed0 + i, min(chunk, n - i * chunk), sigmas[i % len(sigmas)]) for i in range((n + chunk - 1) // chunk)]
+    parts = []
+    for part in pool.map(sampler, jobs):
+        parts.append(part)
+        if progress:
+            progress(len(part))
+    return np.concatenate(parts) if parts else np.zeros((0, 16))
+
+
 KINDS = {"uniform": 0, "boundary": 1, "glove": 2, "group_boundary": 3}
 
 
@@ -217,22 +229,8 @@ def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_
     chunk = 2000
     with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(urdf_path,)) as pool:
         sigmas = tuple(boundary_sigma) if isinstance(boundary_sigma, (tuple, list)) else (boundary_sigma,)
-        jobs = [(seed * 1000 + i, min(chunk, n_boundary - i * chunk), sigmas[i % len(sigmas)])
-                for i in range((n_boundary + chunk - 1) // chunk)]
-        parts = []
-        for part in pool.map(_boundary_chunk, jobs):
-            parts.append(part)
-            if progress:
-                progress(len(part))
-        q_b = np.concatenate(parts) if parts else np.zeros((0, 16))
-        jobs = [(seed * 1000 + 500 + i, min(chunk, n_group_boundary - i * chunk), sigmas[i % len(sigmas)])
-                for i in range((n_group_boundary + chunk - 1) // chunk)]
-        parts = []
-        for part in pool.map(_group_boundary_chunk, jobs):
-            parts.append(part)
-            if progress:
-                progress(len(part))
-        q_gb = np.concatenate(parts) if parts else np.zeros((0, 16))
+        q_b = _sample_chunks(pool, _boundary_chunk, n_boundary, seed * 1000, sigmas, chunk, progress)
+        q_gb = _sample_chunks(pool, _group_boundary_chunk, n_group_boundary, seed * 1000 + 500, sigmas, chunk, progress)
         q_u = rng.uniform(hand.lower, hand.upper, (n_uniform, 16))
         q_g = glove_like(rng, n_glove, hand.lower, hand.upper)
         q = np.concatenate([q_u, q_b, q_g, q_gb])

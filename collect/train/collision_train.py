@@ -12,7 +12,7 @@ import numpy as np
 
 from collect.train.collision_data import KINDS, Dataset
 from collect.teleop.collision.nets import CollisionNets, Normaliser
-from collect.teleop.collision.structure import pair_groups
+from collect.teleop.collision.structure import groups_to_meta, pair_groups
 from collect.teleop.collision.runtime import DEFAULT_WEIGHTS  # noqa: F401  (re-exported for the CLI)
 
 
@@ -217,7 +217,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
     meta = {"links": train.links, "lower": [float(v) for v in hand.lower], "upper": [float(v) for v in hand.upper],
             "threshold": 0.5, "hidden": cfg.hidden, "layers": cfg.layers, "ccn_steps": cfg.ccn_steps,
             "ccn_gate_offset": cfg.ccn_gate_offset,
-            "groups": [{"joints": list(g.joints), "links": list(g.links)} for g in groups]}
+            "groups": groups_to_meta(groups)}
     # Grid over (alpha, beta), judged on validation by the exact collision-free rate first, then deviation.
     keep = train.any | (train.kind == KINDS["boundary"])  # what the CCN learns from: colliding and near-boundary
     keep = np.flatnonzero(keep)

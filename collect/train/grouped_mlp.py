@@ -65,6 +65,16 @@ def build_cpn(groups, hidden: int, layers: int, lower, upper) -> GroupedMLP:
     return GroupedMLP([g.joints for g in groups], [len(g.links) for g in groups], hidden, layers, lower, upper, -30.0)
 
 
+def cpn_from_payload(payload: dict) -> GroupedMLP:
+    """The trained CPN of a weights file written by the trainer (``torch.load`` of it)."""
+    from collect.teleop.collision.structure import groups_from_meta
+
+    meta = payload["meta"]
+    net = build_cpn(groups_from_meta(meta["groups"]), meta["hidden"], meta["layers"], meta["lower"], meta["upper"])
+    net.load_state_dict(payload["cpn"])
+    return net
+
+
 def build_ccn(groups, hidden: int, layers: int, lower, upper) -> GroupedMLP:
     net = GroupedMLP([g.joints for g in groups], [len(g.joints) for g in groups], hidden, layers, lower, upper, 0.0)
     net.zero_output()

@@ -67,6 +67,15 @@ def pair_groups(hand, links: list[str]):
     return groups, slots
 
 
+def groups_to_meta(groups: list[PairGroup]) -> list[dict]:
+    """The groups as the weights file's metadata stores them."""
+    return [{"joints": list(g.joints), "links": list(g.links)} for g in groups]
+
+
+def groups_from_meta(meta_groups: list[dict]) -> list[PairGroup]:
+    return [PairGroup(tuple(g["joints"]), tuple(g["links"])) for g in meta_groups]
+
+
 def link_labels_from_groups(group_labels: np.ndarray, groups: list[PairGroup], links: list[str]) -> np.ndarray:
     """Per-link labels (N, links) from per-group ones (N, G, slots): a link collides if it does in any group."""
     out = np.zeros((len(group_labels), len(links)), bool)
