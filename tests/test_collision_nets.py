@@ -218,3 +218,39 @@ def test_training_leaves_the_processor_able_to_represent_subnormal_floats():
     tiny = np.array([np.finfo(np.float64).tiny], np.float64)
     assert (tiny / 2)[0] > 0.0  # a subnormal, not flushed to zero
     assert float(torch.tensor([1e-40], dtype=torch.float32)[0]) > 0.0
+
+
+class _FixedStep:
+    """Stands in for the nets: one CCN step always lands on ``q_c``."""
+
+    def __init__(self, q_c):
+        self.q_c = np.asarray(q_c, float)
+
+    def correct(self, q, max_steps=None):
+        return self.q_c.copy()
+
+
+@pytest.mark.parametrize("boundary", [0.05, 0.3, 0.49, 0.51, 0.8, 0.97])
+def test_line_search_finds_the_boundary_nearest_the_hand_with_few_exact_checks(boundary):
+    """The corrector's bisection between the operator's hand (colliding) and the CCN's output
+    (free): the result is free, within 1/2^steps of the segment from the true boundary, and costs
+    ``refine_steps`` exact checks when the boundary is in the first half, one more otherwise."""
+    q_raw, q_c = np.zeros(16), np.full(16, 0.2)
+    calls = []
+
+    def colliding(q):  # a half-space: colliding below the boundary fraction of the segment
+        calls.append(q)
+        return float(q[0] / 0.2) < boundary
+
+    steps = 4
+    corrector = CollisionCorrector(_FixedStep(q_c), colliding, refine_steps=steps)
+    out = corrector.correct(q_raw)
+    t = out[0] / 0.2
+    assert not colliding(out) and boundary <= t <= boundary + 1 / 2 ** steps + 1e-12
+    assert len(calls) - 1 == (steps if boundary < 0.5 else steps + 1)
+
+
+def test_line_search_leaves_a_colliding_ccn_output_to_the_safety_chain():
+    q_c = np.full(16, 0.2)
+    corrector = CollisionCorrector(_FixedStep(q_c), lambda q: True, refine_steps=4)
+    assert np.array_equal(corrector.correct(np.zeros(16)), q_c)

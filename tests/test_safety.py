@@ -63,3 +63,18 @@ def test_guard_holds_the_last_safe_command():
     assert s.guards[0].rejected > 0
     # Back to a safe target: it moves again.
     assert s(np.array([-0.5, 0.0, 0.0]))[0] < out[-1][0]
+
+
+def test_a_target_within_reach_is_sent_as_itself():
+    """Bit for bit, so that a guard which already checked that configuration knows its answer."""
+    f = JointSafetyFilter(LO, HI, VMAX, AMAX, DT)
+    f.reset(np.zeros(3))
+    goal = np.array([0.5, -1.0, 0.25])
+    for _ in range(300):
+        q = f(goal)
+    near = goal + np.array([1e-3, -7e-4, 3e-4])  # one cycle away (within v and a limits)
+    clipped = f.clipped_cycles
+    assert np.array_equal(f(near), near) and f.clipped_cycles == clipped
+    far = goal + 1.0
+    q = f(far)
+    assert not np.allclose(q, np.clip(far, LO, HI)) and f.clipped_cycles == clipped + 1

@@ -27,27 +27,36 @@ class JointSafetyFilter:
         self.v = np.zeros_like(self.q)
 
     def __call__(self, target) -> np.ndarray:
+        # Runs every control cycle for every limb: written in few numpy calls, np.minimum/np.maximum
+        # instead of np.clip and a direct tolerance test instead of np.allclose (measured: the
+        # filter took 31 us a cycle for the 16 hand joints, 8 us of it in np.allclose).
         if self.q is None:
             raise RuntimeError("safety filter used before reset()")
         target = np.asarray(target, float)
-        if target.shape != self.q.shape or not np.all(np.isfinite(target)):
+        if target.shape != self.q.shape or not np.isfinite(target).all():
             # A malformed target never reaches the robot: brake to a hold where the command is.
             self.clipped_cycles += 1
             target = self.q
-        goal = np.clip(target, self.lower, self.upper)
+        lower, upper, vmax, dt = self.lower, self.upper, self.vmax, self.dt
+        goal = np.minimum(np.maximum(target, lower), upper)
         d = goal - self.q
         # Fastest speed from which braking at amax (one step of amax*dt per cycle) still stops
         # within |d|: v^2 / 2a + v dt / 2 <= |d|.
-        adt = self.amax * self.dt
-        v_stop = -adt / 2 + np.sqrt(adt * adt / 4 + 2.0 * self.amax * np.abs(d))
-        v_cap = np.minimum(self.vmax, v_stop)
-        v_des = np.clip(d / self.dt, -v_cap, v_cap)
-        v = self.v + np.clip(v_des - self.v, -adt, adt)
-        v = np.clip(v, -self.vmax, self.vmax)
+        adt = self.amax * dt
+        v_stop = np.sqrt(adt * adt / 4 + 2.0 * self.amax * np.abs(d)) - adt / 2
+        v_cap = np.minimum(vmax, v_stop)
+        v_des = np.minimum(np.maximum(d / dt, -v_cap), v_cap)
+        v = self.v + np.minimum(np.maximum(v_des - self.v, -adt), adt)
+        v = np.minimum(np.maximum(v, -vmax), vmax)
         # Hard joint limits last (reached only if a target jumped next to a limit at speed).
-        q = np.clip(self.q + v * self.dt, self.lower, self.upper)
-        v = (q - self.q) / self.dt
-        if not np.allclose(q, goal):
+        q = np.minimum(np.maximum(self.q + v * dt, lower), upper)
+        # A goal within reach is sent as itself, not as q + (goal - q) / dt * dt (which differs in
+        # the last bits): so a guard that has already checked that exact configuration (the hand
+        # step's exact collision check) knows its answer.
+        gap = np.abs(q - goal)
+        q = np.where(gap <= 1e-12, goal, q)
+        v = (q - self.q) / dt
+        if (gap > 1e-8 + 1e-5 * np.abs(goal)).any():  # np.allclose's tolerance
             self.clipped_cycles += 1
         self.v = v
         self.q = q

@@ -43,9 +43,11 @@ class CollisionCorrector:
             return q_free
         if not known_free and self.in_collision(q_free):
             return q_free
-        lo, hi = 0.0, 1.0  # lo: colliding side, hi: free side
-        d = q_free - q_raw
-        for _ in range(self.refine_steps):
+        return self._bisect(q_raw, q_free - q_raw, 0.0, 1.0, self.refine_steps)
+
+    def _bisect(self, q_raw, d, lo: float, hi: float, steps: int) -> np.ndarray:
+        """lo: a colliding fraction of d, hi: a free one (checked); ``steps`` checks between."""
+        for _ in range(steps):
             mid = 0.5 * (lo + hi)
             if self.in_collision(q_raw + mid * d):
                 lo = mid
@@ -65,11 +67,22 @@ class CollisionCorrector:
         """The correction of a hand the CPN calls colliding (the CPN's gate is in ``__call__``)."""
         if self.in_collision is None:
             return self.nets.correct(q)
-        # With the exact check at hand one CCN step is tried first (the line search pulls an
-        # overshoot back); only if it is still colliding do the CCN's further steps run.
+        # One CCN step, then a bisection on the exact check between the operator's hand and it.
+        # The CCN overshoots (the free point nearest the hand is usually in the first half of
+        # the segment), so the bisection starts at the midpoint, and the step's own output is
+        # checked only when the midpoint collides: ``refine_steps`` checks in the usual case.
+        # Only if the step's output collides too do the CCN's further steps run.
+        q = np.asarray(q, float)
         q_c = self.nets.correct(q, max_steps=1)
+        if self.refine_steps > 0:
+            d = q_c - q
+            if not self.in_collision(q + 0.5 * d):
+                return self._bisect(q, d, 0.0, 0.5, self.refine_steps - 1)
+            if not self.in_collision(q_c):
+                return self._bisect(q, d, 0.5, 1.0, self.refine_steps - 1)
+        elif not self.in_collision(q_c):
+            return q_c
+        q_c = self.nets.correct(q)
         if self.in_collision(q_c):
-            q_c = self.nets.correct(q)
-            if self.in_collision(q_c):
-                return q_c  # the safety chain's exact check and fallback take it from here
+            return q_c  # the safety chain's exact check and fallback take it from here
         return self.refine(q, q_c, known_free=True)
