@@ -30,7 +30,10 @@ err_console = Console(stderr=True)
 
 
 def fail(message: str, code: int = 2):
-    err_console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    from rich.markup import escape
+
+    # Escaped: a message quotes paths and commands (`-e ".[bench]"`), which rich would read as markup.
+    err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
@@ -657,7 +660,11 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
                 urdf: Optional[Path] = typer.Option(None, "--urdf"),
                 cpn_epochs: int = typer.Option(20, "--cpn-epochs"), ccn_epochs: int = typer.Option(8, "--ccn-epochs"),
                 hidden: int = typer.Option(128, "--hidden", help="Hidden width of each pair group's MLP."),
+                ccn_hidden: Optional[int] = typer.Option(None, "--ccn-hidden", help="The CCN's width (default: --hidden)."),
                 layers: int = typer.Option(3, "--layers"),
+                distance_weight: float = typer.Option(
+                    0.0, "--distance-weight",
+                    help="Also fit each group's logit to its signed distance near the boundary (needs generate --distance)."),
                 seed: int = typer.Option(0, "--seed"),
                 cpn_from: Optional[Path] = typer.Option(None, "--cpn-from",
                                                         help="Keep the CPN of this weights file; train the CCN only.")):
@@ -684,7 +691,10 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
     val = {"boundary": generate(0, 4000, 0, seed=seed + 101, urdf_path=u),
            "uniform": generate(4000, 0, 0, seed=seed + 102, urdf_path=u),
            "glove": generate(0, 0, 4000, seed=seed + 103, urdf_path=u)}
-    cfg = TrainConfig(hidden=hidden, layers=layers, cpn_epochs=cpn_epochs, ccn_epochs=ccn_epochs, seed=seed)
+    if distance_weight > 0 and ds.group_distance is None and cpn_from is None:
+        fail(f"{data}: --distance-weight needs per-group distances; run: collect train-collision generate --distance --out {data}")
+    cfg = TrainConfig(hidden=hidden, layers=layers, cpn_epochs=cpn_epochs, ccn_epochs=ccn_epochs, seed=seed,
+                      ccn_hidden=ccn_hidden, distance_weight=distance_weight)
     target = out or DEFAULT_WEIGHTS
     if cpn is not None:
         cfg.hidden, cfg.layers = cpn_record["hidden"], cpn_record["layers"]

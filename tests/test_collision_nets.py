@@ -25,12 +25,15 @@ def test_labels_agree_with_the_exact_check_and_the_mix_is_balanced(tmp_path):
     ds.save(tmp_path / "d.npz")
     back = Dataset.load(tmp_path / "d.npz")
     assert np.array_equal(back.labels, ds.labels) and back.links == ds.links
-    lab, dist, link_dist, _ = label_batch(HAND, ds.q[:20], with_distance=True)
+    lab, dist, link_dist, glab, group_dist = label_batch(HAND, ds.q[:20], with_distance=True)
     assert np.all((dist <= 1e-9) == lab.any(axis=1))  # signed distance <= 0 exactly when colliding
     # Per link: the smallest distance of its pairs; the overall minimum is the links' minimum, and a
     # link is labelled colliding exactly when its own distance is <= 0.
     assert link_dist.shape == lab.shape and np.allclose(link_dist.min(axis=1), dist)
     assert np.array_equal(link_dist <= 1e-9, lab)
+    # Per group: the smallest distance of its pairs, <= 0 exactly when the group's labels say so.
+    assert group_dist.shape == glab.shape[:2] and np.allclose(group_dist.min(axis=1), dist)
+    assert np.array_equal(group_dist <= 1e-9, glab.any(axis=2))
 
 
 def test_pair_groups_cover_every_pair_and_depend_only_on_their_joints():
@@ -62,16 +65,20 @@ def test_pair_groups_cover_every_pair_and_depend_only_on_their_joints():
     assert np.all(gb[single] > 2 * whole[single] + 0.02), (gb, whole)
 
 
-def test_numpy_runtime_matches_the_torch_nets():
+@pytest.mark.parametrize("with_chain", [False, True])
+def test_numpy_runtime_matches_the_torch_nets(with_chain):
     import torch
 
+    from collect.teleop.collision.structure import chain_angles
     from collect.train.grouped_mlp import apply_correction, build_ccn, build_cpn
     from collect.train.collision_train import _payload
 
     links = hand_links(HAND)
     groups, _ = pair_groups(HAND, links)
     torch.manual_seed(0)
-    cpn, ccn = build_cpn(groups, 32, 2, HAND.lower, HAND.upper), build_ccn(groups, 32, 2, HAND.lower, HAND.upper)
+    chain = chain_angles(HAND) if with_chain else None
+    cpn = build_cpn(groups, 32, 2, HAND.lower, HAND.upper, chain)
+    ccn = build_ccn(groups, 24, 2, HAND.lower, HAND.upper, chain)  # the CCN may be narrower
     torch.nn.init.normal_(ccn.weights[-1], std=0.05)  # not the identity, so the correction is exercised
     meta = {"links": links, "lower": list(map(float, HAND.lower)), "upper": list(map(float, HAND.upper)),
             "ccn_steps": 1, "groups": groups_to_meta(groups)}
@@ -225,6 +232,7 @@ class _FixedStep:
 
     def __init__(self, q_c):
         self.q_c = np.asarray(q_c, float)
+        self.meta = {"lower": HAND.lower, "upper": HAND.upper}
 
     def correct(self, q, max_steps=None):
         return self.q_c.copy()
@@ -254,3 +262,42 @@ def test_line_search_leaves_a_colliding_ccn_output_to_the_safety_chain():
     q_c = np.full(16, 0.2)
     corrector = CollisionCorrector(_FixedStep(q_c), lambda q: True, refine_steps=4)
     assert np.array_equal(corrector.correct(np.zeros(16)), q_c)
+
+
+def test_chain_angles_sum_the_parallel_joints_above_a_link():
+    """A link's orientation depends on its chain angle only: moving one parallel flexion joint by
+    +t and the next by -t leaves the distal link's orientation unchanged (and changes it when the
+    axes are not parallel, so the sums are exactly the parallel runs)."""
+    import pinocchio as pin
+
+    from collect.teleop.collision.structure import chain_angles
+
+    C = chain_angles(HAND)
+    assert np.allclose(np.diag(C), 1.0)
+    summed = {(int(i), int(j)) for i, j in zip(*np.nonzero(C)) if i != j}
+    assert summed == {(3, 2), (7, 6), (11, 10), (15, 14)}  # DIP follows PIP; the thumb's last two
+    rng = np.random.default_rng(0)
+    model, data = HAND.model, HAND.model.createData()
+
+    def rotation(q, joint_name):
+        pin.forwardKinematics(model, data, HAND.to_pin(q))
+        return data.oMi[model.getJointId(joint_name)].rotation.copy()
+
+    for _ in range(20):
+        q = rng.uniform(HAND.lower, HAND.upper) * 0.5
+        for child, parent in ((3, 2), (15, 14), (2, 0)):
+            q2 = q.copy()
+            q2[parent] += 0.1
+            q2[child] -= 0.1
+            same = np.allclose(rotation(q, str(child)), rotation(q2, str(child)), atol=1e-9)
+            assert same == ((child, parent) in summed)
+
+
+def test_line_search_goes_further_along_a_step_that_fell_short():
+    """The CCN's step still collides: twice as far along it is tried (one exact check), and the
+    bisection between the hand and there keeps the free point nearest the hand."""
+    q_raw, q_c = np.zeros(16), np.full(16, 0.2)
+    corrector = CollisionCorrector(_FixedStep(q_c), lambda q: float(q[0]) < 0.3, refine_steps=4)
+    out = corrector.correct(q_raw)
+    assert 0.3 <= out[0] <= 0.3 + 0.4 / 8 + 1e-12 and corrector.extended == 1
+    assert np.allclose(out / out[0], 1.0)  # on the CCN's direction

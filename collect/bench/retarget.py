@@ -125,17 +125,24 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     rig = load_rig()
     hand = HandModel.project_right()
     adapter = LeapAdapter(rig.end_effector.glove_map, hand.lower, hand.upper)
-    corrector = CollisionCorrector.load(weights, hand.in_collision)
+    checks = [0]
+
+    def in_collision(q):  # the exact check, counted (how many each frame costs)
+        checks[0] += 1
+        return hand.in_collision(q)
+
+    corrector = CollisionCorrector.load(weights, in_collision)
     stream = glove_stream(n_random)
     dt = 1.0 / rig.control_rate_hz
 
     # Ours: map -> CPN -> CCN -> exact line search back toward the glove -> joint filter -> exact
     # check with bisection fallback.
     safety = CommandSafety(JointSafetyFilter(hand.lower, hand.upper, 8.48, 1e6, dt),
-                           [HoldIfUnsafe(hand.in_collision, "self-collision", bisect_steps=5)])
+                           [HoldIfUnsafe(in_collision, "self-collision", bisect_steps=5)])
     safety.reset(adapter.open_q)
-    ours_t, ours_cpu, ours_out, raw = [], [], [], []
+    ours_t, ours_cpu, ours_out, raw, ours_checks, ours_pred = [], [], [], [], [], []
     for v in stream:
+        checks[0], predicted = 0, corrector.predicted
         c0 = time.thread_time()
         t0 = time.perf_counter()
         q_raw = adapter(v)
@@ -144,6 +151,8 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         ours_cpu.append(time.thread_time() - c0)  # CPU time: what the work costs, without the VM's stalls
         ours_out.append(q)
         raw.append(q_raw)
+        ours_checks.append(checks[0])
+        ours_pred.append(corrector.predicted > predicted)
     ours_out, raw = np.array(ours_out), np.array(raw)
     # Two more passes over the same stream (the pipeline is deterministic: the same work per frame);
     # the per-frame minimum of the three separates what the work costs from this VM's stalls.
@@ -270,6 +279,11 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     print(f"ours, thread CPU time instead of wall time (excludes this shared VM's stalls): "
           f"p50 {_pct(ours_cpu, 50):.3f} ms, p99 {_pct(ours_cpu, 99):.3f} ms; per-frame minimum of 3 passes: "
           f"p50 {_pct(ours_min3, 50):.3f} ms, p99 {_pct(ours_min3, 99):.3f} ms")
+    ours_checks, ours_pred, t_ms = np.array(ours_checks), np.array(ours_pred), np.array(ours_t) * 1e3
+    print(f"ours, frames the CPN calls colliding: {ours_pred.mean():.3f} of the stream, p50 "
+          f"{np.percentile(t_ms[ours_pred], 50) if ours_pred.any() else float('nan'):.3f} ms; the others p50 "
+          f"{np.percentile(t_ms[~ours_pred], 50):.3f} ms; exact checks a frame: mean {ours_checks.mean():.2f}, "
+          f"p99 {np.percentile(ours_checks, 99):.0f}")
     print(f"CPN 'any collision' near the boundary: {cpn_b}")
     print(f"CPN 'any collision' uniform: {cpn_u}")
     print(f"near-boundary set by exact distance to contact (median {np.median(depth_mm):.2f} mm):")

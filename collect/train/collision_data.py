@@ -53,7 +53,7 @@ def hand_links(hand) -> list[str]:
 
 def label_batch(hand, qs: np.ndarray, with_distance: bool = False):
     """Per-link labels, per-group labels (N, groups, slots; see ``structure.pair_groups``), and
-    with ``with_distance`` the smallest signed distance, overall and per link."""
+    with ``with_distance`` the smallest signed distance, overall, per link and per group."""
     import pinocchio as pin
 
     links = hand_links(hand)
@@ -66,6 +66,7 @@ def label_batch(hand, qs: np.ndarray, with_distance: bool = False):
     dist = np.full(len(qs), np.nan)
     link_dist = np.full((len(qs), len(links)) if with_distance else (0, len(links)), np.nan)
     pair_links = link_of_geom[pairs]  # (P, 2)
+    gdist = np.full((len(qs), len(groups)) if with_distance else (0, len(groups)), np.inf)
     for i, q in enumerate(qs):
         qp = hand.to_pin(q)
         if not with_distance and not hand.in_collision(q):
@@ -85,7 +86,8 @@ def label_batch(hand, qs: np.ndarray, with_distance: bool = False):
             np.minimum.at(row, pair_links[:, 0], d)
             np.minimum.at(row, pair_links[:, 1], d)
             link_dist[i] = row
-    return labels, dist, link_dist, glabels
+            np.minimum.at(gdist[i], slots[:, 0], d)
+    return labels, dist, link_dist, glabels, gdist
 
 
 def _label_chunk(args):
@@ -174,6 +176,7 @@ class Dataset:
     seed: int
     link_distance: np.ndarray | None = None  # (N, links) or None when generated without distances
     group_labels: np.ndarray | None = None  # (N, groups, slots): the CPN's targets (structure.pair_groups)
+    group_distance: np.ndarray | None = None  # (N, groups) with distances: each group's smallest signed distance (m)
 
     @property
     def any(self) -> np.ndarray:
@@ -183,6 +186,8 @@ class Dataset:
         extra = {} if self.link_distance is None else {"link_distance": self.link_distance}
         if self.group_labels is not None:
             extra["group_labels"] = self.group_labels
+        if self.group_distance is not None:
+            extra["group_distance"] = self.group_distance
         np.savez_compressed(path, q=self.q, labels=self.labels, kind=self.kind, distance=self.distance,
                             links=np.array(self.links), seed=self.seed, **extra)
 
@@ -191,8 +196,9 @@ class Dataset:
         with np.load(path, allow_pickle=False) as z:
             ld = z["link_distance"] if "link_distance" in z.files else None
             gl = z["group_labels"] if "group_labels" in z.files else None
+            gd = z["group_distance"] if "group_distance" in z.files else None
             return cls(z["q"], z["labels"], z["kind"], z["distance"], [str(s) for s in z["links"]], int(z["seed"]),
-                       ld, gl)
+                       ld, gl, gd)
 
     def digest(self) -> str:
         return hashlib.sha256(self.q.tobytes() + self.labels.tobytes()).hexdigest()[:16]
@@ -236,12 +242,13 @@ def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_
         q = np.concatenate([q_u, q_b, q_g, q_gb])
         kind = np.concatenate([np.zeros(n_uniform, int), np.ones(len(q_b), int), np.full(n_glove, 2),
                                np.full(len(q_gb), 3)])
-        labels, dist, link_dist, group_labels = [], [], [], []
-        for lab, d, ld, gl in pool.map(_label_chunk, [(q[i:i + chunk], with_distance) for i in range(0, len(q), chunk)]):
+        labels, dist, link_dist, group_labels, group_dist = [], [], [], [], []
+        for lab, d, ld, gl, gd in pool.map(_label_chunk, [(q[i:i + chunk], with_distance) for i in range(0, len(q), chunk)]):
             labels.append(lab)
             dist.append(d)
             link_dist.append(ld)
             group_labels.append(gl)
+            group_dist.append(gd)
             if progress:
                 progress(len(lab))
     groups, _ = pair_groups(hand, links)
@@ -249,4 +256,5 @@ def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_
                    np.concatenate(dist) if dist else np.zeros(0), links, seed,
                    (np.concatenate(link_dist) if link_dist else np.zeros((0, len(links)))) if with_distance else None,
                    np.concatenate(group_labels) if group_labels
-                   else np.zeros((0, len(groups), max(len(g.links) for g in groups)), bool))
+                   else np.zeros((0, len(groups), max(len(g.links) for g in groups)), bool),
+                   (np.concatenate(group_dist) if group_dist else np.zeros((0, len(groups)))) if with_distance else None)

@@ -21,6 +21,10 @@ from collect.teleop.collision.runtime import DEFAULT_WEIGHTS  # noqa: F401  (re-
 class TrainConfig:
     hidden: int = 128  # per group
     layers: int = 3
+    ccn_hidden: int | None = None  # the CCN's width (None: hidden)
+    # Features: sin/cos of the chain angles (structure.chain_angles: a link's angle in its finger's
+    # plane, the sum of the parallel flexion joints above it) instead of each joint's own angle.
+    chain_angles: bool = False
     cpn_epochs: int = 20
     ccn_epochs: int = 8
     batch: int = 1024
@@ -36,6 +40,12 @@ class TrainConfig:
     ccn_gate_offset: float | None = 2.0  # None: no gate
     ccn_samples: int = 150000  # the CCN's training subset of colliding and near-boundary samples
     min_free_frac: float = 0.99  # grid choice: least deviation among those at least this collision-free
+    # With the data's per-group signed distances (``generate --distance``): near the boundary
+    # (|d| < distance_clip_mm) each group's largest logit is also fitted to -d / distance_scale_mm
+    # (Huber), so the CPN learns how far a hand is from its boundary, not only on which side.
+    distance_weight: float = 0.0
+    distance_scale_mm: float = 0.5
+    distance_clip_mm: float = 5.0
     threads: int = 2
 
 
@@ -103,8 +113,9 @@ def _fit_loop(net, n, batch_loss, epochs, lr, batch, desc, show) -> list[float]:
     return losses
 
 
-def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: bool = True, log=print):
-    """BCE on each group's link labels (``Dataset.group_labels``)."""
+def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: bool = True, log=print, chain=None):
+    """BCE on each group's link labels (``Dataset.group_labels``). ``chain``: the
+    ``structure.chain_angles`` of the hand, for the features (None: each joint's own angle)."""
     import torch
 
     from collect.train.grouped_mlp import build_cpn
@@ -115,15 +126,28 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
     torch.manual_seed(cfg.seed)
     x = torch.tensor(norm.to_unit(train.q.astype(np.float32)))
     y = torch.tensor(train.group_labels.astype(np.float32))
-    net = build_cpn(groups, cfg.hidden, cfg.layers, norm.lower, norm.upper)
+    net = build_cpn(groups, cfg.hidden, cfg.layers, norm.lower, norm.upper, chain)
     if tuple(y.shape[1:]) != tuple(net.valid.shape):
         raise ValueError(f"the training data's group labels {tuple(y.shape[1:])} do not fit this hand's groups "
                          f"{tuple(net.valid.shape)}: generate the data for this model")
     valid = net.valid.float()
+    use_distance = cfg.distance_weight > 0
+    if use_distance:
+        if train.group_distance is None:
+            raise ValueError("distance_weight needs the data's per-group distances: run "
+                             "`collect train-collision generate --distance`")
+        d_mm = torch.tensor(train.group_distance.astype(np.float32) * 1e3)
+        near = (d_mm.abs() < cfg.distance_clip_mm).float()
+        target = -d_mm / cfg.distance_scale_mm
 
     def batch_loss(idx):
-        bce = torch.nn.functional.binary_cross_entropy_with_logits(net(x[idx]), y[idx], reduction="none")
-        return (bce * valid).sum() / (valid.sum() * len(idx))
+        z = net(x[idx])
+        bce = torch.nn.functional.binary_cross_entropy_with_logits(z, y[idx], reduction="none")
+        loss = (bce * valid).sum() / (valid.sum() * len(idx))
+        if use_distance:
+            fit = torch.nn.functional.smooth_l1_loss(z.amax(dim=2), target[idx], reduction="none")
+            loss = loss + cfg.distance_weight * (fit * near[idx]).mean()
+        return loss
 
     losses = _fit(net, len(x), batch_loss, cfg.cpn_epochs, cfg.lr, cfg.batch, "CPN", show)
     log(f"CPN: loss {losses[0]:.4f} -> {losses[-1]:.4f} over {cfg.cpn_epochs} epochs")
@@ -132,6 +156,7 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
 
 def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, alpha: float, beta: float,
               show: bool = True):
+    """The CCN reads the same features as the CPN (its chain angles)."""
     import torch
 
     from collect.train.grouped_mlp import apply_correction, build_ccn
@@ -146,7 +171,7 @@ def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, a
         with torch.no_grad():  # each group's gate: the CPN's collision probability at the input
             gate = torch.cat([torch.sigmoid(cpn(x[i:i + 8192]).amax(dim=2) + cfg.ccn_gate_offset)
                               for i in range(0, len(x), 8192)])
-    net = build_ccn(groups, cfg.hidden, cfg.layers, norm.lower, norm.upper)
+    net = build_ccn(groups, cfg.ccn_hidden or cfg.hidden, cfg.layers, norm.lower, norm.upper, cpn.chain[:-1, :-1].numpy())
     half = torch.tensor(norm.half)
 
     def batch_loss(idx):
@@ -209,13 +234,19 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
     norm = Normaliser(hand.lower, hand.upper)
     groups, _ = pair_groups(hand, train.links)
     if cpn is None:
-        cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log)
+        from collect.teleop.collision.structure import chain_angles
+
+        chain = chain_angles(hand) if cfg.chain_angles else None
+        cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, chain=chain)
         cpn_record = {"loss_first_last": [cpn_losses[0], cpn_losses[-1]], "trained_here": True,
-                      **{k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_epochs", "batch", "lr", "seed")}}
+                      **{k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_epochs", "batch", "lr", "seed",
+                                                      "chain_angles", "distance_weight", "distance_scale_mm",
+                                                      "distance_clip_mm")}}
     elif cpn_record is None:
         raise ValueError("a given CPN needs its training record for the manifest")
     meta = {"links": train.links, "lower": [float(v) for v in hand.lower], "upper": [float(v) for v in hand.upper],
-            "threshold": 0.5, "hidden": cfg.hidden, "layers": cfg.layers, "ccn_steps": cfg.ccn_steps,
+            "threshold": 0.5, "hidden": cfg.hidden, "ccn_hidden": cfg.ccn_hidden or cfg.hidden,
+            "layers": cfg.layers, "ccn_steps": cfg.ccn_steps,
             "ccn_gate_offset": cfg.ccn_gate_offset,
             "groups": groups_to_meta(groups)}
     # Grid over (alpha, beta), judged on validation by the exact collision-free rate first, then deviation.
@@ -249,7 +280,8 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         "model_hash": model_hash(hand), "data_seed": train.seed, "train_samples": int(len(train.q)),
         "train_digest": train.digest(), "cpn": cpn_record,
         "ccn_grid": grid, "chosen": {"alpha": alpha, "beta": beta}, "metrics": metrics,
-        "train_config": {k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_epochs", "ccn_epochs", "batch", "lr", "seed",
+        "train_config": {k: getattr(cfg, k) for k in ("hidden", "ccn_hidden", "layers", "cpn_epochs", "ccn_epochs", "batch",
+                                                      "lr", "seed", "chain_angles", "distance_weight",
                                                       "ccn_margin_logit", "ccn_gate_offset", "ccn_samples", "ccn_steps")},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
     }

@@ -18,10 +18,12 @@ import torch.nn as nn
 
 class GroupedMLP(nn.Module):
     def __init__(self, gather: list[list[int]], n_out: list[int], hidden: int, layers: int, lower, upper,
-                 pad_value: float):
+                 pad_value: float, chain=None):
         """``gather``: per group, the joint indices it reads; ``n_out``: per group, its outputs;
         ``lower``/``upper``: joint limits, for the sin/cos features of the joint angles;
-        ``pad_value``: what a group's unused output slots read (-30 logits, or a 0 correction)."""
+        ``pad_value``: what a group's unused output slots read (-30 logits, or a 0 correction);
+        ``chain``: (joints, joints) ``structure.chain_angles``, the angles whose sin/cos are
+        features (default: each joint's own)."""
         super().__init__()
         n_in, n_slots = max(len(g) for g in gather), max(n_out)
         n_joints = len(lower)
@@ -31,6 +33,10 @@ class GroupedMLP(nn.Module):
         lo, hi = np.asarray(lower, np.float32), np.asarray(upper, np.float32)
         self.register_buffer("q_mid", torch.tensor(np.append((lo + hi) / 2, 0.0).astype(np.float32)))
         self.register_buffer("q_half", torch.tensor(np.append((hi - lo) / 2, 0.0).astype(np.float32)))
+        C = np.eye(n_joints + 1, dtype=np.float32)
+        if chain is not None:
+            C[:n_joints, :n_joints] = np.asarray(chain, np.float32)
+        self.register_buffer("chain", torch.tensor(C))
         self.pad_value = float(pad_value)
         dims = [3 * n_in] + [hidden] * layers + [n_slots]
         self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
@@ -41,9 +47,9 @@ class GroupedMLP(nn.Module):
 
     def features(self, u: torch.Tensor) -> torch.Tensor:
         """(B, joints) normalised -> (B, groups, 3 * n_in): each group's joints, with sin and cos of
-        their angles (the terms its links' relative pose is made of)."""
+        their chain angles (the terms its links' relative pose is made of)."""
         x = torch.cat([u, torch.zeros_like(u[:, :1])], dim=1)
-        a = x * self.q_half + self.q_mid
+        a = (x * self.q_half + self.q_mid) @ self.chain.T
         return torch.cat([x[:, self.gather], torch.sin(a)[:, self.gather], torch.cos(a)[:, self.gather]], dim=2)
 
     def forward(self, u: torch.Tensor) -> torch.Tensor:
@@ -61,8 +67,9 @@ class GroupedMLP(nn.Module):
         nn.init.zeros_(self.biases[-1])
 
 
-def build_cpn(groups, hidden: int, layers: int, lower, upper) -> GroupedMLP:
-    return GroupedMLP([g.joints for g in groups], [len(g.links) for g in groups], hidden, layers, lower, upper, -30.0)
+def build_cpn(groups, hidden: int, layers: int, lower, upper, chain=None) -> GroupedMLP:
+    return GroupedMLP([g.joints for g in groups], [len(g.links) for g in groups], hidden, layers, lower, upper, -30.0,
+                      chain)
 
 
 def cpn_from_payload(payload: dict) -> GroupedMLP:
@@ -71,12 +78,15 @@ def cpn_from_payload(payload: dict) -> GroupedMLP:
 
     meta = payload["meta"]
     net = build_cpn(groups_from_meta(meta["groups"]), meta["hidden"], meta["layers"], meta["lower"], meta["upper"])
-    net.load_state_dict(payload["cpn"])
+    state = dict(payload["cpn"])
+    state.setdefault("chain", net.chain)  # weights written before chain angles: each joint's own
+    net.load_state_dict(state)
     return net
 
 
-def build_ccn(groups, hidden: int, layers: int, lower, upper) -> GroupedMLP:
-    net = GroupedMLP([g.joints for g in groups], [len(g.joints) for g in groups], hidden, layers, lower, upper, 0.0)
+def build_ccn(groups, hidden: int, layers: int, lower, upper, chain=None) -> GroupedMLP:
+    net = GroupedMLP([g.joints for g in groups], [len(g.joints) for g in groups], hidden, layers, lower, upper, 0.0,
+                     chain)
     net.zero_output()
     return net
 

@@ -53,6 +53,10 @@ class NumpyGroupedMLP:
         self.half = np.asarray(state_dict["q_half"], np.float32)
         self.pad_value = np.float32(pad_value)
         m = len(self.mid)  # joints + the padding column
+        # The angles whose sin/cos are features (structure.chain_angles; older files: the joints').
+        chain = state_dict.get("chain")
+        self.chain_T = None if chain is None or np.array_equal(chain, np.eye(m)) else np.ascontiguousarray(
+            np.asarray(chain, np.float32).T)
         # Features of every group from one vector [u, sin(q), cos(q)] (3 m) by one gather.
         self._feature_index = np.concatenate([self.gather, self.gather + m, self.gather + 2 * m], axis=1)
         self._x = np.zeros(m, np.float32)
@@ -68,6 +72,8 @@ class NumpyGroupedMLP:
         x = self._x
         x[:-1] = u
         a = x * self.half + self.mid
+        if self.chain_T is not None:
+            a = a @ self.chain_T
         h = np.concatenate([x, np.sin(a), np.cos(a)])[self._feature_index][:, None, :]  # (G, 1, 3 n_in)
         last = len(self.W) - 1
         for k, (W, b) in enumerate(zip(self.W, self.b)):

@@ -83,3 +83,36 @@ def link_labels_from_groups(group_labels: np.ndarray, groups: list[PairGroup], l
         for s, lk in enumerate(grp.links):
             out[:, links.index(lk)] |= group_labels[:, g, s]
     return out
+
+
+def chain_angles(hand) -> np.ndarray:
+    """(joints, joints) C such that C @ q gives, for every joint, the angle of its link about its
+    axis relative to the last joint above it whose axis is not parallel: a finger's flexion joints
+    turn about parallel axes, so a link's direction in the finger's plane is the signed sum of the
+    flexion angles above it, and its position is linear in the sines and cosines of those sums.
+    A joint whose parent's axis is not parallel to its own gets its own angle (identity row).
+    Axes are compared in the world frame at the neutral configuration (a joint's rotation leaves
+    its own axis fixed, so parallel there is parallel everywhere)."""
+    import pinocchio as pin
+
+    model, data = hand.model, hand.model.createData()
+    q0 = pin.neutral(model)
+    pin.computeJointJacobians(model, data, q0)
+    named = {j: int(model.names[j]) for j in range(1, model.njoints)}
+    axis = {}
+    for j in range(1, model.njoints):
+        J = pin.getJointJacobian(model, data, j, pin.ReferenceFrame.WORLD)
+        w = J[3:, model.idx_vs[j]]
+        axis[j] = w / np.linalg.norm(w)
+    n = len(named)
+    C = np.zeros((n, n))
+    for j in range(1, model.njoints):  # parents come before children in pinocchio's order
+        row = np.zeros(n)
+        row[named[j]] = 1.0
+        p = model.parents[j]
+        if p > 0:
+            dot = float(axis[j] @ axis[p])
+            if abs(dot) > 1.0 - 1e-6:
+                row += np.sign(dot) * C[named[p]]
+        C[named[j]] = row
+    return C
