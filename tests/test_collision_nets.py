@@ -117,7 +117,8 @@ def test_training_refuses_data_without_group_labels():
 def test_tiny_training_learns_something_measurable(tmp_path):
     train = generate(3000, 5000, 2000, seed=1, workers=2)
     val = {"boundary": generate(0, 1000, 0, seed=2, workers=2), "uniform": generate(1000, 0, 0, seed=3, workers=2)}
-    cfg = TrainConfig(hidden=64, layers=3, cpn_epochs=40, ccn_epochs=3, batch=128, grid=((1.0, 0.01),))
+    cfg = TrainConfig(hidden=64, layers=3, cpn_epochs=40, ccn_epochs=3, batch=128, grid=((1.0, 0.01),),
+                      ccn_hidden=32, chain_angles=True)
     out = tmp_path / "w.pt"
     manifest = train_all(train, val, HAND, cfg, out, show=False, log=lambda *a: None)
     first, last = manifest["cpn"]["loss_first_last"]
@@ -130,6 +131,13 @@ def test_tiny_training_learns_something_measurable(tmp_path):
     assert m["accuracy"] > max(m["positive_frac"], 1 - m["positive_frac"])
     nets = CollisionNets.load(out)
     assert nets.links == hand_links(HAND) and out.with_suffix(".json").exists()
+    # The CCN has its own width, and both nets read the chain angles, in the file as trained.
+    assert nets.cpn.W[1].shape[1:] == (64, 64) and nets.ccn.W[1].shape[1:] == (32, 32)
+    assert nets.cpn.chain_T is not None and nets.ccn.chain_T is not None
+    from collect.train.grouped_mlp import cpn_from_payload
+    import torch
+
+    assert torch.equal(cpn_from_payload(torch.load(out, weights_only=True)).chain[3, 2], torch.tensor(1.0))
 
 
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped weights in this checkout")
