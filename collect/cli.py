@@ -32,7 +32,7 @@ err_console = Console(stderr=True)
 def fail(message: str, code: int = 2):
     from rich.markup import escape
 
-    # Escaped: a message quotes paths and commands (`-e ".[bench]"`), which rich would read as markup.
+    # Escaped: a message quotes paths and commands (`pkg[extra]`, `[1, 2]`), which rich would read as markup.
     err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
@@ -717,7 +717,9 @@ def bench_retarget():
     from collect.bench.retarget import ROBOTS, main as bench_main
 
     if importlib.util.find_spec("dex_retargeting") is None:
-        fail('the baseline is not installed: .venv/bin/pip install -c requirements/constraints.txt -e ".[bench]"')
+        # The baseline alone: reinstalling the project (`-e ".[bench]"`) would put back pyrender's
+        # PyOpenGL 3.1.0 pin, which breaks offscreen rendering (scripts/setup.sh installs 3.1.10).
+        fail('the baseline is not installed: .venv/bin/pip install -c requirements/constraints.txt "dex-retargeting==0.5.0"')
     if not (ROBOTS / "leap_hand" / "leap_hand_right.urdf").exists():
         fail(f"{ROBOTS}/leap_hand/leap_hand_right.urdf: dex-retargeting loads the vendor URDF from ../shared/robots")
     bench_main()
