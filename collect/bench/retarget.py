@@ -5,7 +5,8 @@ The stream: every task's scripted glove motion, the calibration motion, and glov
 dex-retargeting takes 21 hand keypoints (MANO order), made from the same glove values through the
 SMPL-X hand skeleton (flexion about each finger's bend axis), expressed in the robot hand's frame
 by one fixed rotation fitted on the open hand. Every output frame of every method is checked by
-the exact self-collision check of the project's model. Also: the CCN's deviation against an optimal
+the exact self-collision check of the project's model. Each method runs the stream once untimed
+before the timed pass (ours: that cold pass is reported too, as ``ours_p99_cold_ms``). Also: the CCN's deviation against an optimal
 projection (SLSQP minimising ||q - q_raw|| subject to the exact signed distance >= margin) on the
 same colliding inputs. Needs `pip install dex-retargeting==0.5.0` and ../shared/robots for the
 vendor URDF that dex-retargeting loads. Last line: one JSON object (keys in the issue).
@@ -139,6 +140,17 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     # check with bisection fallback.
     safety = CommandSafety(JointSafetyFilter(hand.lower, hand.upper, 8.48, 1e6, dt),
                            [HoldIfUnsafe(in_collision, "self-collision", bisect_steps=5)])
+    # A cold pass first, timed but not the headline: a control loop runs for minutes. In one run of
+    # a separate script the first pass over the stream was ~20% slower than those after it (p99
+    # 0.60 vs 0.45-0.47 ms); in this benchmark's runs the two came out level. Reported either way
+    # (ours_p99_cold_ms). dex-retargeting gets the same warm-up below.
+    safety.reset(adapter.open_q)
+    cold_t = []
+    for v in stream:
+        t0 = time.perf_counter()
+        safety(corrector(adapter(v)))
+        cold_t.append(time.perf_counter() - t0)
+    corrector.predicted = 0
     safety.reset(adapter.open_q)
     ours_t, ours_cpu, ours_out, raw, ours_checks, ours_pred = [], [], [], [], [], []
     for v in stream:
@@ -184,6 +196,9 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         r = _dex(cfg_name)
         names = list(r.joint_names)
         order = [names.index(n) for n in JOINT_NAMES]
+        for kp in kps:  # warm-up: the same pass, untimed
+            r.retarget(_ref(r, kp))
+        r.reset()  # the timed pass starts from the same solver state as an untouched one
         times, outs = [], []
         for kp in kps:
             ref = _ref(r, kp)
@@ -267,6 +282,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         "runtime_deviation_ratio_same_margin": round(fair_ratio, 3),
         "ours_p99_cpu_ms": round(_pct(ours_cpu, 99), 4),
         "ours_p99_min_of_3_ms": round(_pct(ours_min3, 99), 4),
+        "ours_p99_cold_ms": round(_pct(cold_t, 99), 4),
         **{f"cpn_balanced_accuracy_beyond_{b}mm": round(v, 4) for b, v in beyond.items()},
     }
     print(f"retarget benchmark: {len(stream)} glove frames (tasks, calibration motion, random hands); "
@@ -278,7 +294,8 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         print(f"{label:<34}{_pct(t, 50):>9.3f}{_pct(t, 99):>9.3f}{col:>16.4f}{_pct(t, 99) / _pct(ours_t, 99):>12.1f}")
     print(f"ours, thread CPU time instead of wall time (excludes this shared VM's stalls): "
           f"p50 {_pct(ours_cpu, 50):.3f} ms, p99 {_pct(ours_cpu, 99):.3f} ms; per-frame minimum of 3 passes: "
-          f"p50 {_pct(ours_min3, 50):.3f} ms, p99 {_pct(ours_min3, 99):.3f} ms")
+          f"p50 {_pct(ours_min3, 50):.3f} ms, p99 {_pct(ours_min3, 99):.3f} ms; the cold first pass (not in the table): "
+          f"p50 {_pct(cold_t, 50):.3f} ms, p99 {_pct(cold_t, 99):.3f} ms")
     ours_checks, ours_pred, t_ms = np.array(ours_checks), np.array(ours_pred), np.array(ours_t) * 1e3
     print(f"ours, frames the CPN calls colliding: {ours_pred.mean():.3f} of the stream, p50 "
           f"{np.percentile(t_ms[ours_pred], 50) if ours_pred.any() else float('nan'):.3f} ms; the others p50 "
