@@ -144,12 +144,16 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     # a separate script the first pass over the stream was ~20% slower than those after it (p99
     # 0.60 vs 0.45-0.47 ms); in this benchmark's runs the two came out level. Reported either way
     # (ours_p99_cold_ms). dex-retargeting gets the same warm-up below.
-    safety.reset(adapter.open_q)
-    cold_t = []
-    for v in stream:
-        t0 = time.perf_counter()
-        safety(corrector(adapter(v)))
-        cold_t.append(time.perf_counter() - t0)
+    def timed_pass() -> np.ndarray:
+        safety.reset(adapter.open_q)
+        t_pass = []
+        for v in stream:
+            t0 = time.perf_counter()
+            safety(corrector(adapter(v)))
+            t_pass.append(time.perf_counter() - t0)
+        return np.array(t_pass)
+
+    cold_t = timed_pass()
     corrector.predicted = 0
     safety.reset(adapter.open_q)
     ours_t, ours_cpu, ours_out, raw, ours_checks, ours_pred = [], [], [], [], [], []
@@ -168,15 +172,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     ours_out, raw = np.array(ours_out), np.array(raw)
     # Two more passes over the same stream (the pipeline is deterministic: the same work per frame);
     # the per-frame minimum of the three separates what the work costs from this VM's stalls.
-    passes = [np.array(ours_t)]
-    for _ in range(2):
-        safety.reset(adapter.open_q)
-        t_pass = []
-        for v in stream:
-            t0 = time.perf_counter()
-            safety(corrector(adapter(v)))
-            t_pass.append(time.perf_counter() - t0)
-        passes.append(np.array(t_pass))
+    passes = [np.array(ours_t), timed_pass(), timed_pass()]
     ours_min3 = np.min(passes, axis=0)
     ours_col = np.mean([hand.in_collision(q) for q in ours_out])
     raw_col = np.mean([hand.in_collision(q) for q in raw])
