@@ -685,14 +685,14 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
         fail("--urdf needs --out: the shipped weights belong to the project's LEAP model")
     if ds.group_labels is None and cpn_from is None:
         fail(f"{data}: no per-group labels (made by an older generator); run: collect train-collision generate --out {data}")
+    if distance_weight > 0 and ds.group_distance is None and cpn_from is None:
+        fail(f"{data}: --distance-weight needs per-group distances; run: collect train-collision generate --distance --out {data}")
     cpn, cpn_record = _load_cpn(cpn_from, hand, ds.links) if cpn_from is not None else (None, None)
     console.print("validation sets: fresh near-boundary and uniform samples")
     u = str(urdf) if urdf else None
     val = {"boundary": generate(0, 4000, 0, seed=seed + 101, urdf_path=u),
            "uniform": generate(4000, 0, 0, seed=seed + 102, urdf_path=u),
            "glove": generate(0, 0, 4000, seed=seed + 103, urdf_path=u)}
-    if distance_weight > 0 and ds.group_distance is None and cpn_from is None:
-        fail(f"{data}: --distance-weight needs per-group distances; run: collect train-collision generate --distance --out {data}")
     cfg = TrainConfig(hidden=hidden, layers=layers, cpn_epochs=cpn_epochs, ccn_epochs=ccn_epochs, seed=seed,
                       ccn_hidden=ccn_hidden, distance_weight=distance_weight)
     target = out or DEFAULT_WEIGHTS

@@ -63,6 +63,20 @@ class JointSafetyFilter:
         return q.copy()
 
 
+def bisect_segment(is_unsafe, origin: np.ndarray, d: np.ndarray, safe: float, unsafe: float,
+                   steps: int) -> tuple[float, float]:
+    """Bisection on the segment ``origin + t * d`` between the fraction ``safe`` (the side kept) and
+    ``unsafe`` (the side ``is_unsafe`` rejects): ``steps`` checks, each at the middle; returns the
+    narrowed ``(safe, unsafe)``. Every ``safe`` it moves to was checked."""
+    for _ in range(steps):
+        mid = 0.5 * (safe + unsafe)
+        if is_unsafe(origin + mid * d):
+            unsafe = mid
+        else:
+            safe = mid
+    return safe, unsafe
+
+
 class HoldIfUnsafe:
     """Pass a joint command only if ``is_unsafe(q)`` is False; otherwise fall back to the nearest
     safe option along the way: bisection on the segment from the last safe command toward q keeps
@@ -91,15 +105,10 @@ class HoldIfUnsafe:
         self.rejected += 1
         if self.last_safe is None:
             return None, False
-        a, b = 0.0, 1.0
-        for _ in range(self.bisect_steps):
-            m = (a + b) / 2
-            if self.is_unsafe(self.last_safe + m * (q - self.last_safe)):
-                b = m
-            else:
-                a = m
+        d = q - self.last_safe
+        a, _ = bisect_segment(self.is_unsafe, self.last_safe, d, 0.0, 1.0, self.bisect_steps)
         if a > 0.0:
-            self.last_safe = self.last_safe + a * (q - self.last_safe)  # checked: safe
+            self.last_safe = self.last_safe + a * d  # checked: safe
         return self.last_safe.copy(), False
 
 

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from collect.teleop.collision.structure import pair_groups
+from collect.teleop.safety import bisect_segment
 
 _WORKER = {}
 
@@ -97,14 +98,9 @@ def _label_chunk(args):
 
 def _bisect(hand, q_free: np.ndarray, q_col: np.ndarray, steps: int = 10) -> np.ndarray:
     """The collision boundary on the segment from a free to a colliding configuration."""
-    a, b = 0.0, 1.0
-    for _ in range(steps):
-        m = (a + b) / 2
-        if hand.in_collision(q_free + m * (q_col - q_free)):
-            b = m
-        else:
-            a = m
-    return q_free + (a + b) / 2 * (q_col - q_free)
+    d = q_col - q_free
+    a, b = bisect_segment(hand.in_collision, q_free, d, 0.0, 1.0, steps)
+    return q_free + (a + b) / 2 * d
 
 
 def _boundary_chunk(args):

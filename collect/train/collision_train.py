@@ -12,7 +12,7 @@ import numpy as np
 
 from collect.train.collision_data import KINDS, Dataset
 from collect.teleop.collision.nets import CollisionNets, Normaliser
-from collect.teleop.collision.structure import groups_to_meta, pair_groups
+from collect.teleop.collision.structure import chain_angles, groups_to_meta, pair_groups
 from collect.teleop.collision.runtime import DEFAULT_WEIGHTS  # noqa: F401  (re-exported for the CLI)
 
 
@@ -234,8 +234,6 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
     norm = Normaliser(hand.lower, hand.upper)
     groups, _ = pair_groups(hand, train.links)
     if cpn is None:
-        from collect.teleop.collision.structure import chain_angles
-
         chain = chain_angles(hand) if cfg.chain_angles else None
         cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, chain=chain)
         cpn_record = {"loss_first_last": [cpn_losses[0], cpn_losses[-1]], "trained_here": True,

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from collect.teleop.collision.nets import CollisionNets
+from collect.teleop.safety import bisect_segment
 
 # The shipped weights for the project's LEAP model, written by `collect train-collision train`.
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "leap_right.pt"
@@ -50,12 +51,7 @@ class CollisionCorrector:
 
     def _bisect(self, q_raw, d, lo: float, hi: float, steps: int) -> np.ndarray:
         """lo: a colliding fraction of d, hi: a free one (checked); ``steps`` checks between."""
-        for _ in range(steps):
-            mid = 0.5 * (lo + hi)
-            if self.in_collision(q_raw + mid * d):
-                lo = mid
-            else:
-                hi = mid
+        hi, _ = bisect_segment(self.in_collision, q_raw, d, hi, lo, steps)
         self.refined += 1
         return q_raw + hi * d
 
