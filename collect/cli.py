@@ -658,7 +658,9 @@ def _load_cpn(path: Path, hand, links):
 def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), "--data"),
                 out: Optional[Path] = typer.Option(None, "--out", help="Weights file (default: the shipped one)."),
                 urdf: Optional[Path] = typer.Option(None, "--urdf"),
-                cpn_epochs: int = typer.Option(20, "--cpn-epochs"), ccn_epochs: int = typer.Option(8, "--ccn-epochs"),
+                cpn_epochs: int = typer.Option(20, "--cpn-epochs", help="Epochs of each one-finger group's CPN."),
+                cpn_pair_epochs: int = typer.Option(60, "--cpn-pair-epochs", help="Epochs of each two-finger group's CPN."),
+                ccn_epochs: int = typer.Option(8, "--ccn-epochs"),
                 hidden: int = typer.Option(128, "--hidden", help="Hidden width of each pair group's MLP."),
                 ccn_hidden: Optional[int] = typer.Option(None, "--ccn-hidden", help="The CCN's width (default: --hidden)."),
                 layers: int = typer.Option(3, "--layers"),
@@ -693,7 +695,8 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
     val = {"boundary": generate(0, 4000, 0, seed=seed + 101, urdf_path=u),
            "uniform": generate(4000, 0, 0, seed=seed + 102, urdf_path=u),
            "glove": generate(0, 0, 4000, seed=seed + 103, urdf_path=u)}
-    cfg = TrainConfig(hidden=hidden, layers=layers, cpn_epochs=cpn_epochs, ccn_epochs=ccn_epochs, seed=seed,
+    cfg = TrainConfig(hidden=hidden, layers=layers, cpn_epochs=cpn_epochs, cpn_pair_epochs=cpn_pair_epochs,
+                      ccn_epochs=ccn_epochs, seed=seed,
                       ccn_hidden=ccn_hidden, distance_weight=distance_weight)
     target = out or DEFAULT_WEIGHTS
     if cpn is not None:

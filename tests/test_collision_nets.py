@@ -104,6 +104,31 @@ def test_numpy_runtime_matches_the_torch_nets(with_chain):
     assert np.allclose(nets.group_logits(q[4]), z[4].numpy(), atol=1e-4)
 
 
+def test_one_group_of_a_grouped_mlp_trains_alone_and_goes_back_in_its_place():
+    import torch
+
+    from collect.train.grouped_mlp import build_cpn
+
+    groups, _ = pair_groups(HAND, hand_links(HAND))
+    assert [g.branches for g in groups] == [1] * 4 + [2] * 6  # two fingers: the longer-trained groups
+    torch.manual_seed(0)
+    net = build_cpn(groups, 16, 2, HAND.lower, HAND.upper)
+    norm = Normaliser(HAND.lower, HAND.upper)
+    u = torch.tensor(norm.to_unit(np.random.default_rng(2).uniform(HAND.lower, HAND.upper, (32, 16)).astype(np.float32)))
+    with torch.no_grad():
+        before = net(u)
+        g = 6
+        sub = net.group(g)
+        assert torch.allclose(sub(u)[:, 0], before[:, g], atol=1e-6)  # the same MLP, padding included
+        for p in sub.parameters():
+            p.add_(0.1)
+        net.set_group(g, sub)
+        after = net(u)
+    others = [k for k in range(len(groups)) if k != g]
+    assert torch.equal(after[:, others], before[:, others])  # nothing else moved
+    assert torch.allclose(after[:, g], sub(u)[:, 0]) and not torch.allclose(after[:, g], before[:, g])
+
+
 def test_training_refuses_data_without_group_labels():
     from collect.train.collision_train import train_cpn
 
@@ -117,7 +142,7 @@ def test_training_refuses_data_without_group_labels():
 def test_tiny_training_learns_something_measurable(tmp_path):
     train = generate(3000, 5000, 2000, seed=1, workers=2)
     val = {"boundary": generate(0, 1000, 0, seed=2, workers=2), "uniform": generate(1000, 0, 0, seed=3, workers=2)}
-    cfg = TrainConfig(hidden=64, layers=3, cpn_epochs=40, ccn_epochs=3, batch=128, grid=((1.0, 0.01),),
+    cfg = TrainConfig(hidden=64, layers=3, cpn_epochs=40, cpn_pair_epochs=50, ccn_epochs=3, batch=512, grid=((1.0, 0.01),),
                       ccn_hidden=32, chain_angles=True)
     out = tmp_path / "w.pt"
     manifest = train_all(train, val, HAND, cfg, out, show=False, log=lambda *a: None)

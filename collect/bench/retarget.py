@@ -223,6 +223,8 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     colliding = np.concatenate([raw[[hand.in_collision(q) for q in raw]], fresh_b.q[fresh_b.any]])
     ccn_out = np.array([nets.correct(q) for q in colliding])
     ccn_free = float(np.mean([not hand.in_collision(q) for q in ccn_out]))
+    # The runtime's fast path: one CCN step (more steps cost two net calls each).
+    ccn_first = float(np.mean([not hand.in_collision(nets.correct(q, max_steps=1)) for q in colliding]))
     rng = np.random.default_rng(1)
     pick = rng.choice(len(colliding), min(n_projection, len(colliding)), replace=False)
     dev_ccn, dev_opt, dev_run = [], [], []
@@ -273,6 +275,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         "dex_dexpilot_collision_frac": round(results["dexpilot"]["collision_frac"], 4),
         "cpn_balanced_accuracy": round(cpn_b["balanced_accuracy"], 4),
         "ccn_collision_free_frac": round(ccn_free, 4),
+        "ccn_first_step_free_frac": round(ccn_first, 4),
         "ccn_deviation_ratio_vs_optimal": round(dev_ratio, 3),
         "runtime_deviation_ratio_vs_optimal": round(run_ratio, 3),
         "runtime_deviation_ratio_same_margin": round(fair_ratio, 3),
@@ -305,7 +308,8 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         label = f"{lo}-{hi}" if hi < 1e9 else f">= {lo}"
         print(f"{label:<16}{n:>7}{acc:>14.4f}")
     print("  at least 1 / 2 / 5 mm from contact: " + " / ".join(f"{v:.4f}" for v in beyond.values()))
-    print(f"CCN on {len(colliding)} colliding inputs: {ccn_free:.4f} collision-free before the fallback; "
+    print(f"CCN on {len(colliding)} colliding inputs: {ccn_free:.4f} collision-free before the fallback "
+          f"({ccn_first:.4f} after its first step); "
           f"deviation {np.mean(dev_ccn) if dev_ccn else float('nan'):.4f} rad vs optimal projection "
           f"{np.mean(dev_opt) if dev_opt else float('nan'):.4f} rad over {len(dev_opt)} inputs (ratio {dev_ratio:.2f}); "
           f"CCN + exact line search (what the runtime sends) {np.mean(dev_run) if dev_run else float('nan'):.4f} rad "

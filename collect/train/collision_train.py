@@ -25,10 +25,14 @@ class TrainConfig:
     # Features: sin/cos of the chain angles (structure.chain_angles: a link's angle in its finger's
     # plane, the sum of the parallel flexion joints above it) instead of each joint's own angle.
     chain_angles: bool = False
-    cpn_epochs: int = 20
+    cpn_epochs: int = 20  # per group moved by one finger
+    cpn_pair_epochs: int | None = 60  # per group moved by two fingers (None: cpn_epochs)
     ccn_epochs: int = 8
     batch: int = 1024
-    lr: float = 2e-3
+    lr: float = 2e-3  # the CCN's (it trains at lr / 2)
+    # The CPN's peak rate (one-cycle). On the index-middle group (60 epochs), errors on the
+    # benchmark's near-boundary set went 19.3 -> 15.3 -> 14.3 per 1000 hands at 2e-3, 5e-3, 1e-2.
+    cpn_lr: float = 1e-2
     seed: int = 0
     grid: tuple = ((1.0, 0.001), (1.0, 0.003), (1.0, 0.01))  # (alpha, beta)
     ccn_margin_logit: float = 1.0
@@ -115,7 +119,12 @@ def _fit_loop(net, n, batch_loss, epochs, lr, batch, desc, show) -> list[float]:
 
 def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: bool = True, log=print, chain=None):
     """BCE on each group's link labels (``Dataset.group_labels``). ``chain``: the
-    ``structure.chain_angles`` of the hand, for the features (None: each joint's own angle)."""
+    ``structure.chain_angles`` of the hand, for the features (None: each joint's own angle).
+
+    The groups share no weights and the loss is a sum over them, so each group's MLP is fitted on
+    its own (``GroupedMLP.group``): ``cfg.cpn_epochs`` for a finger against the palm or itself,
+    ``cfg.cpn_pair_epochs`` for two fingers, whose 8-joint boundaries hold most of the errors and
+    were still underfitted at 20 epochs (measured on the benchmark's near-boundary set)."""
     import torch
 
     from collect.train.grouped_mlp import build_cpn
@@ -130,7 +139,6 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
     if tuple(y.shape[1:]) != tuple(net.valid.shape):
         raise ValueError(f"the training data's group labels {tuple(y.shape[1:])} do not fit this hand's groups "
                          f"{tuple(net.valid.shape)}: generate the data for this model")
-    valid = net.valid.float()
     use_distance = cfg.distance_weight > 0
     if use_distance:
         if train.group_distance is None:
@@ -139,19 +147,27 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         d_mm = torch.tensor(train.group_distance.astype(np.float32) * 1e3)
         near = (d_mm.abs() < cfg.distance_clip_mm).float()
         target = -d_mm / cfg.distance_scale_mm
+    first, last = 0.0, 0.0
+    for g, grp in enumerate(groups):
+        sub = net.group(g)
+        n_slots = len(grp.links)
+        yg = y[:, g:g + 1, :n_slots]
 
-    def batch_loss(idx):
-        z = net(x[idx])
-        bce = torch.nn.functional.binary_cross_entropy_with_logits(z, y[idx], reduction="none")
-        loss = (bce * valid).sum() / (valid.sum() * len(idx))
-        if use_distance:
-            fit = torch.nn.functional.smooth_l1_loss(z.amax(dim=2), target[idx], reduction="none")
-            loss = loss + cfg.distance_weight * (fit * near[idx]).mean()
-        return loss
+        def batch_loss(idx, sub=sub, yg=yg, g=g, n_slots=n_slots):
+            z = sub(x[idx])[:, :, :n_slots]
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(z, yg[idx])
+            if use_distance:
+                fit = torch.nn.functional.smooth_l1_loss(z.amax(dim=2)[:, 0], target[idx, g], reduction="none")
+                loss = loss + cfg.distance_weight * (fit * near[idx, g]).mean()
+            return loss
 
-    losses = _fit(net, len(x), batch_loss, cfg.cpn_epochs, cfg.lr, cfg.batch, "CPN", show)
-    log(f"CPN: loss {losses[0]:.4f} -> {losses[-1]:.4f} over {cfg.cpn_epochs} epochs")
-    return net, losses
+        epochs = cfg.cpn_pair_epochs if grp.branches > 1 and cfg.cpn_pair_epochs else cfg.cpn_epochs
+        losses = _fit(sub, len(x), batch_loss, epochs, cfg.cpn_lr, cfg.batch, f"CPN group {g + 1}/{len(groups)}", show)
+        net.set_group(g, sub)
+        first, last = first + losses[0] / len(groups), last + losses[-1] / len(groups)
+        log(f"CPN group {g + 1}/{len(groups)} (joints {list(grp.joints)}): loss {losses[0]:.4f} -> {losses[-1]:.4f} "
+            f"over {epochs} epochs")
+    return net, [first, last]
 
 
 def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, alpha: float, beta: float,
@@ -203,8 +219,12 @@ def evaluate(nets: CollisionNets, hand, sets: dict[str, Dataset], cpn: bool = Tr
     colliding = np.concatenate([ds.q[ds.any] for name, ds in sets.items() if name in CCN_SETS])
     fixed = np.array([nets.correct(q) for q in colliding])
     free = np.array([not hand.in_collision(q) for q in fixed])
+    # The runtime's fast path sends one CCN step (refined on the exact check); more steps cost two
+    # net calls each, so how often the first step is already free sets the latency tail.
+    first = np.array([not hand.in_collision(nets.correct(q, max_steps=1)) for q in colliding])
     dev = np.linalg.norm(fixed - colliding, axis=1)
     out["ccn"] = {"n": int(len(colliding)), "collision_free_frac": float(free.mean()) if len(free) else 0.0,
+                  "first_step_free_frac": float(first.mean()) if len(first) else 0.0,
                   "mean_deviation_rad": float(dev.mean()) if len(dev) else 0.0}
     return out
 
@@ -237,7 +257,8 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         chain = chain_angles(hand) if cfg.chain_angles else None
         cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, chain=chain)
         cpn_record = {"loss_first_last": [cpn_losses[0], cpn_losses[-1]], "trained_here": True,
-                      **{k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_epochs", "batch", "lr", "seed",
+                      **{k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_epochs", "cpn_pair_epochs", "batch",
+                                                      "cpn_lr", "seed",
                                                       "chain_angles", "distance_weight", "distance_scale_mm",
                                                       "distance_clip_mm")}}
     elif cpn_record is None:
@@ -261,12 +282,15 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         nets = CollisionNets(_payload(cpn, ccn, meta))
         ev = evaluate(nets, hand, val, cpn=False)["ccn"]
         grid.append({"alpha": alpha, "beta": beta, **ev, "final_loss": losses[-1]})
-        log(f"CCN alpha={alpha} beta={beta}: collision-free {ev['collision_free_frac']:.4f}, "
-            f"mean deviation {ev['mean_deviation_rad']:.4f} rad")
-        # Judged by both: among the grid points collision-free often enough, the least deviation;
-        # if none is, the most collision-free.
-        ok = ev["collision_free_frac"] >= cfg.min_free_frac
-        key = (ok, -ev["mean_deviation_rad"] if ok else ev["collision_free_frac"])
+        log(f"CCN alpha={alpha} beta={beta}: collision-free {ev['collision_free_frac']:.4f} "
+            f"(after the first step {ev['first_step_free_frac']:.4f}), mean deviation {ev['mean_deviation_rad']:.4f} rad")
+        # Judged by both: among the grid points whose first step is collision-free often enough,
+        # the least deviation; if none is, the most often free after one step. (The first step, not
+        # the up-to-ccn_steps result: with the shipped CPN, beta 0.003 was 99.2% free after 3 steps,
+        # 93.1% after one, and the runtime needed the extra steps on 45 of the 2200 benchmark frames;
+        # beta 0.01, 96.1% after one, on 1. Those frames set the p99.)
+        ok = ev["first_step_free_frac"] >= cfg.min_free_frac
+        key = (ok, -ev["mean_deviation_rad"] if ok else ev["first_step_free_frac"])
         if best is None or key > best[0]:
             best = (key, ccn, alpha, beta)
     _, ccn, alpha, beta = best
@@ -278,7 +302,8 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         "model_hash": model_hash(hand), "data_seed": train.seed, "train_samples": int(len(train.q)),
         "train_digest": train.digest(), "cpn": cpn_record,
         "ccn_grid": grid, "chosen": {"alpha": alpha, "beta": beta}, "metrics": metrics,
-        "train_config": {k: getattr(cfg, k) for k in ("hidden", "ccn_hidden", "layers", "cpn_epochs", "ccn_epochs", "batch",
+        "train_config": {k: getattr(cfg, k) for k in ("hidden", "ccn_hidden", "layers", "cpn_epochs", "cpn_pair_epochs",
+                                                      "cpn_lr", "ccn_epochs", "batch",
                                                       "lr", "seed", "chain_angles", "distance_weight",
                                                       "ccn_margin_logit", "ccn_gate_offset", "ccn_samples", "ccn_steps")},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,

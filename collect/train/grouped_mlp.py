@@ -11,6 +11,8 @@ The runtime evaluates the same weights in numpy (``nets.NumpyGroupedMLP``).
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 import torch.nn as nn
@@ -60,6 +62,24 @@ class GroupedMLP(nn.Module):
             if k < last:
                 x = nn.functional.silu(x)
         return torch.where(self.valid, x, torch.full_like(x, self.pad_value))
+
+    def group(self, g: int) -> "GroupedMLP":
+        """A copy of group ``g``'s MLP alone (a one-group ``GroupedMLP`` with the same padding), to
+        train on its own: the groups share no weights and the loss is a sum over groups, so each
+        can be fitted separately, with the epochs its boundary needs (``train_cpn``)."""
+        sub = copy.deepcopy(self)
+        for name in ("gather", "valid"):
+            setattr(sub, name, getattr(self, name)[g:g + 1].clone())
+        for params in (sub.weights, sub.biases):
+            for k, p in enumerate(params):
+                params[k] = nn.Parameter(p.detach()[g:g + 1].clone())
+        return sub
+
+    def set_group(self, g: int, sub: "GroupedMLP") -> None:
+        """Write a one-group MLP (from ``group``) back as group ``g``."""
+        with torch.no_grad():
+            for mine, theirs in zip(list(self.weights) + list(self.biases), list(sub.weights) + list(sub.biases)):
+                mine[g] = theirs[0]
 
     def zero_output(self) -> None:
         """Start as a zero map (the CCN starts as the identity)."""

@@ -15,7 +15,7 @@ the LEAP hand; a model from another URDF gets its own groups.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -24,6 +24,9 @@ import numpy as np
 class PairGroup:
     joints: tuple[int, ...]  # named joint indices (q order), sorted
     links: tuple[str, ...]   # the links that occur in this group's pairs, in the hand's link order
+    # How many branches (fingers) move it: 1 for a finger against the palm or itself, 2 for two
+    # fingers. Training only (the two-finger boundaries need longer fitting); not in the weights file.
+    branches: int = field(default=1, compare=False)
 
 
 def _ancestors(model, joint_id: int) -> frozenset[int]:
@@ -60,7 +63,7 @@ def pair_groups(hand, links: list[str]):
     members = [set() for _ in keys]
     for cp, g in zip(geom.collisionPairs, group_of):
         members[g].update((link_of[cp.first], link_of[cp.second]))
-    groups = [PairGroup(tuple(joints_of[g]), tuple(lk for lk in links if lk in members[g]))
+    groups = [PairGroup(tuple(joints_of[g]), tuple(lk for lk in links if lk in members[g]), len(keys[g]))
               for g in range(len(keys))]
     slots = np.array([(g, groups[g].links.index(link_of[cp.first]), groups[g].links.index(link_of[cp.second]))
                       for cp, g in zip(geom.collisionPairs, group_of)], dtype=np.int64).reshape(-1, 3)
