@@ -43,7 +43,7 @@ class TrainConfig:
     # at the same deviation; no gate 98.7% at 1.2x the deviation.
     ccn_gate_offset: float | None = 2.0  # None: no gate
     ccn_samples: int = 150000  # the CCN's training subset of colliding and near-boundary samples
-    min_free_frac: float = 0.99  # grid choice: least deviation among those at least this collision-free
+    min_free_frac: float = 0.99  # grid choice: least deviation among those whose first CCN step is this often free
     # With the data's per-group signed distances (``generate --distance``): near the boundary
     # (|d| < distance_clip_mm) each group's largest logit is also fitted to -d / distance_scale_mm
     # (Huber), so the CPN learns how far a hand is from its boundary, not only on which side.
@@ -268,7 +268,8 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
             "layers": cfg.layers, "ccn_steps": cfg.ccn_steps,
             "ccn_gate_offset": cfg.ccn_gate_offset,
             "groups": groups_to_meta(groups)}
-    # Grid over (alpha, beta), judged on validation by the exact collision-free rate first, then deviation.
+    # Grid over (alpha, beta), judged on validation by the exact collision-free rate of the CCN's
+    # first step, then deviation (see the choice below).
     keep = train.any | (train.kind == KINDS["boundary"])  # what the CCN learns from: colliding and near-boundary
     keep = np.flatnonzero(keep)
     if len(keep) > cfg.ccn_samples:
