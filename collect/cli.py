@@ -662,7 +662,7 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
                 cpn_pair_epochs: int = typer.Option(60, "--cpn-pair-epochs", help="Epochs of each two-finger group's CPN."),
                 ccn_epochs: int = typer.Option(8, "--ccn-epochs"),
                 hidden: int = typer.Option(128, "--hidden", help="Hidden width of each pair group's MLP."),
-                ccn_hidden: Optional[int] = typer.Option(None, "--ccn-hidden", help="The CCN's width (default: --hidden)."),
+                ccn_hidden: int = typer.Option(64, "--ccn-hidden", help="The CCN's width."),
                 layers: int = typer.Option(3, "--layers"),
                 distance_weight: float = typer.Option(
                     0.0, "--distance-weight",

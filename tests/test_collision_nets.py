@@ -295,6 +295,7 @@ def test_line_search_leaves_a_colliding_ccn_output_to_the_safety_chain():
     q_c = np.full(16, 0.2)
     corrector = CollisionCorrector(_FixedStep(q_c), lambda q: True, refine_steps=4)
     assert np.array_equal(corrector.correct(np.zeros(16)), q_c)
+    assert corrector.slow == 1  # it went on to the further CCN steps (the latency tail evaluate() counts)
 
 
 def test_chain_angles_sum_the_parallel_joints_above_a_link():
@@ -332,5 +333,23 @@ def test_line_search_goes_further_along_a_step_that_fell_short():
     q_raw, q_c = np.zeros(16), np.full(16, 0.2)
     corrector = CollisionCorrector(_FixedStep(q_c), lambda q: float(q[0]) < 0.3, refine_steps=4)
     out = corrector.correct(q_raw)
-    assert 0.3 <= out[0] <= 0.3 + 0.4 / 8 + 1e-12 and corrector.extended == 1
+    assert 0.3 <= out[0] <= 0.3 + 0.4 / 8 + 1e-12 and corrector.extended == 1 and corrector.slow == 0
     assert np.allclose(out / out[0], 1.0)  # on the CCN's direction
+
+
+def test_the_ccn_grid_ships_the_least_deviation_among_points_whose_first_step_is_free_often_enough():
+    from collect.train.collision_train import TrainConfig, choose_grid_point
+
+    cfg = TrainConfig(min_free_frac=0.99)
+
+    def point(first, dev, free=1.0):
+        return {"first_step_free_frac": first, "mean_deviation_rad": dev, "collision_free_frac": free}
+
+    # The least deviation, but its first step is not free often enough (free after 3 steps or not).
+    grid = [point(0.985, 0.10), point(0.995, 0.20), point(0.999, 0.30)]
+    assert choose_grid_point(grid, cfg) == 1
+    # None qualifies: the most often free after one step, whatever its deviation.
+    grid = [point(0.95, 0.1), point(0.98, 0.3), point(0.97, 0.05)]
+    assert choose_grid_point(grid, cfg) == 1
+    with pytest.raises(ValueError):
+        choose_grid_point([], cfg)

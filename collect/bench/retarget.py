@@ -118,7 +118,7 @@ def optimal_projection(hand, q_raw, margin=0.0005):
     return res.x
 
 
-def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int = 60) -> dict:
+def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int = 240) -> dict:
     try:
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     except (AttributeError, OSError):
@@ -225,13 +225,16 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     ccn_free = float(np.mean([not hand.in_collision(q) for q in ccn_out]))
     # The runtime's fast path: one CCN step (more steps cost two net calls each).
     ccn_first = float(np.mean([not hand.in_collision(nets.correct(q, max_steps=1)) for q in colliding]))
+    # 240 inputs: with 60, the ratio swung with the draw (the same weights: 2.31x on the 60 drawn
+    # with seed 1, 3.67x on 237 others; the runtime's 0.76x and 1.40x).
     rng = np.random.default_rng(1)
     pick = rng.choice(len(colliding), min(n_projection, len(colliding)), replace=False)
-    dev_ccn, dev_opt, dev_run = [], [], []
+    dev_ccn, dev_opt, dev_run, solved = [], [], [], []
     for i in pick:
         q_opt = optimal_projection(hand, colliding[i])
         if hand.in_collision(q_opt):
             continue  # the optimizer failed on this one; compare only where it found a free q
+        solved.append(i)
         dev_opt.append(np.linalg.norm(q_opt - colliding[i]))
         dev_ccn.append(np.linalg.norm(ccn_out[i] - colliding[i]))
         dev_run.append(np.linalg.norm(corrector.correct(colliding[i]) - colliding[i]))
@@ -240,8 +243,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     # The same line search held to the optimizer's margin (min distance >= 0.5 mm), for a fair
     # comparison (the runtime's stops at the collision surface itself).
     fair = CollisionCorrector(corrector.nets, lambda q: hand.min_distance(q) < 0.0005, corrector.refine_steps)
-    dev_fair = [np.linalg.norm(fair.correct(colliding[i]) - colliding[i]) for i in pick
-                if not hand.in_collision(optimal_projection(hand, colliding[i]))]
+    dev_fair = [np.linalg.norm(fair.correct(colliding[i]) - colliding[i]) for i in solved]
     fair_ratio = float(np.mean(dev_fair) / max(np.mean(dev_opt), 1e-9)) if dev_fair else float("nan")
 
     # numpy vs torch at batch 1 (why the runtime uses numpy).

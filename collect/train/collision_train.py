@@ -13,7 +13,7 @@ import numpy as np
 from collect.train.collision_data import KINDS, Dataset
 from collect.teleop.collision.nets import CollisionNets, Normaliser
 from collect.teleop.collision.structure import chain_angles, groups_to_meta, pair_groups
-from collect.teleop.collision.runtime import DEFAULT_WEIGHTS  # noqa: F401  (re-exported for the CLI)
+from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector  # noqa: F401  (DEFAULT_WEIGHTS: re-exported for the CLI)
 
 
 
@@ -21,20 +21,28 @@ from collect.teleop.collision.runtime import DEFAULT_WEIGHTS  # noqa: F401  (re-
 class TrainConfig:
     hidden: int = 128  # per group
     layers: int = 3
-    ccn_hidden: int | None = None  # the CCN's width (None: hidden)
+    ccn_hidden: int | None = 64  # the CCN's width (None: hidden); it runs on every predicted frame
     # Features: sin/cos of the chain angles (structure.chain_angles: a link's angle in its finger's
     # plane, the sum of the parallel flexion joints above it) instead of each joint's own angle.
     chain_angles: bool = False
     cpn_epochs: int = 20  # per group moved by one finger
     cpn_pair_epochs: int | None = 60  # per group moved by two fingers (None: cpn_epochs)
+    # More CCN epochs move less but cost the latency tail. On 1900 colliding benchmark inputs, beta
+    # 0.01 at 8 epochs moved 3.7x the optimal projection's distance, at 150 (lr 3e-3) 1.9x, as
+    # often collision-free; but the runtime then needed its extra CCN steps more often (validation:
+    # 98.8% without them) and the benchmark's p99 went 0.42 -> 0.70 ms. Not shipped.
     ccn_epochs: int = 8
     batch: int = 1024
-    lr: float = 2e-3  # the CCN's (it trains at lr / 2)
+    ccn_lr: float = 1e-3  # the CCN's peak rate (one-cycle)
     # The CPN's peak rate (one-cycle). On the index-middle group (60 epochs), errors on the
     # benchmark's near-boundary set went 19.3 -> 15.3 -> 14.3 per 1000 hands at 2e-3, 5e-3, 1e-2.
     cpn_lr: float = 1e-2
     seed: int = 0
-    grid: tuple = ((1.0, 0.001), (1.0, 0.003), (1.0, 0.01))  # (alpha, beta)
+    # (alpha, beta). At 150 epochs lower betas moved less but missed the rates: beta 0.001 moved
+    # 1.41x the optimal projection on 1900 colliding benchmark inputs, 98.5% collision-free, with
+    # extra CCN steps on 78 of the 407 from the glove stream; beta 0.002 and 0.003 were 98.3% and
+    # 98.9% free on validation.
+    grid: tuple = ((1.0, 0.001), (1.0, 0.003), (1.0, 0.01))
     ccn_margin_logit: float = 1.0
     ccn_steps: int = 3  # runtime: CCN re-applied while the CPN still predicts a collision
     # Each group's correction is scaled by sigmoid(its CPN logit + offset): a group far inside free
@@ -201,7 +209,7 @@ def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, a
         pen = torch.nn.functional.softplus(cpn(u_hat).amax(dim=(1, 2)) + cfg.ccn_margin_logit).mean()
         return alpha * mse + beta * pen
 
-    losses = _fit(net, len(x), batch_loss, cfg.ccn_epochs, cfg.lr / 2, cfg.batch, f"CCN a={alpha} b={beta}", show)
+    losses = _fit(net, len(x), batch_loss, cfg.ccn_epochs, cfg.ccn_lr, cfg.batch, f"CCN a={alpha} b={beta}", show)
     return net, losses
 
 
@@ -223,10 +231,35 @@ def evaluate(nets: CollisionNets, hand, sets: dict[str, Dataset], cpn: bool = Tr
     # net calls each, so how often the first step is already free sets the latency tail.
     first = np.array([not hand.in_collision(nets.correct(q, max_steps=1)) for q in colliding])
     dev = np.linalg.norm(fixed - colliding, axis=1)
+    # The runtime's corrector on the same inputs (CCN step, then the exact line search): how often
+    # it is done without more CCN steps, and how far what it sends moves.
+    corrector = CollisionCorrector(nets, hand.in_collision)
+    sent = np.array([corrector.correct(q) for q in colliding])
+    n = max(1, len(colliding))
     out["ccn"] = {"n": int(len(colliding)), "collision_free_frac": float(free.mean()) if len(free) else 0.0,
                   "first_step_free_frac": float(first.mean()) if len(first) else 0.0,
-                  "mean_deviation_rad": float(dev.mean()) if len(dev) else 0.0}
+                  "fast_path_frac": 1.0 - corrector.slow / n,
+                  "mean_deviation_rad": float(dev.mean()) if len(dev) else 0.0,
+                  "runtime_mean_deviation_rad": float(np.linalg.norm(sent - colliding, axis=1).mean()) if len(sent) else 0.0}
     return out
+
+
+def choose_grid_point(grid: list[dict], cfg: TrainConfig) -> int:
+    """The index of the CCN grid point to ship, judged by the exact collision rate of the CCN's
+    first step (the runtime's fast path), then deviation: among the points whose first step is
+    collision-free at least ``cfg.min_free_frac`` of the time, the least ``mean_deviation_rad``;
+    if none is, the most often free after one step. (The first step, not the up-to-ccn_steps
+    result: the extra CCN steps cost two net calls each, so how often the runtime needs them sets
+    the p99. An earlier beta 0.003 CCN was 99.2% free after 3 steps, 93.1% after one, and needed
+    the extra steps on 45 of the 2200 benchmark frames, p99 0.59 ms; beta 0.01, 96.1%, on 1.)"""
+    def key(i):
+        ev = grid[i]
+        ok = ev["first_step_free_frac"] >= cfg.min_free_frac
+        return (ok, -ev["mean_deviation_rad"] if ok else ev["first_step_free_frac"])
+
+    if not grid:
+        raise ValueError("the CCN grid is empty")
+    return max(range(len(grid)), key=key)
 
 
 def _payload(cpn, ccn, meta):
@@ -269,32 +302,24 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
             "ccn_gate_offset": cfg.ccn_gate_offset,
             "groups": groups_to_meta(groups)}
     # Grid over (alpha, beta), judged on validation by the exact collision-free rate of the CCN's
-    # first step, then deviation (see the choice below).
+    # first step, then deviation (choose_grid_point).
     keep = train.any | (train.kind == KINDS["boundary"])  # what the CCN learns from: colliding and near-boundary
     keep = np.flatnonzero(keep)
     if len(keep) > cfg.ccn_samples:
         keep = np.sort(np.random.default_rng(cfg.seed).choice(keep, cfg.ccn_samples, replace=False))
     colliding_train = Dataset(train.q[keep], train.labels[keep], train.kind[keep],
                               train.distance[keep] if len(train.distance) else train.distance, train.links, train.seed)
-    grid = []
-    best = None
+    grid, trained = [], []
     for alpha, beta in cfg.grid:
         ccn, losses = train_ccn(colliding_train, cpn, cfg, norm, groups, alpha, beta, show)
         nets = CollisionNets(_payload(cpn, ccn, meta))
         ev = evaluate(nets, hand, val, cpn=False)["ccn"]
         grid.append({"alpha": alpha, "beta": beta, **ev, "final_loss": losses[-1]})
         log(f"CCN alpha={alpha} beta={beta}: collision-free {ev['collision_free_frac']:.4f} "
-            f"(after the first step {ev['first_step_free_frac']:.4f}), mean deviation {ev['mean_deviation_rad']:.4f} rad")
-        # Judged by both: among the grid points whose first step is collision-free often enough,
-        # the least deviation; if none is, the most often free after one step. (The first step, not
-        # the up-to-ccn_steps result: with the shipped CPN, beta 0.003 was 99.2% free after 3 steps,
-        # 93.1% after one, and the runtime needed the extra steps on 45 of the 2200 benchmark frames;
-        # beta 0.01, 96.1% after one, on 1. Those frames set the p99.)
-        ok = ev["first_step_free_frac"] >= cfg.min_free_frac
-        key = (ok, -ev["mean_deviation_rad"] if ok else ev["first_step_free_frac"])
-        if best is None or key > best[0]:
-            best = (key, ccn, alpha, beta)
-    _, ccn, alpha, beta = best
+            f"(after the first step {ev['first_step_free_frac']:.4f}; the runtime without extra steps "
+            f"{ev['fast_path_frac']:.4f}), mean deviation {ev['mean_deviation_rad']:.4f} rad")
+        trained.append((ccn, alpha, beta))
+    ccn, alpha, beta = trained[choose_grid_point(grid, cfg)]
     meta.update(alpha=alpha, beta=beta)
     payload = _payload(cpn, ccn, meta)
     nets = CollisionNets(payload)
@@ -305,7 +330,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         "ccn_grid": grid, "chosen": {"alpha": alpha, "beta": beta}, "metrics": metrics,
         "train_config": {k: getattr(cfg, k) for k in ("hidden", "ccn_hidden", "layers", "cpn_epochs", "cpn_pair_epochs",
                                                       "cpn_lr", "ccn_epochs", "batch",
-                                                      "lr", "seed", "chain_angles", "distance_weight",
+                                                      "ccn_lr", "seed", "chain_angles", "distance_weight",
                                                       "ccn_margin_logit", "ccn_gate_offset", "ccn_samples", "ccn_steps")},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
     }

@@ -33,6 +33,7 @@ class CollisionCorrector:
         self.calls = 0
         self.refined = 0
         self.extended = 0  # corrections found twice as far along the CCN's step
+        self.slow = 0  # corrections that needed more CCN steps (two more net calls each: the latency tail)
         self.lower = np.asarray(nets.meta["lower"], float)
         self.upper = np.asarray(nets.meta["upper"], float)
 
@@ -87,6 +88,7 @@ class CollisionCorrector:
                 return self._bisect(q, q_far - q, 0.0, 1.0, self.refine_steps - 1)
         elif not self.in_collision(q_c):
             return q_c
+        self.slow += 1
         q_c = self.nets.correct(q)
         if self.in_collision(q_c):
             return q_c  # the safety chain's exact check and fallback take it from here
