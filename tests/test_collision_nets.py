@@ -291,6 +291,46 @@ def test_line_search_finds_the_boundary_nearest_the_hand_with_few_exact_checks(b
     assert len(calls) - 1 == (steps if boundary < 0.5 else steps + 1)
 
 
+class _Steps:
+    """Stands in for the nets: k CCN steps land on ``ends[k - 1]`` (the last for more steps)."""
+
+    def __init__(self, ends):
+        self.ends = [np.asarray(e, float) for e in ends]
+        self.meta = {"lower": HAND.lower, "upper": HAND.upper}
+        self.asked = []
+
+    def correct(self, q, max_steps=None):
+        self.asked.append(max_steps)
+        k = len(self.ends) if max_steps is None else min(max_steps, len(self.ends))
+        return self.ends[k - 1].copy()
+
+
+def test_a_first_step_that_falls_short_is_followed_by_one_more_ccn_step_then_the_line_search():
+    """The first step, its midpoint and its double all collide (the hand is free only beyond
+    q[1] = 0.25, along a joint the first step does not move): the second step's output is free, and
+    the corrector returns a free point on the segment to it, within 1/2^(steps - 1) of it from the
+    boundary, without asking for a third step."""
+    q_raw = np.zeros(16)
+    first = np.zeros(16)
+    first[0] = 0.2
+    second = first.copy()
+    second[1] = 0.4
+    nets = _Steps([first, second, second + 1.0])
+    calls = []
+
+    def colliding(q):
+        calls.append(q)
+        return float(q[1]) < 0.25
+
+    corrector = CollisionCorrector(nets, colliding, refine_steps=4)
+    out = corrector.correct(q_raw)
+    t = out[1] / 0.4
+    assert not colliding(out) and 0.25 / 0.4 <= t <= 0.25 / 0.4 + 1 / 2 ** 3 + 1e-12
+    assert np.allclose(out, t * second)  # on the segment from the hand to the second step
+    assert nets.asked == [1, 2] and corrector.slow == 1 and corrector.extended == 0
+    assert len(calls) - 1 == 3 + 1 + 3  # midpoint, step, double; the second step; 3 bisection checks
+
+
 def test_line_search_leaves_a_colliding_ccn_output_to_the_safety_chain():
     q_c = np.full(16, 0.2)
     corrector = CollisionCorrector(_FixedStep(q_c), lambda q: True, refine_steps=4)

@@ -97,7 +97,7 @@ class HandModel:
     # The last configuration the exact check found free. The hand step checks its result and the
     # safety chain then checks the same array again (when the joint filter left it as it was):
     # the second answer is known. The check is deterministic, so bit-equal input, same answer.
-    _last_free: np.ndarray | None = field(default=None, repr=False, compare=False)
+    _last_free: bytes | None = field(default=None, repr=False, compare=False)  # the last q found free
 
     @classmethod
     def from_urdf_string(cls, urdf: str, with_collision: bool = True) -> "HandModel":
@@ -162,14 +162,15 @@ class HandModel:
         import pinocchio as pin
 
         q = np.asarray(q_named, dtype=float)
-        if self._last_free is not None and np.array_equal(q, self._last_free):
+        key = q.tobytes()  # compared as bytes: ~0.1 us, where np.array_equal takes ~3 us
+        if key == self._last_free:
             return False
         if self.broad_phase is not None:
             hit = bool(pin.computeCollisions(self.model, self.data, self.broad_phase, self.to_pin(q), True))
         else:
             hit = self.in_collision_all_pairs(q)
         if not hit:
-            self._last_free = q.copy()
+            self._last_free = key
         return hit
 
     def in_collision_all_pairs(self, q_named: np.ndarray) -> bool:

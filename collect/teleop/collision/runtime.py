@@ -90,6 +90,13 @@ class CollisionCorrector:
         elif not self.in_collision(q_c):
             return q_c
         self.slow += 1
+        # A second CCN step from the first one's output (one more CPN and CCN call: the CPN's gate
+        # at the new point, where the first step may have pushed another finger into contact), then
+        # the bisection with one check fewer. Measured on 1907 colliding inputs with a 150-epoch
+        # CCN: 36 needed this path; two steps freed 32, three steps no more.
+        q_c = self.nets.correct(q, max_steps=2)
+        if not self.in_collision(q_c):
+            return self._bisect(q, q_c - q, 0.0, 1.0, max(self.refine_steps - 1, 0))
         q_c = self.nets.correct(q)
         if self.in_collision(q_c):
             return q_c  # the safety chain's exact check and fallback take it from here
