@@ -661,6 +661,9 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
                 cpn_epochs: int = typer.Option(20, "--cpn-epochs", help="Epochs of each one-finger group's CPN."),
                 cpn_pair_epochs: int = typer.Option(60, "--cpn-pair-epochs", help="Epochs of each two-finger group's CPN."),
                 ccn_epochs: int = typer.Option(8, "--ccn-epochs"),
+                ccn_lr: float = typer.Option(1e-3, "--ccn-lr", help="The CCN's peak learning rate (one-cycle)."),
+                beta: Optional[list[float]] = typer.Option(
+                    None, "--beta", help="The CCN grid's betas (alpha 1; repeat the option; default 0.001, 0.003, 0.01)."),
                 hidden: int = typer.Option(128, "--hidden", help="Hidden width of each pair group's MLP."),
                 ccn_hidden: int = typer.Option(64, "--ccn-hidden", help="The CCN's width."),
                 layers: int = typer.Option(3, "--layers"),
@@ -676,6 +679,10 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
     from collect.train.collision_data import Dataset, generate
     from collect.train.collision_train import DEFAULT_WEIGHTS, TrainConfig, train_all
 
+    if beta and any(not (b > 0) for b in beta):
+        fail(f"--beta: each beta must be > 0, got {beta}")
+    if not (ccn_lr > 0):
+        fail(f"--ccn-lr must be > 0, got {ccn_lr}")
     if not data.exists():
         fail(f"{data}: no training data; run: collect train-collision generate --out {data}")
     try:
@@ -696,8 +703,10 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
            "uniform": generate(4000, 0, 0, seed=seed + 102, urdf_path=u),
            "glove": generate(0, 0, 4000, seed=seed + 103, urdf_path=u)}
     cfg = TrainConfig(hidden=hidden, layers=layers, cpn_epochs=cpn_epochs, cpn_pair_epochs=cpn_pair_epochs,
-                      ccn_epochs=ccn_epochs, seed=seed,
+                      ccn_epochs=ccn_epochs, ccn_lr=ccn_lr, seed=seed,
                       ccn_hidden=ccn_hidden, distance_weight=distance_weight)
+    if beta:
+        cfg.grid = tuple((1.0, float(b)) for b in beta)
     target = out or DEFAULT_WEIGHTS
     if cpn is not None:
         cfg.hidden, cfg.layers = cpn_record["hidden"], cpn_record["layers"]

@@ -243,6 +243,9 @@ def test_train_cli_refuses_old_data_and_a_bad_cpn_file_in_one_line(tmp_path):
     bogus.write_bytes(b"not a weights file")
     r = run_cli("train-collision", "train", "--data", old, "--out", tmp_path / "w.pt", "--cpn-from", bogus)
     assert r.returncode == 2 and "not a collision weights file" in r.stderr and "Traceback" not in r.stderr
+    for bad in (["--beta", "0.01", "--beta", "-1"], ["--ccn-lr", "0"]):
+        r = run_cli("train-collision", "train", "--data", old, "--out", tmp_path / "w.pt", *bad)
+        assert r.returncode == 2 and "must be > 0" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "w.pt").exists()
 
 
@@ -393,3 +396,23 @@ def test_the_ccn_grid_ships_the_least_deviation_among_points_whose_first_step_is
     assert choose_grid_point(grid, cfg) == 1
     with pytest.raises(ValueError):
         choose_grid_point([], cfg)
+
+
+def test_train_cli_trains_the_ccn_grid_it_is_given(tmp_path):
+    """`--cpn-from` the shipped weights, `--beta` twice, `--ccn-lr`: the manifest's grid holds
+    exactly those betas, its config the rate, and the chosen point is one of them."""
+    import json
+
+    from conftest import run_cli
+
+    data = tmp_path / "tiny.npz"
+    generate(300, 600, 300, seed=5, workers=1).save(data)
+    out = tmp_path / "w.pt"
+    r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-from", DEFAULT_WEIGHTS,
+                "--ccn-epochs", "1", "--beta", "0.02", "--beta", "0.05", "--ccn-lr", "2e-3", timeout=600)
+    assert r.returncode == 0, r.stderr
+    manifest = json.loads(out.with_suffix(".json").read_text())
+    assert [p["beta"] for p in manifest["ccn_grid"]] == [0.02, 0.05]
+    assert manifest["chosen"]["beta"] in (0.02, 0.05)
+    assert manifest["train_config"]["ccn_lr"] == 2e-3
+    assert manifest["cpn"]["from"] == str(DEFAULT_WEIGHTS)
