@@ -154,7 +154,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         return np.array(t_pass)
 
     cold_t = timed_pass()
-    corrector.predicted = 0
+    corrector.predicted = corrector.slow = 0
     safety.reset(adapter.open_q)
     ours_t, ours_cpu, ours_out, raw, ours_checks, ours_pred = [], [], [], [], [], []
     for v in stream:
@@ -170,6 +170,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         ours_checks.append(checks[0])
         ours_pred.append(corrector.predicted > predicted)
     ours_out, raw = np.array(ours_out), np.array(raw)
+    ours_slow = corrector.slow  # frames whose first CCN step fell short: the latency tail
     # Two more passes over the same stream (the pipeline is deterministic: the same work per frame);
     # the per-frame minimum of the three separates what the work costs from this VM's stalls.
     passes = [np.array(ours_t), timed_pass(), timed_pass()]
@@ -284,6 +285,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         "ours_p99_cpu_ms": round(_pct(ours_cpu, 99), 4),
         "ours_p99_min_of_3_ms": round(_pct(ours_min3, 99), 4),
         "ours_p99_cold_ms": round(_pct(cold_t, 99), 4),
+        "ours_second_step_frames": int(ours_slow),
         **{f"cpn_balanced_accuracy_beyond_{b}mm": round(v, 4) for b, v in beyond.items()},
     }
     print(f"retarget benchmark: {len(stream)} glove frames (tasks, calibration motion, random hands); "
@@ -301,7 +303,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     print(f"ours, frames the CPN calls colliding: {ours_pred.mean():.3f} of the stream, p50 "
           f"{np.percentile(t_ms[ours_pred], 50) if ours_pred.any() else float('nan'):.3f} ms; the others p50 "
           f"{np.percentile(t_ms[~ours_pred], 50):.3f} ms; exact checks a frame: mean {ours_checks.mean():.2f}, "
-          f"p99 {np.percentile(ours_checks, 99):.0f}")
+          f"p99 {np.percentile(ours_checks, 99):.0f}; a second CCN step on {ours_slow} frames")
     print(f"CPN 'any collision' near the boundary: {cpn_b}")
     print(f"CPN 'any collision' uniform: {cpn_u}")
     print(f"near-boundary set by exact distance to contact (median {np.median(depth_mm):.2f} mm):")
