@@ -671,6 +671,7 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
                     0.0, "--distance-weight",
                     help="Also fit each group's logit to its signed distance near the boundary (needs generate --distance)."),
                 seed: int = typer.Option(0, "--seed"),
+                threads: int = typer.Option(2, "--threads", help="torch's CPU threads (small matmuls: 1 is about as fast)."),
                 cpn_from: Optional[Path] = typer.Option(None, "--cpn-from",
                                                         help="Keep the CPN of this weights file; train the CCN only.")):
     """Train the CPN (BCE) and the CCN (alpha * MSE + beta * CPN, grid over alpha/beta); write the
@@ -683,6 +684,8 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
         fail(f"--beta: each beta must be > 0, got {beta}")
     if not (ccn_lr > 0):
         fail(f"--ccn-lr must be > 0, got {ccn_lr}")
+    if threads < 1:
+        fail(f"--threads must be >= 1, got {threads}")
     if not data.exists():
         fail(f"{data}: no training data; run: collect train-collision generate --out {data}")
     try:
@@ -703,7 +706,7 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
            "uniform": generate(4000, 0, 0, seed=seed + 102, urdf_path=u),
            "glove": generate(0, 0, 4000, seed=seed + 103, urdf_path=u)}
     cfg = TrainConfig(hidden=hidden, layers=layers, cpn_epochs=cpn_epochs, cpn_pair_epochs=cpn_pair_epochs,
-                      ccn_epochs=ccn_epochs, ccn_lr=ccn_lr, seed=seed,
+                      ccn_epochs=ccn_epochs, ccn_lr=ccn_lr, seed=seed, threads=threads,
                       ccn_hidden=ccn_hidden, distance_weight=distance_weight)
     if beta:
         cfg.grid = tuple((1.0, float(b)) for b in beta)

@@ -243,9 +243,10 @@ def test_train_cli_refuses_old_data_and_a_bad_cpn_file_in_one_line(tmp_path):
     bogus.write_bytes(b"not a weights file")
     r = run_cli("train-collision", "train", "--data", old, "--out", tmp_path / "w.pt", "--cpn-from", bogus)
     assert r.returncode == 2 and "not a collision weights file" in r.stderr and "Traceback" not in r.stderr
-    for bad in (["--beta", "0.01", "--beta", "-1"], ["--ccn-lr", "0"]):
+    for bad, why in ((["--beta", "0.01", "--beta", "-1"], "must be > 0"), (["--ccn-lr", "0"], "must be > 0"),
+                     (["--threads", "0"], "must be >= 1")):
         r = run_cli("train-collision", "train", "--data", old, "--out", tmp_path / "w.pt", *bad)
-        assert r.returncode == 2 and "must be > 0" in r.stderr and "Traceback" not in r.stderr
+        assert r.returncode == 2 and why in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "w.pt").exists()
 
 
@@ -311,7 +312,7 @@ class _Steps:
 def test_a_first_step_that_falls_short_is_followed_by_one_more_ccn_step_then_the_line_search():
     """The first step, its midpoint and its double all collide (the hand is free only beyond
     q[1] = 0.25, along a joint the first step does not move): the second step's output is free, and
-    the corrector returns a free point on the segment to it, within 1/2^(steps - 1) of it from the
+    the corrector returns a free point on the segment to it, within 1/2^(steps - 2) of it from the
     boundary, without asking for a third step."""
     q_raw = np.zeros(16)
     first = np.zeros(16)
@@ -328,10 +329,10 @@ def test_a_first_step_that_falls_short_is_followed_by_one_more_ccn_step_then_the
     corrector = CollisionCorrector(nets, colliding, refine_steps=4)
     out = corrector.correct(q_raw)
     t = out[1] / 0.4
-    assert not colliding(out) and 0.25 / 0.4 <= t <= 0.25 / 0.4 + 1 / 2 ** 3 + 1e-12
+    assert not colliding(out) and 0.25 / 0.4 <= t <= 0.25 / 0.4 + 1 / 2 ** 2 + 1e-12
     assert np.allclose(out, t * second)  # on the segment from the hand to the second step
     assert nets.asked == [1, 2] and corrector.slow == 1 and corrector.extended == 0
-    assert len(calls) - 1 == 3 + 1 + 3  # midpoint, step, double; the second step; 3 bisection checks
+    assert len(calls) - 1 == 3 + 1 + 2  # midpoint, step, double; the second step; 2 bisection checks
 
 
 def test_line_search_leaves_a_colliding_ccn_output_to_the_safety_chain():

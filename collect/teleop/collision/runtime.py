@@ -92,11 +92,14 @@ class CollisionCorrector:
         self.slow += 1
         # A second CCN step from the first one's output (one more CPN and CCN call: the CPN's gate
         # at the new point, where the first step may have pushed another finger into contact), then
-        # the bisection with one check fewer. Measured on 1907 colliding inputs with a 150-epoch
-        # CCN: 36 needed this path; two steps freed 32, three steps no more.
+        # a bisection two checks shorter: this path has spent 4 checks already and sets the p99.
+        # Measured on 1907 colliding inputs with a 150-epoch CCN: 36 needed this path; two steps
+        # freed 32, three steps no more. With a 400-epoch CCN on the benchmark stream (43 frames
+        # here), 2 bisection checks instead of 3: p99 CPU time 0.478 -> 0.460 ms (min of 3), mean
+        # correction 0.0222 -> 0.0223 rad.
         q_c = self.nets.correct(q, max_steps=2)
         if not self.in_collision(q_c):
-            return self._bisect(q, q_c - q, 0.0, 1.0, max(self.refine_steps - 1, 0))
+            return self._bisect(q, q_c - q, 0.0, 1.0, max(self.refine_steps - 2, 0))
         q_c = self.nets.correct(q)
         if self.in_collision(q_c):
             return q_c  # the safety chain's exact check and fallback take it from here
