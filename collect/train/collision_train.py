@@ -30,7 +30,12 @@ class TrainConfig:
     # More CCN epochs move less but cost the latency tail. On 1900 colliding benchmark inputs, beta
     # 0.01 at 8 epochs moved 3.7x the optimal projection's distance, at 150 (lr 3e-3) 1.9x, as
     # often collision-free; but the runtime then needed its extra CCN steps more often (validation:
-    # 98.8% without them) and the benchmark's p99 went 0.42 -> 0.70 ms. Not shipped.
+    # 98.8% without them) and the benchmark's p99 went 0.42 -> 0.70 ms (before the runtime's
+    # cheaper second step). Beta 0.003 at 400 epochs, lr 3e-3 (`--beta 0.003 --ccn-epochs 400
+    # --ccn-lr 3e-3`, 41 min on one thread): 1.48x on the benchmark, 99.2% free there but 98.7%
+    # on validation, and a second CCN step on 43 of 2200 benchmark frames. Neither shipped: the
+    # validation rate misses 99%. A hinge penalty instead of softplus (margin 3 logits, beta 0.01,
+    # 150 epochs) gave 2.05x at 99.5% free: the penalty's form does not move the trade-off.
     ccn_epochs: int = 8
     batch: int = 1024
     ccn_lr: float = 1e-3  # the CCN's peak rate (one-cycle)
