@@ -243,7 +243,7 @@ def evaluate(nets: CollisionNets, hand, sets: dict[str, Dataset], cpn: bool = Tr
     n = max(1, len(colliding))
     out["ccn"] = {"n": int(len(colliding)), "collision_free_frac": float(free.mean()) if len(free) else 0.0,
                   "first_step_free_frac": float(first.mean()) if len(first) else 0.0,
-                  "fast_path_frac": 1.0 - corrector.slow / n,
+                  "fast_path_frac": 1.0 - corrector.slow / n if len(colliding) else 0.0,  # as its neighbours
                   "mean_deviation_rad": float(dev.mean()) if len(dev) else 0.0,
                   "runtime_mean_deviation_rad": float(np.linalg.norm(sent - colliding, axis=1).mean()) if len(sent) else 0.0}
     return out
