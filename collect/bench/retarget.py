@@ -28,7 +28,7 @@ from collect.robots.leap import JOINT_NAMES, HandModel
 from collect.sim.operator import ScriptedOperator, calibration_glove_values
 from collect.train.collision_data import generate
 from collect.teleop.collision.runtime import CollisionCorrector
-from collect.train.collision_train import DEFAULT_WEIGHTS, binary_metrics
+from collect.train.collision_train import DEFAULT_WEIGHTS, binary_metrics, ccn_metrics
 from collect.teleop.hand import LeapAdapter
 from collect.teleop.safety import CommandSafety, HoldIfUnsafe, JointSafetyFilter
 from collect.teleop.skeleton import Skeleton
@@ -222,10 +222,8 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         bands[(lo, hi)] = (int(m.sum()), binary_metrics(pred_b[m], fresh_b.any[m])["balanced_accuracy"] if m.any() else float("nan"))
     beyond = {b: binary_metrics(pred_b[depth_mm >= b], fresh_b.any[depth_mm >= b])["balanced_accuracy"] for b in (1, 2, 5)}
     colliding = np.concatenate([raw[[hand.in_collision(q) for q in raw]], fresh_b.q[fresh_b.any]])
-    ccn_out = np.array([nets.correct(q) for q in colliding])
-    ccn_free = float(np.mean([not hand.in_collision(q) for q in ccn_out]))
-    # The runtime's fast path: one CCN step (more steps cost two net calls each).
-    ccn_first = float(np.mean([not hand.in_collision(nets.correct(q, max_steps=1)) for q in colliding]))
+    ccn_eval, ccn_out = ccn_metrics(nets, hand, colliding)  # the trainer's validation, on these inputs
+    ccn_free, ccn_first = ccn_eval["collision_free_frac"], ccn_eval["first_step_free_frac"]
     # 240 inputs: with 60, the ratio swung with the draw (the same weights: 2.31x on the 60 drawn
     # with seed 1, 3.67x on 237 others; the runtime's 0.76x and 1.40x).
     rng = np.random.default_rng(1)

@@ -230,7 +230,14 @@ def evaluate(nets: CollisionNets, hand, sets: dict[str, Dataset], cpn: bool = Tr
             pred = np.array([nets.predicts_collision(q) for q in ds.q])
             out[f"cpn_{name}"] = binary_metrics(pred, ds.any)
     colliding = np.concatenate([ds.q[ds.any] for name, ds in sets.items() if name in CCN_SETS])
-    fixed = np.array([nets.correct(q) for q in colliding])
+    out["ccn"], _ = ccn_metrics(nets, hand, colliding)
+    return out
+
+
+def ccn_metrics(nets: CollisionNets, hand, colliding: np.ndarray) -> tuple[dict, np.ndarray]:
+    """The CCN on colliding inputs, judged by the exact check: its rates and deviation, and what
+    the runtime's corrector makes of them; also the CCN's outputs (after its steps), per input."""
+    fixed = np.array([nets.correct(q) for q in colliding]).reshape(len(colliding), -1)
     free = np.array([not hand.in_collision(q) for q in fixed])
     # The runtime's fast path sends one CCN step (refined on the exact check); more steps cost two
     # net calls each, so how often the first step is already free sets the latency tail.
@@ -241,12 +248,12 @@ def evaluate(nets: CollisionNets, hand, sets: dict[str, Dataset], cpn: bool = Tr
     corrector = CollisionCorrector(nets, hand.in_collision)
     sent = np.array([corrector.correct(q) for q in colliding])
     n = max(1, len(colliding))
-    out["ccn"] = {"n": int(len(colliding)), "collision_free_frac": float(free.mean()) if len(free) else 0.0,
-                  "first_step_free_frac": float(first.mean()) if len(first) else 0.0,
-                  "fast_path_frac": 1.0 - corrector.slow / n if len(colliding) else 0.0,  # as its neighbours
-                  "mean_deviation_rad": float(dev.mean()) if len(dev) else 0.0,
-                  "runtime_mean_deviation_rad": float(np.linalg.norm(sent - colliding, axis=1).mean()) if len(sent) else 0.0}
-    return out
+    metrics = {"n": int(len(colliding)), "collision_free_frac": float(free.mean()) if len(free) else 0.0,
+               "first_step_free_frac": float(first.mean()) if len(first) else 0.0,
+               "fast_path_frac": 1.0 - corrector.slow / n if len(colliding) else 0.0,  # as its neighbours
+               "mean_deviation_rad": float(dev.mean()) if len(dev) else 0.0,
+               "runtime_mean_deviation_rad": float(np.linalg.norm(sent - colliding, axis=1).mean()) if len(sent) else 0.0}
+    return metrics, fixed
 
 
 def choose_grid_point(grid: list[dict], cfg: TrainConfig) -> int:
