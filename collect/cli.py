@@ -626,7 +626,10 @@ def train_generate(out: Path = typer.Option(Path("datasets/collision/train.npz")
                                                       help="Samples near one pair group's boundary at a time."),
                    seed: int = typer.Option(0, "--seed"),
                    urdf: Optional[Path] = typer.Option(None, "--urdf", help="Another hand URDF (default: the project's LEAP)."),
-                   distance: bool = typer.Option(False, "--distance", help="Also the signed distance (slower).")):
+                   distance: bool = typer.Option(
+                       True, "--distance/--no-distance",
+                       help="Also the signed distances, for the CPN's distance term (about 6x slower: ~14 min for "
+                            "the default 580k samples on 2 cores).")):
     """Exact self-collision labels (pinocchio + coal) for uniform, near-boundary, glove-like and
     per-group near-boundary hands."""
     _generate(out, uniform, boundary, glove, seed, urdf, distance, group_boundary)
@@ -668,10 +671,11 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
                 ccn_hidden: int = typer.Option(64, "--ccn-hidden", help="The CCN's width."),
                 layers: int = typer.Option(3, "--layers"),
                 distance_weight: float = typer.Option(
-                    0.0, "--distance-weight",
-                    help="Also fit each group's logit to its signed distance near the boundary (needs generate --distance)."),
+                    0.3, "--distance-weight",
+                    help="Also fit each group's logit to its signed distance near the boundary (needs generate "
+                         "--distance; 0: labels only)."),
                 seed: int = typer.Option(0, "--seed"),
-                threads: int = typer.Option(2, "--threads", help="torch's CPU threads (small matmuls: 1 is about as fast)."),
+                threads: int = typer.Option(1, "--threads", help="torch's CPU threads (these small matmuls run slower on 2)."),
                 cpn_from: Optional[Path] = typer.Option(None, "--cpn-from",
                                                         help="Keep the CPN of this weights file; train the CCN only.")):
     """Train the CPN (BCE) and the CCN (alpha * MSE + beta * CPN, grid over alpha/beta); write the
@@ -686,6 +690,8 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
         fail(f"--ccn-lr must be > 0, got {ccn_lr}")
     if threads < 1:
         fail(f"--threads must be >= 1, got {threads}")
+    if not (distance_weight >= 0):
+        fail(f"--distance-weight must be >= 0, got {distance_weight}")
     if not data.exists():
         fail(f"{data}: no training data; run: collect train-collision generate --out {data}")
     try:
@@ -698,7 +704,8 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
     if ds.group_labels is None and cpn_from is None:
         fail(f"{data}: no per-group labels (made by an older generator); run: collect train-collision generate --out {data}")
     if distance_weight > 0 and ds.group_distance is None and cpn_from is None:
-        fail(f"{data}: --distance-weight needs per-group distances; run: collect train-collision generate --distance --out {data}")
+        fail(f"{data}: no per-group distances for the CPN's distance term; run: collect train-collision generate "
+             f"--distance --out {data} (or train with --distance-weight 0)")
     cpn, cpn_record = _load_cpn(cpn_from, hand, ds.links) if cpn_from is not None else (None, None)
     console.print("validation sets: fresh near-boundary and uniform samples")
     u = str(urdf) if urdf else None

@@ -65,8 +65,8 @@ def test_pair_groups_cover_every_pair_and_depend_only_on_their_joints():
     assert np.all(gb[single] > 2 * whole[single] + 0.02), (gb, whole)
 
 
-@pytest.mark.parametrize("with_chain", [False, True])
-def test_numpy_runtime_matches_the_torch_nets(with_chain):
+@pytest.mark.parametrize("with_chain,standardised", [(False, False), (True, False), (True, True)])
+def test_numpy_runtime_matches_the_torch_nets(with_chain, standardised):
     import torch
 
     from collect.teleop.collision.structure import chain_angles
@@ -80,6 +80,12 @@ def test_numpy_runtime_matches_the_torch_nets(with_chain):
     cpn = build_cpn(groups, 32, 2, HAND.lower, HAND.upper, chain)
     ccn = build_ccn(groups, 24, 2, HAND.lower, HAND.upper, chain)  # the CCN may be narrower
     torch.nn.init.normal_(ccn.weights[-1], std=0.05)  # not the identity, so the correction is exercised
+    if standardised:  # the numpy side folds the scaling into its first layer
+        norm = Normaliser(HAND.lower, HAND.upper)
+        fit = torch.tensor(norm.to_unit(np.random.default_rng(7).uniform(HAND.lower, HAND.upper, (64, 16)).astype(np.float32)))
+        cpn.fit_feature_scale(fit)
+        ccn.fit_feature_scale(fit[:16] * 0.3)
+        assert not torch.allclose(cpn.feature_std, torch.ones_like(cpn.feature_std))
     meta = {"links": links, "lower": list(map(float, HAND.lower)), "upper": list(map(float, HAND.upper)),
             "ccn_steps": 1, "groups": groups_to_meta(groups)}
     nets = CollisionNets(_payload(cpn, ccn, meta))
@@ -115,6 +121,7 @@ def test_one_group_of_a_grouped_mlp_trains_alone_and_goes_back_in_its_place():
     net = build_cpn(groups, 16, 2, HAND.lower, HAND.upper)
     norm = Normaliser(HAND.lower, HAND.upper)
     u = torch.tensor(norm.to_unit(np.random.default_rng(2).uniform(HAND.lower, HAND.upper, (32, 16)).astype(np.float32)))
+    net.fit_feature_scale(u)  # per-group feature scales travel with the group
     with torch.no_grad():
         before = net(u)
         g = 6
@@ -122,11 +129,54 @@ def test_one_group_of_a_grouped_mlp_trains_alone_and_goes_back_in_its_place():
         assert torch.allclose(sub(u)[:, 0], before[:, g], atol=1e-6)  # the same MLP, padding included
         for p in sub.parameters():
             p.add_(0.1)
+        sub.feature_std.mul_(2.0)
         net.set_group(g, sub)
         after = net(u)
     others = [k for k in range(len(groups)) if k != g]
     assert torch.equal(after[:, others], before[:, others])  # nothing else moved
     assert torch.allclose(after[:, g], sub(u)[:, 0]) and not torch.allclose(after[:, g], before[:, g])
+
+
+def test_feature_scale_standardises_each_groups_features_and_leaves_constants_alone():
+    import torch
+
+    from collect.train.grouped_mlp import build_cpn
+
+    groups, _ = pair_groups(HAND, hand_links(HAND))
+    net = build_cpn(groups, 16, 2, HAND.lower, HAND.upper)
+    norm = Normaliser(HAND.lower, HAND.upper)
+    u = torch.tensor(norm.to_unit(np.random.default_rng(4).uniform(HAND.lower, HAND.upper, (2000, 16)).astype(np.float32)))
+    raw = net.features(u)
+    net.fit_feature_scale(u)
+    x = (raw - net.feature_mean) / net.feature_std
+    varying = raw.std(dim=0) > 1e-3
+    assert varying.sum() > 0 and (~varying).sum() > 0  # the one-finger groups' padding columns are constant
+    assert torch.allclose(x.mean(dim=0), torch.zeros_like(x[0]), atol=1e-4)
+    assert torch.allclose(x.std(dim=0)[varying], torch.ones(int(varying.sum())), atol=1e-3)
+    assert torch.all(net.feature_std[~varying] == 1.0)  # a constant is shifted to 0, not blown up
+
+
+def test_the_distance_term_makes_the_cpn_logit_track_the_exact_signed_distance():
+    """With ``distance_weight`` the CPN's group logits near the boundary follow -d / scale (what
+    the term fits), on held-out hands, clearly better than the BCE-only CPN's do."""
+    import torch
+
+    from collect.train.collision_train import train_cpn
+
+    train = generate(0, 1000, 0, seed=11, workers=2, with_distance=True, n_group_boundary=2000)
+    held = generate(0, 500, 0, seed=12, workers=2, with_distance=True, n_group_boundary=1000)
+    norm, groups = Normaliser(HAND.lower, HAND.upper), pair_groups(HAND, train.links)[0]
+    d_mm = held.group_distance * 1e3
+    near = np.abs(d_mm) < 5.0
+    err = {}
+    for w in (0.0, 1.0):
+        cfg = TrainConfig(hidden=32, layers=2, cpn_epochs=15, cpn_pair_epochs=15, batch=256, distance_weight=w)
+        net, _ = train_cpn(train, cfg, norm, groups, show=False, log=lambda *a: None)
+        with torch.no_grad():
+            z = net(torch.tensor(norm.to_unit(held.q.astype(np.float32)))).amax(dim=2).numpy()
+        err[w] = float(np.abs(z + d_mm / cfg.distance_scale_mm)[near].mean())
+    assert near.sum() > 1000
+    assert err[1.0] < 0.85 * err[0.0], err
 
 
 def test_training_refuses_data_without_group_labels():
@@ -140,7 +190,7 @@ def test_training_refuses_data_without_group_labels():
 
 
 def test_tiny_training_learns_something_measurable(tmp_path):
-    train = generate(3000, 5000, 2000, seed=1, workers=2)
+    train = generate(3000, 5000, 2000, seed=1, workers=2, with_distance=True)  # the default recipe's distance term
     val = {"boundary": generate(0, 1000, 0, seed=2, workers=2), "uniform": generate(1000, 0, 0, seed=3, workers=2)}
     cfg = TrainConfig(hidden=64, layers=3, cpn_epochs=40, cpn_pair_epochs=50, ccn_epochs=3, batch=512, grid=((1.0, 0.01),),
                       ccn_hidden=32, chain_angles=True)
@@ -244,9 +294,15 @@ def test_train_cli_refuses_old_data_and_a_bad_cpn_file_in_one_line(tmp_path):
     r = run_cli("train-collision", "train", "--data", old, "--out", tmp_path / "w.pt", "--cpn-from", bogus)
     assert r.returncode == 2 and "not a collision weights file" in r.stderr and "Traceback" not in r.stderr
     for bad, why in ((["--beta", "0.01", "--beta", "-1"], "must be > 0"), (["--ccn-lr", "0"], "must be > 0"),
-                     (["--threads", "0"], "must be >= 1")):
+                     (["--threads", "0"], "must be >= 1"), (["--distance-weight", "-1"], "must be >= 0")):
         r = run_cli("train-collision", "train", "--data", old, "--out", tmp_path / "w.pt", *bad)
         assert r.returncode == 2 and why in r.stderr and "Traceback" not in r.stderr
+    # Labels without distances: the default recipe's distance term says what to run instead.
+    no_dist = tmp_path / "no_dist.npz"
+    ds.save(no_dist)
+    r = run_cli("train-collision", "train", "--data", no_dist, "--out", tmp_path / "w.pt")
+    assert r.returncode == 2 and "generate --distance" in r.stderr and "--distance-weight 0" in r.stderr
+    assert "Traceback" not in r.stderr
     assert not (tmp_path / "w.pt").exists()
 
 

@@ -60,10 +60,21 @@ class TrainConfig:
     # With the data's per-group signed distances (``generate --distance``): near the boundary
     # (|d| < distance_clip_mm) each group's largest logit is also fitted to -d / distance_scale_mm
     # (Huber), so the CPN learns how far a hand is from its boundary, not only on which side.
-    distance_weight: float = 0.0
+    # Index-middle group alone, 20000 near-boundary hands, 60 epochs: errors 287 (mean of two seeds,
+    # BCE only) -> 245, 226, 245 at weights 0.1, 0.3, 1. The whole CPN at 0.3 (with standardised
+    # features): errors 977 -> 907 on those hands (balanced accuracy 0.951 -> 0.955; the two
+    # planar-finger groups gained, the thumb groups did not), and the CCN trained on it moves less,
+    # as its logits near the boundary are a distance: retarget benchmark 3.57x -> 3.09x the
+    # optimal projection, first step free 97.5% -> 98.8%, what the runtime sends 1.29x -> 1.12x.
+    distance_weight: float = 0.3
     distance_scale_mm: float = 0.5
     distance_clip_mm: float = 5.0
-    threads: int = 2
+    # torch's CPU threads. These matmuls are too small to split: on this 2-core VM a two-finger CPN
+    # group took ~9 min of 60 epochs with 2 threads and ~3 min with 1 (each beside other work).
+    threads: int = 1
+    # Standardise each group's features (mean 0, std 1 over the training inputs) before its first
+    # layer (GroupedMLP.fit_feature_scale); free at runtime (folded into the first layer).
+    standardise_features: bool = True
 
 
 def binary_metrics(pred: np.ndarray, truth: np.ndarray) -> dict:
@@ -149,14 +160,16 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
     x = torch.tensor(norm.to_unit(train.q.astype(np.float32)))
     y = torch.tensor(train.group_labels.astype(np.float32))
     net = build_cpn(groups, cfg.hidden, cfg.layers, norm.lower, norm.upper, chain)
+    if cfg.standardise_features:
+        net.fit_feature_scale(x)
     if tuple(y.shape[1:]) != tuple(net.valid.shape):
         raise ValueError(f"the training data's group labels {tuple(y.shape[1:])} do not fit this hand's groups "
                          f"{tuple(net.valid.shape)}: generate the data for this model")
     use_distance = cfg.distance_weight > 0
     if use_distance:
         if train.group_distance is None:
-            raise ValueError("distance_weight needs the data's per-group distances: run "
-                             "`collect train-collision generate --distance`")
+            raise ValueError("the distance term (distance_weight > 0) needs the data's per-group distances: run "
+                             "`collect train-collision generate --distance`, or train with --distance-weight 0")
         d_mm = torch.tensor(train.group_distance.astype(np.float32) * 1e3)
         near = (d_mm.abs() < cfg.distance_clip_mm).float()
         target = -d_mm / cfg.distance_scale_mm
@@ -201,6 +214,8 @@ def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, a
             gate = torch.cat([torch.sigmoid(cpn(x[i:i + 8192]).amax(dim=2) + cfg.ccn_gate_offset)
                               for i in range(0, len(x), 8192)])
     net = build_ccn(groups, cfg.ccn_hidden or cfg.hidden, cfg.layers, norm.lower, norm.upper, cpn.chain[:-1, :-1].numpy())
+    if cfg.standardise_features:
+        net.fit_feature_scale(x)
     half = torch.tensor(norm.half)
 
     def batch_loss(idx):
@@ -305,7 +320,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
                       **{k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_epochs", "cpn_pair_epochs", "batch",
                                                       "cpn_lr", "seed",
                                                       "chain_angles", "distance_weight", "distance_scale_mm",
-                                                      "distance_clip_mm")}}
+                                                      "distance_clip_mm", "standardise_features")}}
     elif cpn_record is None:
         raise ValueError("a given CPN needs its training record for the manifest")
     meta = {"links": train.links, "lower": [float(v) for v in hand.lower], "upper": [float(v) for v in hand.upper],
@@ -343,7 +358,8 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         "train_config": {k: getattr(cfg, k) for k in ("hidden", "ccn_hidden", "layers", "cpn_epochs", "cpn_pair_epochs",
                                                       "cpn_lr", "ccn_epochs", "batch",
                                                       "ccn_lr", "seed", "chain_angles", "distance_weight",
-                                                      "ccn_margin_logit", "ccn_gate_offset", "ccn_samples", "ccn_steps")},
+                                                      "ccn_margin_logit", "ccn_gate_offset", "ccn_samples", "ccn_steps",
+                                                      "standardise_features")},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
     }
     payload["meta"]["manifest_hash"] = hashlib.sha256(json.dumps(manifest, sort_keys=True, default=str).encode()).hexdigest()[:16]

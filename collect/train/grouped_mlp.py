@@ -39,6 +39,13 @@ class GroupedMLP(nn.Module):
         if chain is not None:
             C[:n_joints, :n_joints] = np.asarray(chain, np.float32)
         self.register_buffer("chain", torch.tensor(C))
+        # Each group's features are standardised (fit_feature_scale) before its first layer: the
+        # sines and cosines of joints with small ranges barely vary, and at their raw scale the
+        # boundary was fitted less finely (index-middle group, 20000 near-boundary hands, 60 epochs:
+        # 281 and 293 errors over two seeds, raw features 306). The runtime folds the scaling into
+        # the first layer's weights (nets.NumpyGroupedMLP): it costs nothing there.
+        self.register_buffer("feature_mean", torch.zeros(len(gather), 3 * n_in))
+        self.register_buffer("feature_std", torch.ones(len(gather), 3 * n_in))
         self.pad_value = float(pad_value)
         dims = [3 * n_in] + [hidden] * layers + [n_slots]
         self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
@@ -54,8 +61,17 @@ class GroupedMLP(nn.Module):
         a = (x * self.q_half + self.q_mid) @ self.chain.T
         return torch.cat([x[:, self.gather], torch.sin(a)[:, self.gather], torch.cos(a)[:, self.gather]], dim=2)
 
+    @torch.no_grad()
+    def fit_feature_scale(self, u: torch.Tensor, min_std: float = 1e-3) -> None:
+        """Set each group's feature standardisation from sample inputs ``u`` (B, joints), before
+        training. A feature that hardly varies (a padding column, a constant) keeps scale 1."""
+        f = self.features(u)
+        mean, std = f.mean(dim=0), f.std(dim=0)
+        self.feature_mean.copy_(mean)
+        self.feature_std.copy_(torch.where(std > min_std, std, torch.ones_like(std)))
+
     def forward(self, u: torch.Tensor) -> torch.Tensor:
-        x = self.features(u)
+        x = (self.features(u) - self.feature_mean) / self.feature_std
         last = len(self.weights) - 1
         for k, (W, b) in enumerate(zip(self.weights, self.biases)):
             x = torch.einsum("bgi,gio->bgo", x, W) + b
@@ -68,7 +84,7 @@ class GroupedMLP(nn.Module):
         train on its own: the groups share no weights and the loss is a sum over groups, so each
         can be fitted separately, with the epochs its boundary needs (``train_cpn``)."""
         sub = copy.deepcopy(self)
-        for name in ("gather", "valid"):
+        for name in ("gather", "valid", "feature_mean", "feature_std"):
             setattr(sub, name, getattr(self, name)[g:g + 1].clone())
         for params in (sub.weights, sub.biases):
             for k, p in enumerate(params):
@@ -80,6 +96,8 @@ class GroupedMLP(nn.Module):
         with torch.no_grad():
             for mine, theirs in zip(list(self.weights) + list(self.biases), list(sub.weights) + list(sub.biases)):
                 mine[g] = theirs[0]
+            self.feature_mean[g] = sub.feature_mean[0]
+            self.feature_std[g] = sub.feature_std[0]
 
     def zero_output(self) -> None:
         """Start as a zero map (the CCN starts as the identity)."""
@@ -100,6 +118,8 @@ def cpn_from_payload(payload: dict) -> GroupedMLP:
     net = build_cpn(groups_from_meta(meta["groups"]), meta["hidden"], meta["layers"], meta["lower"], meta["upper"])
     state = dict(payload["cpn"])
     state.setdefault("chain", net.chain)  # weights written before chain angles: each joint's own
+    for name in ("feature_mean", "feature_std"):  # weights written before standardised features
+        state.setdefault(name, getattr(net, name))
     net.load_state_dict(state)
     return net
 

@@ -48,8 +48,15 @@ class NumpyGroupedMLP:
 
     def __init__(self, state_dict: dict, pad_value: float):
         n = len([k for k in state_dict if k.startswith("weights.")])
-        self.W = [np.ascontiguousarray(state_dict[f"weights.{k}"], dtype=np.float32) for k in range(n)]
-        self.b = [np.asarray(state_dict[f"biases.{k}"], dtype=np.float32)[:, None, :].copy() for k in range(n)]
+        self.W = [np.asarray(state_dict[f"weights.{k}"], dtype=np.float64) for k in range(n)]
+        self.b = [np.asarray(state_dict[f"biases.{k}"], dtype=np.float64) for k in range(n)]
+        if "feature_mean" in state_dict:  # the features' standardisation, folded into the first layer
+            mean = np.asarray(state_dict["feature_mean"], np.float64)
+            std = np.asarray(state_dict["feature_std"], np.float64)
+            self.b[0] = self.b[0] - np.einsum("gi,gio->go", mean / std, self.W[0])
+            self.W[0] = self.W[0] / std[:, :, None]
+        self.W = [np.ascontiguousarray(W, dtype=np.float32) for W in self.W]
+        self.b = [np.asarray(b, dtype=np.float32)[:, None, :].copy() for b in self.b]
         self.gather = np.asarray(state_dict["gather"], dtype=np.int64)
         self.invalid = ~np.asarray(state_dict["valid"], bool)
         self.mid = np.asarray(state_dict["q_mid"], np.float32)
