@@ -213,6 +213,10 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     pred_b = np.array([nets.predicts_collision(q) for q in fresh_b.q])
     cpn_b = binary_metrics(pred_b, fresh_b.any)
     cpn_u = binary_metrics([nets.predicts_collision(q) for q in fresh_u.q], fresh_u.any)
+    # A larger near-boundary set (labels only, no distances: seconds to make): on 3000 hands the
+    # balanced accuracy's standard error is ~0.004, as large as the changes being compared.
+    large_b = generate(0, 20000, 0, seed=779, workers=1)
+    cpn_large = binary_metrics([nets.predicts_collision(q) for q in large_b.q], large_b.any)
     # The same near-boundary set split by the exact distance to contact (|signed distance|): how
     # the CPN's accuracy depends on how close to the boundary a hand is.
     depth_mm = np.abs(fresh_b.distance) * 1e3
@@ -275,6 +279,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         "dex_vector_collision_frac": round(results["vector"]["collision_frac"], 4),
         "dex_dexpilot_collision_frac": round(results["dexpilot"]["collision_frac"], 4),
         "cpn_balanced_accuracy": round(cpn_b["balanced_accuracy"], 4),
+        "cpn_balanced_accuracy_20k": round(cpn_large["balanced_accuracy"], 4),
         "ccn_collision_free_frac": round(ccn_free, 4),
         "ccn_first_step_free_frac": round(ccn_first, 4),
         "ccn_deviation_ratio_vs_optimal": round(dev_ratio, 3),
@@ -304,6 +309,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
           f"p99 {np.percentile(ours_checks, 99):.0f}; a second CCN step on {ours_slow} frames")
     print(f"CPN 'any collision' near the boundary: {cpn_b}")
     print(f"CPN 'any collision' uniform: {cpn_u}")
+    print(f"CPN 'any collision' on {len(large_b.q)} more near-boundary hands: {cpn_large}")
     print(f"near-boundary set by exact distance to contact (median {np.median(depth_mm):.2f} mm):")
     print(f"{'|distance| mm':<16}{'n':>7}{'balanced acc':>14}")
     for (lo, hi), (n, acc) in bands.items():

@@ -36,9 +36,14 @@ class TrainConfig:
     # on validation, and a second CCN step on 43 of 2200 benchmark frames. Neither shipped: the
     # validation rate misses 99%. A hinge penalty instead of softplus (margin 3 logits, beta 0.01,
     # 150 epochs) gave 2.05x at 99.5% free: the penalty's form does not move the trade-off.
-    ccn_epochs: int = 8
+    # (All of the above on the BCE-only CPN.) On the CPN with the distance term, beta 0.01, lr
+    # 3e-3: 8 epochs 3.09x, first step free 98.8%; 60 epochs (6 min) 2.12x, 99.4%, 99.5% after
+    # the steps, a second CCN step on 0 of 2200 benchmark frames, p99 0.43 ms (min of 3 passes
+    # 0.326 ms, as at 8 epochs): shipped. Validation: 97.6% after the first step, 99.5% after
+    # the steps, 0.288 rad (8 epochs: 96.3%, 0.346 rad).
+    ccn_epochs: int = 60
     batch: int = 1024
-    ccn_lr: float = 1e-3  # the CCN's peak rate (one-cycle)
+    ccn_lr: float = 3e-3  # the CCN's peak rate (one-cycle)
     # The CPN's peak rate (one-cycle). On the index-middle group (60 epochs), errors on the
     # benchmark's near-boundary set went 19.3 -> 15.3 -> 14.3 per 1000 hands at 2e-3, 5e-3, 1e-2.
     cpn_lr: float = 1e-2
@@ -46,8 +51,9 @@ class TrainConfig:
     # (alpha, beta). At 150 epochs lower betas moved less but missed the rates: beta 0.001 moved
     # 1.41x the optimal projection on 1900 colliding benchmark inputs, 98.5% collision-free, with
     # extra CCN steps on 78 of the 407 from the glove stream; beta 0.002 and 0.003 were 98.3% and
-    # 98.9% free on validation.
-    grid: tuple = ((1.0, 0.001), (1.0, 0.003), (1.0, 0.01))
+    # 98.9% free on validation. On the distance-trained CPN at 60 epochs, beta 0.003: 94.7% after
+    # the first step, 98.8% after the steps, 0.254 rad (validation); beta 0.001 at 8 epochs: 61%.
+    grid: tuple = ((1.0, 0.003), (1.0, 0.01))
     ccn_margin_logit: float = 1.0
     ccn_steps: int = 3  # runtime: CCN re-applied while the CPN still predicts a collision
     # Each group's correction is scaled by sigmoid(its CPN logit + offset): a group far inside free
@@ -64,8 +70,10 @@ class TrainConfig:
     # BCE only) -> 245, 226, 245 at weights 0.1, 0.3, 1. The whole CPN at 0.3 (with standardised
     # features): errors 977 -> 907 on those hands (balanced accuracy 0.951 -> 0.955; the two
     # planar-finger groups gained, the thumb groups did not), and the CCN trained on it moves less,
-    # as its logits near the boundary are a distance: retarget benchmark 3.57x -> 3.09x the
-    # optimal projection, first step free 97.5% -> 98.8%, what the runtime sends 1.29x -> 1.12x.
+    # as its logits near the boundary are a distance: retarget benchmark, 8 CCN epochs, 3.57x ->
+    # 3.09x the optimal projection, first step free 97.5% -> 98.8%, what the runtime sends 1.29x
+    # -> 1.12x. Joint poses (pinocchio FK) as extra features did not help (thumb-index group: 294
+    # -> 291 errors; index-middle: worse).
     distance_weight: float = 0.3
     distance_scale_mm: float = 0.5
     distance_clip_mm: float = 5.0
