@@ -40,7 +40,8 @@ class TrainConfig:
     # 3e-3: 8 epochs 3.09x, first step free 98.8%; 60 epochs (6 min) 2.12x, 99.4%, 99.5% after
     # the steps, a second CCN step on 0 of 2200 benchmark frames, p99 0.43 ms (min of 3 passes
     # 0.326 ms, as at 8 epochs): shipped. Validation: 97.6% after the first step, 99.5% after
-    # the steps, 0.288 rad (8 epochs: 96.3%, 0.346 rad).
+    # the steps, 0.288 rad (8 epochs: 96.3%, 0.346 rad). 150 epochs (15 min): 2.01x, 99.3%,
+    # validation 97.4%, 0.281 rad: 5% less deviation for 2.5x the time, not the default.
     ccn_epochs: int = 60
     batch: int = 1024
     ccn_lr: float = 3e-3  # the CCN's peak rate (one-cycle)
