@@ -674,6 +674,12 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
                     0.3, "--distance-weight",
                     help="Also fit each group's logit to its signed distance near the boundary (needs generate "
                          "--distance; 0: labels only)."),
+                ccn_cpn_inputs: float = typer.Option(
+                    10.0, "--ccn-cpn-inputs",
+                    help="The CCN also reads its groups' CPN logits, clipped to +- this (0: q alone)."),
+                ccn_penalty: str = typer.Option("hinge", "--ccn-penalty",
+                                                help="The CCN's CPN penalty: hinge or softplus (of the logit + margin)."),
+                ccn_margin: float = typer.Option(1.6, "--ccn-margin", help="Logits added to the CPN's before the penalty."),
                 seed: int = typer.Option(0, "--seed"),
                 threads: int = typer.Option(1, "--threads", help="torch's CPU threads (these small matmuls run slower on 2)."),
                 cpn_from: Optional[Path] = typer.Option(None, "--cpn-from",
@@ -690,6 +696,12 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
         fail(f"--ccn-lr must be > 0, got {ccn_lr}")
     if threads < 1:
         fail(f"--threads must be >= 1, got {threads}")
+    if not (ccn_cpn_inputs >= 0):
+        fail(f"--ccn-cpn-inputs must be >= 0, got {ccn_cpn_inputs}")
+    if ccn_penalty not in ("softplus", "hinge"):
+        fail(f"--ccn-penalty must be softplus or hinge, got {ccn_penalty!r}")
+    if not (ccn_margin >= 0):
+        fail(f"--ccn-margin must be >= 0, got {ccn_margin}")
     if not (distance_weight >= 0):
         fail(f"--distance-weight must be >= 0, got {distance_weight}")
     if not data.exists():
@@ -714,7 +726,8 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
            "glove": generate(0, 0, 4000, seed=seed + 103, urdf_path=u)}
     cfg = TrainConfig(hidden=hidden, layers=layers, cpn_epochs=cpn_epochs, cpn_pair_epochs=cpn_pair_epochs,
                       ccn_epochs=ccn_epochs, ccn_lr=ccn_lr, seed=seed, threads=threads,
-                      ccn_hidden=ccn_hidden, distance_weight=distance_weight)
+                      ccn_hidden=ccn_hidden, distance_weight=distance_weight, ccn_cpn_inputs=ccn_cpn_inputs or None,
+                      ccn_penalty=ccn_penalty, ccn_margin_logit=ccn_margin)
     if beta:
         cfg.grid = tuple((1.0, float(b)) for b in beta)
     target = out or DEFAULT_WEIGHTS

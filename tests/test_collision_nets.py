@@ -65,12 +65,13 @@ def test_pair_groups_cover_every_pair_and_depend_only_on_their_joints():
     assert np.all(gb[single] > 2 * whole[single] + 0.02), (gb, whole)
 
 
-@pytest.mark.parametrize("with_chain,standardised", [(False, False), (True, False), (True, True)])
-def test_numpy_runtime_matches_the_torch_nets(with_chain, standardised):
+@pytest.mark.parametrize("with_chain,standardised,cpn_inputs",
+                         [(False, False, False), (True, False, False), (True, True, False), (True, True, True)])
+def test_numpy_runtime_matches_the_torch_nets(with_chain, standardised, cpn_inputs):
     import torch
 
     from collect.teleop.collision.structure import chain_angles
-    from collect.train.grouped_mlp import apply_correction, build_ccn, build_cpn
+    from collect.train.grouped_mlp import apply_correction, build_ccn, build_cpn, cpn_input_features
     from collect.train.collision_train import _payload
 
     links = hand_links(HAND)
@@ -78,23 +79,30 @@ def test_numpy_runtime_matches_the_torch_nets(with_chain, standardised):
     torch.manual_seed(0)
     chain = chain_angles(HAND) if with_chain else None
     cpn = build_cpn(groups, 32, 2, HAND.lower, HAND.upper, chain)
-    ccn = build_ccn(groups, 24, 2, HAND.lower, HAND.upper, chain)  # the CCN may be narrower
+    # The CCN may be narrower, and may read its groups' CPN logits (clipped) beside q.
+    ccn = build_ccn(groups, 24, 2, HAND.lower, HAND.upper, chain, cpn_inputs=cpn_inputs)
     torch.nn.init.normal_(ccn.weights[-1], std=0.05)  # not the identity, so the correction is exercised
+    clip = 0.05  # small enough that the clip is exercised by these untrained logits
+    norm = Normaliser(HAND.lower, HAND.upper)
     if standardised:  # the numpy side folds the scaling into its first layer
-        norm = Normaliser(HAND.lower, HAND.upper)
         fit = torch.tensor(norm.to_unit(np.random.default_rng(7).uniform(HAND.lower, HAND.upper, (64, 16)).astype(np.float32)))
         cpn.fit_feature_scale(fit)
-        ccn.fit_feature_scale(fit[:16] * 0.3)
+        with torch.no_grad():
+            extra = cpn_input_features(cpn(fit[:16] * 0.3), clip) if cpn_inputs else None
+        ccn.fit_feature_scale(fit[:16] * 0.3, extra=extra)
         assert not torch.allclose(cpn.feature_std, torch.ones_like(cpn.feature_std))
     meta = {"links": links, "lower": list(map(float, HAND.lower)), "upper": list(map(float, HAND.upper)),
-            "ccn_steps": 1, "groups": groups_to_meta(groups)}
+            "ccn_steps": 1, "groups": groups_to_meta(groups), "ccn_cpn_inputs": clip if cpn_inputs else None}
     nets = CollisionNets(_payload(cpn, ccn, meta))
-    norm = Normaliser(HAND.lower, HAND.upper)
     q = np.random.default_rng(1).uniform(HAND.lower, HAND.upper, (20, 16))
     u = torch.tensor(norm.to_unit(q.astype(np.float32)))
     with torch.no_grad():
         z = cpn(u)
-        u_hat = apply_correction(ccn, u, torch.sigmoid(z.amax(dim=2)))
+        extra = cpn_input_features(z, clip) if cpn_inputs else None
+        u_hat = apply_correction(ccn, u, torch.sigmoid(z.amax(dim=2)), extra)
+        if cpn_inputs:  # the logits are read: other logits give another correction
+            assert (z.abs() > clip).any() and (z.abs() < clip).any()
+            assert not torch.allclose(u_hat, apply_correction(ccn, u, torch.sigmoid(z.amax(dim=2)), extra * 0.5))
     for i in range(len(q)):
         assert np.allclose(nets.group_logits(q[i]), z[i].numpy(), atol=1e-4)
         assert np.allclose(nets.correct(q[i]), norm.from_unit(u_hat[i].numpy()), atol=1e-4)
@@ -108,6 +116,30 @@ def test_numpy_runtime_matches_the_torch_nets(with_chain, standardised):
     first[:] = 123.0
     assert np.allclose(nets.group_logits(q[3]), z[3].numpy(), atol=1e-4)
     assert np.allclose(nets.group_logits(q[4]), z[4].numpy(), atol=1e-4)
+
+
+def test_a_ccn_reading_cpn_logits_refuses_to_run_without_them():
+    import torch
+
+    from collect.train.grouped_mlp import build_ccn, build_cpn
+    from collect.train.collision_train import _payload
+
+    links = hand_links(HAND)
+    groups, _ = pair_groups(HAND, links)
+    cpn = build_cpn(groups, 16, 2, HAND.lower, HAND.upper)
+    ccn = build_ccn(groups, 16, 2, HAND.lower, HAND.upper, cpn_inputs=True)
+    u = torch.zeros(2, 16)
+    with pytest.raises(ValueError, match="extra inputs"):
+        ccn(u)
+    meta = {"links": links, "lower": list(map(float, HAND.lower)), "upper": list(map(float, HAND.upper)),
+            "ccn_steps": 1, "groups": groups_to_meta(groups)}
+    with pytest.raises(ValueError, match="ccn_cpn_inputs"):  # a file whose meta does not say so
+        CollisionNets(_payload(cpn, ccn, {**meta, "ccn_cpn_inputs": None}))
+    with pytest.raises(ValueError, match="ccn_cpn_inputs"):  # nor the other way round
+        CollisionNets(_payload(cpn, build_ccn(groups, 16, 2, HAND.lower, HAND.upper), {**meta, "ccn_cpn_inputs": 10.0}))
+    nets = CollisionNets(_payload(cpn, ccn, {**meta, "ccn_cpn_inputs": 10.0}))
+    with pytest.raises(ValueError, match="extra inputs"):
+        nets.ccn(np.zeros(16, np.float32))
 
 
 def test_one_group_of_a_grouped_mlp_trains_alone_and_goes_back_in_its_place():
@@ -179,6 +211,22 @@ def test_the_distance_term_makes_the_cpn_logit_track_the_exact_signed_distance()
     assert err[1.0] < 0.85 * err[0.0], err
 
 
+def test_the_hinge_penalty_stops_at_the_margin_and_softplus_does_not():
+    import torch
+
+    from collect.train.collision_train import ccn_penalty
+
+    z = torch.tensor([-10.0, -2.0, -1.6, -1.0, 0.0, 3.0])
+    hinge = ccn_penalty(z, TrainConfig(ccn_penalty="hinge", ccn_margin_logit=1.6))
+    # Zero (and no gradient) once the CPN puts q_hat 1.6 logits (0.8 mm with the distance term)
+    # inside free space; linear in the logit inside the margin.
+    assert torch.equal(hinge[:3], torch.zeros(3)) and torch.allclose(hinge[3:], torch.tensor([0.6, 1.6, 4.6]))
+    soft = ccn_penalty(z, TrainConfig(ccn_penalty="softplus", ccn_margin_logit=1.6))
+    assert torch.all(soft > 0) and torch.all(soft[1:] > soft[:-1])
+    with pytest.raises(ValueError, match="hinge"):
+        ccn_penalty(z, TrainConfig(ccn_penalty="square"))
+
+
 def test_training_refuses_data_without_group_labels():
     from collect.train.collision_train import train_cpn
 
@@ -209,6 +257,9 @@ def test_tiny_training_learns_something_measurable(tmp_path):
     # The CCN has its own width, and both nets read the chain angles, in the file as trained.
     assert nets.cpn.W[1].shape[1:] == (64, 64) and nets.ccn.W[1].shape[1:] == (32, 32)
     assert nets.cpn.chain_T is not None and nets.ccn.chain_T is not None
+    # The default CCN reads its groups' CPN logits beside q, and says so in the file and manifest.
+    assert nets.ccn.n_extra == nets.cpn.invalid.shape[1] and nets.cpn_input_clip == cfg.ccn_cpn_inputs
+    assert manifest["train_config"]["ccn_penalty"] == "hinge" and manifest["train_config"]["ccn_cpn_inputs"] == 10.0
     from collect.train.grouped_mlp import cpn_from_payload
     import torch
 
@@ -294,7 +345,9 @@ def test_train_cli_refuses_old_data_and_a_bad_cpn_file_in_one_line(tmp_path):
     r = run_cli("train-collision", "train", "--data", old, "--out", tmp_path / "w.pt", "--cpn-from", bogus)
     assert r.returncode == 2 and "not a collision weights file" in r.stderr and "Traceback" not in r.stderr
     for bad, why in ((["--beta", "0.01", "--beta", "-1"], "must be > 0"), (["--ccn-lr", "0"], "must be > 0"),
-                     (["--threads", "0"], "must be >= 1"), (["--distance-weight", "-1"], "must be >= 0")):
+                     (["--threads", "0"], "must be >= 1"), (["--distance-weight", "-1"], "must be >= 0"),
+                     (["--ccn-cpn-inputs", "-1"], "must be >= 0"), (["--ccn-penalty", "square"], "softplus or hinge"),
+                     (["--ccn-margin", "-1"], "must be >= 0")):
         r = run_cli("train-collision", "train", "--data", old, "--out", tmp_path / "w.pt", *bad)
         assert r.returncode == 2 and why in r.stderr and "Traceback" not in r.stderr
     # Labels without distances: the default recipe's distance term says what to run instead.

@@ -35,11 +35,11 @@ class TrainConfig:
     # --ccn-lr 3e-3`, 41 min on one thread): 1.48x on the benchmark, 99.2% free there but 98.7%
     # on validation, and a second CCN step on 43 of 2200 benchmark frames. Neither shipped: the
     # validation rate misses 99%. A hinge penalty instead of softplus (margin 3 logits, beta 0.01,
-    # 150 epochs) gave 2.05x at 99.5% free: the penalty's form does not move the trade-off.
-    # (All of the above on the BCE-only CPN.) On the CPN with the distance term, beta 0.01, lr
-    # 3e-3: 8 epochs 3.09x, first step free 98.8%; 60 epochs (6 min) 2.12x, 99.4%, 99.5% after
-    # the steps, a second CCN step on 0 of 2200 benchmark frames, p99 0.43 ms (min of 3 passes
-    # 0.326 ms, as at 8 epochs): shipped. Validation: 97.6% after the first step, 99.5% after
+    # 150 epochs) gave 2.05x at 99.5% free: on that CPN, whose logits are not a distance, the
+    # penalty's form did not move the trade-off. (All of the above on the BCE-only CPN.) On the CPN with the distance term, beta 0.01, lr
+    # 3e-3 (softplus, q alone): 8 epochs 3.09x, first step free 98.8%; 60 epochs (6 min) 2.12x,
+    # 99.4%, 99.5% after the steps, a second CCN step on 0 of 2200 benchmark frames, p99 0.43 ms
+    # (min of 3 passes 0.326 ms, as at 8 epochs): shipped until the hinge (below). Validation: 97.6% after the first step, 99.5% after
     # the steps, 0.288 rad (8 epochs: 96.3%, 0.346 rad). 150 epochs (15 min): 2.01x, 99.3%,
     # validation 97.4%, 0.281 rad: 5% less deviation for 2.5x the time, not the default.
     ccn_epochs: int = 60
@@ -55,13 +55,36 @@ class TrainConfig:
     # 98.9% free on validation. On the distance-trained CPN at 60 epochs, beta 0.003: 94.7% after
     # the first step, 98.8% after the steps, 0.254 rad (validation); beta 0.001 at 8 epochs: 61%.
     grid: tuple = ((1.0, 0.003), (1.0, 0.01))
-    ccn_margin_logit: float = 1.0
+    # The CCN's penalty on the CPN's largest logit z at q_hat: "hinge", relu(z + margin), or
+    # "softplus", softplus(z + margin) (ccn_penalty()). Retarget benchmark's 1907 colliding inputs
+    # (238 for the ratio to the optimal projection), all on the distance-trained CPN, beta 0.01, 60
+    # epochs; ratio, free after the CCN's steps / after its first step; then validation's first step:
+    #   softplus, margin 1, q alone (shipped before):  2.12x, 99.48% / 99.37%; 97.64%
+    #   softplus, margin 1, with the CPN inputs:       2.01x, 99.69% / 99.32%; 97.77%
+    #   hinge, margin 2.4, q alone:                    2.08x, 99.21% / 98.11%; 97.90%
+    #   hinge, margin 2.4, with the CPN inputs:        1.89x, 99.74% / 99.53%; 97.94%
+    #     (CCN 128 wide: 1.83x; 150 epochs: 1.79x, 97.81%)
+    #   hinge, margin 1.6, with the CPN inputs:        1.72x, 99.69% / 99.48%; 97.66%  (shipped)
+    #   hinge, margin 1.2, with the CPN inputs:        1.67x, 99.37% / 99.11%; 97.46%
+    #   hinge, margin 0.8, with the CPN inputs:        1.60x, 99.48% / 99.27%; 97.09%
+    # Lower betas under the hinge move less but miss the rates: margin 2.4, beta 0.002: 1.55x,
+    # 98.4% free; margin 3, beta 0.001: 1.52x, 98.1%, validation first step 83%. What is left is
+    # the CCN's spread: its outputs land between ~0.9 and ~3.7 mm from contact (10th-90th
+    # percentile; the CPN's own distance error at those outputs spans -0.2 to +0.3 mm), and the hinge's steep side makes it
+    # err deep rather than shallow. (A plain Newton step on the CPN's logit instead of the CCN:
+    # 1.4-2.1x at 77-96% free: the CPN's gradient is no better a direction than the CCN's.)
+    ccn_penalty: str = "hinge"
+    ccn_margin_logit: float = 1.6  # logits; with the distance term, 1.6 * distance_scale_mm = 0.8 mm
     ccn_steps: int = 3  # runtime: CCN re-applied while the CPN still predicts a collision
     # Each group's correction is scaled by sigmoid(its CPN logit + offset): a group far inside free
     # space moves nothing, one near its boundary (where the CPN is least sure) still moves. Measured
     # on the retarget benchmark's near-boundary set (beta 0.003): offset 0 left 98.0% collision-free, 2 99.3%
     # at the same deviation; no gate 98.7% at 1.2x the deviation.
     ccn_gate_offset: float | None = 2.0  # None: no gate
+    # The CCN also reads its group's CPN logits at the input, clipped to +- this (None: q alone).
+    # Near the boundary those logits are the distance term's -d / distance_scale_mm, so the CCN is
+    # told how deep a hand is instead of having to learn it again at a quarter of the CPN's width.
+    ccn_cpn_inputs: float | None = 10.0
     ccn_samples: int = 150000  # the CCN's training subset of colliding and near-boundary samples
     min_free_frac: float = 0.99  # grid choice: least deviation among those whose first CCN step is this often free
     # With the data's per-group signed distances (``generate --distance``): near the boundary
@@ -205,12 +228,35 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
     return net, [first, last]
 
 
+def ccn_penalty(z, cfg: TrainConfig):
+    """The CCN's penalty on the CPN's largest logit ``z`` at q_hat (torch, per sample).
+
+    The paper's penalty is the CPN's collision probability of q_hat. Its sigmoid saturates deep
+    inside collision (no gradient where the correction is needed most), so the same evidence is
+    used in a form that does not: softplus(z + margin) = -log(1 - p) with a margin, or
+    relu(z + margin), a hinge. With the CPN's distance term, z near the boundary is
+    -d / distance_scale_mm, so the hinge is exactly zero once q_hat is margin * distance_scale_mm
+    inside free space: beyond that only the MSE acts, and it pulls the output back toward that
+    level set. Softplus never stops pushing, and its outputs settle wherever its tail and the MSE
+    balance: on the retarget benchmark the hinge (margin 1.6, with the CCN's CPN inputs) moved
+    1.72x the optimal projection where softplus (margin 1) moved 2.12x, as often collision-free
+    (numbers in TrainConfig)."""
+    import torch
+
+    z = z + cfg.ccn_margin_logit
+    if cfg.ccn_penalty == "hinge":
+        return torch.relu(z)
+    if cfg.ccn_penalty == "softplus":
+        return torch.nn.functional.softplus(z)
+    raise ValueError(f"ccn_penalty must be 'hinge' or 'softplus', got {cfg.ccn_penalty!r}")
+
+
 def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, alpha: float, beta: float,
               show: bool = True):
     """The CCN reads the same features as the CPN (its chain angles)."""
     import torch
 
-    from collect.train.grouped_mlp import apply_correction, build_ccn
+    from collect.train.grouped_mlp import apply_correction, build_ccn, cpn_input_features
 
     torch.manual_seed(cfg.seed + 1)
     for p in cpn.parameters():
@@ -222,20 +268,22 @@ def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, a
         with torch.no_grad():  # each group's gate: the CPN's collision probability at the input
             gate = torch.cat([torch.sigmoid(cpn(x[i:i + 8192]).amax(dim=2) + cfg.ccn_gate_offset)
                               for i in range(0, len(x), 8192)])
-    net = build_ccn(groups, cfg.ccn_hidden or cfg.hidden, cfg.layers, norm.lower, norm.upper, cpn.chain[:-1, :-1].numpy())
+    extra = None
+    if cfg.ccn_cpn_inputs is not None:  # each group's CPN logits at the input, as the runtime has them
+        with torch.no_grad():
+            extra = torch.cat([cpn_input_features(cpn(x[i:i + 8192]), cfg.ccn_cpn_inputs)
+                               for i in range(0, len(x), 8192)])
+    net = build_ccn(groups, cfg.ccn_hidden or cfg.hidden, cfg.layers, norm.lower, norm.upper, cpn.chain[:-1, :-1].numpy(),
+                    cpn_inputs=extra is not None)
     if cfg.standardise_features:
-        net.fit_feature_scale(x)
+        net.fit_feature_scale(x, extra=extra)
     half = torch.tensor(norm.half)
 
     def batch_loss(idx):
         u = x[idx]
-        u_hat = apply_correction(net, u, gate[idx])
+        u_hat = apply_correction(net, u, gate[idx], None if extra is None else extra[idx])
         mse = (((u_hat - u) * half) ** 2).mean()  # in rad^2
-        # The paper's penalty is the CPN's collision probability of q_hat. Its sigmoid saturates deep
-        # inside collision (no gradient where the correction is needed most), so the same quantity
-        # is used in its non-saturating form, -log(1 - p) = softplus(logit), for the most likely
-        # link, with a margin so that the correction aims clearly inside free space.
-        pen = torch.nn.functional.softplus(cpn(u_hat).amax(dim=(1, 2)) + cfg.ccn_margin_logit).mean()
+        pen = ccn_penalty(cpn(u_hat).amax(dim=(1, 2)), cfg).mean()
         return alpha * mse + beta * pen
 
     losses = _fit(net, len(x), batch_loss, cfg.ccn_epochs, cfg.ccn_lr, cfg.batch, f"CCN a={alpha} b={beta}", show)
@@ -335,7 +383,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
     meta = {"links": train.links, "lower": [float(v) for v in hand.lower], "upper": [float(v) for v in hand.upper],
             "threshold": 0.5, "hidden": cfg.hidden, "ccn_hidden": cfg.ccn_hidden or cfg.hidden,
             "layers": cfg.layers, "ccn_steps": cfg.ccn_steps,
-            "ccn_gate_offset": cfg.ccn_gate_offset,
+            "ccn_gate_offset": cfg.ccn_gate_offset, "ccn_cpn_inputs": cfg.ccn_cpn_inputs,
             "groups": groups_to_meta(groups)}
     # Grid over (alpha, beta), judged on validation by the exact collision-free rate of the CCN's
     # first step, then deviation (choose_grid_point).
@@ -367,7 +415,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         "train_config": {k: getattr(cfg, k) for k in ("hidden", "ccn_hidden", "layers", "cpn_epochs", "cpn_pair_epochs",
                                                       "cpn_lr", "ccn_epochs", "batch",
                                                       "ccn_lr", "seed", "chain_angles", "distance_weight",
-                                                      "ccn_margin_logit", "ccn_gate_offset", "ccn_samples", "ccn_steps",
+                                                      "ccn_margin_logit", "ccn_penalty", "ccn_gate_offset", "ccn_cpn_inputs", "ccn_samples", "ccn_steps",
                                                       "standardise_features")},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
     }

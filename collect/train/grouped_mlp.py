@@ -20,12 +20,13 @@ import torch.nn as nn
 
 class GroupedMLP(nn.Module):
     def __init__(self, gather: list[list[int]], n_out: list[int], hidden: int, layers: int, lower, upper,
-                 pad_value: float, chain=None):
+                 pad_value: float, chain=None, n_extra: int = 0):
         """``gather``: per group, the joint indices it reads; ``n_out``: per group, its outputs;
         ``lower``/``upper``: joint limits, for the sin/cos features of the joint angles;
         ``pad_value``: what a group's unused output slots read (-30 logits, or a 0 correction);
         ``chain``: (joints, joints) ``structure.chain_angles``, the angles whose sin/cos are
-        features (default: each joint's own)."""
+        features (default: each joint's own); ``n_extra``: per group, inputs given beside the joint
+        angles (``forward``'s ``extra``: the CCN reads its group's CPN logits there)."""
         super().__init__()
         n_in, n_slots = max(len(g) for g in gather), max(n_out)
         n_joints = len(lower)
@@ -44,34 +45,43 @@ class GroupedMLP(nn.Module):
         # boundary was fitted less finely (index-middle group, 20000 near-boundary hands, 60 epochs:
         # 281 and 293 errors over two seeds, raw features 306). The runtime folds the scaling into
         # the first layer's weights (nets.NumpyGroupedMLP): it costs nothing there.
-        self.register_buffer("feature_mean", torch.zeros(len(gather), 3 * n_in))
-        self.register_buffer("feature_std", torch.ones(len(gather), 3 * n_in))
+        self.n_extra = int(n_extra)
+        self.register_buffer("feature_mean", torch.zeros(len(gather), 3 * n_in + self.n_extra))
+        self.register_buffer("feature_std", torch.ones(len(gather), 3 * n_in + self.n_extra))
         self.pad_value = float(pad_value)
-        dims = [3 * n_in] + [hidden] * layers + [n_slots]
+        dims = [3 * n_in + self.n_extra] + [hidden] * layers + [n_slots]
         self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
         for a, b in zip(dims[:-1], dims[1:]):  # nn.Linear's default initialisation, per group
             bound = 1.0 / np.sqrt(a)
             self.weights.append(nn.Parameter(torch.empty(len(gather), a, b).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(len(gather), b).uniform_(-bound, bound)))
 
-    def features(self, u: torch.Tensor) -> torch.Tensor:
-        """(B, joints) normalised -> (B, groups, 3 * n_in): each group's joints, with sin and cos of
-        their chain angles (the terms its links' relative pose is made of)."""
+    def features(self, u: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, joints) normalised -> (B, groups, 3 * n_in + n_extra): each group's joints, with sin
+        and cos of their chain angles (the terms its links' relative pose is made of), then its
+        ``extra`` inputs (B, groups, n_extra), if the net has any."""
         x = torch.cat([u, torch.zeros_like(u[:, :1])], dim=1)
         a = (x * self.q_half + self.q_mid) @ self.chain.T
-        return torch.cat([x[:, self.gather], torch.sin(a)[:, self.gather], torch.cos(a)[:, self.gather]], dim=2)
+        parts = [x[:, self.gather], torch.sin(a)[:, self.gather], torch.cos(a)[:, self.gather]]
+        if self.n_extra:
+            if extra is None or extra.shape[1:] != (self.gather.shape[0], self.n_extra):
+                raise ValueError(f"this net reads {self.n_extra} extra inputs per group, got "
+                                 f"{None if extra is None else tuple(extra.shape)}")
+            parts.append(extra)
+        return torch.cat(parts, dim=2)
 
     @torch.no_grad()
-    def fit_feature_scale(self, u: torch.Tensor, min_std: float = 1e-3) -> None:
-        """Set each group's feature standardisation from sample inputs ``u`` (B, joints), before
-        training. A feature that hardly varies (a padding column, a constant) keeps scale 1."""
-        f = self.features(u)
+    def fit_feature_scale(self, u: torch.Tensor, min_std: float = 1e-3, extra: torch.Tensor | None = None) -> None:
+        """Set each group's feature standardisation from sample inputs ``u`` (B, joints) (and their
+        ``extra`` inputs), before training. A feature that hardly varies (a padding column, a
+        constant) keeps scale 1."""
+        f = self.features(u, extra)
         mean, std = f.mean(dim=0), f.std(dim=0)
         self.feature_mean.copy_(mean)
         self.feature_std.copy_(torch.where(std > min_std, std, torch.ones_like(std)))
 
-    def forward(self, u: torch.Tensor) -> torch.Tensor:
-        x = (self.features(u) - self.feature_mean) / self.feature_std
+    def forward(self, u: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+        x = (self.features(u, extra) - self.feature_mean) / self.feature_std
         last = len(self.weights) - 1
         for k, (W, b) in enumerate(zip(self.weights, self.biases)):
             x = torch.einsum("bgi,gio->bgo", x, W) + b
@@ -124,18 +134,27 @@ def cpn_from_payload(payload: dict) -> GroupedMLP:
     return net
 
 
-def build_ccn(groups, hidden: int, layers: int, lower, upper, chain=None) -> GroupedMLP:
+def build_ccn(groups, hidden: int, layers: int, lower, upper, chain=None, cpn_inputs: bool = False) -> GroupedMLP:
+    """``cpn_inputs``: each group's MLP also reads its group's CPN logits at the input (clipped,
+    ``cpn_input_features``), one per link slot of the CPN's group."""
+    n_extra = max(len(g.links) for g in groups) if cpn_inputs else 0
     net = GroupedMLP([g.joints for g in groups], [len(g.joints) for g in groups], hidden, layers, lower, upper, 0.0,
-                     chain)
+                     chain, n_extra)
     net.zero_output()
     return net
 
 
-def apply_correction(ccn: GroupedMLP, u: torch.Tensor, gate: torch.Tensor) -> torch.Tensor:
+def cpn_input_features(logits: torch.Tensor, clip: float) -> torch.Tensor:
+    """The CPN's logits as the CCN reads them: clipped to +-``clip`` (beyond the distance term's
+    range they are not a distance, only a side)."""
+    return torch.clamp(logits, -clip, clip)
+
+
+def apply_correction(ccn: GroupedMLP, u: torch.Tensor, gate: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
     """u_hat = clip(u + sum over groups of gate_g * correction_g on the group's joints), (B, joints).
     ``gate`` (B, groups): the CPN's collision probability of each group at u, so that a group the
-    CPN calls free moves nothing."""
-    r = ccn(u) * gate[:, :, None]  # (B, G, n_in)
+    CPN calls free moves nothing; ``extra``: the CCN's extra inputs (its groups' CPN logits), if any."""
+    r = ccn(u, extra) * gate[:, :, None]  # (B, G, n_in)
     B, n = u.shape
     delta = torch.zeros(B, n + 1, dtype=u.dtype).index_add_(1, ccn.gather.reshape(-1), r.reshape(B, -1))
     return torch.clamp(u + delta[:, :n], -1.0, 1.0)

@@ -5,10 +5,11 @@ pairs (``structure.pair_groups``: a finger against the palm, or two fingers), re
 joints that move that group, with sin and cos of their angles.
 CPN: q (16, normalised to [-1, 1] by the joint limits) -> per group, its links' collision logits;
      a link's logit is its largest over the groups it is in.
-CCN: q -> q_hat = clip(q + sum over groups of p_g(q) * correction_g(q)), where p_g is the CPN's
-     collision probability of group g: a group the CPN calls free moves nothing. Trained to move
-     colliding hands to the nearest collision-free one (L = alpha * MSE(q_hat, q) + beta * CPN
-     penalty(q_hat), CPN frozen).
+CCN: q -> q_hat = clip(q + sum over groups of p_g(q) * correction_g(q, z_g(q))), where z_g are
+     the CPN's logits of group g (clipped; near the boundary they are its distance estimate, so
+     the CCN is told how deep a hand is) and p_g its collision probability: a group the CPN calls
+     free moves nothing. Trained to move colliding hands to the nearest collision-free one
+     (L = alpha * MSE(q_hat, q) + beta * CPN penalty(q_hat), CPN frozen).
 
 Training uses torch; the control loop runs the same weights in numpy, which at batch 1 is several
 times faster than a torch call (measured by the retarget benchmark).
@@ -69,15 +70,23 @@ class NumpyGroupedMLP:
             np.asarray(chain, np.float32).T)
         # Features of every group from one vector [u, sin(q), cos(q)] (3 m) by one gather.
         self._feature_index = np.concatenate([self.gather, self.gather + m, self.gather + 2 * m], axis=1)
+        self.n_extra = self.W[0].shape[1] - self._feature_index.shape[1]  # inputs beside the angles
         self._x = np.zeros(m, np.float32)
         self._h = [np.empty((len(self.gather), 1, W.shape[2]), np.float32) for W in self.W]
         self._t = [np.empty_like(h) for h in self._h]
         self._last_key = None
         self._last_out = None
 
-    def __call__(self, u: np.ndarray) -> np.ndarray:
+    def __call__(self, u: np.ndarray, extra: np.ndarray | None = None) -> np.ndarray:
+        """``extra`` (groups, n_extra): the inputs beside the joint angles, for a net that has them."""
         u = np.asarray(u, np.float32)
         key = u.tobytes()  # the cache's key: bytes compare in ~0.1 us, np.array_equal takes ~3 us
+        if self.n_extra:
+            if extra is None or extra.shape != (len(self.gather), self.n_extra):
+                raise ValueError(f"this net reads {self.n_extra} extra inputs per group, got "
+                                 f"{None if extra is None else extra.shape}")
+            extra = np.asarray(extra, np.float32)
+            key += extra.tobytes()
         if key == self._last_key:
             return self._last_out.copy()
         x = self._x
@@ -85,7 +94,10 @@ class NumpyGroupedMLP:
         a = x * self.half + self.mid
         if self.chain_T is not None:
             a = a @ self.chain_T
-        h = np.concatenate([x, np.sin(a), np.cos(a)])[self._feature_index][:, None, :]  # (G, 1, 3 n_in)
+        h = np.concatenate([x, np.sin(a), np.cos(a)])[self._feature_index]  # (G, 3 n_in)
+        if self.n_extra:
+            h = np.concatenate([h, extra], axis=1)
+        h = h[:, None, :]
         last = len(self.W) - 1
         for k, (W, b) in enumerate(zip(self.W, self.b)):
             out, t = self._h[k], self._t[k]
@@ -122,6 +134,10 @@ class CollisionNets:
         self._scatter = np.zeros((self.ccn.gather.size, len(self.norm.mid) + 1), np.float32)
         self._scatter[np.arange(self.ccn.gather.size), self.ccn.gather.ravel()] = 1.0
         self.gate_offset = self.meta.get("ccn_gate_offset", 0.0)
+        self.cpn_input_clip = self.meta.get("ccn_cpn_inputs")  # None: the CCN reads q alone
+        if (self.cpn_input_clip is None) != (self.ccn.n_extra == 0):
+            raise ValueError(f"the CCN reads {self.ccn.n_extra} extra inputs per group but the meta's "
+                             f"ccn_cpn_inputs is {self.cpn_input_clip}")
 
     @classmethod
     def load(cls, path) -> "CollisionNets":
@@ -141,7 +157,8 @@ class CollisionNets:
 
     def _step(self, u: np.ndarray, z: np.ndarray) -> np.ndarray:
         gate = 1.0 if self.gate_offset is None else sigmoid(z.max(axis=1) + self.gate_offset)[:, None]
-        delta = (gate * self.ccn(u)).ravel() @ self._scatter
+        extra = None if self.cpn_input_clip is None else np.clip(z, -self.cpn_input_clip, self.cpn_input_clip)
+        delta = (gate * self.ccn(u, extra)).ravel() @ self._scatter
         u_new = u + delta[:len(u)]
         np.maximum(u_new, -1.0, out=u_new)  # np.clip costs ~2 us more at this size
         return np.minimum(u_new, 1.0, out=u_new)
