@@ -64,9 +64,12 @@ class TrainConfig:
     #   hinge, margin 2.4, q alone:                    2.08x, 99.21% / 98.11%; 97.90%
     #   hinge, margin 2.4, with the CPN inputs:        1.89x, 99.74% / 99.53%; 97.94%
     #     (CCN 128 wide: 1.83x; 150 epochs: 1.79x, 97.81%)
-    #   hinge, margin 1.6, with the CPN inputs:        1.72x, 99.69% / 99.48%; 97.66%  (shipped)
+    #   hinge, margin 1.6, with the CPN inputs:        1.72x, 99.69% / 99.48%; 97.66%  (the recipe)
     #   hinge, margin 1.2, with the CPN inputs:        1.67x, 99.37% / 99.11%; 97.46%
     #   hinge, margin 0.8, with the CPN inputs:        1.60x, 99.48% / 99.27%; 97.09%
+    #   as 1.6 without the gate (ccn_gate_offset None): 1.86x, 99.58% / 99.37%; 98.79%
+    #   margin 0.8 without the gate:                    1.71x, 99.16% / 98.85%; 98.25%
+    # (all with 150000 CCN samples; 300000, below, shipped)
     # Lower betas under the hinge move less but miss the rates: margin 2.4, beta 0.002: 1.55x,
     # 98.4% free; margin 3, beta 0.001: 1.52x, 98.1%, validation first step 83%. What is left is
     # the CCN's spread: its outputs land between ~0.9 and ~3.7 mm from contact (10th-90th
@@ -85,7 +88,12 @@ class TrainConfig:
     # Near the boundary those logits are the distance term's -d / distance_scale_mm, so the CCN is
     # told how deep a hand is instead of having to learn it again at a quarter of the CPN's width.
     ccn_cpn_inputs: float | None = 10.0
-    ccn_samples: int = 150000  # the CCN's training subset of colliding and near-boundary samples
+    # The CCN's training subset of colliding and near-boundary samples. 150000 -> 300000 (hinge 1.6,
+    # CPN inputs, beta 0.01): retarget benchmark 1.72x -> 1.67x, first step free 99.48% both,
+    # validation first step 97.66% -> 98.09%, 0.263 -> 0.257 rad; twice the time (~13 min per beta).
+    # Benchmark with it: p99 0.453 ms (min of 3 passes 0.355 ms; 150000: 0.435 / 0.337 ms in an
+    # earlier run, dex-retargeting's p99 was 8% lower there too), a second CCN step on 1 of 2200 frames.
+    ccn_samples: int = 300000
     min_free_frac: float = 0.99  # grid choice: least deviation among those whose first CCN step is this often free
     # With the data's per-group signed distances (``generate --distance``): near the boundary
     # (|d| < distance_clip_mm) each group's largest logit is also fitted to -d / distance_scale_mm
@@ -240,7 +248,7 @@ def ccn_penalty(z, cfg: TrainConfig):
     level set. Softplus never stops pushing, and its outputs settle wherever its tail and the MSE
     balance: on the retarget benchmark the hinge (margin 1.6, with the CCN's CPN inputs) moved
     1.72x the optimal projection where softplus (margin 1) moved 2.12x, as often collision-free
-    (numbers in TrainConfig)."""
+    (numbers in TrainConfig; with 300000 CCN samples, shipped, 1.67x)."""
     import torch
 
     z = z + cfg.ccn_margin_logit
