@@ -688,7 +688,7 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
     weights and their manifest (model hash, data seed, metrics)."""
     from collect.robots.leap import HandModel
     from collect.train.collision_data import Dataset, generate
-    from collect.train.collision_train import DEFAULT_WEIGHTS, TrainConfig, train_all
+    from collect.train.collision_train import CCN_PENALTIES, DEFAULT_WEIGHTS, TrainConfig, train_all
 
     if beta and any(not (b > 0) for b in beta):
         fail(f"--beta: each beta must be > 0, got {beta}")
@@ -698,8 +698,8 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
         fail(f"--threads must be >= 1, got {threads}")
     if not (ccn_cpn_inputs >= 0):
         fail(f"--ccn-cpn-inputs must be >= 0, got {ccn_cpn_inputs}")
-    if ccn_penalty not in ("softplus", "hinge"):
-        fail(f"--ccn-penalty must be softplus or hinge, got {ccn_penalty!r}")
+    if ccn_penalty not in CCN_PENALTIES:
+        fail(f"--ccn-penalty must be {' or '.join(CCN_PENALTIES)}, got {ccn_penalty!r}")
     if not (ccn_margin >= 0):
         fail(f"--ccn-margin must be >= 0, got {ccn_margin}")
     if not (distance_weight >= 0):

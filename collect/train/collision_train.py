@@ -236,6 +236,9 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
     return net, [first, last]
 
 
+CCN_PENALTIES = ("softplus", "hinge")  # ccn_penalty's forms (TrainConfig.ccn_penalty, --ccn-penalty)
+
+
 def ccn_penalty(z, cfg: TrainConfig):
     """The CCN's penalty on the CPN's largest logit ``z`` at q_hat (torch, per sample).
 
@@ -256,7 +259,7 @@ def ccn_penalty(z, cfg: TrainConfig):
         return torch.relu(z)
     if cfg.ccn_penalty == "softplus":
         return torch.nn.functional.softplus(z)
-    raise ValueError(f"ccn_penalty must be 'hinge' or 'softplus', got {cfg.ccn_penalty!r}")
+    raise ValueError(f"ccn_penalty must be one of {CCN_PENALTIES}, got {cfg.ccn_penalty!r}")
 
 
 def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, alpha: float, beta: float,
@@ -270,17 +273,13 @@ def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, a
     for p in cpn.parameters():
         p.requires_grad_(False)
     x = torch.tensor(norm.to_unit(train.q.astype(np.float32)))
-    if cfg.ccn_gate_offset is None:
-        gate = torch.ones(len(x), cpn.valid.shape[0])
-    else:
-        with torch.no_grad():  # each group's gate: the CPN's collision probability at the input
-            gate = torch.cat([torch.sigmoid(cpn(x[i:i + 8192]).amax(dim=2) + cfg.ccn_gate_offset)
-                              for i in range(0, len(x), 8192)])
-    extra = None
-    if cfg.ccn_cpn_inputs is not None:  # each group's CPN logits at the input, as the runtime has them
-        with torch.no_grad():
-            extra = torch.cat([cpn_input_features(cpn(x[i:i + 8192]), cfg.ccn_cpn_inputs)
-                               for i in range(0, len(x), 8192)])
+    with torch.no_grad():  # the CPN's logits at the inputs, once, for the gate and the CCN's inputs
+        z_in = torch.cat([cpn(x[i:i + 8192]) for i in range(0, len(x), 8192)])
+    # Each group's gate: the CPN's collision probability at the input.
+    gate = (torch.ones(len(x), cpn.valid.shape[0]) if cfg.ccn_gate_offset is None
+            else torch.sigmoid(z_in.amax(dim=2) + cfg.ccn_gate_offset))
+    # Each group's CPN logits at the input, as the runtime has them.
+    extra = None if cfg.ccn_cpn_inputs is None else cpn_input_features(z_in, cfg.ccn_cpn_inputs)
     net = build_ccn(groups, cfg.ccn_hidden or cfg.hidden, cfg.layers, norm.lower, norm.upper, cpn.chain[:-1, :-1].numpy(),
                     cpn_inputs=extra is not None)
     if cfg.standardise_features:

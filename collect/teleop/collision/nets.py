@@ -157,7 +157,9 @@ class CollisionNets:
 
     def _step(self, u: np.ndarray, z: np.ndarray) -> np.ndarray:
         gate = 1.0 if self.gate_offset is None else sigmoid(z.max(axis=1) + self.gate_offset)[:, None]
-        extra = None if self.cpn_input_clip is None else np.clip(z, -self.cpn_input_clip, self.cpn_input_clip)
+        extra = None  # the CCN's CPN inputs; maximum/minimum, as below: np.clip costs ~2 us more
+        if self.cpn_input_clip is not None:
+            extra = np.minimum(np.maximum(z, -self.cpn_input_clip), self.cpn_input_clip)
         delta = (gate * self.ccn(u, extra)).ravel() @ self._scatter
         u_new = u + delta[:len(u)]
         np.maximum(u_new, -1.0, out=u_new)  # np.clip costs ~2 us more at this size
