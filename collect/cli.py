@@ -658,7 +658,10 @@ def _load_cpn(path: Path, hand, links):
 
 
 @train_app.command("train")
-def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), "--data"),
+def train_train(data: list[Path] = typer.Option(
+                    [Path("datasets/collision/train.npz")], "--data",
+                    help="Training data (repeat the option to train on several files joined, e.g. more made with "
+                         "another --seed)."),
                 out: Optional[Path] = typer.Option(None, "--out", help="Weights file (default: the shipped one)."),
                 urdf: Optional[Path] = typer.Option(None, "--urdf"),
                 cpn_epochs: int = typer.Option(20, "--cpn-epochs", help="Epochs of each one-finger group's CPN."),
@@ -682,6 +685,9 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
                 ccn_margin: float = typer.Option(1.6, "--ccn-margin", help="Logits added to the CPN's before the penalty."),
                 seed: int = typer.Option(0, "--seed"),
                 threads: int = typer.Option(1, "--threads", help="torch's CPU threads (these small matmuls run slower on 2)."),
+                workers: Optional[int] = typer.Option(
+                    None, "--workers", help="Processes that train the CPN's groups and the CCN grid's points side "
+                                            "by side (default: one per core; the weights are the same)."),
                 cpn_from: Optional[Path] = typer.Option(None, "--cpn-from",
                                                         help="Keep the CPN of this weights file; train the CCN only.")):
     """Train the CPN (BCE) and the CCN (alpha * MSE + beta * CPN, grid over alpha/beta); write the
@@ -696,6 +702,8 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
         fail(f"--ccn-lr must be > 0, got {ccn_lr}")
     if threads < 1:
         fail(f"--threads must be >= 1, got {threads}")
+    if workers is not None and workers < 1:
+        fail(f"--workers must be >= 1, got {workers}")
     if not (ccn_cpn_inputs >= 0):
         fail(f"--ccn-cpn-inputs must be >= 0, got {ccn_cpn_inputs}")
     if ccn_penalty not in CCN_PENALTIES:
@@ -704,20 +712,33 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
         fail(f"--ccn-margin must be >= 0, got {ccn_margin}")
     if not (distance_weight >= 0):
         fail(f"--distance-weight must be >= 0, got {distance_weight}")
-    if not data.exists():
-        fail(f"{data}: no training data; run: collect train-collision generate --out {data}")
-    try:
-        ds = Dataset.load(data)
-    except Exception as exc:
-        fail(f"{data}: not a collision dataset ({type(exc).__name__}: {exc})")
-    hand = HandModel.project_right() if urdf is None else HandModel.from_urdf_file(str(urdf), with_collision=True)
     if urdf is not None and out is None:
         fail("--urdf needs --out: the shipped weights belong to the project's LEAP model")
-    if ds.group_labels is None and cpn_from is None:
-        fail(f"{data}: no per-group labels (made by an older generator); run: collect train-collision generate --out {data}")
-    if distance_weight > 0 and ds.group_distance is None and cpn_from is None:
-        fail(f"{data}: no per-group distances for the CPN's distance term; run: collect train-collision generate "
-             f"--distance --out {data} (or train with --distance-weight 0)")
+    parts = []
+    for path in data:
+        if not path.exists():
+            fail(f"{path}: no training data; run: collect train-collision generate --out {path}")
+        try:
+            part = Dataset.load(path)
+        except Exception as exc:
+            fail(f"{path}: not a collision dataset ({type(exc).__name__}: {exc})")
+        if part.group_labels is None and cpn_from is None:
+            fail(f"{path}: no per-group labels (made by an older generator); run: collect train-collision generate "
+                 f"--out {path}")
+        if distance_weight > 0 and part.group_distance is None and cpn_from is None:
+            fail(f"{path}: no per-group distances for the CPN's distance term; run: collect train-collision generate "
+                 f"--distance --out {path} (or train with --distance-weight 0)")
+        parts.append(part)
+    try:
+        ds = Dataset.join(parts)
+    except ValueError as exc:
+        fail(f"{' + '.join(map(str, data))}: {exc}")
+    if ds.sources:
+        for src, path in zip(ds.sources, data):
+            src["path"] = str(path)
+        console.print(f"training data: {len(ds.q)} samples from {len(data)} files")
+    data = data[0] if len(data) == 1 else " + ".join(map(str, data))  # for the messages below
+    hand = HandModel.project_right() if urdf is None else HandModel.from_urdf_file(str(urdf), with_collision=True)
     cpn, cpn_record = _load_cpn(cpn_from, hand, ds.links) if cpn_from is not None else (None, None)
     console.print("validation sets: fresh near-boundary and uniform samples")
     u = str(urdf) if urdf else None
@@ -727,7 +748,7 @@ def train_train(data: Path = typer.Option(Path("datasets/collision/train.npz"), 
     cfg = TrainConfig(hidden=hidden, layers=layers, cpn_epochs=cpn_epochs, cpn_pair_epochs=cpn_pair_epochs,
                       ccn_epochs=ccn_epochs, ccn_lr=ccn_lr, seed=seed, threads=threads,
                       ccn_hidden=ccn_hidden, distance_weight=distance_weight, ccn_cpn_inputs=ccn_cpn_inputs or None,
-                      ccn_penalty=ccn_penalty, ccn_margin_logit=ccn_margin)
+                      ccn_penalty=ccn_penalty, ccn_margin_logit=ccn_margin, workers=workers)
     if beta:
         cfg.grid = tuple((1.0, float(b)) for b in beta)
     target = out or DEFAULT_WEIGHTS

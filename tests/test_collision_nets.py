@@ -36,6 +36,26 @@ def test_labels_agree_with_the_exact_check_and_the_mix_is_balanced(tmp_path):
     assert np.array_equal(group_dist <= 1e-9, glab.any(axis=2))
 
 
+def test_datasets_join_into_one_training_set_and_refuse_another_hand():
+    a = generate(60, 60, 0, seed=31, workers=1, with_distance=True)
+    b = generate(40, 0, 40, seed=32, workers=1, with_distance=True)
+    ab = Dataset.join([a, b])
+    assert len(ab.q) == 200 and np.array_equal(ab.q[60 + 60:], b.q) and np.array_equal(ab.labels[:120], a.labels)
+    assert np.array_equal(ab.kind, np.concatenate([a.kind, b.kind]))
+    assert ab.group_labels.shape == (200, *a.group_labels.shape[1:]) and ab.group_distance.shape == (200, a.group_distance.shape[1])
+    assert [s["seed"] for s in ab.sources] == [31, 32] and [s["samples"] for s in ab.sources] == [120, 80]
+    assert ab.sources[1]["digest"] == b.digest() and ab.digest() not in (a.digest(), b.digest())
+    assert Dataset.join([a]) is a
+    # A part without distances: the joined set has none (the CPN's distance term then refuses it).
+    no_dist = generate(30, 0, 0, seed=33, workers=1)
+    assert Dataset.join([a, no_dist]).group_distance is None
+    other = Dataset(b.q, b.labels[:, :-1], b.kind, b.distance, b.links[:-1], b.seed)
+    with pytest.raises(ValueError, match="another hand model"):
+        Dataset.join([a, other])
+    with pytest.raises(ValueError, match="no datasets"):
+        Dataset.join([])
+
+
 def test_pair_groups_cover_every_pair_and_depend_only_on_their_joints():
     links = hand_links(HAND)
     groups, slots = pair_groups(HAND, links)
@@ -266,6 +286,39 @@ def test_tiny_training_learns_something_measurable(tmp_path):
     assert torch.equal(cpn_from_payload(torch.load(out, weights_only=True)).chain[3, 2], torch.tensor(1.0))
 
 
+def test_training_on_two_processes_gives_the_same_weights_as_on_one(tmp_path):
+    """The CPN's groups and the CCN's grid points are trained side by side (``workers``); each job
+    seeds itself, so the file does not depend on the number of processes."""
+    import torch
+
+    train = generate(600, 1200, 400, seed=21, workers=2, with_distance=True)
+    val = {"boundary": generate(0, 200, 0, seed=22, workers=1), "uniform": generate(200, 0, 0, seed=23, workers=1)}
+    weights = {}
+    for workers in (1, 2):
+        cfg = TrainConfig(hidden=16, layers=2, cpn_epochs=2, cpn_pair_epochs=3, ccn_epochs=2, batch=256,
+                          grid=((1.0, 0.003), (1.0, 0.01)), ccn_hidden=16, workers=workers)
+        out = tmp_path / f"w{workers}.pt"
+        manifest = train_all(train, val, HAND, cfg, out, show=False, log=lambda *a: None)
+        weights[workers] = (torch.load(out, weights_only=True), manifest)
+    (one, m1), (two, m2) = weights[1], weights[2]
+    for net in ("cpn", "ccn"):
+        assert one[net].keys() == two[net].keys()
+        for k in one[net]:
+            assert torch.equal(one[net][k], two[net][k]), (net, k)
+    assert [g["beta"] for g in m1["ccn_grid"]] == [g["beta"] for g in m2["ccn_grid"]] == [0.003, 0.01]
+    assert m1["ccn_grid"] == m2["ccn_grid"] and m1["metrics"] == m2["metrics"]
+    # The CPN trained: its groups moved from their initial weights (not skipped by a worker).
+    assert m1["cpn"]["loss_first_last"][1] < m1["cpn"]["loss_first_last"][0]
+
+
+def test_workers_must_be_positive():
+    from collect.train.collision_train import cpu_workers
+
+    assert cpu_workers(None) >= 1 and cpu_workers(3) == 3
+    with pytest.raises(ValueError, match="workers"):
+        cpu_workers(0)
+
+
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped weights in this checkout")
 def test_shipped_weights_load_and_meet_a_loose_floor():
     import json
@@ -356,6 +409,15 @@ def test_train_cli_refuses_old_data_and_a_bad_cpn_file_in_one_line(tmp_path):
     r = run_cli("train-collision", "train", "--data", no_dist, "--out", tmp_path / "w.pt")
     assert r.returncode == 2 and "generate --distance" in r.stderr and "--distance-weight 0" in r.stderr
     assert "Traceback" not in r.stderr
+    # Several files: each is checked on its own, and the message names the one at fault.
+    r = run_cli("train-collision", "train", "--data", no_dist, "--data", tmp_path / "missing.npz", "--out", tmp_path / "w.pt",
+                "--distance-weight", "0")
+    assert r.returncode == 2 and "missing.npz: no training data" in r.stderr and "Traceback" not in r.stderr
+    r = run_cli("train-collision", "train", "--data", no_dist, "--data", bogus, "--out", tmp_path / "w.pt",
+                "--distance-weight", "0")
+    assert r.returncode == 2 and "bogus.pt: not a collision dataset" in r.stderr and "Traceback" not in r.stderr
+    r = run_cli("train-collision", "train", "--data", no_dist, "--out", tmp_path / "w.pt", "--workers", "0")
+    assert r.returncode == 2 and "--workers must be >= 1" in r.stderr
     assert not (tmp_path / "w.pt").exists()
 
 

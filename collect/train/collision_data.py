@@ -173,6 +173,7 @@ class Dataset:
     link_distance: np.ndarray | None = None  # (N, links) or None when generated without distances
     group_labels: np.ndarray | None = None  # (N, groups, slots): the CPN's targets (structure.pair_groups)
     group_distance: np.ndarray | None = None  # (N, groups) with distances: each group's smallest signed distance (m)
+    sources: list | None = None  # a joined set's parts (Dataset.join); not saved
 
     @property
     def any(self) -> np.ndarray:
@@ -198,6 +199,36 @@ class Dataset:
 
     def digest(self) -> str:
         return hashlib.sha256(self.q.tobytes() + self.labels.tobytes()).hexdigest()[:16]
+
+    @classmethod
+    def join(cls, parts: list["Dataset"]) -> "Dataset":
+        """One training set from several files (say, the default set and more made with another
+        seed). They must label the same links; per-group labels and distances are kept only when
+        every part has them. ``seed``: the first part's; ``sources``: each part's seed, size, digest."""
+        if not parts:
+            raise ValueError("no datasets to join")
+        if len(parts) == 1:
+            return parts[0]
+        for k, p in enumerate(parts[1:], 1):
+            if p.links != parts[0].links:
+                raise ValueError(f"part {k + 1} labels other links than part 1 ({len(p.links)} vs "
+                                 f"{len(parts[0].links)}): made for another hand model")
+            if p.group_labels is not None and parts[0].group_labels is not None \
+                    and p.group_labels.shape[1:] != parts[0].group_labels.shape[1:]:
+                raise ValueError(f"part {k + 1}'s group labels {p.group_labels.shape[1:]} differ from part 1's "
+                                 f"{parts[0].group_labels.shape[1:]}")
+
+        def cat(name):
+            arrays = [getattr(p, name) for p in parts]
+            return None if any(a is None for a in arrays) else np.concatenate(arrays)
+
+        distance = np.concatenate([p.distance for p in parts]) if all(len(p.distance) == len(p.q) for p in parts) \
+            else np.zeros(0)
+        joined = cls(np.concatenate([p.q for p in parts]), np.concatenate([p.labels for p in parts]),
+                     np.concatenate([p.kind for p in parts]), distance, parts[0].links, parts[0].seed,
+                     cat("link_distance"), cat("group_labels"), cat("group_distance"))
+        joined.sources = [{"seed": p.seed, "samples": int(len(p.q)), "digest": p.digest()} for p in parts]
+        return joined
 
 
 def _sample_chunks(pool, sampler, n: int, seed0: int, sigmas, chunk: int, progress) -> np.ndarray:

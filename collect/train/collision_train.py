@@ -112,6 +112,9 @@ class TrainConfig:
     # torch's CPU threads. These matmuls are too small to split: on this 2-core VM a two-finger CPN
     # group took ~9 min of 60 epochs with 2 threads and ~3 min with 1 (each beside other work).
     threads: int = 1
+    # Processes that fit the CPN's groups side by side (None: one per core). The groups share no
+    # weights, so this changes only the wall time: 580000 samples, 2 cores: ~22 min -> ~12 min.
+    workers: int | None = None
     # Standardise each group's features (mean 0, std 1 over the training inputs) before its first
     # layer (GroupedMLP.fit_feature_scale); free at runtime (folded into the first layer).
     standardise_features: bool = True
@@ -213,27 +216,109 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         d_mm = torch.tensor(train.group_distance.astype(np.float32) * 1e3)
         near = (d_mm.abs() < cfg.distance_clip_mm).float()
         target = -d_mm / cfg.distance_scale_mm
-    first, last = 0.0, 0.0
+    jobs = []
     for g, grp in enumerate(groups):
-        sub = net.group(g)
         n_slots = len(grp.links)
-        yg = y[:, g:g + 1, :n_slots]
-
-        def batch_loss(idx, sub=sub, yg=yg, g=g, n_slots=n_slots):
-            z = sub(x[idx])[:, :, :n_slots]
-            loss = torch.nn.functional.binary_cross_entropy_with_logits(z, yg[idx])
-            if use_distance:
-                fit = torch.nn.functional.smooth_l1_loss(z.amax(dim=2)[:, 0], target[idx, g], reduction="none")
-                loss = loss + cfg.distance_weight * (fit * near[idx, g]).mean()
-            return loss
-
         epochs = cfg.cpn_pair_epochs if grp.branches > 1 and cfg.cpn_pair_epochs else cfg.cpn_epochs
-        losses = _fit(sub, len(x), batch_loss, epochs, cfg.cpn_lr, cfg.batch, f"CPN group {g + 1}/{len(groups)}", show)
+        jobs.append({"g": g, "sub": net.group(g), "y": y[:, g:g + 1, :n_slots].numpy(), "epochs": epochs,
+                     "target": target[:, g].numpy() if use_distance else None,
+                     "near": near[:, g].numpy() if use_distance else None,
+                     "desc": f"CPN group {g + 1}/{len(groups)}"})
+    # The longest first, so that the workers finish together.
+    jobs.sort(key=lambda j: -j["epochs"])
+    first, last = 0.0, 0.0
+    for g, state, losses in _map_jobs(_train_cpn_group, jobs, {"x": x.numpy()}, cfg, show, "CPN groups"):
+        sub = net.group(g)
+        sub.load_state_dict(state)
         net.set_group(g, sub)
         first, last = first + losses[0] / len(groups), last + losses[-1] / len(groups)
-        log(f"CPN group {g + 1}/{len(groups)} (joints {list(grp.joints)}): loss {losses[0]:.4f} -> {losses[-1]:.4f} "
-            f"over {epochs} epochs")
+        log(f"CPN group {g + 1}/{len(groups)} (joints {list(groups[g].joints)}): loss {losses[0]:.4f} -> "
+            f"{losses[-1]:.4f} over {len(losses)} epochs")
     return net, [first, last]
+
+
+def cpu_workers(requested: int | None) -> int:
+    """``requested`` processes, or one per core this process may use (None)."""
+    import os
+
+    if requested is not None:
+        if requested < 1:
+            raise ValueError(f"workers must be >= 1, got {requested}")
+        return requested
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+_WORKER: dict = {}  # a training worker's shared inputs (set once per process by _init_worker)
+
+
+def _init_worker(shared: dict, cfg: TrainConfig) -> None:
+    import torch
+
+    torch.set_num_threads(cfg.threads)
+    _WORKER.update({k: torch.from_numpy(v) for k, v in shared.items()}, cfg=cfg)
+
+
+def _map_jobs(fn, jobs: list[dict], shared: dict, cfg: TrainConfig, show: bool, what: str):
+    """``fn(job)`` for each job, on ``cfg.workers`` processes (in this one when 1), yielding results
+    as they finish; ``shared``: numpy arrays every job reads (sent once per process, as tensors in
+    ``_WORKER``). Each job seeds its own generator, so the result does not depend on how many
+    workers there are or in which order they finish (checked by a test)."""
+    workers = min(cpu_workers(cfg.workers), len(jobs))
+    if workers <= 1:
+        _init_worker(shared, cfg)
+        try:
+            for job in jobs:
+                yield fn({**job, "show": show})
+        finally:
+            _WORKER.clear()
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    # spawn, not fork: a forked child of a process that has started torch's threads can deadlock.
+    bar = _progress(f"{what}: {len(jobs)} on {workers} processes", len(jobs), show)
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
+                             initargs=(shared, cfg)) as pool:
+        futures = [pool.submit(fn, {**job, "show": False}) for job in jobs]
+        try:
+            for fut in as_completed(futures):
+                if bar:
+                    bar.update(bar.task_ids[0], advance=1)
+                yield fut.result()
+        finally:
+            if bar:
+                bar.stop()
+
+
+def _train_cpn_group(job: dict):
+    """One CPN group's MLP fitted alone (a worker's job): (group, state_dict, losses)."""
+    import torch
+
+    cfg, x = _WORKER["cfg"], _WORKER["x"]
+    g, sub = job["g"], job["sub"]
+    yg = torch.from_numpy(job["y"])
+    target = None if job["target"] is None else torch.from_numpy(job["target"])
+    near = None if job["near"] is None else torch.from_numpy(job["near"])
+    n_slots = yg.shape[2]
+
+    def batch_loss(idx):
+        z = sub(x[idx])[:, :, :n_slots]
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(z, yg[idx])
+        if target is not None:
+            fit = torch.nn.functional.smooth_l1_loss(z.amax(dim=2)[:, 0], target[idx], reduction="none")
+            loss = loss + cfg.distance_weight * (fit * near[idx]).mean()
+        return loss
+
+    torch.manual_seed(cfg.seed * 1000 + g)  # the group's own shuffling, whatever process runs it
+    losses = _fit(sub, len(x), batch_loss, job["epochs"], cfg.cpn_lr, cfg.batch, job["desc"], job["show"])
+    return g, sub.state_dict(), losses
+
+
+def _train_ccn_point(job: dict):
+    """One point of the CCN grid (a worker's job): (index, CCN, losses)."""
+    ccn, losses = train_ccn(job["train"], job["cpn"], _WORKER["cfg"], job["norm"], job["groups"], job["alpha"],
+                            job["beta"], job["show"])
+    return job["i"], ccn, losses
 
 
 CCN_PENALTIES = ("softplus", "hinge")  # ccn_penalty's forms (TrainConfig.ccn_penalty, --ccn-penalty)
@@ -400,9 +485,13 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         keep = np.sort(np.random.default_rng(cfg.seed).choice(keep, cfg.ccn_samples, replace=False))
     colliding_train = Dataset(train.q[keep], train.labels[keep], train.kind[keep],
                               train.distance[keep] if len(train.distance) else train.distance, train.links, train.seed)
+    # The grid's points are independent (each seeds its own generator): trained side by side.
+    jobs = [{"i": i, "alpha": a, "beta": b, "train": colliding_train, "cpn": cpn, "norm": norm, "groups": groups}
+            for i, (a, b) in enumerate(cfg.grid)]
+    done = dict((i, (ccn, losses)) for i, ccn, losses in _map_jobs(_train_ccn_point, jobs, {}, cfg, show, "CCN grid"))
     grid, trained = [], []
-    for alpha, beta in cfg.grid:
-        ccn, losses = train_ccn(colliding_train, cpn, cfg, norm, groups, alpha, beta, show)
+    for i, (alpha, beta) in enumerate(cfg.grid):
+        ccn, losses = done[i]
         nets = CollisionNets(_payload(cpn, ccn, meta))
         ev = evaluate(nets, hand, val, cpn=False)["ccn"]
         grid.append({"alpha": alpha, "beta": beta, **ev, "final_loss": losses[-1]})
@@ -417,7 +506,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
     metrics = evaluate(nets, hand, val)
     manifest = {
         "model_hash": model_hash(hand), "data_seed": train.seed, "train_samples": int(len(train.q)),
-        "train_digest": train.digest(), "cpn": cpn_record,
+        "train_digest": train.digest(), **({"train_sources": train.sources} if train.sources else {}), "cpn": cpn_record,
         "ccn_grid": grid, "chosen": {"alpha": alpha, "beta": beta}, "metrics": metrics,
         "train_config": {k: getattr(cfg, k) for k in ("hidden", "ccn_hidden", "layers", "cpn_epochs", "cpn_pair_epochs",
                                                       "cpn_lr", "ccn_epochs", "batch",
