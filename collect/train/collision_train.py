@@ -105,15 +105,21 @@ class TrainConfig:
     # as its logits near the boundary are a distance: retarget benchmark, 8 CCN epochs, 3.57x ->
     # 3.09x the optimal projection, first step free 97.5% -> 98.8%, what the runtime sends 1.29x
     # -> 1.12x. Joint poses (pinocchio FK) as extra features did not help (thumb-index group: 294
-    # -> 291 errors; index-middle: worse).
+    # -> 291 errors; index-middle: worse). What did help is data: the thumb-index group alone,
+    # same recipe, on 290000 / 580000 / 1480000 samples: 399 / 324 / 256 errors on those 20000
+    # hands (-16 to -19% per doubling). The shipped CPN, on 2380000 (the README's recipe): balanced
+    # accuracy 0.9546 -> 0.9651 on them, 0.952 -> 0.967 on the retarget benchmark's 3000, and its
+    # CCN 1.67x -> 1.63x the optimal projection. At that rate 0.98 would need ~10M samples.
     distance_weight: float = 0.3
     distance_scale_mm: float = 0.5
     distance_clip_mm: float = 5.0
     # torch's CPU threads. These matmuls are too small to split: on this 2-core VM a two-finger CPN
     # group took ~9 min of 60 epochs with 2 threads and ~3 min with 1 (each beside other work).
     threads: int = 1
-    # Processes that fit the CPN's groups side by side (None: one per core). The groups share no
-    # weights, so this changes only the wall time: 580000 samples, 2 cores: ~22 min -> ~12 min.
+    # Processes that fit the CPN's groups, and the CCN grid's points, side by side (None: one per
+    # core). The jobs share nothing and seed themselves, so this changes only the wall time: the
+    # shipped CPN (2380000 samples, this 2-core VM) took 40 min on 2 processes, each two-finger
+    # group ~10.5 min, so ~75 min on one; the CCN grid's two points ran at once.
     workers: int | None = None
     # Standardise each group's features (mean 0, std 1 over the training inputs) before its first
     # layer (GroupedMLP.fit_feature_scale); free at runtime (folded into the first layer).
@@ -336,7 +342,7 @@ def ccn_penalty(z, cfg: TrainConfig):
     level set. Softplus never stops pushing, and its outputs settle wherever its tail and the MSE
     balance: on the retarget benchmark the hinge (margin 1.6, with the CCN's CPN inputs) moved
     1.72x the optimal projection where softplus (margin 1) moved 2.12x, as often collision-free
-    (numbers in TrainConfig; with 300000 CCN samples, shipped, 1.67x)."""
+    (numbers in TrainConfig; with 300000 CCN samples, 1.67x; on the CPN trained on 2.38M samples, shipped, 1.63x)."""
     import torch
 
     z = z + cfg.ccn_margin_logit
