@@ -292,6 +292,8 @@ def _map_jobs(fn, jobs: list[dict], shared: dict, cfg: TrainConfig, show: bool, 
                     bar.update(bar.task_ids[0], advance=1)
                 yield fut.result()
         finally:
+            for fut in futures:  # on a failure, the jobs not yet started are not started
+                fut.cancel()
             if bar:
                 bar.stop()
 
