@@ -682,7 +682,7 @@ def train_train(data: list[Path] = typer.Option(
                     help="The CCN also reads its groups' CPN logits, clipped to +- this (0: q alone)."),
                 ccn_penalty: str = typer.Option("hinge", "--ccn-penalty",
                                                 help="The CCN's CPN penalty: hinge or softplus (of the logit + margin)."),
-                ccn_margin: float = typer.Option(1.6, "--ccn-margin", help="Logits added to the CPN's before the penalty."),
+                ccn_margin: float = typer.Option(1.2, "--ccn-margin", help="Logits added to the CPN's before the penalty."),
                 seed: int = typer.Option(0, "--seed"),
                 threads: int = typer.Option(1, "--threads", help="torch's CPU threads (these small matmuls run slower on 2)."),
                 workers: Optional[int] = typer.Option(
