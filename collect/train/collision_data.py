@@ -243,6 +243,15 @@ def _sample_chunks(pool, sampler, n: int, seed0: int, sigmas, chunk: int, progre
     return np.concatenate(parts) if parts else np.zeros((0, 16))
 
 
+def cpu_workers(requested: int | None) -> int:
+    """``requested`` processes, or one per core this process may use (None)."""
+    if requested is not None:
+        if requested < 1:
+            raise ValueError(f"workers must be >= 1, got {requested}")
+        return requested
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 KINDS = {"uniform": 0, "boundary": 1, "glove": 2, "group_boundary": 3}
 
 
@@ -255,7 +264,7 @@ def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_
     samples evenly over several jitters (the training recipe mixes 0.02, 0.05 and 0.1)."""
     from collect.robots.leap import HandModel
 
-    workers = workers or max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count())
+    workers = cpu_workers(workers or None)
     hand = HandModel.project_right() if urdf_path is None else HandModel.from_urdf_file(urdf_path, with_collision=True)
     links = hand_links(hand)
     rng = np.random.default_rng(seed)

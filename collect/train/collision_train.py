@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from collect.train.collision_data import KINDS, Dataset
+from collect.train.collision_data import KINDS, Dataset, cpu_workers
 from collect.teleop.collision.nets import CollisionNets, Normaliser
 from collect.teleop.collision.structure import chain_angles, groups_to_meta, pair_groups
 from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector  # noqa: F401  (DEFAULT_WEIGHTS: re-exported for the CLI)
@@ -243,17 +243,6 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         log(f"CPN group {g + 1}/{len(groups)} (joints {list(groups[g].joints)}): loss {losses[0]:.4f} -> "
             f"{losses[-1]:.4f} over {len(losses)} epochs")
     return net, [first, last]
-
-
-def cpu_workers(requested: int | None) -> int:
-    """``requested`` processes, or one per core this process may use (None)."""
-    import os
-
-    if requested is not None:
-        if requested < 1:
-            raise ValueError(f"workers must be >= 1, got {requested}")
-        return requested
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 _WORKER: dict = {}  # a training worker's shared inputs (set once per process by _init_worker)
