@@ -36,6 +36,25 @@ def test_labels_agree_with_the_exact_check_and_the_mix_is_balanced(tmp_path):
     assert np.array_equal(group_dist <= 1e-9, glab.any(axis=2))
 
 
+def test_a_smaller_jitter_puts_boundary_samples_closer_to_contact(tmp_path):
+    from conftest import run_cli
+
+    close = generate(0, 300, 0, seed=41, workers=1, with_distance=True, boundary_sigma=0.005)
+    wide = generate(0, 300, 0, seed=41, workers=1, with_distance=True, boundary_sigma=0.1)
+    near_close, near_wide = (np.median(np.abs(d.distance)) for d in (close, wide))
+    assert near_close < 0.5 * near_wide  # metres; the same bisected points, jittered less
+    assert 0.2 < close.any.mean() < 0.8  # still on both sides of the boundary
+    out = tmp_path / "j.npz"
+    r = run_cli("train-collision", "generate", "--out", out, "--uniform", 0, "--boundary", 60, "--glove", 0,
+                "--group-boundary", 0, "--seed", 41, "--jitter", 0.005, "--no-distance")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert np.array_equal(Dataset.load(out).q, close.q[:60])  # the same chunk seeds and jitter
+    for bad in ("0", "-0.01"):
+        r = run_cli("train-collision", "generate", "--out", tmp_path / "k.npz", "--jitter", bad)
+        assert r.returncode != 0 and "--jitter must be > 0" in r.stdout + r.stderr
+        assert not (tmp_path / "k.npz").exists()
+
+
 def test_datasets_join_into_one_training_set_and_refuse_another_hand():
     a = generate(60, 60, 0, seed=31, workers=1, with_distance=True)
     b = generate(40, 0, 40, seed=32, workers=1, with_distance=True)
