@@ -79,7 +79,8 @@ class TrainConfig:
     ccn_penalty: str = "hinge"
     ccn_margin_logit: float = 1.2  # logits; with the distance term, 1.2 * distance_scale_mm = 0.6 mm
     # On the CPN trained on 2.38M samples (300000 CCN samples, beta 0.01): margin 1.6 1.63x, 99.69% /
-    # 99.53% free, validation first step 98.20%; 1.2 1.58x, 99.74% / 99.69%, validation 98.07% (shipped).
+    # 99.53% free, validation first step 98.20%; 1.2 1.58x, 99.74% / 99.69%, validation 98.07%. On the
+    # CPN trained on 3.28M (the README's recipe), margin 1.2: 1.53x, 99.63% / 99.32%, validation 97.77% (shipped).
     ccn_steps: int = 3  # runtime: CCN re-applied while the CPN still predicts a collision
     # Each group's correction is scaled by sigmoid(its CPN logit + offset): a group far inside free
     # space moves nothing, one near its boundary (where the CPN is least sure) still moves. Measured
@@ -335,7 +336,7 @@ def ccn_penalty(z, cfg: TrainConfig):
     level set. Softplus never stops pushing, and its outputs settle wherever its tail and the MSE
     balance: on the retarget benchmark the hinge (margin 1.6, with the CCN's CPN inputs) moved
     1.72x the optimal projection where softplus (margin 1) moved 2.12x, as often collision-free
-    (numbers in TrainConfig; with 300000 CCN samples, 1.67x; on the CPN trained on 2.38M samples 1.63x at margin 1.6, 1.58x at 1.2 (shipped))."""
+    (numbers in TrainConfig; with 300000 CCN samples, 1.67x; on the CPN trained on 2.38M samples 1.63x at margin 1.6, 1.58x at 1.2; on 3.28M 1.53x at 1.2 (shipped))."""
     import torch
 
     z = z + cfg.ccn_margin_logit
