@@ -595,11 +595,8 @@ train_app = typer.Typer(no_args_is_help=True, help="Self-collision networks (CPN
 app.add_typer(train_app, name="train-collision")
 
 
-DEFAULT_JITTERS = (0.02, 0.05, 0.1)
-
-
 def _generate(out: Path, uniform: int, boundary: int, glove: int, seed: int, urdf: Optional[Path], distance: bool,
-              group_boundary: int = 0, jitters=DEFAULT_JITTERS):
+              group_boundary: int, jitters: tuple[float, ...]):
     from rich.progress import Progress
 
     from collect.train.collision_data import generate
@@ -609,7 +606,7 @@ def _generate(out: Path, uniform: int, boundary: int, glove: int, seed: int, urd
         bar = progress.add_task(f"exact labels ({uniform} uniform, {boundary} boundary, {glove} glove, "
                                 f"{group_boundary} group boundary)", total=total)
         ds = generate(uniform, boundary, glove, seed=seed, urdf_path=str(urdf) if urdf else None,
-                      with_distance=distance, boundary_sigma=tuple(jitters), n_group_boundary=group_boundary,
+                      with_distance=distance, boundary_sigma=jitters, n_group_boundary=group_boundary,
                       progress=lambda n: progress.advance(bar, n))
     out.parent.mkdir(parents=True, exist_ok=True)
     ds.save(out)
@@ -631,7 +628,7 @@ def train_generate(out: Path = typer.Option(Path("datasets/collision/train.npz")
                    jitter: Optional[list[float]] = typer.Option(
                        None, "--jitter",
                        help="The jitter (rad, normal) around boundary points; repeat to split the boundary samples "
-                            "over several (default: 0.02, 0.05 and 0.1). Small ones put the samples closer to "
+                            "over several (default: the recipe's 0.02, 0.05 and 0.1). Small ones put the samples closer to "
                             "contact, where the CPN errs most."),
                    urdf: Optional[Path] = typer.Option(None, "--urdf", help="Another hand URDF (default: the project's LEAP)."),
                    distance: bool = typer.Option(
@@ -640,7 +637,9 @@ def train_generate(out: Path = typer.Option(Path("datasets/collision/train.npz")
                             "the default 580k samples on 2 cores).")):
     """Exact self-collision labels (pinocchio + coal) for uniform, near-boundary, glove-like and
     per-group near-boundary hands."""
-    jitters = tuple(jitter) if jitter else DEFAULT_JITTERS
+    from collect.train.collision_data import RECIPE_JITTERS
+
+    jitters = tuple(jitter) if jitter else RECIPE_JITTERS
     if any(not (j > 0) for j in jitters):
         fail(f"--jitter must be > 0 rad, got {', '.join(map(str, jitters))}")
     _generate(out, uniform, boundary, glove, seed, urdf, distance, group_boundary, jitters)

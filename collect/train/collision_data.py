@@ -252,6 +252,9 @@ def cpu_workers(requested: int | None) -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+# The jitters (rad) of the training recipe's boundary samples (`train-collision generate`'s default).
+RECIPE_JITTERS = (0.02, 0.05, 0.1)
+
 KINDS = {"uniform": 0, "boundary": 1, "glove": 2, "group_boundary": 3}
 
 
@@ -261,7 +264,7 @@ def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_
     """Exact labels for a mix of sample kinds, on ``workers`` processes (default: all cores).
 
     ``boundary_sigma``: the jitter (rad) around boundary points; a tuple splits the boundary
-    samples evenly over several jitters (the training recipe mixes 0.02, 0.05 and 0.1)."""
+    samples evenly over several jitters (the training recipe's: RECIPE_JITTERS)."""
     from collect.robots.leap import HandModel
 
     workers = cpu_workers(workers or None)

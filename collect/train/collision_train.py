@@ -108,11 +108,15 @@ class TrainConfig:
     # as its logits near the boundary are a distance: retarget benchmark, 8 CCN epochs, 3.57x ->
     # 3.09x the optimal projection, first step free 97.5% -> 98.8%, what the runtime sends 1.29x
     # -> 1.12x. Joint poses (pinocchio FK) as extra features did not help (thumb-index group: 294
-    # -> 291 errors; index-middle: worse). What did help is data: the thumb-index group alone,
+    # -> 291 errors; index-middle: worse); on the distance-trained recipe, each link's pose in the
+    # palm frame beside the sin/cos features: 324 -> 269 errors at 580000 samples, 256 -> 242 at
+    # 1480000 (the gain is mostly what more data also gives; not used). What did help is data: the thumb-index group alone,
     # same recipe, on 290000 / 580000 / 1480000 samples: 399 / 324 / 256 errors on those 20000
-    # hands (-16 to -19% per doubling). The shipped CPN, on 2380000 (the README's recipe): balanced
-    # accuracy 0.9546 -> 0.9651 on them, 0.952 -> 0.967 on the retarget benchmark's 3000, and its
-    # CCN 1.67x -> 1.63x the optimal projection. At that rate 0.98 would need ~10M samples.
+    # hands (-16 to -19% per doubling). On 2380000: balanced accuracy 0.9546 -> 0.9651 on them,
+    # 0.952 -> 0.967 on the retarget benchmark's 3000, its CCN 1.67x -> 1.63x the optimal
+    # projection; the shipped CPN, on 3280000 (the README's recipe): 0.9681 on them. Samples
+    # jittered closer to contact are worth no more than others (thumb-index, 580000 + 900000 at
+    # --jitter 0.005/0.01/0.02: 265 errors). At that rate 0.98 would need ~25M samples.
     distance_weight: float = 0.3
     distance_scale_mm: float = 0.5
     distance_clip_mm: float = 5.0
@@ -120,9 +124,9 @@ class TrainConfig:
     # group took ~9 min of 60 epochs with 2 threads and ~3 min with 1 (each beside other work).
     threads: int = 1
     # Processes that fit the CPN's groups, and the CCN grid's points, side by side (None: one per
-    # core). The jobs share nothing and seed themselves, so this changes only the wall time: the
-    # shipped CPN (2380000 samples, this 2-core VM) took 40 min on 2 processes, each two-finger
-    # group ~10.5 min, so ~75 min on one; the CCN grid's two points ran at once.
+    # core). The jobs share nothing and seed themselves, so this changes only the wall time: on
+    # this 2-core VM the CPN on 2380000 samples took 40 min on 2 processes (each two-finger group
+    # ~10.5 min, so ~75 min on one); the shipped file (3280000) 71 min on 2, CPN and CCN grid.
     workers: int | None = None
     # Standardise each group's features (mean 0, std 1 over the training inputs) before its first
     # layer (GroupedMLP.fit_feature_scale); free at runtime (folded into the first layer).
