@@ -683,6 +683,10 @@ def train_train(data: list[Path] = typer.Option(
                 hidden: int = typer.Option(128, "--hidden", help="Hidden width of each pair group's MLP."),
                 ccn_hidden: int = typer.Option(64, "--ccn-hidden", help="The CCN's width."),
                 layers: int = typer.Option(3, "--layers"),
+                cpn_members: int = typer.Option(
+                    1, "--cpn-members",
+                    help="MLPs per two-finger CPN group, trained apart, logits averaged (2: ~15% fewer errors "
+                         "measured on one group, twice those groups' training time)."),
                 distance_weight: float = typer.Option(
                     0.3, "--distance-weight",
                     help="Also fit each group's logit to its signed distance near the boundary (needs generate "
@@ -698,8 +702,9 @@ def train_train(data: list[Path] = typer.Option(
                 workers: Optional[int] = typer.Option(
                     None, "--workers", help="Processes that train the CPN's groups and the CCN grid's points side "
                                             "by side (default: one per core; the weights are the same)."),
-                cpn_from: Optional[Path] = typer.Option(None, "--cpn-from",
-                                                        help="Keep the CPN of this weights file; train the CCN only.")):
+                cpn_from: Optional[Path] = typer.Option(
+                    None, "--cpn-from", help="Keep the CPN of this weights file; train the CCN only (with "
+                                             "--cpn-members: train the further members only).")):
     """Train the CPN (BCE) and the CCN (alpha * MSE + beta * CPN, grid over alpha/beta); write the
     weights and their manifest (model hash, data seed, metrics)."""
     from collect.robots.leap import HandModel
@@ -714,6 +719,8 @@ def train_train(data: list[Path] = typer.Option(
         fail(f"--threads must be >= 1, got {threads}")
     if workers is not None and workers < 1:
         fail(f"--workers must be >= 1, got {workers}")
+    if cpn_members < 1:
+        fail(f"--cpn-members must be >= 1, got {cpn_members}")
     if not (ccn_cpn_inputs >= 0):
         fail(f"--ccn-cpn-inputs must be >= 0, got {ccn_cpn_inputs}")
     if ccn_penalty not in CCN_PENALTIES:
@@ -732,10 +739,10 @@ def train_train(data: list[Path] = typer.Option(
             part = Dataset.load(path)
         except Exception as exc:
             fail(f"{path}: not a collision dataset ({type(exc).__name__}: {exc})")
-        if part.group_labels is None and cpn_from is None:
+        if part.group_labels is None and (cpn_from is None or cpn_members > 1):
             fail(f"{path}: no per-group labels (made by an older generator); run: collect train-collision generate "
                  f"--out {path}")
-        if distance_weight > 0 and part.group_distance is None and cpn_from is None:
+        if distance_weight > 0 and part.group_distance is None and (cpn_from is None or cpn_members > 1):
             fail(f"{path}: no per-group distances for the CPN's distance term; run: collect train-collision generate "
                  f"--distance --out {path} (or train with --distance-weight 0)")
         parts.append(part)
@@ -755,7 +762,7 @@ def train_train(data: list[Path] = typer.Option(
     val = {"boundary": generate(0, 4000, 0, seed=seed + 101, urdf_path=u),
            "uniform": generate(4000, 0, 0, seed=seed + 102, urdf_path=u),
            "glove": generate(0, 0, 4000, seed=seed + 103, urdf_path=u)}
-    cfg = TrainConfig(hidden=hidden, layers=layers, cpn_epochs=cpn_epochs, cpn_pair_epochs=cpn_pair_epochs,
+    cfg = TrainConfig(hidden=hidden, layers=layers, cpn_members=cpn_members, cpn_epochs=cpn_epochs, cpn_pair_epochs=cpn_pair_epochs,
                       ccn_epochs=ccn_epochs, ccn_lr=ccn_lr, seed=seed, threads=threads,
                       ccn_hidden=ccn_hidden, distance_weight=distance_weight, ccn_cpn_inputs=ccn_cpn_inputs or None,
                       ccn_penalty=ccn_penalty, ccn_margin_logit=ccn_margin, workers=workers)

@@ -157,6 +157,103 @@ def test_numpy_runtime_matches_the_torch_nets(with_chain, standardised, cpn_inpu
     assert np.allclose(nets.group_logits(q[4]), z[4].numpy(), atol=1e-4)
 
 
+def test_an_ensemble_cpn_averages_its_members_in_torch_and_numpy():
+    """Two MLPs for each two-finger group (``ensemble_members``): the CPN's logits for such a group
+    are its members' mean, the numpy runtime gives the same, the file round-trips, and a file
+    written before ensembles (no ``member_of``) still loads as one MLP per group."""
+    import torch
+
+    from collect.train.collision_train import _payload
+    from collect.train.grouped_mlp import build_ccn, build_cpn, cpn_from_payload, ensemble_members
+
+    links = hand_links(HAND)
+    groups, _ = pair_groups(HAND, links)
+    member_of = ensemble_members(groups, 2)
+    assert member_of == list(range(10)) + [4, 5, 6, 7, 8, 9]  # the two-finger groups get a second member
+    assert ensemble_members(groups, 1) == list(range(10))
+    with pytest.raises(ValueError, match="members"):
+        ensemble_members(groups, 0)
+    torch.manual_seed(3)
+    cpn = build_cpn(groups, 16, 2, HAND.lower, HAND.upper, member_of=member_of)
+    norm = Normaliser(HAND.lower, HAND.upper)
+    q = np.random.default_rng(5).uniform(HAND.lower, HAND.upper, (12, 16))
+    u = torch.tensor(norm.to_unit(q.astype(np.float32)))
+    cpn.fit_feature_scale(u)
+    with torch.no_grad():
+        z = cpn(u)
+        alone = [cpn.group(k)(u)[:, 0] for k in range(len(member_of))]
+    assert z.shape == (12, 10, 8)
+    for g in range(10):
+        members = [k for k, m in enumerate(member_of) if m == g]
+        assert torch.allclose(z[:, g], sum(alone[k] for k in members) / len(members), atol=1e-6)
+        if len(members) == 2:  # initialised apart: an average of two different nets
+            assert not torch.allclose(alone[members[0]], alone[members[1]])
+    ccn = build_ccn(groups, 16, 2, HAND.lower, HAND.upper)
+    meta = {"links": links, "lower": list(map(float, HAND.lower)), "upper": list(map(float, HAND.upper)),
+            "ccn_steps": 1, "groups": groups_to_meta(groups), "hidden": 16, "layers": 2}
+    payload = _payload(cpn, ccn, meta)
+    nets = CollisionNets(payload)
+    for i in range(len(q)):
+        assert np.allclose(nets.group_logits(q[i]), z[i].numpy(), atol=1e-4)
+    with torch.no_grad():
+        assert torch.allclose(cpn_from_payload(payload)(u), z, atol=1e-6)
+    single = build_cpn(groups, 16, 2, HAND.lower, HAND.upper)
+    old = _payload(single, ccn, meta)
+    del old["cpn"]["member_of"], old["ccn"]["member_of"]  # as written before ensembles
+    with torch.no_grad():
+        assert torch.allclose(cpn_from_payload(old)(u), single(u))
+    assert np.allclose(CollisionNets(old).group_logits(q[0]), single(u[:1])[0].detach().numpy(), atol=1e-4)
+    from collect.train.grouped_mlp import GroupedMLP
+
+    gather, n_out = [g.joints for g in groups], [len(g.links) for g in groups]
+    with pytest.raises(ValueError, match="member_of"):  # not one entry per MLP
+        GroupedMLP(gather, n_out, 16, 2, HAND.lower, HAND.upper, -30.0, member_of=[0, 1, 2])
+    with pytest.raises(ValueError, match="member_of"):  # group 1 has no MLP
+        GroupedMLP(gather[:3], n_out[:3], 16, 2, HAND.lower, HAND.upper, -30.0, member_of=[0, 2, 2])
+    with pytest.raises(ValueError, match="other joints"):  # a "member" of group 5 that reads group 0's joints
+        GroupedMLP(gather + [gather[0]], n_out + [n_out[0]], 16, 2, HAND.lower, HAND.upper, -30.0,
+                   member_of=list(range(10)) + [5])
+
+
+def test_ensemble_members_are_trained_apart_and_the_file_runs(tmp_path):
+    from collect.train.collision_train import train_cpn
+
+    train = generate(300, 600, 200, seed=51, workers=2, with_distance=True)
+    cfg = TrainConfig(hidden=16, layers=2, cpn_epochs=2, cpn_pair_epochs=3, batch=256, cpn_members=2, workers=1)
+    norm, groups = Normaliser(HAND.lower, HAND.upper), pair_groups(HAND, train.links)[0]
+    net, (first, last) = train_cpn(train, cfg, norm, groups, show=False, log=lambda *a: None)
+    assert net.member_of.tolist() == list(range(10)) + [4, 5, 6, 7, 8, 9] and last < first
+    for k, g in enumerate(net.member_of.tolist()[10:], 10):  # a member is not a copy of its group's first MLP
+        assert not np.allclose(net.weights[1][k].detach().numpy(), net.weights[1][g].detach().numpy())
+    val = {"boundary": generate(0, 200, 0, seed=52, workers=1), "uniform": generate(200, 0, 0, seed=53, workers=1)}
+    cfg.ccn_epochs, cfg.grid, cfg.ccn_hidden = 1, ((1.0, 0.01),), 16
+    manifest = train_all(train, val, HAND, cfg, tmp_path / "w.pt", show=False, log=lambda *a: None)
+    assert manifest["cpn"]["cpn_members"] == 2 and manifest["train_config"]["cpn_members"] == 2
+    nets = CollisionNets.load(tmp_path / "w.pt")
+    assert nets.cpn.gather.shape[0] == 16 and nets.group_logits(HAND.lower).shape == (10, 8)
+    assert np.all(np.isfinite(nets.correct(HAND.upper)))
+    # A trained one-member CPN extended (train --cpn-from F --cpn-members 2): its MLPs are kept bit
+    # for bit as the first members, and only the new ones are trained.
+    single, _ = train_cpn(train, TrainConfig(hidden=16, layers=2, cpn_epochs=2, cpn_pair_epochs=3, batch=256, workers=1),
+                          norm, groups, show=False, log=lambda *a: None)
+    manifest = train_all(train, val, HAND, cfg, tmp_path / "x.pt", show=False, log=lambda *a: None, cpn=single,
+                         cpn_record={"hidden": 16, "layers": 2, "from": "single"})
+    assert manifest["cpn"]["from"] == "single" and manifest["cpn"]["cpn_members"] == 2
+    first, last = manifest["cpn"]["members_added"]["loss_first_last"]
+    assert last < first
+    import torch
+
+    from collect.train.grouped_mlp import cpn_from_payload
+
+    extended = cpn_from_payload(torch.load(tmp_path / "x.pt", weights_only=True))
+    for k in range(10):
+        for mine, theirs in zip(list(extended.group(k).parameters()), list(single.group(k).parameters())):
+            assert torch.equal(mine, theirs)
+    assert not torch.equal(extended.weights[1][10], extended.weights[1][4])
+    with pytest.raises(ValueError, match="nothing to add"):  # already two members
+        train_cpn(train, cfg, norm, groups, show=False, log=lambda *a: None, keep=extended)
+
+
 def test_a_ccn_reading_cpn_logits_refuses_to_run_without_them():
     import torch
 
@@ -419,7 +516,7 @@ def test_train_cli_refuses_old_data_and_a_bad_cpn_file_in_one_line(tmp_path):
     for bad, why in ((["--beta", "0.01", "--beta", "-1"], "must be > 0"), (["--ccn-lr", "0"], "must be > 0"),
                      (["--threads", "0"], "must be >= 1"), (["--distance-weight", "-1"], "must be >= 0"),
                      (["--ccn-cpn-inputs", "-1"], "must be >= 0"), (["--ccn-penalty", "square"], "softplus or hinge"),
-                     (["--ccn-margin", "-1"], "must be >= 0")):
+                     (["--ccn-margin", "-1"], "must be >= 0"), (["--cpn-members", "0"], "must be >= 1")):
         r = run_cli("train-collision", "train", "--data", old, "--out", tmp_path / "w.pt", *bad)
         assert r.returncode == 2 and why in r.stderr and "Traceback" not in r.stderr
     # Labels without distances: the default recipe's distance term says what to run instead.

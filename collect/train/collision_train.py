@@ -21,6 +21,12 @@ from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector
 class TrainConfig:
     hidden: int = 128  # per group
     layers: int = 3
+    # MLPs per two-finger group, independently initialised and shuffled, their logits averaged
+    # (grouped_mlp.ensemble_members, where the measurements are): two give ~15% fewer errors in
+    # those groups, about what twice the data gives, for twice their training time and, at 128
+    # wide, twice the runtime's CPN call (47 -> 95 us); at 96 wide two cost what one 128 does and
+    # gave ~10% fewer errors (thumb-index, 580000 samples). The shipped file has 1 (128 wide).
+    cpn_members: int = 1
     ccn_hidden: int | None = 64  # the CCN's width (None: hidden); it runs on every predicted frame
     # Features: sin/cos of the chain angles (structure.chain_angles: a link's angle in its finger's
     # plane, the sum of the parallel flexion joints above it) instead of each joint's own angle.
@@ -197,17 +203,21 @@ def _fit_loop(net, n, batch_loss, epochs, lr, batch, desc, show) -> list[float]:
     return losses
 
 
-def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: bool = True, log=print, chain=None):
+def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: bool = True, log=print, chain=None,
+              keep=None):
     """BCE on each group's link labels (``Dataset.group_labels``). ``chain``: the
     ``structure.chain_angles`` of the hand, for the features (None: each joint's own angle).
 
     The groups share no weights and the loss is a sum over them, so each group's MLP is fitted on
     its own (``GroupedMLP.group``): ``cfg.cpn_epochs`` for a finger against the palm or itself,
     ``cfg.cpn_pair_epochs`` for two fingers, whose 8-joint boundaries hold most of the errors and
-    were still underfitted at 20 epochs (measured on the benchmark's near-boundary set)."""
+    were still underfitted at 20 epochs (measured on the benchmark's near-boundary set).
+
+    ``keep``: a trained CPN whose MLPs become the first ones of this one (same width and depth);
+    only the further ensemble members (``cfg.cpn_members``) are trained, on ``train``."""
     import torch
 
-    from collect.train.grouped_mlp import build_cpn
+    from collect.train.grouped_mlp import build_cpn, ensemble_members
 
     if train.group_labels is None:
         raise ValueError("the training data has no per-group labels (made by an older generator); "
@@ -215,12 +225,21 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
     torch.manual_seed(cfg.seed)
     x = torch.tensor(norm.to_unit(train.q.astype(np.float32)))
     y = torch.tensor(train.group_labels.astype(np.float32))
-    net = build_cpn(groups, cfg.hidden, cfg.layers, norm.lower, norm.upper, chain)
+    member_of = ensemble_members(groups, cfg.cpn_members)
+    kept = 0 if keep is None else len(keep.member_of)
+    if keep is not None:
+        if keep.member_of.tolist() != member_of[:kept] or kept >= len(member_of):
+            raise ValueError(f"the kept CPN's MLPs (groups {keep.member_of.tolist()}) are not the first of "
+                             f"{cfg.cpn_members} members per two-finger group: nothing to add")
+        chain = keep.chain[:-1, :-1].numpy()
+    net = build_cpn(groups, cfg.hidden, cfg.layers, norm.lower, norm.upper, chain, member_of=member_of)
     if cfg.standardise_features:
         net.fit_feature_scale(x)
-    if tuple(y.shape[1:]) != tuple(net.valid.shape):
+    for k in range(kept):
+        net.set_group(k, keep.group(k))
+    if tuple(y.shape[1:]) != (len(groups), net.valid.shape[1]):
         raise ValueError(f"the training data's group labels {tuple(y.shape[1:])} do not fit this hand's groups "
-                         f"{tuple(net.valid.shape)}: generate the data for this model")
+                         f"{(len(groups), net.valid.shape[1])}: generate the data for this model")
     use_distance = cfg.distance_weight > 0
     if use_distance:
         if train.group_distance is None:
@@ -230,23 +249,28 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         near = (d_mm.abs() < cfg.distance_clip_mm).float()
         target = -d_mm / cfg.distance_scale_mm
     jobs = []
-    for g, grp in enumerate(groups):
+    for k, g in enumerate(member_of):  # k: the MLP (an ensemble's members each on their own), g: its group
+        if k < kept:
+            continue
+        grp = groups[g]
         n_slots = len(grp.links)
         epochs = cfg.cpn_pair_epochs if grp.branches > 1 and cfg.cpn_pair_epochs else cfg.cpn_epochs
-        jobs.append({"g": g, "sub": net.group(g), "y": y[:, g:g + 1, :n_slots].numpy(), "epochs": epochs,
+        member = member_of[:k + 1].count(g)
+        jobs.append({"g": k, "sub": net.group(k), "y": y[:, g:g + 1, :n_slots].numpy(), "epochs": epochs,
                      "target": target[:, g].numpy() if use_distance else None,
                      "near": near[:, g].numpy() if use_distance else None,
-                     "desc": f"CPN group {g + 1}/{len(groups)}"})
+                     "desc": f"CPN group {g + 1}/{len(groups)}" + (f" member {member}" if member > 1 else "")})
     # The longest first, so that the workers finish together.
     jobs.sort(key=lambda j: -j["epochs"])
     first, last = 0.0, 0.0
-    for g, state, losses in _map_jobs(_train_cpn_group, jobs, {"x": x.numpy()}, cfg, show, "CPN groups"):
-        sub = net.group(g)
+    for k, state, losses in _map_jobs(_train_cpn_group, jobs, {"x": x.numpy()}, cfg, show, "CPN groups"):
+        sub = net.group(k)
         sub.load_state_dict(state)
-        net.set_group(g, sub)
-        first, last = first + losses[0] / len(groups), last + losses[-1] / len(groups)
-        log(f"CPN group {g + 1}/{len(groups)} (joints {list(groups[g].joints)}): loss {losses[0]:.4f} -> "
-            f"{losses[-1]:.4f} over {len(losses)} epochs")
+        net.set_group(k, sub)
+        first, last = first + losses[0] / len(jobs), last + losses[-1] / len(jobs)
+        g = member_of[k]
+        log(f"CPN group {g + 1}/{len(groups)}{'' if k == g else ' (another member)'} (joints {list(groups[g].joints)}): "
+            f"loss {losses[0]:.4f} -> {losses[-1]:.4f} over {len(losses)} epochs")
     return net, [first, last]
 
 
@@ -295,7 +319,8 @@ def _map_jobs(fn, jobs: list[dict], shared: dict, cfg: TrainConfig, show: bool, 
 
 
 def _train_cpn_group(job: dict):
-    """One CPN group's MLP fitted alone (a worker's job): (group, state_dict, losses)."""
+    """One CPN MLP fitted alone (a worker's job): (its index, state_dict, losses). The index, not
+    its group, seeds the shuffling, so an ensemble's members see the data in different orders."""
     import torch
 
     cfg, x = _WORKER["cfg"], _WORKER["x"]
@@ -470,12 +495,18 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         chain = chain_angles(hand) if cfg.chain_angles else None
         cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, chain=chain)
         cpn_record = {"loss_first_last": [cpn_losses[0], cpn_losses[-1]], "trained_here": True,
-                      **{k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_epochs", "cpn_pair_epochs", "batch",
+                      **{k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs", "batch",
                                                       "cpn_lr", "seed",
                                                       "chain_angles", "distance_weight", "distance_scale_mm",
                                                       "distance_clip_mm", "standardise_features")}}
     elif cpn_record is None:
         raise ValueError("a given CPN needs its training record for the manifest")
+    elif cfg.cpn_members > 1:  # the given CPN's MLPs kept as the first members; the others trained here
+        cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, keep=cpn)
+        cpn_record = {**cpn_record, "cpn_members": cfg.cpn_members,
+                      "members_added": {"loss_first_last": [cpn_losses[0], cpn_losses[-1]], "seed": cfg.seed,
+                                        **{k: getattr(cfg, k) for k in ("cpn_pair_epochs", "cpn_epochs", "batch",
+                                                                        "cpn_lr", "distance_weight")}}}
     meta = {"links": train.links, "lower": [float(v) for v in hand.lower], "upper": [float(v) for v in hand.upper],
             "threshold": 0.5, "hidden": cfg.hidden, "ccn_hidden": cfg.ccn_hidden or cfg.hidden,
             "layers": cfg.layers, "ccn_steps": cfg.ccn_steps,
@@ -512,7 +543,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         "model_hash": model_hash(hand), "data_seed": train.seed, "train_samples": int(len(train.q)),
         "train_digest": train.digest(), **({"train_sources": train.sources} if train.sources else {}), "cpn": cpn_record,
         "ccn_grid": grid, "chosen": {"alpha": alpha, "beta": beta}, "metrics": metrics,
-        "train_config": {k: getattr(cfg, k) for k in ("hidden", "ccn_hidden", "layers", "cpn_epochs", "cpn_pair_epochs",
+        "train_config": {k: getattr(cfg, k) for k in ("hidden", "ccn_hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs",
                                                       "cpn_lr", "ccn_epochs", "batch",
                                                       "ccn_lr", "seed", "chain_angles", "distance_weight",
                                                       "ccn_margin_logit", "ccn_penalty", "ccn_gate_offset", "ccn_cpn_inputs", "ccn_samples", "ccn_steps",

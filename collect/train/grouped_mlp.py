@@ -20,13 +20,16 @@ import torch.nn as nn
 
 class GroupedMLP(nn.Module):
     def __init__(self, gather: list[list[int]], n_out: list[int], hidden: int, layers: int, lower, upper,
-                 pad_value: float, chain=None, n_extra: int = 0):
+                 pad_value: float, chain=None, n_extra: int = 0, member_of: list[int] | None = None):
         """``gather``: per group, the joint indices it reads; ``n_out``: per group, its outputs;
         ``lower``/``upper``: joint limits, for the sin/cos features of the joint angles;
         ``pad_value``: what a group's unused output slots read (-30 logits, or a 0 correction);
         ``chain``: (joints, joints) ``structure.chain_angles``, the angles whose sin/cos are
         features (default: each joint's own); ``n_extra``: per group, inputs given beside the joint
-        angles (``forward``'s ``extra``: the CCN reads its group's CPN logits there)."""
+        angles (``forward``'s ``extra``: the CCN reads its group's CPN logits there);
+        ``member_of``: per MLP, the output group it belongs to (None: one MLP per group). MLPs of
+        the same group are an ensemble: independently initialised and fitted, their outputs averaged
+        (``ensemble_members``)."""
         super().__init__()
         n_in, n_slots = max(len(g) for g in gather), max(n_out)
         n_joints = len(lower)
@@ -40,6 +43,14 @@ class GroupedMLP(nn.Module):
         if chain is not None:
             C[:n_joints, :n_joints] = np.asarray(chain, np.float32)
         self.register_buffer("chain", torch.tensor(C))
+        member_of = list(range(len(gather))) if member_of is None else [int(m) for m in member_of]
+        if len(member_of) != len(gather) or sorted(set(member_of)) != list(range(max(member_of) + 1)):
+            raise ValueError(f"member_of {member_of} must name, for each of the {len(gather)} MLPs, one of "
+                             f"groups 0..n-1, every group at least once")
+        for k, m in enumerate(member_of):
+            if list(gather[k]) != list(gather[member_of.index(m)]) or n_out[k] != n_out[member_of.index(m)]:
+                raise ValueError(f"MLP {k} is a member of group {m} but reads other joints or gives other outputs")
+        self.register_buffer("member_of", torch.tensor(member_of))
         # Each group's features are standardised (fit_feature_scale) before its first layer: the
         # sines and cosines of joints with small ranges barely vary, and at their raw scale the
         # boundary was fitted less finely (index-middle group, 20000 near-boundary hands, 60 epochs:
@@ -87,15 +98,20 @@ class GroupedMLP(nn.Module):
             x = torch.einsum("bgi,gio->bgo", x, W) + b
             if k < last:
                 x = nn.functional.silu(x)
-        return torch.where(self.valid, x, torch.full_like(x, self.pad_value))
+        x = torch.where(self.valid, x, torch.full_like(x, self.pad_value))
+        if len(self.member_of) > int(self.member_of.max()) + 1:  # an ensemble: each group's members averaged
+            x = torch.einsum("hg,bhs->bgs", member_average(self.member_of.tolist()).to(x.dtype), x)
+        return x
 
     def group(self, g: int) -> "GroupedMLP":
+        # g indexes the MLPs (an ensemble's members each on their own), not the output groups.
         """A copy of group ``g``'s MLP alone (a one-group ``GroupedMLP`` with the same padding), to
         train on its own: the groups share no weights and the loss is a sum over groups, so each
         can be fitted separately, with the epochs its boundary needs (``train_cpn``)."""
         sub = copy.deepcopy(self)
         for name in ("gather", "valid", "feature_mean", "feature_std"):
             setattr(sub, name, getattr(self, name)[g:g + 1].clone())
+        sub.member_of = torch.zeros(1, dtype=self.member_of.dtype)
         for params in (sub.weights, sub.biases):
             for k, p in enumerate(params):
                 params[k] = nn.Parameter(p.detach()[g:g + 1].clone())
@@ -115,9 +131,38 @@ class GroupedMLP(nn.Module):
         nn.init.zeros_(self.biases[-1])
 
 
-def build_cpn(groups, hidden: int, layers: int, lower, upper, chain=None) -> GroupedMLP:
-    return GroupedMLP([g.joints for g in groups], [len(g.links) for g in groups], hidden, layers, lower, upper, -30.0,
-                      chain)
+def member_average(member_of: list[int]) -> torch.Tensor:
+    """(MLPs, groups): column g averages group g's members (``GroupedMLP``'s ``member_of``)."""
+    n_groups = max(member_of) + 1
+    A = torch.zeros(len(member_of), n_groups)
+    A[torch.arange(len(member_of)), torch.tensor(member_of)] = 1.0
+    return A / A.sum(dim=0, keepdim=True)
+
+
+def ensemble_members(groups, members: int) -> list[int]:
+    """``member_of`` for a CPN with ``members`` MLPs for each two-finger group (one for the others):
+    the groups first, in order, then the further members. The two-finger groups hold ~95% of the
+    CPN's errors, and their errors are as much the fit's variance as the data's reach: on the
+    retarget benchmark's 20000 near-boundary hands, thumb-index group, two 128-wide MLPs trained
+    alike, logits averaged, 324 and 316 errors alone -> 269 (580000 samples), 256 and 265 -> 222
+    (1480000); on the shipped CPN's 3280000 samples, thumb-index 253 -> 215 and index-middle
+    170 -> 143 with a second member each (balanced accuracy 0.9681 -> 0.9703 from those two
+    groups alone). Per error, members beat size: one 256-wide MLP 281, five layers 316 (580000).
+    The price is the runtime's: a numpy CPN call (batch 1, one core of this VM) takes 47 us with
+    10 MLPs of 128, 74 us with 14, 95 us with 16 (the weights outgrow the core's cache). Two
+    members 96 wide cost what one 128 does (16 MLPs of 96: 52 us; 14: 42 us) and still gain:
+    thumb-index, 580000 samples, 337 and 327 errors alone -> 288 together (128 wide, alone: ~320)."""
+    if members < 1:
+        raise ValueError(f"members must be >= 1, got {members}")
+    extra = [g for g, grp in enumerate(groups) if grp.branches > 1]
+    return list(range(len(groups))) + extra * (members - 1)
+
+
+def build_cpn(groups, hidden: int, layers: int, lower, upper, chain=None, member_of: list[int] | None = None) -> GroupedMLP:
+    """``member_of``: see ``GroupedMLP`` (``ensemble_members`` for the trainer's)."""
+    order = range(len(groups)) if member_of is None else member_of
+    return GroupedMLP([groups[g].joints for g in order], [len(groups[g].links) for g in order], hidden, layers, lower,
+                      upper, -30.0, chain, member_of=member_of)
 
 
 def cpn_from_payload(payload: dict) -> GroupedMLP:
@@ -125,8 +170,11 @@ def cpn_from_payload(payload: dict) -> GroupedMLP:
     from collect.teleop.collision.structure import groups_from_meta
 
     meta = payload["meta"]
-    net = build_cpn(groups_from_meta(meta["groups"]), meta["hidden"], meta["layers"], meta["lower"], meta["upper"])
     state = dict(payload["cpn"])
+    member_of = state["member_of"].tolist() if "member_of" in state else None  # older files: one MLP per group
+    net = build_cpn(groups_from_meta(meta["groups"]), meta["hidden"], meta["layers"], meta["lower"], meta["upper"],
+                    member_of=member_of)
+    state.setdefault("member_of", net.member_of)
     state.setdefault("chain", net.chain)  # weights written before chain angles: each joint's own
     for name in ("feature_mean", "feature_std"):  # weights written before standardised features
         state.setdefault(name, getattr(net, name))

@@ -58,8 +58,17 @@ class NumpyGroupedMLP:
             self.W[0] = self.W[0] / std[:, :, None]
         self.W = [np.ascontiguousarray(W, dtype=np.float32) for W in self.W]
         self.b = [np.asarray(b, dtype=np.float32)[:, None, :].copy() for b in self.b]
-        self.gather = np.asarray(state_dict["gather"], dtype=np.int64)
+        self.gather = np.asarray(state_dict["gather"], dtype=np.int64)  # per MLP
         self.invalid = ~np.asarray(state_dict["valid"], bool)
+        # An ensemble (several MLPs for a group, grouped_mlp.ensemble_members): its members' outputs
+        # are averaged by one (groups, MLPs) matmul; None: one MLP per group, as in older files.
+        member_of = np.asarray(state_dict.get("member_of", np.arange(len(self.gather))), np.int64)
+        self.average = None
+        if len(member_of) > member_of.max() + 1:
+            A = np.zeros((member_of.max() + 1, len(member_of)), np.float32)
+            A[member_of, np.arange(len(member_of))] = 1.0
+            self.average = A / A.sum(axis=1, keepdims=True)
+            self.invalid = self.invalid[[int(np.flatnonzero(member_of == g)[0]) for g in range(len(A))]]
         self.mid = np.asarray(state_dict["q_mid"], np.float32)
         self.half = np.asarray(state_dict["q_half"], np.float32)
         self.pad_value = np.float32(pad_value)
@@ -109,7 +118,7 @@ class NumpyGroupedMLP:
                 out += 1.0
                 out *= t
             h = out
-        res = h[:, 0, :].copy()
+        res = h[:, 0, :].copy() if self.average is None else self.average @ h[:, 0, :]
         res[self.invalid] = self.pad_value
         self._last_key, self._last_out = key, res
         return res.copy()
