@@ -82,6 +82,11 @@ class TrainConfig:
     # percentile; the CPN's own distance error at those outputs spans -0.2 to +0.3 mm), and the hinge's steep side makes it
     # err deep rather than shallow. (A plain Newton step on the CPN's logit instead of the CCN:
     # 1.4-2.1x at 77-96% free: the CPN's gradient is no better a direction than the CCN's.)
+    # The spread is most of the gap: the shipped CCN's outputs sit a median 1.5 mm from contact,
+    # and the optimal projection held to 1.5 mm instead of 0.5 mm moves 1.25x as far (2 mm:
+    # 1.47x). A secant on the CPN's logit along the CCN's own step (one more CPN call) tightens the
+    # landing but then trusts the CPN at 0.5-1 mm: 1.38x at 99.0% free, 1.26x at 97.2% (benchmark's
+    # 1907 inputs); the two targets together need a more accurate CPN, so it is not used.
     ccn_penalty: str = "hinge"
     ccn_margin_logit: float = 1.2  # logits; with the distance term, 1.2 * distance_scale_mm = 0.6 mm
     # On the CPN trained on 2.38M samples (300000 CCN samples, beta 0.01): margin 1.6 1.63x, 99.69% /
@@ -123,6 +128,13 @@ class TrainConfig:
     # projection; the shipped CPN, on 3280000 (the README's recipe): 0.9681 on them. Samples
     # jittered closer to contact are worth no more than others (thumb-index, 580000 + 900000 at
     # --jitter 0.005/0.01/0.02: 265 errors). At that rate 0.98 would need ~25M samples.
+    # Whole-hand boundary samples (generate --boundary, the kind the near-boundary sets are made
+    # of) are worth more than group-boundary ones: 580000 + 300000 of either, 272 against 289
+    # errors (324 without). Weighting the samples within 1 or 2 mm of contact 4x: 341, 338 (worse).
+    # The errors are the fit's generalisation, not its capacity: a 128-wide MLP learns 50000
+    # samples to ~0 training error; at 580000 its errors by distance from contact (0-0.5, 0.5-1,
+    # 1-2, 2-5 mm) are 27/10/3.3/0.6% on its training data and 39/24/14/4% on the 20000 hands, at
+    # 3280000 31/13/4.6/0.7% and 36/15/7.6/1.6%. Hence ensembles (cpn_members).
     distance_weight: float = 0.3
     distance_scale_mm: float = 0.5
     distance_clip_mm: float = 5.0
