@@ -685,8 +685,9 @@ def train_train(data: list[Path] = typer.Option(
                 layers: int = typer.Option(3, "--layers"),
                 cpn_members: int = typer.Option(
                     1, "--cpn-members",
-                    help="MLPs per two-finger CPN group, trained apart, logits averaged (2: ~15% fewer errors "
-                         "measured on one group, twice those groups' training time)."),
+                    help="MLPs per two-finger CPN group, trained apart, logits averaged (2: ~15% fewer errors in "
+                         "the two groups measured, twice those groups' training time; at 128 wide, twice the "
+                         "runtime's CPN call)."),
                 distance_weight: float = typer.Option(
                     0.3, "--distance-weight",
                     help="Also fit each group's logit to its signed distance near the boundary (needs generate "
