@@ -732,6 +732,7 @@ def train_train(data: list[Path] = typer.Option(
         fail(f"--distance-weight must be >= 0, got {distance_weight}")
     if urdf is not None and out is None:
         fail("--urdf needs --out: the shipped weights belong to the project's LEAP model")
+    trains_cpn = cpn_from is None or cpn_members > 1  # what the data must hold depends on it
     parts = []
     for path in data:
         if not path.exists():
@@ -740,10 +741,10 @@ def train_train(data: list[Path] = typer.Option(
             part = Dataset.load(path)
         except Exception as exc:
             fail(f"{path}: not a collision dataset ({type(exc).__name__}: {exc})")
-        if part.group_labels is None and (cpn_from is None or cpn_members > 1):
+        if part.group_labels is None and trains_cpn:
             fail(f"{path}: no per-group labels (made by an older generator); run: collect train-collision generate "
                  f"--out {path}")
-        if distance_weight > 0 and part.group_distance is None and (cpn_from is None or cpn_members > 1):
+        if distance_weight > 0 and part.group_distance is None and trains_cpn:
             fail(f"{path}: no per-group distances for the CPN's distance term; run: collect train-collision generate "
                  f"--distance --out {path} (or train with --distance-weight 0)")
         parts.append(part)

@@ -260,6 +260,10 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         d_mm = torch.tensor(train.group_distance.astype(np.float32) * 1e3)
         near = (d_mm.abs() < cfg.distance_clip_mm).float()
         target = -d_mm / cfg.distance_scale_mm
+    def label(k):  # "CPN group 5/10", and for a further member of it "CPN group 5/10 member 2"
+        g, member = member_of[k], member_of[:k + 1].count(member_of[k])
+        return f"CPN group {g + 1}/{len(groups)}" + (f" member {member}" if member > 1 else "")
+
     jobs = []
     for k, g in enumerate(member_of):  # k: the MLP (an ensemble's members each on their own), g: its group
         if k < kept:
@@ -267,11 +271,9 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         grp = groups[g]
         n_slots = len(grp.links)
         epochs = cfg.cpn_pair_epochs if grp.branches > 1 and cfg.cpn_pair_epochs else cfg.cpn_epochs
-        member = member_of[:k + 1].count(g)
         jobs.append({"g": k, "sub": net.group(k), "y": y[:, g:g + 1, :n_slots].numpy(), "epochs": epochs,
                      "target": target[:, g].numpy() if use_distance else None,
-                     "near": near[:, g].numpy() if use_distance else None,
-                     "desc": f"CPN group {g + 1}/{len(groups)}" + (f" member {member}" if member > 1 else "")})
+                     "near": near[:, g].numpy() if use_distance else None, "desc": label(k)})
     # The longest first, so that the workers finish together.
     jobs.sort(key=lambda j: -j["epochs"])
     first, last = 0.0, 0.0
@@ -280,9 +282,8 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         sub.load_state_dict(state)
         net.set_group(k, sub)
         first, last = first + losses[0] / len(jobs), last + losses[-1] / len(jobs)
-        g = member_of[k]
-        log(f"CPN group {g + 1}/{len(groups)}{'' if k == g else ' (another member)'} (joints {list(groups[g].joints)}): "
-            f"loss {losses[0]:.4f} -> {losses[-1]:.4f} over {len(losses)} epochs")
+        log(f"{label(k)} (joints {list(groups[member_of[k]].joints)}): loss {losses[0]:.4f} -> {losses[-1]:.4f} "
+            f"over {len(losses)} epochs")
     return net, [first, last]
 
 

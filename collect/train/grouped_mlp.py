@@ -17,6 +17,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from collect.teleop.collision.nets import member_average
+
 
 class GroupedMLP(nn.Module):
     def __init__(self, gather: list[list[int]], n_out: list[int], hidden: int, layers: int, lower, upper,
@@ -51,6 +53,7 @@ class GroupedMLP(nn.Module):
             if list(gather[k]) != list(gather[member_of.index(m)]) or n_out[k] != n_out[member_of.index(m)]:
                 raise ValueError(f"MLP {k} is a member of group {m} but reads other joints or gives other outputs")
         self.register_buffer("member_of", torch.tensor(member_of))
+        self._set_average()
         # Each group's features are standardised (fit_feature_scale) before its first layer: the
         # sines and cosines of joints with small ranges barely vary, and at their raw scale the
         # boundary was fitted less finely (index-middle group, 20000 near-boundary hands, 60 epochs:
@@ -99,9 +102,14 @@ class GroupedMLP(nn.Module):
             if k < last:
                 x = nn.functional.silu(x)
         x = torch.where(self.valid, x, torch.full_like(x, self.pad_value))
-        if len(self.member_of) > int(self.member_of.max()) + 1:  # an ensemble: each group's members averaged
-            x = torch.einsum("hg,bhs->bgs", member_average(self.member_of.tolist()).to(x.dtype), x)
+        if self.average is not None:  # an ensemble: each group's members averaged
+            x = torch.einsum("gh,bhs->bgs", self.average.to(x.dtype), x)
         return x
+
+    def _set_average(self) -> None:
+        # Derived from member_of, so not saved (persistent=False): files carry member_of alone.
+        A = member_average(self.member_of.tolist())
+        self.register_buffer("average", None if A is None else torch.from_numpy(A), persistent=False)
 
     def group(self, g: int) -> "GroupedMLP":
         # g indexes the MLPs (an ensemble's members each on their own), not the output groups.
@@ -112,6 +120,7 @@ class GroupedMLP(nn.Module):
         for name in ("gather", "valid", "feature_mean", "feature_std"):
             setattr(sub, name, getattr(self, name)[g:g + 1].clone())
         sub.member_of = torch.zeros(1, dtype=self.member_of.dtype)
+        sub._set_average()
         for params in (sub.weights, sub.biases):
             for k, p in enumerate(params):
                 params[k] = nn.Parameter(p.detach()[g:g + 1].clone())
@@ -129,14 +138,6 @@ class GroupedMLP(nn.Module):
         """Start as a zero map (the CCN starts as the identity)."""
         nn.init.zeros_(self.weights[-1])
         nn.init.zeros_(self.biases[-1])
-
-
-def member_average(member_of: list[int]) -> torch.Tensor:
-    """(MLPs, groups): column g averages group g's members (``GroupedMLP``'s ``member_of``)."""
-    n_groups = max(member_of) + 1
-    A = torch.zeros(len(member_of), n_groups)
-    A[torch.arange(len(member_of)), torch.tensor(member_of)] = 1.0
-    return A / A.sum(dim=0, keepdim=True)
 
 
 def ensemble_members(groups, members: int) -> list[int]:

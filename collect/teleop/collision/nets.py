@@ -38,6 +38,18 @@ def sigmoid(x):
     return 0.5 + 0.5 * np.tanh(0.5 * x)
 
 
+def member_average(member_of) -> np.ndarray | None:
+    """(groups, MLPs) float32: row g averages group g's members (``GroupedMLP``'s ``member_of``,
+    the output group of each MLP); None when every group has one MLP (no ensemble)."""
+    member_of = np.asarray(member_of, np.int64)
+    n_groups = int(member_of.max()) + 1
+    if len(member_of) == n_groups:
+        return None
+    A = np.zeros((n_groups, len(member_of)), np.float32)
+    A[member_of, np.arange(len(member_of))] = 1.0
+    return A / A.sum(axis=1, keepdims=True)
+
+
 class NumpyGroupedMLP:
     """A ``GroupedMLP``'s weights evaluated with numpy for one configuration, in float32 as trained
     (SiLU hidden layers, linear output): (groups, slots). Written for batch 1, where numpy's call
@@ -62,13 +74,9 @@ class NumpyGroupedMLP:
         self.invalid = ~np.asarray(state_dict["valid"], bool)
         # An ensemble (several MLPs for a group, grouped_mlp.ensemble_members): its members' outputs
         # are averaged by one (groups, MLPs) matmul; None: one MLP per group, as in older files.
-        member_of = np.asarray(state_dict.get("member_of", np.arange(len(self.gather))), np.int64)
-        self.average = None
-        if len(member_of) > member_of.max() + 1:
-            A = np.zeros((member_of.max() + 1, len(member_of)), np.float32)
-            A[member_of, np.arange(len(member_of))] = 1.0
-            self.average = A / A.sum(axis=1, keepdims=True)
-            self.invalid = self.invalid[[int(np.flatnonzero(member_of == g)[0]) for g in range(len(A))]]
+        self.average = member_average(state_dict.get("member_of", np.arange(len(self.gather))))
+        if self.average is not None:  # a group's padding, from its first member (all share it)
+            self.invalid = self.invalid[np.argmax(self.average > 0, axis=1)]
         self.mid = np.asarray(state_dict["q_mid"], np.float32)
         self.half = np.asarray(state_dict["q_half"], np.float32)
         self.pad_value = np.float32(pad_value)
