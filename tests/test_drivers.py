@@ -77,6 +77,16 @@ def test_leap_retries_corrupt_replies_then_holds_and_marks(bus):
         hand.close()
 
 
+def test_leap_connect_retries_a_lost_ping_reply(bus):
+    bus.drop_next = 1  # motor 0's first ping reply is lost: retried, not reported missing
+    hand = LeapDynamixel(bus.port, retries=1)
+    hand.connect()
+    try:
+        assert hand.comm_errors >= 1 and hand.fault == ""
+    finally:
+        hand.close()
+
+
 def test_leap_missing_motor_or_port_is_a_clear_error():
     b = DxlBus(ids=range(15))
     try:

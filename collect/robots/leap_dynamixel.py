@@ -84,6 +84,13 @@ class LeapDynamixel:
                 return
         raise DynamixelError(self.last_error)
 
+    def _ping(self, dxl_id: int) -> bool:
+        # One lost or corrupt reply on a noisy bus must not fail start-up: pings retry like reads.
+        for _ in range(self.retries + 1):
+            if self._check(f"motor {dxl_id} ping", self.packet.ping(self.port, dxl_id)[1]):
+                return True
+        return False
+
     def connect(self) -> None:
         sdk = self.sdk
         self.port = sdk.PortHandler(self.port_name)
@@ -94,7 +101,7 @@ class LeapDynamixel:
         if not opened or not self.port.setBaudRate(self.baudrate):
             raise DynamixelError(f"cannot open {self.port_name} at {self.baudrate} baud")
         self.packet = sdk.PacketHandler(2.0)
-        missing = [i for i in self.ids if self.packet.ping(self.port, i)[1] != sdk.COMM_SUCCESS]
+        missing = [i for i in self.ids if not self._ping(i)]
         if missing:
             self.port.closePort()
             raise DynamixelError(f"{self.port_name}: no reply from motor(s) {missing} (power, cabling, ids, baud rate?)")
