@@ -687,7 +687,7 @@ def train_train(data: list[Path] = typer.Option(
                     1, "--cpn-members",
                     help="MLPs per two-finger CPN group, trained apart, logits averaged (2: ~15% fewer errors in "
                          "the two groups measured, twice those groups' training time; at 128 wide, twice the "
-                         "runtime's CPN call)."),
+                         "runtime's CPN call; the whole recipe at --hidden 96: ~5% fewer, no better than one 128-wide MLP)."),
                 distance_weight: float = typer.Option(
                     0.3, "--distance-weight",
                     help="Also fit each group's logit to its signed distance near the boundary (needs generate "

@@ -152,7 +152,13 @@ def ensemble_members(groups, members: int) -> list[int]:
     The price is the runtime's: a numpy CPN call (batch 1, one core of this VM) takes 47 us with
     10 MLPs of 128, 74 us with 14, 95 us with 16 (the weights outgrow the core's cache). Two
     members 96 wide cost what one 128 does (16 MLPs of 96: 52 us; 14: 42 us) and still gain:
-    thumb-index, 580000 samples, 337 and 327 errors alone -> 288 together (128 wide, alone: ~320)."""
+    thumb-index, 580000 samples, 337 and 327 errors alone -> 288 together (128 wide, alone: ~320).
+    But on the whole hand at 3280000 samples (the README's recipe, --hidden 96 --cpn-members 2,
+    ~100 min of training) it only matched one 128-wide MLP: two-finger errors 693 -> 660 (-5%),
+    balanced accuracy 0.9681 -> 0.9697 on the 20000 hands (0.966 -> 0.971 on the benchmark's 3000,
+    0.970 -> 0.967 on the trainer's 4000), while the CCN trained on it did worse (1.53x -> 1.56x the
+    optimal projection, 99.63 -> 99.42% free; p99 0.43 -> 0.45 ms in the same run), so it is not
+    shipped. Its logits averaged with the shipped CPN's (three members, two widths): 0.9728."""
     if members < 1:
         raise ValueError(f"members must be >= 1, got {members}")
     extra = [g for g, grp in enumerate(groups) if grp.branches > 1]
