@@ -76,20 +76,18 @@ class LeapDynamixel:
                            else f"{what}: motor error {self.packet.getRxPacketError(error)}")
         return False
 
+    def _retried(self, what: str, transfer) -> bool:
+        """``transfer()`` -> (comm result, error byte), tried up to ``retries`` more times."""
+        return any(self._check(what, *transfer()) for _ in range(self.retries + 1))
+
     def _write(self, size: int, dxl_id: int, addr: int, value: int) -> None:
         fn = {1: self.packet.write1ByteTxRx, 2: self.packet.write2ByteTxRx, 4: self.packet.write4ByteTxRx}[size]
-        for _ in range(self.retries + 1):
-            result, error = fn(self.port, dxl_id, addr, int(value))
-            if self._check(f"motor {dxl_id} write {addr}", result, error):
-                return
-        raise DynamixelError(self.last_error)
+        if not self._retried(f"motor {dxl_id} write {addr}", lambda: fn(self.port, dxl_id, addr, int(value))):
+            raise DynamixelError(self.last_error)
 
     def _ping(self, dxl_id: int) -> bool:
         # One lost or corrupt reply on a noisy bus must not fail start-up: pings retry like reads.
-        for _ in range(self.retries + 1):
-            if self._check(f"motor {dxl_id} ping", self.packet.ping(self.port, dxl_id)[1]):
-                return True
-        return False
+        return self._retried(f"motor {dxl_id} ping", lambda: (self.packet.ping(self.port, dxl_id)[1], 0))
 
     def connect(self) -> None:
         sdk = self.sdk
@@ -164,9 +162,8 @@ class LeapDynamixel:
             self.sync_write.clearParam()
             for i, t in zip(self.ids, ticks):
                 self.sync_write.addParam(i, int(t).to_bytes(4, "little"))
-            for _ in range(self.retries + 1):
-                if self._check("sync write", self.sync_write.txPacket()):
-                    return from_ticks(ticks)
+            if self._retried("sync write", lambda: (self.sync_write.txPacket(), 0)):
+                return from_ticks(ticks)
             self.fault = f"LEAP hand: {self.last_error} after {self.retries} retries; holding"
             return self._q.copy()
 

@@ -112,10 +112,10 @@ class GroupedMLP(nn.Module):
         self.register_buffer("average", None if A is None else torch.from_numpy(A), persistent=False)
 
     def group(self, g: int) -> "GroupedMLP":
-        # g indexes the MLPs (an ensemble's members each on their own), not the output groups.
         """A copy of group ``g``'s MLP alone (a one-group ``GroupedMLP`` with the same padding), to
         train on its own: the groups share no weights and the loss is a sum over groups, so each
-        can be fitted separately, with the epochs its boundary needs (``train_cpn``)."""
+        can be fitted separately, with the epochs its boundary needs (``train_cpn``). ``g`` indexes
+        the MLPs (an ensemble's members each on their own), not the output groups."""
         sub = copy.deepcopy(self)
         for name in ("gather", "valid", "feature_mean", "feature_std"):
             setattr(sub, name, getattr(self, name)[g:g + 1].clone())
