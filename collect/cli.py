@@ -596,7 +596,7 @@ app.add_typer(train_app, name="train-collision")
 
 
 def _generate(out: Path, uniform: int, boundary: int, glove: int, seed: int, urdf: Optional[Path], distance: bool,
-              group_boundary: int, jitters: tuple[float, ...]):
+              group_boundary: int, jitters: tuple[float, ...], boundary_groups: tuple[int, ...] = ()):
     from rich.progress import Progress
 
     from collect.train.collision_data import generate
@@ -607,7 +607,7 @@ def _generate(out: Path, uniform: int, boundary: int, glove: int, seed: int, urd
                                 f"{group_boundary} group boundary)", total=total)
         ds = generate(uniform, boundary, glove, seed=seed, urdf_path=str(urdf) if urdf else None,
                       with_distance=distance, boundary_sigma=jitters, n_group_boundary=group_boundary,
-                      progress=lambda n: progress.advance(bar, n))
+                      boundary_groups=boundary_groups or None, progress=lambda n: progress.advance(bar, n))
     out.parent.mkdir(parents=True, exist_ok=True)
     ds.save(out)
     console.print(f"{len(ds.q)} samples -> {out}; collide: {ds.any.mean():.3f} "
@@ -625,6 +625,10 @@ def train_generate(out: Path = typer.Option(Path("datasets/collision/train.npz")
                    group_boundary: int = typer.Option(300000, "--group-boundary",
                                                       help="Samples near one pair group's boundary at a time."),
                    seed: int = typer.Option(0, "--seed"),
+                   boundary_group: Optional[list[int]] = typer.Option(
+                       None, "--boundary-group",
+                       help="Draw the group-boundary samples near this group only (repeat for several; numbered "
+                            "as `train` logs them, 'CPN group N/10'); default: every group in turn."),
                    jitter: Optional[list[float]] = typer.Option(
                        None, "--jitter",
                        help="The jitter (rad, normal) around boundary points; repeat to split the boundary samples "
@@ -633,8 +637,8 @@ def train_generate(out: Path = typer.Option(Path("datasets/collision/train.npz")
                    urdf: Optional[Path] = typer.Option(None, "--urdf", help="Another hand URDF (default: the project's LEAP)."),
                    distance: bool = typer.Option(
                        True, "--distance/--no-distance",
-                       help="Also the signed distances, for the CPN's distance term (about 6x slower: ~14 min for "
-                            "the default 580k samples on 2 cores).")):
+                       help="Also the signed distances, exact within 10 mm of contact, for the CPN's distance term "
+                            "(the default 580k samples took 3.3 min on 2 cores with them).")):
     """Exact self-collision labels (pinocchio + coal) for uniform, near-boundary, glove-like and
     per-group near-boundary hands."""
     from collect.train.collision_data import RECIPE_JITTERS
@@ -642,7 +646,20 @@ def train_generate(out: Path = typer.Option(Path("datasets/collision/train.npz")
     jitters = tuple(jitter) if jitter else RECIPE_JITTERS
     if any(not (j > 0) for j in jitters):
         fail(f"--jitter must be > 0 rad, got {', '.join(map(str, jitters))}")
-    _generate(out, uniform, boundary, glove, seed, urdf, distance, group_boundary, jitters)
+    groups = tuple(g - 1 for g in boundary_group or ())
+    if groups:
+        from collect.robots.leap import HandModel
+        from collect.teleop.collision.structure import pair_groups
+        from collect.train.collision_data import hand_links
+
+        hand = HandModel.project_right() if urdf is None else HandModel.from_urdf_file(str(urdf), with_collision=True)
+        n_groups = len(pair_groups(hand, hand_links(hand))[0])
+        if any(not 0 <= g < n_groups for g in groups):
+            fail(f"--boundary-group must be 1..{n_groups} (this hand's pair groups), got "
+                 f"{', '.join(map(str, boundary_group))}")
+        if group_boundary == 0:
+            fail("--boundary-group needs group-boundary samples (--group-boundary > 0)")
+    _generate(out, uniform, boundary, glove, seed, urdf, distance, group_boundary, jitters, groups)
 
 
 def _load_cpn(path: Path, hand, links):
@@ -698,6 +715,10 @@ def train_train(data: list[Path] = typer.Option(
                 ccn_penalty: str = typer.Option("hinge", "--ccn-penalty",
                                                 help="The CCN's CPN penalty: hinge or softplus (of the logit + margin)."),
                 ccn_margin: float = typer.Option(1.2, "--ccn-margin", help="Logits added to the CPN's before the penalty."),
+                cpn_far_keep: float = typer.Option(
+                    0.1, "--cpn-far-keep",
+                    help="Each CPN group trains on its samples within 10 mm of its own boundary and this share of "
+                         "the others, weighted up (1: every sample; data without distances: every sample)."),
                 seed: int = typer.Option(0, "--seed"),
                 threads: int = typer.Option(1, "--threads", help="torch's CPU threads (these small matmuls run slower on 2)."),
                 workers: Optional[int] = typer.Option(
@@ -722,6 +743,8 @@ def train_train(data: list[Path] = typer.Option(
         fail(f"--workers must be >= 1, got {workers}")
     if cpn_members < 1:
         fail(f"--cpn-members must be >= 1, got {cpn_members}")
+    if not (0 < cpn_far_keep <= 1):
+        fail(f"--cpn-far-keep must be in (0, 1], got {cpn_far_keep}")
     if not (ccn_cpn_inputs >= 0):
         fail(f"--ccn-cpn-inputs must be >= 0, got {ccn_cpn_inputs}")
     if ccn_penalty not in CCN_PENALTIES:
@@ -767,7 +790,7 @@ def train_train(data: list[Path] = typer.Option(
     cfg = TrainConfig(hidden=hidden, layers=layers, cpn_members=cpn_members, cpn_epochs=cpn_epochs, cpn_pair_epochs=cpn_pair_epochs,
                       ccn_epochs=ccn_epochs, ccn_lr=ccn_lr, seed=seed, threads=threads,
                       ccn_hidden=ccn_hidden, distance_weight=distance_weight, ccn_cpn_inputs=ccn_cpn_inputs or None,
-                      ccn_penalty=ccn_penalty, ccn_margin_logit=ccn_margin, workers=workers)
+                      ccn_penalty=ccn_penalty, ccn_margin_logit=ccn_margin, workers=workers, cpn_far_keep=cpn_far_keep)
     if beta:
         cfg.grid = tuple((1.0, float(b)) for b in beta)
     target = out or DEFAULT_WEIGHTS
@@ -798,6 +821,15 @@ def bench_retarget():
     if not (ROBOTS / "leap_hand" / "leap_hand_right.urdf").exists():
         fail(f"{ROBOTS}/leap_hand/leap_hand_right.urdf: dex-retargeting loads the vendor URDF from ../shared/robots")
     bench_main()
+
+
+@bench_app.command("labels")
+def bench_labels(n: int = typer.Option(600, "--n", help="Hands labelled by both labellers."),
+                 generate_n: int = typer.Option(20000, "--generate", help="Samples generate() makes for its throughput.")):
+    """Collision data: the broad-phase labeller against every pair's narrow phase, and generate's throughput."""
+    from collect.bench.labels import main as bench_main
+
+    bench_main(n, generate_n)
 
 
 @bench_app.command("preview")

@@ -1,6 +1,8 @@
 """Self-collision networks: exact ground truth, a tiny training run that learns, the shipped
 weights, and a runtime that never returns a colliding hand."""
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -25,6 +27,9 @@ def test_labels_agree_with_the_exact_check_and_the_mix_is_balanced(tmp_path):
     ds.save(tmp_path / "d.npz")
     back = Dataset.load(tmp_path / "d.npz")
     assert np.array_equal(back.labels, ds.labels) and back.links == ds.links
+    with_d = generate(0, 40, 0, seed=6, workers=1, with_distance=True)
+    with_d.save(tmp_path / "e.npz")
+    assert Dataset.load(tmp_path / "e.npz").distance_range == with_d.distance_range < 1.0
     lab, dist, link_dist, glab, group_dist = label_batch(HAND, ds.q[:20], with_distance=True)
     assert np.all((dist <= 1e-9) == lab.any(axis=1))  # signed distance <= 0 exactly when colliding
     # Per link: the smallest distance of its pairs; the overall minimum is the links' minimum, and a
@@ -65,9 +70,18 @@ def test_datasets_join_into_one_training_set_and_refuse_another_hand():
     assert [s["seed"] for s in ab.sources] == [31, 32] and [s["samples"] for s in ab.sources] == [120, 80]
     assert ab.sources[1]["digest"] == b.digest() and ab.digest() not in (a.digest(), b.digest())
     assert Dataset.join([a]) is a
+    # Distances are exact within the labeller's range; the range travels with the data.
+    from collect.train.collision_data import DISTANCE_RANGE_M
+
+    assert a.distance_range == DISTANCE_RANGE_M and np.all(a.group_distance <= DISTANCE_RANGE_M)
+    assert ab.distance_range == DISTANCE_RANGE_M
+    older = Dataset(a.q, a.labels, a.kind, a.distance, a.links, a.seed, a.link_distance, a.group_labels,
+                    a.group_distance, distance_range=0.02)  # say, a file exact to 20 mm
+    assert Dataset.join([older, b]).distance_range == DISTANCE_RANGE_M  # the narrower of the two
     # A part without distances: the joined set has none (the CPN's distance term then refuses it).
     no_dist = generate(30, 0, 0, seed=33, workers=1)
     assert Dataset.join([a, no_dist]).group_distance is None
+    assert no_dist.distance_range == float("inf")
     other = Dataset(b.q, b.labels[:, :-1], b.kind, b.distance, b.links[:-1], b.seed)
     with pytest.raises(ValueError, match="another hand model"):
         Dataset.join([a, other])
@@ -371,6 +385,11 @@ def test_training_refuses_data_without_group_labels():
     with pytest.raises(ValueError, match="generate"):
         train_cpn(old, TrainConfig(cpn_epochs=1), Normaliser(HAND.lower, HAND.upper), pair_groups(HAND, ds.links)[0],
                   show=False)
+    # Distances exact only to 10 mm cannot feed a distance term that reads them to 20 mm.
+    near = generate(0, 50, 0, seed=3, workers=1, with_distance=True)
+    with pytest.raises(ValueError, match="exact only to 10 mm"):
+        train_cpn(near, TrainConfig(cpn_epochs=1, distance_clip_mm=20.0), Normaliser(HAND.lower, HAND.upper),
+                  pair_groups(HAND, near.links)[0], show=False)
 
 
 def test_tiny_training_learns_something_measurable(tmp_path):
@@ -704,3 +723,120 @@ def test_train_cli_trains_the_ccn_grid_it_is_given(tmp_path):
     assert manifest["chosen"]["beta"] in (0.02, 0.05)
     assert manifest["train_config"]["ccn_lr"] == 2e-3
     assert manifest["cpn"]["from"] == str(DEFAULT_WEIGHTS)
+
+
+def _fresh_all_pairs(q):
+    """Labels and pair distances of one hand from a GeometryData that has answered nothing before:
+    no query history at all (the reference for the generator's broad-phase labeller)."""
+    import pinocchio as pin
+
+    gdata = pin.GeometryData(HAND.geom_model)
+    qp = HAND.to_pin(q)
+    pin.computeCollisions(HAND.model, HAND.data, HAND.geom_model, gdata, qp, False)
+    hit = np.array([r.isCollision() for r in gdata.collisionResults])
+    pin.computeDistances(HAND.model, HAND.data, HAND.geom_model, gdata, qp)
+    return hit, np.array([r.min_distance for r in gdata.distanceResults])
+
+
+def test_broad_phase_labeller_matches_a_fresh_all_pairs_narrow_phase():
+    from collect.train.collision_data import DISTANCE_RANGE_M, _bisect
+
+    links = hand_links(HAND)
+    groups, slots = pair_groups(HAND, links)
+    rng = np.random.default_rng(12)
+    # Hands on both sides of the boundary, some deep in collision, as one long sequence of queries
+    # (the labeller's history must not change its answers).
+    qs = []
+    while len(qs) < 150:
+        q_col = rng.uniform(HAND.lower, HAND.upper)
+        q_free = np.clip(q_col * rng.uniform(0.0, 0.3), HAND.lower, HAND.upper)
+        if HAND.in_collision(q_col) and not HAND.in_collision(q_free):
+            qs.append(np.clip(_bisect(HAND, q_free, q_col) + rng.normal(0, 0.01, 16), HAND.lower, HAND.upper))
+    qs = np.concatenate([np.array(qs), rng.uniform(HAND.lower, HAND.upper, (50, 16))])
+    labels, dist, link_dist, glabels, gdist = label_batch(HAND, qs, with_distance=True)
+    link_of_pair = np.array([[links.index(HAND.model.frames[HAND.geom_model.geometryObjects[i].parentFrame].name)
+                              for i in (cp.first, cp.second)] for cp in HAND.geom_model.collisionPairs])
+    far = 0
+    for i, q in enumerate(qs):
+        hit, d = _fresh_all_pairs(q)
+        want = np.zeros(len(links), bool)
+        want[link_of_pair[hit].ravel()] = True
+        assert np.array_equal(labels[i], want), i
+        want_g = np.zeros(glabels.shape[1:], bool)
+        want_g[slots[hit, 0], slots[hit, 1]] = want_g[slots[hit, 0], slots[hit, 2]] = True
+        assert np.array_equal(glabels[i], want_g), i
+        # Distances: exact within the range, the range itself (a lower bound) beyond it.
+        d = np.minimum(d, DISTANCE_RANGE_M)
+        assert abs(dist[i] - d.min()) < 1e-9, i
+        per_link = np.full(len(links), DISTANCE_RANGE_M)
+        np.minimum.at(per_link, link_of_pair[:, 0], d)
+        np.minimum.at(per_link, link_of_pair[:, 1], d)
+        assert np.allclose(link_dist[i], per_link, atol=1e-9), i
+        per_group = np.full(len(groups), DISTANCE_RANGE_M)
+        np.minimum.at(per_group, slots[:, 0], d)
+        assert np.allclose(gdist[i], per_group, atol=1e-9), i
+        far += int(np.sum(per_group >= DISTANCE_RANGE_M))
+    assert labels.any(axis=1).mean() > 0.3 and far > 0  # both classes, and groups beyond the range
+
+
+def test_the_exact_check_answers_from_the_configuration_alone():
+    """coal warm-starts a pair's GJK from that pair's last query unless told not to. Asked pair by
+    pair (the generator's labeller asks only the pairs the broad phase names, so a pair's last
+    query may be many hands back), that history made it call a pair 2.4 mm deep in contact free,
+    on ~1 near-boundary hand in 300. The hand's geometry data is told not to
+    (models.exact_geometry_data): after a long sequence every hand answers as on fresh data."""
+    qs = generate(0, 1500, 0, seed=14, workers=1).q
+    with warnings.catch_warnings():  # coal marks the flag deprecated
+        warnings.simplefilter("ignore", DeprecationWarning)
+        assert not any(r.enable_cached_gjk_guess for r in HAND.geom_data.collisionRequests)
+    labels = label_batch(HAND, qs)[0].any(axis=1)
+    runtime = np.array([HAND.in_collision(q) for q in qs])
+    fresh = np.array([_fresh_all_pairs(q)[0].any() for q in qs])
+    assert np.array_equal(labels, fresh), np.flatnonzero(labels != fresh)
+    assert np.array_equal(runtime, fresh), np.flatnonzero(runtime != fresh)
+
+
+def test_group_boundary_samples_can_be_drawn_near_chosen_groups(tmp_path):
+    from conftest import run_cli
+
+    chosen = generate(0, 0, 0, seed=9, workers=1, with_distance=True, n_group_boundary=200, boundary_groups=[4])
+    every = generate(0, 0, 0, seed=9, workers=1, with_distance=True, n_group_boundary=200)
+    near = [float(np.mean(np.abs(d.group_distance[:, 4]) < 0.005)) for d in (chosen, every)]
+    assert near[0] > 0.3 and near[0] > 2 * near[1], near  # thumb-index's boundary, not every group's in turn
+    with pytest.raises(ValueError, match="groups 0..9"):
+        generate(0, 0, 0, seed=9, workers=1, n_group_boundary=10, boundary_groups=[10])
+    out = tmp_path / "g.npz"
+    for args, message in ((("--boundary-group", 11), "--boundary-group must be 1..10"),
+                          (("--boundary-group", 5, "--group-boundary", 0), "needs group-boundary samples")):
+        r = run_cli("train-collision", "generate", "--out", out, "--uniform", 0, "--boundary", 0, "--glove", 0, *args)
+        assert r.returncode != 0 and message in r.stdout + r.stderr, r.stdout + r.stderr
+        assert not out.exists()
+    r = run_cli("train-collision", "generate", "--out", out, "--uniform", 0, "--boundary", 0, "--glove", 0,
+                "--group-boundary", 40, "--boundary-group", 5, "--seed", 9, "--no-distance", "--jitter", 0.02,
+                "--jitter", 0.05, "--jitter", 0.1)
+    assert r.returncode == 0, r.stdout + r.stderr
+    made = Dataset.load(out)
+    assert len(made.q) == 40 and np.array_equal(made.q, generate(0, 0, 0, seed=9, workers=1, n_group_boundary=40,
+                                                                 boundary_groups=[4], boundary_sigma=(0.02, 0.05, 0.1)).q)
+
+
+def test_each_cpn_group_trains_on_its_near_boundary_samples_and_a_weighted_share_of_the_rest():
+    from collect.train.collision_train import _cpn_rows
+
+    ds = generate(300, 300, 300, seed=21, workers=1, with_distance=True, n_group_boundary=300)
+    cfg = TrainConfig(cpn_far_keep=0.25, cpn_far_mm=10.0)
+    rows, weight = _cpn_rows(ds, 4, cfg, 4)
+    far = np.abs(ds.group_distance[:, 4]) >= 0.010
+    assert set(np.flatnonzero(~far)) <= set(rows)  # every sample near its boundary
+    kept_far = far[rows]
+    assert 0.15 < kept_far.sum() / far.sum() < 0.35  # about a quarter of the others
+    assert np.all(weight[kept_far] == 4.0) and np.all(weight[~kept_far] == 1.0)
+    # Another MLP (an ensemble member) draws its own share; the same MLP the same one again.
+    assert not np.array_equal(_cpn_rows(ds, 4, cfg, 14)[0], rows) and np.array_equal(_cpn_rows(ds, 4, cfg, 4)[0], rows)
+    # Every sample: when asked, and when the data has no distances to tell near from far.
+    assert len(_cpn_rows(ds, 4, TrainConfig(cpn_far_keep=1.0), 4)[0]) == len(ds.q)
+    no_d = generate(50, 0, 0, seed=22, workers=1)
+    r, w = _cpn_rows(no_d, 4, cfg, 4)
+    assert len(r) == 50 and w is None
+    with pytest.raises(ValueError, match="exact only to 10 mm"):
+        _cpn_rows(ds, 4, TrainConfig(cpn_far_mm=20.0), 4)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from collect.robots.leap_boxes import BOXES
-from collect.robots.models import LEAP_LOWER, LEAP_UPPER, LEAP_VELOCITY
+from collect.robots.models import LEAP_LOWER, LEAP_UPPER, LEAP_VELOCITY, exact_geometry_data
 
 HALF_PI = 1.57079
 # (joint, parent link, child link, xyz, rpy), all axes (0, 0, -1).
@@ -138,7 +138,7 @@ class HandModel:
         data = model.createData()
         if geom is not None:
             _add_pairs(model, geom)
-            gdata = pin.GeometryData(geom)
+            gdata = exact_geometry_data(geom)
             # A broad phase (bounding boxes first): ~10x faster than the narrow phase on every pair
             # (same answers; checked in the tests against the all-pairs narrow phase). Of coal's
             # managers the naive one (every pair of boxes, no tree to update) is the fastest for
@@ -213,7 +213,7 @@ def _add_pairs(model, geom):
                 continue
             geom.addCollisionPair(pin.CollisionPair(i, j))
     data = model.createData()
-    gdata = pin.GeometryData(geom)
+    gdata = exact_geometry_data(geom)
     pin.computeCollisions(model, data, geom, gdata, pin.neutral(model), False)
     at_rest = [(geom.collisionPairs[k].first, geom.collisionPairs[k].second)
                for k in range(len(geom.collisionPairs)) if gdata.collisionResults[k].isCollision()]

@@ -14,6 +14,28 @@ from pathlib import Path
 
 import numpy as np
 
+def exact_geometry_data(geom):
+    """A ``pin.GeometryData`` for ``geom`` whose collision and distance answers depend on the
+    configuration alone.
+
+    By default coal starts each pair's GJK from where that pair's previous query ended (its cached
+    guess). Over a long run of queries that history changes answers: checked pair by pair, a LEAP
+    box pair 2.4 mm deep in contact was called free after 159 earlier near-boundary hands, and
+    called colliding when asked first. Without the cache the same sequence agrees with a fresh
+    query every time, at the same cost (31.6 us per broad-phase check of the hand either way), and
+    the hand model's memo of its last free configuration is sound (bit-equal input, same answer)."""
+    import warnings
+
+    import pinocchio as pin
+
+    data = pin.GeometryData(geom)
+    with warnings.catch_warnings():  # coal marks the switch deprecated; it is still what decides
+        warnings.simplefilter("ignore", DeprecationWarning)
+        for request in list(data.collisionRequests) + list(data.distanceRequests):
+            request.enable_cached_gjk_guess = False
+    return data
+
+
 # (xyz, rpy) of joints 1..6, xarm6.md
 XARM6_JOINT_ORIGINS = (
     ((0.0, 0.0, 0.267), (0.0, 0.0, 0.0)),
@@ -190,7 +212,7 @@ class ArmCollision:
                 if frozenset((a, b)) in disabled:
                     continue
                 geom.addCollisionPair(pin.CollisionPair(i, j))
-        self.geom, self.gdata = geom, pin.GeometryData(geom)
+        self.geom, self.gdata = geom, exact_geometry_data(geom)
         self.data = model.createData()
 
     def colliding(self, q) -> list[tuple[str, str]]:

@@ -2,9 +2,11 @@
 
 Every sample is a hand configuration q (16, by joint name) with
 - ``labels`` (17,): link l collides with some other link (pairs of adjacent links and pairs in
-  contact at rest are excluded by the hand model), from the all-pairs narrow phase;
+  contact at rest are excluded by the hand model), from coal's narrow phase on the pairs its broad
+  phase names (``_Labeller``; the same answers as every pair's, checked in the tests);
 - ``any``: any link collides;
-- ``distance`` (optional, slower): the smallest signed distance over the checked pairs (m);
+- ``distance`` (optional): the smallest signed distance over the checked pairs (m), exact within
+  ``DISTANCE_RANGE_M`` of contact and that value (a lower bound) beyond it (``distance_range``);
 - ``link_distance`` (with ``distance``): per link, the smallest signed distance of its pairs (m);
 - ``group_labels`` (groups, slots): per pair group (``structure.pair_groups``), which of its links
   collide within the group: the CPN's targets.
@@ -52,13 +54,77 @@ def hand_links(hand) -> list[str]:
     return names
 
 
+# Signed distances are exact up to this far from contact; a pair (a link, a group, a sample) that
+# is farther away reads this value, a lower bound. The CPN's distance term reads |d| < 5 mm
+# (TrainConfig.distance_clip_mm), the retarget benchmark's bands split at 5 mm.
+DISTANCE_RANGE_M = 0.01
+
+
+class _Labeller:
+    """A hand's exact labels and distances through coal's broad phase, pair by pair.
+
+    Of the LEAP model's 2007 checked box pairs, a near-boundary hand has ~8 within 5 mm and ~30
+    within 10 mm, so most of the all-pairs narrow phase (and most of reading its 2007 results
+    back into Python) was spent on pairs far apart: 3.2 ms a hand with distances, 1.2 ms without.
+    Here the broad phase (pinocchio's, whose boxes it inflates by each pair's security margin)
+    names the pairs whose bounding boxes meet, within ``distance_range`` for the distances, and
+    only those go through the narrow phase: ~0.15 ms a hand with distances. The answers are the
+    narrow phase's own, pair by pair (checked against the all-pairs computation in the tests)."""
+
+    def __init__(self, hand, distance_range: float = DISTANCE_RANGE_M):
+        import pinocchio as pin
+
+        from collect.robots.models import exact_geometry_data
+
+        self.hand, self.range = hand, float(distance_range)
+        gm = hand.geom_model
+        self.contact = exact_geometry_data(gm)  # zero margin: the exact check's own requests
+        self.contact_phase = pin.BroadPhaseManager_NaiveCollisionManager(hand.model, gm, self.contact)
+        self.contact_pairs = pin.CollisionCallBackCollect(gm, self.contact)
+        self.near = exact_geometry_data(gm)
+        for request in self.near.collisionRequests:  # the broad phase inflates each box by this
+            request.security_margin = self.range
+        self.near_phase = pin.BroadPhaseManager_NaiveCollisionManager(hand.model, gm, self.near)
+        self.near_pairs = pin.CollisionCallBackCollect(gm, self.near)
+
+    def colliding(self, q_pin) -> np.ndarray:
+        """Indices of the pairs in collision."""
+        import pinocchio as pin
+
+        hand = self.hand
+        pin.computeCollisions(hand.model, hand.data, self.contact_phase, self.contact_pairs, q_pin)
+        return np.array([k for k in self.contact_pairs.pair_indexes
+                         if pin.computeCollision(hand.geom_model, self.contact, int(k))], np.int64)
+
+    def distances(self, q_pin) -> tuple[np.ndarray, np.ndarray]:
+        """(pair indices, their signed distances) of every pair within the range (and some
+        beyond it); every other pair is farther than the range."""
+        import pinocchio as pin
+
+        hand = self.hand
+        pin.computeCollisions(hand.model, hand.data, self.near_phase, self.near_pairs, q_pin)
+        pairs = np.array(list(self.near_pairs.pair_indexes), np.int64)
+        d = np.array([pin.computeDistance(hand.geom_model, self.near, int(k)).min_distance for k in pairs])
+        return pairs, d
+
+
+_LABELLERS: dict = {}  # id(hand) -> (hand, its _Labeller): built once per hand model
+
+
+def _labeller(hand) -> _Labeller:
+    held = _LABELLERS.get(id(hand))
+    if held is None or held[0] is not hand:
+        held = _LABELLERS[id(hand)] = (hand, _Labeller(hand))
+    return held[1]
+
+
 def label_batch(hand, qs: np.ndarray, with_distance: bool = False):
     """Per-link labels, per-group labels (N, groups, slots; see ``structure.pair_groups``), and
-    with ``with_distance`` the smallest signed distance, overall, per link and per group."""
-    import pinocchio as pin
-
+    with ``with_distance`` the smallest signed distance, overall, per link and per group: exact
+    below ``DISTANCE_RANGE_M``, that value (a lower bound) beyond it."""
     links = hand_links(hand)
     groups, slots = pair_groups(hand, links)
+    lab = _labeller(hand)
     glabels = np.zeros((len(qs), len(groups), max(len(g.links) for g in groups)), bool)
     link_of_geom = np.array([links.index(hand.model.frames[g.parentFrame].name)
                              for g in hand.geom_model.geometryObjects])
@@ -70,23 +136,57 @@ def label_batch(hand, qs: np.ndarray, with_distance: bool = False):
     gdist = np.full((len(qs), len(groups)) if with_distance else (0, len(groups)), np.inf)
     for i, q in enumerate(qs):
         qp = hand.to_pin(q)
-        if not with_distance and not hand.in_collision(q):
-            continue  # free (broad phase, first hit): no link collides
-        pin.computeCollisions(hand.model, hand.data, hand.geom_model, hand.geom_data, qp, False)
-        hit = np.array([r.isCollision() for r in hand.geom_data.collisionResults])
-        if hit.any():
+        hit = lab.colliding(qp)
+        if len(hit):
             labels[i, pair_links[hit].ravel()] = True
             sl = slots[hit]
             glabels[i, sl[:, 0], sl[:, 1]] = True
             glabels[i, sl[:, 0], sl[:, 2]] = True
         if with_distance:
-            pin.computeDistances(hand.model, hand.data, hand.geom_model, hand.geom_data, qp)
-            d = np.array([r.min_distance for r in hand.geom_data.distanceResults])
-            dist[i] = d.min()
-            row = np.full(len(links), np.inf)
-            np.minimum.at(row, pair_links[:, 0], d)
-            np.minimum.at(row, pair_links[:, 1], d)
+            near, d = lab.distances(qp)
+            d = np.minimum(d, lab.range)
+            dist[i] = d.min() if len(d) else lab.range
+            row = np.full(len(links), lab.range)
+            np.minimum.at(row, pair_links[near, 0], d)
+            np.minimum.at(row, pair_links[near, 1], d)
             link_dist[i] = row
+            gdist[i] = lab.range
+            np.minimum.at(gdist[i], slots[near, 0], d)
+    return labels, dist, link_dist, glabels, gdist
+
+
+def label_batch_all_pairs(hand, qs: np.ndarray, with_distance: bool = False):
+    """``label_batch`` by the narrow phase on every checked pair (pinocchio's computeCollisions and
+    computeDistances): the reference the broad-phase labeller must match, and the labeller this
+    generator used before it (``collect bench labels`` times both). Distances clipped to the same
+    range, so the two compare value for value."""
+    import pinocchio as pin
+
+    links = hand_links(hand)
+    groups, slots = pair_groups(hand, links)
+    link_of_geom = np.array([links.index(hand.model.frames[g.parentFrame].name)
+                             for g in hand.geom_model.geometryObjects])
+    pair_links = link_of_geom[np.array([(cp.first, cp.second) for cp in hand.geom_model.collisionPairs])]
+    labels = np.zeros((len(qs), len(links)), bool)
+    glabels = np.zeros((len(qs), len(groups), max(len(g.links) for g in groups)), bool)
+    dist = np.full(len(qs), np.nan)
+    link_dist = np.full((len(qs), len(links)) if with_distance else (0, len(links)), np.nan)
+    gdist = np.full((len(qs), len(groups)) if with_distance else (0, len(groups)), np.inf)
+    for i, q in enumerate(qs):
+        qp = hand.to_pin(q)
+        pin.computeCollisions(hand.model, hand.data, hand.geom_model, hand.geom_data, qp, False)
+        hit = np.array([r.isCollision() for r in hand.geom_data.collisionResults])
+        labels[i, pair_links[hit].ravel()] = True
+        glabels[i, slots[hit, 0], slots[hit, 1]] = True
+        glabels[i, slots[hit, 0], slots[hit, 2]] = True
+        if with_distance:
+            pin.computeDistances(hand.model, hand.data, hand.geom_model, hand.geom_data, qp)
+            d = np.minimum([r.min_distance for r in hand.geom_data.distanceResults], DISTANCE_RANGE_M)
+            dist[i] = d.min()
+            link_dist[i] = DISTANCE_RANGE_M
+            np.minimum.at(link_dist[i], pair_links[:, 0], d)
+            np.minimum.at(link_dist[i], pair_links[:, 1], d)
+            gdist[i] = DISTANCE_RANGE_M
             np.minimum.at(gdist[i], slots[:, 0], d)
     return labels, dist, link_dist, glabels, gdist
 
@@ -126,14 +226,16 @@ def _group_boundary_chunk(args):
     """Near one pair group's boundary: that group's joints bisected between a colliding and a free
     setting (the other joints open), then jittered; the other joints then set as a glove would.
     A group's label depends on its own joints only, so each group gets near-boundary samples in
-    proportion, not only the groups that a whole-hand bisection happens to meet first."""
-    seed, n, sigma = args
+    proportion, not only the groups that a whole-hand bisection happens to meet first.
+    ``only`` (the job's fourth item, optional): the groups to draw from (default: all)."""
+    seed, n, sigma, *rest = args
     hand, groups = _WORKER["hand"], _WORKER["groups"]
+    choices = list(rest[0]) if rest and rest[0] else list(range(len(groups)))
     rng = np.random.default_rng(seed)
     open_q = np.clip(np.zeros(len(hand.lower)), hand.lower, hand.upper)
     out = []
     while len(out) < n:
-        J = list(groups[rng.integers(len(groups))].joints)
+        J = list(groups[choices[rng.integers(len(choices))]].joints)
         q_col = open_q.copy()
         q_col[J] = rng.uniform(hand.lower[J], hand.upper[J])
         if not hand.in_collision(q_col):
@@ -174,6 +276,9 @@ class Dataset:
     group_labels: np.ndarray | None = None  # (N, groups, slots): the CPN's targets (structure.pair_groups)
     group_distance: np.ndarray | None = None  # (N, groups) with distances: each group's smallest signed distance (m)
     sources: list | None = None  # a joined set's parts (Dataset.join); not saved
+    # Distances are exact below this (m) and read it beyond; inf: exact everywhere (files written
+    # before the broad-phase labeller, which computed every pair).
+    distance_range: float = float("inf")
 
     @property
     def any(self) -> np.ndarray:
@@ -185,6 +290,8 @@ class Dataset:
             extra["group_labels"] = self.group_labels
         if self.group_distance is not None:
             extra["group_distance"] = self.group_distance
+        if np.isfinite(self.distance_range):
+            extra["distance_range_m"] = self.distance_range
         np.savez_compressed(path, q=self.q, labels=self.labels, kind=self.kind, distance=self.distance,
                             links=np.array(self.links), seed=self.seed, **extra)
 
@@ -194,8 +301,9 @@ class Dataset:
             ld = z["link_distance"] if "link_distance" in z.files else None
             gl = z["group_labels"] if "group_labels" in z.files else None
             gd = z["group_distance"] if "group_distance" in z.files else None
+            rng = float(z["distance_range_m"]) if "distance_range_m" in z.files else float("inf")
             return cls(z["q"], z["labels"], z["kind"], z["distance"], [str(s) for s in z["links"]], int(z["seed"]),
-                       ld, gl, gd)
+                       ld, gl, gd, distance_range=rng)
 
     def digest(self) -> str:
         return hashlib.sha256(self.q.tobytes() + self.labels.tobytes()).hexdigest()[:16]
@@ -226,15 +334,16 @@ class Dataset:
             else np.zeros(0)
         joined = cls(np.concatenate([p.q for p in parts]), np.concatenate([p.labels for p in parts]),
                      np.concatenate([p.kind for p in parts]), distance, parts[0].links, parts[0].seed,
-                     cat("link_distance"), cat("group_labels"), cat("group_distance"))
+                     cat("link_distance"), cat("group_labels"), cat("group_distance"),
+                     distance_range=min(p.distance_range for p in parts))
         joined.sources = [{"seed": p.seed, "samples": int(len(p.q)), "digest": p.digest()} for p in parts]
         return joined
 
 
-def _sample_chunks(pool, sampler, n: int, seed0: int, sigmas, chunk: int, progress) -> np.ndarray:
+def _sample_chunks(pool, sampler, n: int, seed0: int, sigmas, chunk: int, progress, extra: tuple = ()) -> np.ndarray:
     """``n`` samples from ``sampler`` in chunks over the pool: chunk i has seed ``seed0 + i`` and
-    the i-th jitter of ``sigmas`` in turn."""
-    jobs = [(seed0 + i, min(chunk, n - i * chunk), sigmas[i % len(sigmas)]) for i in range((n + chunk - 1) // chunk)]
+    the i-th jitter of ``sigmas`` in turn (and ``extra``, appended to every job)."""
+    jobs = [(seed0 + i, min(chunk, n - i * chunk), sigmas[i % len(sigmas)], *extra) for i in range((n + chunk - 1) // chunk)]
     parts = []
     for part in pool.map(sampler, jobs):
         parts.append(part)
@@ -260,22 +369,30 @@ KINDS = {"uniform": 0, "boundary": 1, "glove": 2, "group_boundary": 3}
 
 def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_path: str | None = None,
              with_distance: bool = False, workers: int | None = None, boundary_sigma=0.04,
-             progress=None, n_group_boundary: int = 0) -> Dataset:
+             progress=None, n_group_boundary: int = 0, boundary_groups=None) -> Dataset:
     """Exact labels for a mix of sample kinds, on ``workers`` processes (default: all cores).
 
     ``boundary_sigma``: the jitter (rad) around boundary points; a tuple splits the boundary
-    samples evenly over several jitters (the training recipe's: RECIPE_JITTERS)."""
+    samples evenly over several jitters (the training recipe's: RECIPE_JITTERS).
+    ``boundary_groups``: the pair groups (indices into ``structure.pair_groups``) whose boundaries
+    the group-boundary samples are drawn near (default: every group, evenly)."""
     from collect.robots.leap import HandModel
 
     workers = cpu_workers(workers or None)
     hand = HandModel.project_right() if urdf_path is None else HandModel.from_urdf_file(urdf_path, with_collision=True)
     links = hand_links(hand)
+    if boundary_groups:
+        n_groups = len(pair_groups(hand, links)[0])
+        bad = [g for g in boundary_groups if not 0 <= int(g) < n_groups]
+        if bad:
+            raise ValueError(f"boundary groups {bad}: this hand has groups 0..{n_groups - 1}")
     rng = np.random.default_rng(seed)
     chunk = 2000
     with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(urdf_path,)) as pool:
         sigmas = tuple(boundary_sigma) if isinstance(boundary_sigma, (tuple, list)) else (boundary_sigma,)
         q_b = _sample_chunks(pool, _boundary_chunk, n_boundary, seed * 1000, sigmas, chunk, progress)
-        q_gb = _sample_chunks(pool, _group_boundary_chunk, n_group_boundary, seed * 1000 + 500, sigmas, chunk, progress)
+        q_gb = _sample_chunks(pool, _group_boundary_chunk, n_group_boundary, seed * 1000 + 500, sigmas, chunk, progress,
+                              (tuple(int(g) for g in boundary_groups),) if boundary_groups else ())
         q_u = rng.uniform(hand.lower, hand.upper, (n_uniform, 16))
         q_g = glove_like(rng, n_glove, hand.lower, hand.upper)
         q = np.concatenate([q_u, q_b, q_g, q_gb])
@@ -296,4 +413,5 @@ def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_
                    (np.concatenate(link_dist) if link_dist else np.zeros((0, len(links)))) if with_distance else None,
                    np.concatenate(group_labels) if group_labels
                    else np.zeros((0, len(groups), max(len(g.links) for g in groups)), bool),
-                   (np.concatenate(group_dist) if group_dist else np.zeros((0, len(groups)))) if with_distance else None)
+                   (np.concatenate(group_dist) if group_dist else np.zeros((0, len(groups)))) if with_distance else None,
+                   distance_range=DISTANCE_RANGE_M if with_distance else float("inf"))

@@ -139,6 +139,15 @@ class TrainConfig:
     distance_weight: float = 0.3
     distance_scale_mm: float = 0.5
     distance_clip_mm: float = 5.0
+    # Each group's MLP trains on the samples within cpn_far_mm of its own boundary (by the data's
+    # per-group distance) and a random cpn_far_keep of the others, weighted 1 / cpn_far_keep, so a
+    # group's training costs what its near-boundary data holds, not what the whole set does (data
+    # made near one group's boundary is far from most others'). Index-middle group alone, 20000
+    # near-boundary hands, 60 epochs: 580000 samples, all 235 errors, subsampled (46% kept) 248;
+    # 1160000 samples, all 211, subsampled (534000 kept, the work of the 580000) 198. 1.0: every
+    # sample; without distances in the data every sample is used.
+    cpn_far_keep: float = 0.1
+    cpn_far_mm: float = 10.0
     # torch's CPU threads. These matmuls are too small to split: on this 2-core VM a two-finger CPN
     # group took ~9 min of 60 epochs with 2 threads and ~3 min with 1 (each beside other work).
     threads: int = 1
@@ -258,6 +267,9 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         if train.group_distance is None:
             raise ValueError("the distance term (distance_weight > 0) needs the data's per-group distances: run "
                              "`collect train-collision generate --distance`, or train with --distance-weight 0")
+        if cfg.distance_clip_mm > train.distance_range * 1e3:
+            raise ValueError(f"the distance term reads distances up to {cfg.distance_clip_mm} mm from contact, but "
+                             f"the data's are exact only to {train.distance_range * 1e3:g} mm")
         d_mm = torch.tensor(train.group_distance.astype(np.float32) * 1e3)
         near = (d_mm.abs() < cfg.distance_clip_mm).float()
         target = -d_mm / cfg.distance_scale_mm
@@ -272,9 +284,11 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         grp = groups[g]
         n_slots = len(grp.links)
         epochs = cfg.cpn_pair_epochs if grp.branches > 1 and cfg.cpn_pair_epochs else cfg.cpn_epochs
-        jobs.append({"g": k, "sub": net.group(k), "y": y[:, g:g + 1, :n_slots].numpy(), "epochs": epochs,
-                     "target": target[:, g].numpy() if use_distance else None,
-                     "near": near[:, g].numpy() if use_distance else None, "desc": label(k)})
+        rows, weight = _cpn_rows(train, g, cfg, k)
+        jobs.append({"g": k, "sub": net.group(k), "y": y[rows, g:g + 1, :n_slots].numpy(), "epochs": epochs,
+                     "target": target[rows, g].numpy() if use_distance else None,
+                     "near": near[rows, g].numpy() if use_distance else None, "rows": rows, "weight": weight,
+                     "desc": label(k)})
     # The longest first, so that the workers finish together.
     jobs.sort(key=lambda j: -j["epochs"])
     first, last = 0.0, 0.0
@@ -286,6 +300,24 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         log(f"{label(k)} (joints {list(groups[member_of[k]].joints)}): loss {losses[0]:.4f} -> {losses[-1]:.4f} "
             f"over {len(losses)} epochs")
     return net, [first, last]
+
+
+def _cpn_rows(train: Dataset, g: int, cfg: TrainConfig, k: int):
+    """The samples group ``g``'s MLP ``k`` trains on, and their loss weights (``cpn_far_keep``):
+    (rows, weights), or (all rows, None) when every sample is used."""
+    n = len(train.q)
+    if train.group_distance is None or cfg.cpn_far_keep >= 1.0:
+        return np.arange(n), None
+    if not 0.0 < cfg.cpn_far_keep:
+        raise ValueError(f"cpn_far_keep must be in (0, 1], got {cfg.cpn_far_keep}")
+    if cfg.cpn_far_mm > train.distance_range * 1e3:
+        raise ValueError(f"cpn_far_mm {cfg.cpn_far_mm} mm: the data's distances are exact only to "
+                         f"{train.distance_range * 1e3:g} mm")
+    far = np.abs(train.group_distance[:, g]) * 1e3 >= cfg.cpn_far_mm
+    rng = np.random.default_rng([cfg.seed, k])  # the MLP's own draw, whatever process runs it
+    rows = np.flatnonzero(~far | (rng.random(n) < cfg.cpn_far_keep))
+    weight = np.where(far[rows], 1.0 / cfg.cpn_far_keep, 1.0).astype(np.float32)
+    return rows, weight
 
 
 _WORKER: dict = {}  # a training worker's shared inputs (set once per process by _init_worker)
@@ -342,18 +374,24 @@ def _train_cpn_group(job: dict):
     yg = torch.from_numpy(job["y"])
     target = None if job["target"] is None else torch.from_numpy(job["target"])
     near = None if job["near"] is None else torch.from_numpy(job["near"])
+    rows = torch.from_numpy(job["rows"])  # its samples (cpn_far_keep): y, target, near are theirs
+    weight = None if job["weight"] is None else torch.from_numpy(job["weight"])
     n_slots = yg.shape[2]
 
     def batch_loss(idx):
-        z = sub(x[idx])[:, :, :n_slots]
-        loss = torch.nn.functional.binary_cross_entropy_with_logits(z, yg[idx])
+        z = sub(x[rows[idx]])[:, :, :n_slots]
+        if weight is None:
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(z, yg[idx])
+        else:  # per sample, then weighted: the far samples kept stand for those left out
+            bce = torch.nn.functional.binary_cross_entropy_with_logits(z, yg[idx], reduction="none").mean(dim=(1, 2))
+            loss = (bce * weight[idx]).mean()
         if target is not None:
-            fit = torch.nn.functional.smooth_l1_loss(z.amax(dim=2)[:, 0], target[idx], reduction="none")
-            loss = loss + cfg.distance_weight * (fit * near[idx]).mean()
+            fit = torch.nn.functional.smooth_l1_loss(z.amax(dim=2)[:, 0], target[idx], reduction="none") * near[idx]
+            loss = loss + cfg.distance_weight * (fit if weight is None else fit * weight[idx]).mean()
         return loss
 
     torch.manual_seed(cfg.seed * 1000 + g)  # the group's own shuffling, whatever process runs it
-    losses = _fit(sub, len(x), batch_loss, job["epochs"], cfg.cpn_lr, cfg.batch, job["desc"], job["show"])
+    losses = _fit(sub, len(rows), batch_loss, job["epochs"], cfg.cpn_lr, cfg.batch, job["desc"], job["show"])
     return g, sub.state_dict(), losses
 
 
@@ -512,7 +550,8 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
                       **{k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs", "batch",
                                                       "cpn_lr", "seed",
                                                       "chain_angles", "distance_weight", "distance_scale_mm",
-                                                      "distance_clip_mm", "standardise_features")}}
+                                                      "distance_clip_mm", "cpn_far_keep", "cpn_far_mm",
+                                                      "standardise_features")}}
     elif cpn_record is None:
         raise ValueError("a given CPN needs its training record for the manifest")
     elif cfg.cpn_members > 1:  # the given CPN's MLPs kept as the first members; the others trained here
@@ -561,7 +600,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
                                                       "cpn_lr", "ccn_epochs", "batch",
                                                       "ccn_lr", "seed", "chain_angles", "distance_weight",
                                                       "ccn_margin_logit", "ccn_penalty", "ccn_gate_offset", "ccn_cpn_inputs", "ccn_samples", "ccn_steps",
-                                                      "standardise_features")},
+                                                      "cpn_far_keep", "cpn_far_mm", "standardise_features")},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
     }
     payload["meta"]["manifest_hash"] = hashlib.sha256(json.dumps(manifest, sort_keys=True, default=str).encode()).hexdigest()[:16]
