@@ -719,6 +719,10 @@ def train_train(data: list[Path] = typer.Option(
                     0.1, "--cpn-far-keep",
                     help="Each CPN group trains on its samples within 10 mm of its own boundary and this share of "
                          "the others, weighted up (1: every sample; data without distances: every sample)."),
+                cpn_twins: bool = typer.Option(
+                    True, "--cpn-twins/--no-cpn-twins",
+                    help="Twin pair groups (the same geometry on other joints: LEAP's middle-ring and index-middle) "
+                         "share one CPN MLP, fitted on both groups' samples."),
                 seed: int = typer.Option(0, "--seed"),
                 threads: int = typer.Option(1, "--threads", help="torch's CPU threads (these small matmuls run slower on 2)."),
                 workers: Optional[int] = typer.Option(
@@ -790,7 +794,8 @@ def train_train(data: list[Path] = typer.Option(
     cfg = TrainConfig(hidden=hidden, layers=layers, cpn_members=cpn_members, cpn_epochs=cpn_epochs, cpn_pair_epochs=cpn_pair_epochs,
                       ccn_epochs=ccn_epochs, ccn_lr=ccn_lr, seed=seed, threads=threads,
                       ccn_hidden=ccn_hidden, distance_weight=distance_weight, ccn_cpn_inputs=ccn_cpn_inputs or None,
-                      ccn_penalty=ccn_penalty, ccn_margin_logit=ccn_margin, workers=workers, cpn_far_keep=cpn_far_keep)
+                      ccn_penalty=ccn_penalty, ccn_margin_logit=ccn_margin, workers=workers, cpn_far_keep=cpn_far_keep,
+                      cpn_twins=cpn_twins)
     if beta:
         cfg.grid = tuple((1.0, float(b)) for b in beta)
     target = out or DEFAULT_WEIGHTS

@@ -840,3 +840,39 @@ def test_each_cpn_group_trains_on_its_near_boundary_samples_and_a_weighted_share
     assert len(r) == 50 and w is None
     with pytest.raises(ValueError, match="exact only to 10 mm"):
         _cpn_rows(ds, 4, TrainConfig(cpn_far_mm=20.0), 4)
+
+
+def test_twin_groups_share_one_mlp_fitted_on_both_groups_samples(tmp_path):
+    import torch
+
+    from collect.train.collision_data import twin_groups
+    from collect.train.collision_train import train_cpn
+
+    assert twin_groups(HAND) == {9: 5}  # middle-ring is index-middle on other joints; the thumb pairs differ
+    train = generate(200, 400, 100, seed=61, workers=2, with_distance=True, n_group_boundary=600)
+    norm, groups = Normaliser(HAND.lower, HAND.upper), pair_groups(HAND, train.links)[0]
+    cfg = TrainConfig(hidden=16, layers=2, cpn_epochs=2, cpn_pair_epochs=4, batch=256, workers=1)
+    logged = []
+    net, _ = train_cpn(train, cfg, norm, groups, show=False, log=logged.append, twins={9: 5})
+    alone, _ = train_cpn(train, cfg, norm, groups, show=False, log=lambda *a: None)
+    for mine, theirs in zip(list(net.group(9).parameters()), list(net.group(5).parameters())):
+        assert torch.equal(mine, theirs)
+    assert not torch.equal(alone.weights[0][9], alone.weights[0][5])
+    assert not torch.equal(net.weights[0][5], alone.weights[0][5])  # it saw the twin's samples too
+    assert any("CPN group 10/10" in line and "twin" in line for line in logged)
+    # The shared MLP reads each group's own joints: group 9's logits at q are group 5's with
+    # middle-ring's joints in index-middle's places.
+    u = torch.tensor(norm.to_unit(train.q[:50].astype(np.float32)))
+    moved = u.clone()
+    moved[:, list(groups[5].joints)] = u[:, list(groups[9].joints)]
+    with torch.no_grad():
+        assert torch.allclose(net(u)[:, 9], net(moved)[:, 5])
+    val = {"boundary": generate(0, 200, 0, seed=62, workers=1), "uniform": generate(200, 0, 0, seed=63, workers=1)}
+    cfg.ccn_epochs, cfg.grid, cfg.ccn_hidden = 1, ((1.0, 0.01),), 16
+    manifest = train_all(train, val, HAND, cfg, tmp_path / "w.pt", show=False, log=lambda *a: None)
+    assert manifest["cpn"]["twins"] == {"9": 5} and manifest["train_config"]["cpn_twins"] is True
+    nets = CollisionNets.load(tmp_path / "w.pt")
+    q = train.q[7].copy()
+    q_moved = q.copy()
+    q_moved[list(groups[5].joints)] = q[list(groups[9].joints)]
+    assert np.allclose(nets.group_logits(q)[9], nets.group_logits(q_moved)[5], atol=1e-5)

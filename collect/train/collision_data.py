@@ -191,6 +191,40 @@ def label_batch_all_pairs(hand, qs: np.ndarray, with_distance: bool = False):
     return labels, dist, link_dist, glabels, gdist
 
 
+def twin_groups(hand, n: int = 300, tolerance_m: float = 2.5e-4, seed: int = 0) -> dict[int, int]:
+    """Pair groups whose collision geometry is the same function of their joints, as {twin: group}:
+    the twin's joints (in order) can stand for the group's, and its labels and distances for the
+    group's, so one MLP learns both from both groups' samples (``train_cpn``).
+
+    Candidates move as many fingers, read as many joints with the same limits, and have as many
+    links; they are twins when, on ``n`` random settings of those joints (the rest open), their
+    exact distances agree within ``tolerance_m``. On the LEAP model index-middle and middle-ring
+    are (the three long fingers are the same module at nearly the same spacing: their distances
+    differ by 0.11 mm at most); thumb pairs are not."""
+    links = hand_links(hand)
+    groups, _ = pair_groups(hand, links)
+    lower, upper = np.asarray(hand.lower), np.asarray(hand.upper)
+    open_q = np.clip(np.zeros(len(lower)), lower, upper)
+    rng = np.random.default_rng(seed)
+    twins: dict[int, int] = {}
+    for a in range(len(groups)):
+        for b in range(a + 1, len(groups)):
+            A, B = list(groups[a].joints), list(groups[b].joints)
+            if a in twins or b in twins or len(A) != len(B) or groups[a].branches != groups[b].branches \
+                    or len(groups[a].links) != len(groups[b].links) \
+                    or not (np.allclose(lower[A], lower[B]) and np.allclose(upper[A], upper[B])):
+                continue
+            qa = np.tile(open_q, (n, 1))
+            qa[:, A] = rng.uniform(lower[A], upper[A], (n, len(A)))
+            qb = np.tile(open_q, (n, 1))
+            qb[:, B] = qa[:, A]
+            da = label_batch(hand, qa, with_distance=True)[4][:, a]
+            db = label_batch(hand, qb, with_distance=True)[4][:, b]
+            if np.max(np.abs(da - db)) < tolerance_m:
+                twins[b] = a
+    return twins
+
+
 def _label_chunk(args):
     qs, with_distance = args
     return label_batch(_WORKER["hand"], qs, with_distance)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from collect.train.collision_data import KINDS, Dataset, cpu_workers
+from collect.train.collision_data import KINDS, Dataset, cpu_workers, twin_groups
 from collect.teleop.collision.nets import CollisionNets, Normaliser
 from collect.teleop.collision.structure import chain_angles, groups_to_meta, pair_groups
 from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector  # noqa: F401  (DEFAULT_WEIGHTS: re-exported for the CLI)
@@ -148,6 +148,13 @@ class TrainConfig:
     # sample; without distances in the data every sample is used.
     cpn_far_keep: float = 0.1
     cpn_far_mm: float = 10.0
+    # Twin groups (collision_data.twin_groups: on the LEAP model middle-ring, a twin of index-middle)
+    # share one MLP, fitted on both groups' samples (the twin's joints standing for the group's):
+    # twice the data for each at no cost to the runtime. 580000 samples, 60 epochs, 20000
+    # near-boundary hands: index-middle 235 -> 220 errors, middle-ring 221 -> 188 (alone: 235 and
+    # 221; index-middle on 1160000 samples of its own: 211). A flag input telling the two apart
+    # did no better (212 and 200).
+    cpn_twins: bool = True
     # torch's CPU threads. These matmuls are too small to split: on this 2-core VM a two-finger CPN
     # group took ~9 min of 60 epochs with 2 threads and ~3 min with 1 (each beside other work).
     threads: int = 1
@@ -226,7 +233,7 @@ def _fit_loop(net, n, batch_loss, epochs, lr, batch, desc, show) -> list[float]:
 
 
 def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: bool = True, log=print, chain=None,
-              keep=None):
+              keep=None, twins: dict[int, int] | None = None):
     """BCE on each group's link labels (``Dataset.group_labels``). ``chain``: the
     ``structure.chain_angles`` of the hand, for the features (None: each joint's own angle).
 
@@ -236,7 +243,11 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
     were still underfitted at 20 epochs (measured on the benchmark's near-boundary set).
 
     ``keep``: a trained CPN whose MLPs become the first ones of this one (same width and depth);
-    only the further ensemble members (``cfg.cpn_members``) are trained, on ``train``."""
+    only the further ensemble members (``cfg.cpn_members``) are trained, on ``train``.
+
+    ``twins``: {twin: group} (``collision_data.twin_groups``): each twin's MLPs are copies of its
+    group's, which are fitted on both groups' samples, the twin's with its joints in the group's
+    places."""
     import torch
 
     from collect.train.grouped_mlp import build_cpn, ensemble_members
@@ -277,18 +288,32 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         g, member = member_of[k], member_of[:k + 1].count(member_of[k])
         return f"CPN group {g + 1}/{len(groups)}" + (f" member {member}" if member > 1 else "")
 
+    twin_of = dict(twins or {})  # twin -> the group whose MLPs it copies
+    twin_in = {a: b for b, a in twin_of.items()}
+
+    def job_data(g, k, n_slots):  # one group's samples for MLP k: rows, labels, distance targets, weights
+        rows, weight = _cpn_rows(train, g, cfg, k)
+        return (rows, y[rows, g:g + 1, :n_slots].numpy(), target[rows, g].numpy() if use_distance else None,
+                near[rows, g].numpy() if use_distance else None,
+                np.ones(len(rows), np.float32) if weight is None else weight)
+
     jobs = []
     for k, g in enumerate(member_of):  # k: the MLP (an ensemble's members each on their own), g: its group
-        if k < kept:
+        if k < kept or g in twin_of:
             continue
         grp = groups[g]
         n_slots = len(grp.links)
         epochs = cfg.cpn_pair_epochs if grp.branches > 1 and cfg.cpn_pair_epochs else cfg.cpn_epochs
-        rows, weight = _cpn_rows(train, g, cfg, k)
-        jobs.append({"g": k, "sub": net.group(k), "y": y[rows, g:g + 1, :n_slots].numpy(), "epochs": epochs,
-                     "target": target[rows, g].numpy() if use_distance else None,
-                     "near": near[rows, g].numpy() if use_distance else None, "rows": rows, "weight": weight,
-                     "desc": label(k)})
+        rows, yk, tk, nk, wk = job_data(g, k, n_slots)
+        job = {"g": k, "sub": net.group(k), "epochs": epochs, "rows": rows, "desc": label(k), "twin_rows": None}
+        if g in twin_in:  # the twin's samples too, its joints read in this group's places
+            b = twin_in[g]
+            rows_b, yb, tb, nb, wb = job_data(b, k + len(member_of), n_slots)
+            yk, wk = np.concatenate([yk, yb]), np.concatenate([wk, wb])
+            tk, nk = (None, None) if tk is None else (np.concatenate([tk, tb]), np.concatenate([nk, nb]))
+            job.update(twin_rows=rows_b, twin_joints=(list(grp.joints), list(groups[b].joints)))
+        job.update(y=yk, target=tk, near=nk, weight=None if np.all(wk == 1.0) else wk)
+        jobs.append(job)
     # The longest first, so that the workers finish together.
     jobs.sort(key=lambda j: -j["epochs"])
     first, last = 0.0, 0.0
@@ -299,6 +324,13 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         first, last = first + losses[0] / len(jobs), last + losses[-1] / len(jobs)
         log(f"{label(k)} (joints {list(groups[member_of[k]].joints)}): loss {losses[0]:.4f} -> {losses[-1]:.4f} "
             f"over {len(losses)} epochs")
+    for k, g in enumerate(member_of):  # a twin's MLPs: copies of its group's, member for member
+        if k < kept or g not in twin_of:
+            continue
+        rank = [j for j, m in enumerate(member_of) if m == g].index(k)
+        source = [j for j, m in enumerate(member_of) if m == twin_of[g]][rank]
+        net.set_group(k, net.group(source))
+        log(f"{label(k)} (joints {list(groups[g].joints)}): the MLP of {label(source)}, its twin, fitted on both")
     return net, [first, last]
 
 
@@ -374,12 +406,19 @@ def _train_cpn_group(job: dict):
     yg = torch.from_numpy(job["y"])
     target = None if job["target"] is None else torch.from_numpy(job["target"])
     near = None if job["near"] is None else torch.from_numpy(job["near"])
-    rows = torch.from_numpy(job["rows"])  # its samples (cpn_far_keep): y, target, near are theirs
+    # Its samples (cpn_far_keep), then its twin group's with the twin's joints in this group's
+    # places (train_cpn's twins): y, target, near and weight are theirs, in that order.
+    xs = x[torch.from_numpy(job["rows"])]
+    if job["twin_rows"] is not None:
+        xt = x[torch.from_numpy(job["twin_rows"])]
+        mine, theirs = job["twin_joints"]
+        xt[:, mine] = xt[:, theirs]
+        xs = torch.cat([xs, xt])
     weight = None if job["weight"] is None else torch.from_numpy(job["weight"])
     n_slots = yg.shape[2]
 
     def batch_loss(idx):
-        z = sub(x[rows[idx]])[:, :, :n_slots]
+        z = sub(xs[idx])[:, :, :n_slots]
         if weight is None:
             loss = torch.nn.functional.binary_cross_entropy_with_logits(z, yg[idx])
         else:  # per sample, then weighted: the far samples kept stand for those left out
@@ -391,7 +430,7 @@ def _train_cpn_group(job: dict):
         return loss
 
     torch.manual_seed(cfg.seed * 1000 + g)  # the group's own shuffling, whatever process runs it
-    losses = _fit(sub, len(rows), batch_loss, job["epochs"], cfg.cpn_lr, cfg.batch, job["desc"], job["show"])
+    losses = _fit(sub, len(xs), batch_loss, job["epochs"], cfg.cpn_lr, cfg.batch, job["desc"], job["show"])
     return g, sub.state_dict(), losses
 
 
@@ -545,13 +584,15 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
     groups, _ = pair_groups(hand, train.links)
     if cpn is None:
         chain = chain_angles(hand) if cfg.chain_angles else None
-        cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, chain=chain)
+        twins = twin_groups(hand) if cfg.cpn_twins else {}
+        cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, chain=chain, twins=twins)
         cpn_record = {"loss_first_last": [cpn_losses[0], cpn_losses[-1]], "trained_here": True,
+                      "twins": {str(b): a for b, a in twins.items()},
                       **{k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs", "batch",
                                                       "cpn_lr", "seed",
                                                       "chain_angles", "distance_weight", "distance_scale_mm",
                                                       "distance_clip_mm", "cpn_far_keep", "cpn_far_mm",
-                                                      "standardise_features")}}
+                                                      "cpn_twins", "standardise_features")}}
     elif cpn_record is None:
         raise ValueError("a given CPN needs its training record for the manifest")
     elif cfg.cpn_members > 1:  # the given CPN's MLPs kept as the first members; the others trained here
@@ -600,7 +641,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
                                                       "cpn_lr", "ccn_epochs", "batch",
                                                       "ccn_lr", "seed", "chain_angles", "distance_weight",
                                                       "ccn_margin_logit", "ccn_penalty", "ccn_gate_offset", "ccn_cpn_inputs", "ccn_samples", "ccn_steps",
-                                                      "cpn_far_keep", "cpn_far_mm", "standardise_features")},
+                                                      "cpn_far_keep", "cpn_far_mm", "cpn_twins", "standardise_features")},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
     }
     payload["meta"]["manifest_hash"] = hashlib.sha256(json.dumps(manifest, sort_keys=True, default=str).encode()).hexdigest()[:16]
