@@ -345,7 +345,8 @@ def _cpn_rows(train: Dataset, g: int, cfg: TrainConfig, k: int):
     if cfg.cpn_far_mm > train.distance_range * 1e3:
         raise ValueError(f"cpn_far_mm {cfg.cpn_far_mm} mm: the data's distances are exact only to "
                          f"{train.distance_range * 1e3:g} mm")
-    far = np.abs(train.group_distance[:, g]) * 1e3 >= cfg.cpn_far_mm
+    # (A sample at the data's range reads the range itself: far, even through float32 rounding.)
+    far = np.abs(train.group_distance[:, g]) * 1e3 >= cfg.cpn_far_mm * (1 - 1e-6)
     rng = np.random.default_rng([cfg.seed, k])  # the MLP's own draw, whatever process runs it
     rows = np.flatnonzero(~far | (rng.random(n) < cfg.cpn_far_keep))
     weight = np.where(far[rows], 1.0 / cfg.cpn_far_keep, 1.0).astype(np.float32)
