@@ -497,7 +497,9 @@ def test_exact_line_search_pulls_the_ccn_output_back_and_stays_free():
     for q in data.q[data.any][:60]:
         a, b = plain(q), refined(q)
         if HAND.in_collision(a):
-            assert np.allclose(a, b)  # a CCN output the exact check rejects is left to the safety chain
+            # The CCN's own steps still collide: the corrector's step twice as far may free it, or
+            # it returns them to the safety chain's exact check and fallback.
+            assert np.allclose(a, b) or not HAND.in_collision(b)
             continue
         assert not HAND.in_collision(b)
         assert np.linalg.norm(b - q) <= np.linalg.norm(a - q) + 1e-12

@@ -92,7 +92,9 @@ class TrainConfig:
     ccn_margin_logit: float = 1.2  # logits; with the distance term, 1.2 * distance_scale_mm = 0.6 mm
     # On the CPN trained on 2.38M samples (300000 CCN samples, beta 0.01): margin 1.6 1.63x, 99.69% /
     # 99.53% free, validation first step 98.20%; 1.2 1.58x, 99.74% / 99.69%, validation 98.07%. On the
-    # CPN trained on 3.28M (the README's recipe), margin 1.2: 1.53x, 99.63% / 99.32%, validation 97.77% (shipped).
+    # CPN trained on 3.28M, margin 1.2: 1.53x, 99.63% / 99.32%, validation 97.77%. On the shipped 4.18M
+    # CPN (the README's recipe), margin 1.2: 1.64x where that one read 1.60x on the same (regenerated)
+    # inputs, 99.63% free both, 99.42% after the first step; validation 97.92%.
     ccn_steps: int = 3  # runtime: CCN re-applied while the CPN still predicts a collision
     # Each group's correction is scaled by sigmoid(its CPN logit + offset): a group far inside free
     # space moves nothing, one near its boundary (where the CPN is least sure) still moves. Measured
@@ -126,7 +128,8 @@ class TrainConfig:
     # same recipe, on 290000 / 580000 / 1480000 samples: 399 / 324 / 256 errors on those 20000
     # hands (-16 to -19% per doubling). On 2380000: balanced accuracy 0.9546 -> 0.9651 on them,
     # 0.952 -> 0.967 on the retarget benchmark's 3000, its CCN 1.67x -> 1.63x the optimal
-    # projection; the shipped CPN, on 3280000 (the README's recipe): 0.9681 on them. Samples
+    # projection; on 3280000: 0.9681 on them; on 4180000 with far samples subsampled and twin
+    # groups pooled (the README's recipe, shipped): 0.9756, two-finger errors 730 -> 570. Samples
     # jittered closer to contact are worth no more than others (thumb-index, 580000 + 900000 at
     # --jitter 0.005/0.01/0.02: 265 errors). At that rate 0.98 would need ~25M samples.
     # Whole-hand boundary samples (generate --boundary, the kind the near-boundary sets are made
@@ -161,7 +164,8 @@ class TrainConfig:
     # Processes that fit the CPN's groups, and the CCN grid's points, side by side (None: one per
     # core). The jobs share nothing and seed themselves, so this changes only the wall time: on
     # this 2-core VM the CPN on 2380000 samples took 40 min on 2 processes (each two-finger group
-    # ~10.5 min, so ~75 min on one); the shipped file (3280000) 71 min on 2, CPN and CCN grid.
+    # ~10.5 min, so ~75 min on one); the 3280000-sample file 71 min on 2, CPN and CCN grid; the
+    # shipped one (4180000, far samples subsampled, twins) 62 min.
     workers: int | None = None
     # Standardise each group's features (mean 0, std 1 over the training inputs) before its first
     # layer (GroupedMLP.fit_feature_scale); free at runtime (folded into the first layer).
@@ -457,7 +461,7 @@ def ccn_penalty(z, cfg: TrainConfig):
     level set. Softplus never stops pushing, and its outputs settle wherever its tail and the MSE
     balance: on the retarget benchmark the hinge (margin 1.6, with the CCN's CPN inputs) moved
     1.72x the optimal projection where softplus (margin 1) moved 2.12x, as often collision-free
-    (numbers in TrainConfig; with 300000 CCN samples, 1.67x; on the CPN trained on 2.38M samples 1.63x at margin 1.6, 1.58x at 1.2; on 3.28M 1.53x at 1.2 (shipped))."""
+    (numbers in TrainConfig; with 300000 CCN samples, 1.67x; on the CPN trained on 2.38M samples 1.63x at margin 1.6, 1.58x at 1.2; on 3.28M 1.53x at 1.2; on the shipped 4.18M 1.64x at 1.2)."""
     import torch
 
     z = z + cfg.ccn_margin_logit

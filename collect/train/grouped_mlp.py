@@ -146,7 +146,7 @@ def ensemble_members(groups, members: int) -> list[int]:
     CPN's errors, and their errors are as much the fit's variance as the data's reach: on the
     retarget benchmark's 20000 near-boundary hands, thumb-index group, two 128-wide MLPs trained
     alike, logits averaged, 324 and 316 errors alone -> 269 (580000 samples), 256 and 265 -> 222
-    (1480000); on the shipped CPN's 3280000 samples, thumb-index 253 -> 215 and index-middle
+    (1480000); on the earlier CPN's 3280000 samples, thumb-index 253 -> 215 and index-middle
     170 -> 143 with a second member each (balanced accuracy 0.9681 -> 0.9703 from those two
     groups alone). Per error, members beat size: one 256-wide MLP 281, five layers 316 (580000).
     The price is the runtime's: a numpy CPN call (batch 1, one core of this VM) takes 47 us with
