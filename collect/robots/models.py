@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+
 def exact_geometry_data(geom):
     """A ``pin.GeometryData`` for ``geom`` whose collision and distance answers depend on the
     configuration alone.

@@ -65,25 +65,26 @@ class _Labeller:
 
     Of the LEAP model's 2007 checked box pairs, a near-boundary hand has ~8 within 5 mm and ~30
     within 10 mm, so most of the all-pairs narrow phase (and most of reading its 2007 results
-    back into Python) was spent on pairs far apart: 3.2 ms a hand with distances, 1.2 ms without.
+    back into Python) was spent on pairs far apart: 2.8 ms a hand with distances, 1.2 ms without.
     Here the broad phase (pinocchio's, whose boxes it inflates by each pair's security margin)
-    names the pairs whose bounding boxes meet, within ``distance_range`` for the distances, and
-    only those go through the narrow phase: ~0.15 ms a hand with distances. The answers are the
-    narrow phase's own, pair by pair (checked against the all-pairs computation in the tests)."""
+    names the pairs whose bounding boxes meet, within ``DISTANCE_RANGE_M`` for the distances, and
+    only those go through the narrow phase: 0.36 ms a hand with distances, 0.08 ms without
+    (``collect bench labels``, on the generator's mix). The answers are the narrow phase's own,
+    pair by pair (checked against the all-pairs computation in the tests)."""
 
-    def __init__(self, hand, distance_range: float = DISTANCE_RANGE_M):
+    def __init__(self, hand):
         import pinocchio as pin
 
         from collect.robots.models import exact_geometry_data
 
-        self.hand, self.range = hand, float(distance_range)
+        self.hand = hand
         gm = hand.geom_model
         self.contact = exact_geometry_data(gm)  # zero margin: the exact check's own requests
         self.contact_phase = pin.BroadPhaseManager_NaiveCollisionManager(hand.model, gm, self.contact)
         self.contact_pairs = pin.CollisionCallBackCollect(gm, self.contact)
         self.near = exact_geometry_data(gm)
         for request in self.near.collisionRequests:  # the broad phase inflates each box by this
-            request.security_margin = self.range
+            request.security_margin = DISTANCE_RANGE_M
         self.near_phase = pin.BroadPhaseManager_NaiveCollisionManager(hand.model, gm, self.near)
         self.near_pairs = pin.CollisionCallBackCollect(gm, self.near)
 
@@ -122,37 +123,8 @@ def label_batch(hand, qs: np.ndarray, with_distance: bool = False):
     """Per-link labels, per-group labels (N, groups, slots; see ``structure.pair_groups``), and
     with ``with_distance`` the smallest signed distance, overall, per link and per group: exact
     below ``DISTANCE_RANGE_M``, that value (a lower bound) beyond it."""
-    links = hand_links(hand)
-    groups, slots = pair_groups(hand, links)
     lab = _labeller(hand)
-    glabels = np.zeros((len(qs), len(groups), max(len(g.links) for g in groups)), bool)
-    link_of_geom = np.array([links.index(hand.model.frames[g.parentFrame].name)
-                             for g in hand.geom_model.geometryObjects])
-    pairs = np.array([(cp.first, cp.second) for cp in hand.geom_model.collisionPairs])
-    labels = np.zeros((len(qs), len(links)), bool)
-    dist = np.full(len(qs), np.nan)
-    link_dist = np.full((len(qs), len(links)) if with_distance else (0, len(links)), np.nan)
-    pair_links = link_of_geom[pairs]  # (P, 2)
-    gdist = np.full((len(qs), len(groups)) if with_distance else (0, len(groups)), np.inf)
-    for i, q in enumerate(qs):
-        qp = hand.to_pin(q)
-        hit = lab.colliding(qp)
-        if len(hit):
-            labels[i, pair_links[hit].ravel()] = True
-            sl = slots[hit]
-            glabels[i, sl[:, 0], sl[:, 1]] = True
-            glabels[i, sl[:, 0], sl[:, 2]] = True
-        if with_distance:
-            near, d = lab.distances(qp)
-            d = np.minimum(d, lab.range)
-            dist[i] = d.min() if len(d) else lab.range
-            row = np.full(len(links), lab.range)
-            np.minimum.at(row, pair_links[near, 0], d)
-            np.minimum.at(row, pair_links[near, 1], d)
-            link_dist[i] = row
-            gdist[i] = lab.range
-            np.minimum.at(gdist[i], slots[near, 0], d)
-    return labels, dist, link_dist, glabels, gdist
+    return _labels_from_pairs(hand, qs, with_distance, lab.colliding, lab.distances)
 
 
 def label_batch_all_pairs(hand, qs: np.ndarray, with_distance: bool = False):
@@ -162,11 +134,28 @@ def label_batch_all_pairs(hand, qs: np.ndarray, with_distance: bool = False):
     range, so the two compare value for value."""
     import pinocchio as pin
 
+    every = np.arange(len(hand.geom_model.collisionPairs))
+
+    def colliding(qp):
+        pin.computeCollisions(hand.model, hand.data, hand.geom_model, hand.geom_data, qp, False)
+        return every[[r.isCollision() for r in hand.geom_data.collisionResults]]
+
+    def distances(qp):
+        pin.computeDistances(hand.model, hand.data, hand.geom_model, hand.geom_data, qp)
+        return every, np.array([r.min_distance for r in hand.geom_data.distanceResults])
+
+    return _labels_from_pairs(hand, qs, with_distance, colliding, distances)
+
+
+def _labels_from_pairs(hand, qs: np.ndarray, with_distance: bool, colliding, distances):
+    """``label_batch``'s arrays from the pairs that collide (``colliding(q_pin)``: their indices)
+    and, with ``with_distance``, the pairs' signed distances (``distances(q_pin)``: (indices,
+    distances) of every pair within ``DISTANCE_RANGE_M``; the pairs left out are farther)."""
     links = hand_links(hand)
     groups, slots = pair_groups(hand, links)
     link_of_geom = np.array([links.index(hand.model.frames[g.parentFrame].name)
                              for g in hand.geom_model.geometryObjects])
-    pair_links = link_of_geom[np.array([(cp.first, cp.second) for cp in hand.geom_model.collisionPairs])]
+    pair_links = link_of_geom[np.array([(cp.first, cp.second) for cp in hand.geom_model.collisionPairs])]  # (P, 2)
     labels = np.zeros((len(qs), len(links)), bool)
     glabels = np.zeros((len(qs), len(groups), max(len(g.links) for g in groups)), bool)
     dist = np.full(len(qs), np.nan)
@@ -174,20 +163,19 @@ def label_batch_all_pairs(hand, qs: np.ndarray, with_distance: bool = False):
     gdist = np.full((len(qs), len(groups)) if with_distance else (0, len(groups)), np.inf)
     for i, q in enumerate(qs):
         qp = hand.to_pin(q)
-        pin.computeCollisions(hand.model, hand.data, hand.geom_model, hand.geom_data, qp, False)
-        hit = np.array([r.isCollision() for r in hand.geom_data.collisionResults])
+        hit = colliding(qp)
         labels[i, pair_links[hit].ravel()] = True
         glabels[i, slots[hit, 0], slots[hit, 1]] = True
         glabels[i, slots[hit, 0], slots[hit, 2]] = True
         if with_distance:
-            pin.computeDistances(hand.model, hand.data, hand.geom_model, hand.geom_data, qp)
-            d = np.minimum([r.min_distance for r in hand.geom_data.distanceResults], DISTANCE_RANGE_M)
-            dist[i] = d.min()
+            pairs, d = distances(qp)
+            d = np.minimum(d, DISTANCE_RANGE_M)
+            dist[i] = d.min() if len(d) else DISTANCE_RANGE_M
             link_dist[i] = DISTANCE_RANGE_M
-            np.minimum.at(link_dist[i], pair_links[:, 0], d)
-            np.minimum.at(link_dist[i], pair_links[:, 1], d)
+            np.minimum.at(link_dist[i], pair_links[pairs, 0], d)
+            np.minimum.at(link_dist[i], pair_links[pairs, 1], d)
             gdist[i] = DISTANCE_RANGE_M
-            np.minimum.at(gdist[i], slots[:, 0], d)
+            np.minimum.at(gdist[i], slots[pairs, 0], d)
     return labels, dist, link_dist, glabels, gdist
 
 
