@@ -730,7 +730,13 @@ def train_train(data: list[Path] = typer.Option(
                                             "by side (default: one per core; the weights are the same)."),
                 cpn_from: Optional[Path] = typer.Option(
                     None, "--cpn-from", help="Keep the CPN of this weights file; train the CCN only (with "
-                                             "--cpn-members: train the further members only).")):
+                                             "--cpn-members: train the further members only; with --cpn-group: "
+                                             "train those groups again)."),
+                cpn_group: Optional[list[int]] = typer.Option(
+                    None, "--cpn-group",
+                    help="With --cpn-from: train this CPN group again on the data and keep the file's others "
+                         "(repeat for several; numbered as `train` logs them, 'CPN group N/10'; a group and its "
+                         "twin are one MLP). For data made near some groups (generate --boundary-group).")):
     """Train the CPN (BCE) and the CCN (alpha * MSE + beta * CPN, grid over alpha/beta); write the
     weights and their manifest (model hash, data seed, metrics)."""
     from collect.robots.leap import HandModel
@@ -759,7 +765,9 @@ def train_train(data: list[Path] = typer.Option(
         fail(f"--distance-weight must be >= 0, got {distance_weight}")
     if urdf is not None and out is None:
         fail("--urdf needs --out: the shipped weights belong to the project's LEAP model")
-    trains_cpn = cpn_from is None or cpn_members > 1  # what the data must hold depends on it
+    if cpn_group and cpn_from is None:
+        fail("--cpn-group retrains groups of a trained CPN: name it with --cpn-from")
+    trains_cpn = cpn_from is None or cpn_members > 1 or bool(cpn_group)  # what the data must hold depends on it
     parts = []
     for path in data:
         if not path.exists():
@@ -786,6 +794,16 @@ def train_train(data: list[Path] = typer.Option(
     data = data[0] if len(data) == 1 else " + ".join(map(str, data))  # for the messages below
     hand = HandModel.project_right() if urdf is None else HandModel.from_urdf_file(str(urdf), with_collision=True)
     cpn, cpn_record = _load_cpn(cpn_from, hand, ds.links) if cpn_from is not None else (None, None)
+    if cpn_group:
+        from collect.teleop.collision.structure import pair_groups
+        from collect.train.collision_data import hand_links
+
+        n_groups = len(pair_groups(hand, hand_links(hand))[0])
+        if any(not 1 <= g <= n_groups for g in cpn_group):
+            fail(f"--cpn-group must be 1..{n_groups} (this hand's pair groups), got {', '.join(map(str, cpn_group))}")
+        if cpn_members < int(cpn_record.get("cpn_members", 1)):
+            fail(f"{cpn_from} has {cpn_record.get('cpn_members')} members per two-finger group: give --cpn-members "
+                 f"{cpn_record.get('cpn_members')} to retrain its groups")
     console.print("validation sets: fresh near-boundary and uniform samples")
     u = str(urdf) if urdf else None
     val = {"boundary": generate(0, 4000, 0, seed=seed + 101, urdf_path=u),
@@ -795,7 +813,7 @@ def train_train(data: list[Path] = typer.Option(
                       ccn_epochs=ccn_epochs, ccn_lr=ccn_lr, seed=seed, threads=threads,
                       ccn_hidden=ccn_hidden, distance_weight=distance_weight, ccn_cpn_inputs=ccn_cpn_inputs or None,
                       ccn_penalty=ccn_penalty, ccn_margin_logit=ccn_margin, workers=workers, cpn_far_keep=cpn_far_keep,
-                      cpn_twins=cpn_twins)
+                      cpn_twins=cpn_twins, cpn_retrain=tuple(sorted({g - 1 for g in cpn_group or ()})))
     if beta:
         cfg.grid = tuple((1.0, float(b)) for b in beta)
     target = out or DEFAULT_WEIGHTS

@@ -878,3 +878,51 @@ def test_twin_groups_share_one_mlp_fitted_on_both_groups_samples(tmp_path):
     q_moved = q.copy()
     q_moved[list(groups[5].joints)] = q[list(groups[9].joints)]
     assert np.allclose(nets.group_logits(q)[9], nets.group_logits(q_moved)[5], atol=1e-5)
+
+
+def test_retraining_some_cpn_groups_keeps_the_others_bit_for_bit(tmp_path):
+    """train --cpn-from F --cpn-group N: the named groups (and a named group's twin) are trained
+    again on the data; every other MLP is F's, bit for bit, and the manifest says which."""
+    import torch
+
+    from collect.train.collision_train import train_cpn
+
+    train = generate(200, 400, 100, seed=71, workers=2, with_distance=True, n_group_boundary=600)
+    norm, groups = Normaliser(HAND.lower, HAND.upper), pair_groups(HAND, train.links)[0]
+    cfg = TrainConfig(hidden=16, layers=2, cpn_epochs=2, cpn_pair_epochs=3, batch=256, workers=1)
+    base, _ = train_cpn(train, cfg, norm, groups, show=False, log=lambda *a: None, twins={9: 5})
+    more = generate(0, 300, 0, seed=72, workers=2, with_distance=True, n_group_boundary=300, boundary_groups=(4, 9))
+    logged = []
+    net, (first, last) = train_cpn(more, cfg, norm, groups, show=False, log=logged.append, keep=base, twins={9: 5},
+                                   retrain=(4, 9))  # 9 is 5's twin: 5 is retrained with it
+    assert last < first
+    for k in range(10):
+        same = all(torch.equal(a, b) for a, b in zip(net.group(k).parameters(), base.group(k).parameters()))
+        assert same == (k not in (4, 5, 9)), k
+    for a, b in zip(net.group(9).parameters(), net.group(5).parameters()):  # still one MLP
+        assert torch.equal(a, b)
+    assert sum("loss" in line for line in logged) == 2  # groups 5 and 6 trained, group 10 copied
+    with pytest.raises(ValueError, match="1..10"):
+        train_cpn(more, cfg, norm, groups, show=False, log=lambda *a: None, keep=base, retrain=(10,))
+    with pytest.raises(ValueError, match="trained CPN"):
+        train_cpn(more, cfg, norm, groups, show=False, log=lambda *a: None, retrain=(4,))
+    val = {"boundary": generate(0, 200, 0, seed=73, workers=1), "uniform": generate(200, 0, 0, seed=74, workers=1)}
+    cfg.ccn_epochs, cfg.grid, cfg.ccn_hidden, cfg.cpn_retrain = 1, ((1.0, 0.01),), 16, (4,)
+    manifest = train_all(more, val, HAND, cfg, tmp_path / "w.pt", show=False, log=lambda *a: None, cpn=base,
+                         cpn_record={"hidden": 16, "layers": 2, "from": "base"})
+    record = manifest["cpn"]["groups_retrained"]
+    assert manifest["cpn"]["from"] == "base" and record["groups"] == [5] and record["twins"] == {"9": 5}
+    assert "cpn_retrain" not in manifest["train_config"]  # the record above says it, 1-based
+
+
+def test_cpn_group_needs_a_trained_cpn_and_a_real_group(tmp_path):
+    from conftest import run_cli
+
+    data = tmp_path / "tiny.npz"
+    generate(100, 100, 100, seed=75, workers=1, with_distance=True).save(data)
+    out = tmp_path / "w.pt"
+    r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-group", "5")
+    assert r.returncode != 0 and "--cpn-from" in r.stderr + r.stdout and not out.exists()
+    r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-from", DEFAULT_WEIGHTS,
+                "--cpn-group", "11")
+    assert r.returncode != 0 and "1..10" in r.stderr + r.stdout and not out.exists()

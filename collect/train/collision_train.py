@@ -158,6 +158,9 @@ class TrainConfig:
     # 221; index-middle on 1160000 samples of its own: 211). A flag input telling the two apart
     # did no better (212 and 200).
     cpn_twins: bool = True
+    # With a trained CPN given (train --cpn-from F --cpn-group N ...): these groups (0-based) are
+    # trained again on the data, F's others kept as they are (train_cpn's ``retrain``).
+    cpn_retrain: tuple = ()
     # torch's CPU threads. These matmuls are too small to split: on this 2-core VM a two-finger CPN
     # group took ~9 min of 60 epochs with 2 threads and ~3 min with 1 (each beside other work).
     threads: int = 1
@@ -237,7 +240,7 @@ def _fit_loop(net, n, batch_loss, epochs, lr, batch, desc, show) -> list[float]:
 
 
 def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: bool = True, log=print, chain=None,
-              keep=None, twins: dict[int, int] | None = None):
+              keep=None, twins: dict[int, int] | None = None, retrain: tuple[int, ...] | None = None):
     """BCE on each group's link labels (``Dataset.group_labels``). ``chain``: the
     ``structure.chain_angles`` of the hand, for the features (None: each joint's own angle).
 
@@ -248,6 +251,11 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
 
     ``keep``: a trained CPN whose MLPs become the first ones of this one (same width and depth);
     only the further ensemble members (``cfg.cpn_members``) are trained, on ``train``.
+
+    ``retrain`` (with ``keep``): these groups' MLPs (0-based, every member of each) are trained
+    again on ``train``; the kept CPN's other MLPs are kept bit for bit. A group and its twin are
+    one MLP, so naming either retrains both. For data made near some groups only
+    (``generate --boundary-group``), whose other groups would gain nothing from it.
 
     ``twins``: {twin: group} (``collision_data.twin_groups``): each twin's MLPs are copies of its
     group's, which are fitted on both groups' samples, the twin's with its joints in the group's
@@ -264,15 +272,27 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
     y = torch.tensor(train.group_labels.astype(np.float32))
     member_of = ensemble_members(groups, cfg.cpn_members)
     kept = 0 if keep is None else len(keep.member_of)
+    twin_of = dict(twins or {})  # twin -> the group whose MLPs it copies
+    twin_in = {a: b for b, a in twin_of.items()}
+    if retrain is not None:
+        if keep is None:
+            raise ValueError("retraining some CPN groups needs the trained CPN that holds the others")
+        bad = [g for g in retrain if not 0 <= g < len(groups)]
+        if bad or not retrain:
+            raise ValueError(f"the groups to retrain must be 1..{len(groups)}, got {[g + 1 for g in retrain]}")
+        retrain = set(retrain)
+        retrain |= {twin_of[g] for g in retrain if g in twin_of} | {twin_in[g] for g in retrain if g in twin_in}
     if keep is not None:
-        if keep.member_of.tolist() != member_of[:kept] or kept >= len(member_of):
+        if keep.member_of.tolist() != member_of[:kept] or (kept >= len(member_of) and retrain is None):
             raise ValueError(f"the kept CPN's MLPs (groups {keep.member_of.tolist()}) are not the first of "
                              f"{cfg.cpn_members} members per two-finger group: nothing to add")
         chain = keep.chain[:-1, :-1].numpy()
+    # The MLPs taken from ``keep`` as they are: all of its own, or those of the groups not retrained.
+    kept_mlps = {k for k in range(kept) if retrain is None or member_of[k] not in retrain}
     net = build_cpn(groups, cfg.hidden, cfg.layers, norm.lower, norm.upper, chain, member_of=member_of)
     if cfg.standardise_features:
         net.fit_feature_scale(x)
-    for k in range(kept):
+    for k in kept_mlps:
         net.set_group(k, keep.group(k))
     if tuple(y.shape[1:]) != (len(groups), net.valid.shape[1]):
         raise ValueError(f"the training data's group labels {tuple(y.shape[1:])} do not fit this hand's groups "
@@ -292,8 +312,6 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         g, member = member_of[k], member_of[:k + 1].count(member_of[k])
         return f"CPN group {g + 1}/{len(groups)}" + (f" member {member}" if member > 1 else "")
 
-    twin_of = dict(twins or {})  # twin -> the group whose MLPs it copies
-    twin_in = {a: b for b, a in twin_of.items()}
 
     def job_data(g, k, n_slots):  # one group's samples for MLP k: rows, labels, distance targets, weights
         rows, weight = _cpn_rows(train, g, cfg, k)
@@ -303,7 +321,7 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
 
     jobs = []
     for k, g in enumerate(member_of):  # k: the MLP (an ensemble's members each on their own), g: its group
-        if k < kept or g in twin_of:
+        if k in kept_mlps or g in twin_of:
             continue
         grp = groups[g]
         n_slots = len(grp.links)
@@ -329,7 +347,7 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         log(f"{label(k)} (joints {list(groups[member_of[k]].joints)}): loss {losses[0]:.4f} -> {losses[-1]:.4f} "
             f"over {len(losses)} epochs")
     for k, g in enumerate(member_of):  # a twin's MLPs: copies of its group's, member for member
-        if k < kept or g not in twin_of:
+        if k in kept_mlps or g not in twin_of:
             continue
         rank = [j for j, m in enumerate(member_of) if m == g].index(k)
         source = [j for j, m in enumerate(member_of) if m == twin_of[g]][rank]
@@ -600,6 +618,17 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
                                                       "cpn_twins", "standardise_features")}}
     elif cpn_record is None:
         raise ValueError("a given CPN needs its training record for the manifest")
+    elif cfg.cpn_retrain:  # the given CPN, with these groups' MLPs trained again here
+        twins = twin_groups(hand) if cfg.cpn_twins else {}
+        cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, keep=cpn, twins=twins,
+                                    retrain=tuple(cfg.cpn_retrain))
+        cpn_record = {**cpn_record, "cpn_members": cfg.cpn_members,
+                      "groups_retrained": {"groups": sorted(g + 1 for g in cfg.cpn_retrain),
+                                           "loss_first_last": [cpn_losses[0], cpn_losses[-1]],
+                                           "twins": {str(b): a for b, a in twins.items()},
+                                           **{k: getattr(cfg, k) for k in ("cpn_pair_epochs", "cpn_epochs", "batch",
+                                                                           "cpn_lr", "seed", "distance_weight",
+                                                                           "cpn_far_keep", "cpn_far_mm", "cpn_twins")}}}
     elif cfg.cpn_members > 1:  # the given CPN's MLPs kept as the first members; the others trained here
         cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, keep=cpn)
         cpn_record = {**cpn_record, "cpn_members": cfg.cpn_members,
