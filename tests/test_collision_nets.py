@@ -264,6 +264,10 @@ def test_ensemble_members_are_trained_apart_and_the_file_runs(tmp_path):
         for mine, theirs in zip(list(extended.group(k).parameters()), list(single.group(k).parameters())):
             assert torch.equal(mine, theirs)
     assert not torch.equal(extended.weights[1][10], extended.weights[1][4])
+    # The twin's new member (middle-ring, MLP 15) is index-middle's (MLP 11), fitted on both.
+    assert manifest["cpn"]["members_added"]["twins"] == {"9": 5}
+    for mine, theirs in zip(list(extended.group(15).parameters()), list(extended.group(11).parameters())):
+        assert torch.equal(mine, theirs)
     with pytest.raises(ValueError, match="nothing to add"):  # already two members
         train_cpn(train, cfg, norm, groups, show=False, log=lambda *a: None, keep=extended)
 

@@ -630,11 +630,14 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
                                                                            "cpn_lr", "seed", "distance_weight",
                                                                            "cpn_far_keep", "cpn_far_mm", "cpn_twins")}}}
     elif cfg.cpn_members > 1:  # the given CPN's MLPs kept as the first members; the others trained here
-        cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, keep=cpn)
+        twins = twin_groups(hand) if cfg.cpn_twins else {}  # a twin's new member: a copy of its group's
+        cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, keep=cpn, twins=twins)
         cpn_record = {**cpn_record, "cpn_members": cfg.cpn_members,
                       "members_added": {"loss_first_last": [cpn_losses[0], cpn_losses[-1]], "seed": cfg.seed,
+                                        "twins": {str(b): a for b, a in twins.items()},
                                         **{k: getattr(cfg, k) for k in ("cpn_pair_epochs", "cpn_epochs", "batch",
-                                                                        "cpn_lr", "distance_weight")}}}
+                                                                        "cpn_lr", "distance_weight", "cpn_far_keep",
+                                                                        "cpn_far_mm", "cpn_twins")}}}
     meta = {"links": train.links, "lower": [float(v) for v in hand.lower], "upper": [float(v) for v in hand.upper],
             "threshold": 0.5, "hidden": cfg.hidden, "ccn_hidden": cfg.ccn_hidden or cfg.hidden,
             "layers": cfg.layers, "ccn_steps": cfg.ccn_steps,
