@@ -158,7 +158,11 @@ def ensemble_members(groups, members: int) -> list[int]:
     balanced accuracy 0.9681 -> 0.9697 on the 20000 hands (0.966 -> 0.971 on the benchmark's 3000,
     0.970 -> 0.967 on the trainer's 4000), while the CCN trained on it did worse (1.53x -> 1.56x the
     optimal projection, 99.63 -> 99.42% free; p99 0.43 -> 0.45 ms in the same run), so it is not
-    shipped. Its logits averaged with the shipped CPN's (three members, two widths): 0.9728."""
+    shipped. Its logits averaged with the shipped CPN's (three members, two widths): 0.9728.
+    A second 128-wide member for each of the six two-finger groups of the 4.18M-sample CPN
+    (`--cpn-from` it, `--cpn-members 2`, same data): 0.9756 -> 0.9776 on the 20000 hands, its CCN
+    1.62x -> 1.56x the optimal projection, but the numpy CPN call 156 -> 252 us and the per-frame
+    p99 1.15 -> 1.29 ms in the same run (on a VM running ~2.5x slow): not shipped either."""
     if members < 1:
         raise ValueError(f"members must be >= 1, got {members}")
     extra = [g for g, grp in enumerate(groups) if grp.branches > 1]
