@@ -312,7 +312,6 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         g, member = member_of[k], member_of[:k + 1].count(member_of[k])
         return f"CPN group {g + 1}/{len(groups)}" + (f" member {member}" if member > 1 else "")
 
-
     def job_data(g, k, n_slots):  # one group's samples for MLP k: rows, labels, distance targets, weights
         rows, weight = _cpn_rows(train, g, cfg, k)
         return (rows, y[rows, g:g + 1, :n_slots].numpy(), target[rows, g].numpy() if use_distance else None,
