@@ -134,7 +134,9 @@ class TrainConfig:
     # hands (-16 to -19% per doubling). On 2380000: balanced accuracy 0.9546 -> 0.9651 on them,
     # 0.952 -> 0.967 on the retarget benchmark's 3000, its CCN 1.67x -> 1.63x the optimal
     # projection; on 3280000: 0.9681 on them; on 4180000 with far samples subsampled and twin
-    # groups pooled (the README's recipe, shipped): 0.9756, two-finger errors 730 -> 570. Samples
+    # groups pooled (the README's recipe): 0.9756, two-finger errors 730 -> 570; with thumb-index
+    # and middle-thumb then trained again on 5380000 (1200000 more near them, --cpn-group; shipped):
+    # 0.9763, their errors 186 -> 155 and 86 -> 79 (most of those hands collide in another group too). Samples
     # jittered closer to contact are worth no more than others (thumb-index, 580000 + 900000 at
     # --jitter 0.005/0.01/0.02: 265 errors). At that rate 0.98 would need ~25M samples.
     # Whole-hand boundary samples (generate --boundary, the kind the near-boundary sets are made
@@ -173,7 +175,7 @@ class TrainConfig:
     # core). The jobs share nothing and seed themselves, so this changes only the wall time: on
     # this 2-core VM the CPN on 2380000 samples took 40 min on 2 processes (each two-finger group
     # ~10.5 min, so ~75 min on one); the 3280000-sample file 71 min on 2, CPN and CCN grid; the
-    # shipped one (4180000, far samples subsampled, twins) 62 min.
+    # 4180000-sample one (far samples subsampled, twins) 62 min; two groups again on 5380000, 59 min.
     workers: int | None = None
     # Standardise each group's features (mean 0, std 1 over the training inputs) before its first
     # layer (GroupedMLP.fit_feature_scale); free at runtime (folded into the first layer).

@@ -22,9 +22,9 @@ class CollisionCorrector:
     """``in_collision``: the exact check. With it, a CCN output that the check calls free is pulled
     back toward the operator's hand along the CCN's own direction, by ``refine_steps`` bisection
     steps on the exact check: the CCN finds a way out, the exact geometry says how far is enough.
-    (On the retarget benchmark's 238 colliding inputs, the shipped CCN alone moved 1.64x the
-    optimal projection's distance, refined 0.98x: the line search stops at the collision surface,
-    the optimizer 0.5 mm before it; 1.20x held to that margin.) Each step is one exact check (~25 us), so the
+    (On the retarget benchmark's 235 colliding inputs, the shipped CCN alone moved 1.63x the
+    optimal projection's distance, refined 0.95x: the line search stops at the collision surface,
+    the optimizer 0.5 mm before it; 1.17x held to that margin.) Each step is one exact check (~25 us), so the
     steps are few."""
 
     def __init__(self, nets: CollisionNets, in_collision=None, refine_steps: int = 4):
