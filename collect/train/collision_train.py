@@ -127,8 +127,8 @@ class TrainConfig:
     # 1480000 (the gain is mostly what more data also gives; not used). The relative poses of a
     # group's 16 link pairs (each of one finger's links in each of the other's frames: 192 inputs
     # beside the sin/cos ones), thumb-index on the shipped recipe's 4180000 samples (1197520 its
-    # own), 60 epochs: 186 -> 163 errors on the 20000 hands (-12%, what ~1.5x its data gives; the
-    # same training loss, 0.130), for 9x the group's first-layer inputs and forward kinematics in
+    # own), 60 epochs: 186 -> 163 errors on the 20000 hands (-12%, less than the 1.4x data of the
+    # shipped retrain gave: 155; the same training loss, 0.130), for 9x the group's first-layer inputs and forward kinematics in
     # the runtime's CPN call and in the CCN's loss: not used. What did help is data: the thumb-index group alone,
     # same recipe, on 290000 / 580000 / 1480000 samples: 399 / 324 / 256 errors on those 20000
     # hands (-16 to -19% per doubling). On 2380000: balanced accuracy 0.9546 -> 0.9651 on them,
