@@ -171,6 +171,40 @@ def test_numpy_runtime_matches_the_torch_nets(with_chain, standardised, cpn_inpu
     assert np.allclose(nets.group_logits(q[4]), z[4].numpy(), atol=1e-4)
 
 
+def test_numpy_silu_saturates_like_torchs_without_overflow_warnings():
+    """The numpy runtime's SiLU is exp-based (signs folded into the weights): hidden units driven
+    to +-hundreds (a far-out input, large weights) must give torch's answer and raise no overflow."""
+    import torch
+
+    from collect.train.grouped_mlp import build_cpn, build_ccn
+    from collect.train.collision_train import _payload
+
+    links = hand_links(HAND)
+    groups, _ = pair_groups(HAND, links)
+    torch.manual_seed(3)
+    cpn = build_cpn(groups, 16, 3, HAND.lower, HAND.upper)
+    with torch.no_grad():
+        for W in cpn.weights:
+            W.mul_(200.0)  # pre-activations far beyond exp's float32 range (|a| > 88)
+    ccn = build_ccn(groups, 8, 2, HAND.lower, HAND.upper)
+    meta = {"links": links, "lower": list(map(float, HAND.lower)), "upper": list(map(float, HAND.upper)),
+            "ccn_steps": 1, "groups": groups_to_meta(groups), "ccn_cpn_inputs": None}
+    nets = CollisionNets(_payload(cpn, ccn, meta))
+    norm = Normaliser(HAND.lower, HAND.upper)
+    q = np.random.default_rng(2).uniform(HAND.lower, HAND.upper, (10, 16))
+    with torch.no_grad():
+        z = cpn(torch.tensor(norm.to_unit(q.astype(np.float32)))).numpy()
+        a = cpn.features(torch.tensor(norm.to_unit(q.astype(np.float32))))
+        a = torch.einsum("bgi,gio->bgo", (a - cpn.feature_mean) / cpn.feature_std, cpn.weights[0]) + cpn.biases[0]
+    assert a.abs().max() > 200  # the first layer alone already saturates
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for i in range(len(q)):
+            out = nets.group_logits(q[i])
+            assert np.all(np.isfinite(out))
+            assert np.allclose(out, z[i], rtol=1e-4, atol=1e-2 * max(1.0, np.abs(z[i]).max() * 1e-3))
+
+
 def test_an_ensemble_cpn_averages_its_members_in_torch_and_numpy():
     """Two MLPs for each two-finger group (``ensemble_members``): the CPN's logits for such a group
     are its members' mean, the numpy runtime gives the same, the file round-trips, and a file

@@ -129,7 +129,14 @@ class TrainConfig:
     # beside the sin/cos ones), thumb-index on the shipped recipe's 4180000 samples (1197520 its
     # own), 60 epochs: 186 -> 163 errors on the 20000 hands (-12%, less than the 1.4x data of the
     # shipped retrain gave: 155; the same training loss, 0.130), for 9x the group's first-layer inputs and forward kinematics in
-    # the runtime's CPN call and in the CCN's loss: not used. What did help is data: the thumb-index group alone,
+    # the runtime's CPN call and in the CCN's loss: not used. Outputs per link pair instead of per
+    # link (16 for a two-finger group, each link of one finger against each of the other's; a
+    # link's logit the largest of its pairs'), thumb-index on the shipped retrain's own 1648601
+    # rows, 60 epochs, same seed: BCE on the pairs' labels and each pair's logit fitted to its own
+    # exact distance, 192 errors on the 20000 hands where the shipped loss gave 156 on the same
+    # rows; the shipped loss on the links' logits with the pairs' distances as an extra term (0.1
+    # and 0.3 of distance_weight), 157 and 163: per-pair supervision tells the MLP nothing that
+    # its group's distance does not, not used. What did help is data: the thumb-index group alone,
     # same recipe, on 290000 / 580000 / 1480000 samples: 399 / 324 / 256 errors on those 20000
     # hands (-16 to -19% per doubling). On 2380000: balanced accuracy 0.9546 -> 0.9651 on them,
     # 0.952 -> 0.967 on the retarget benchmark's 3000, its CCN 1.67x -> 1.63x the optimal

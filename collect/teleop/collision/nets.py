@@ -57,7 +57,10 @@ class NumpyGroupedMLP:
     place in preallocated buffers, and the last input's answer is kept (the runtime asks for the
     same configuration more than once per frame: the gate, then the corrector). Measured per CPN
     call (10 groups, 128 wide): ~26 us of matmuls, ~17 us of bias and SiLU; SiLU in its tanh form
-    (4 calls, not 5) saved ~4 us, a bias folded into the matmul cost more than it saved."""
+    (4 calls, not 5) saved ~4 us, a bias folded into the matmul cost more than it saved. SiLU by
+    exp instead of tanh (the signs folded into the weights, so no negation): the shipped CPN's
+    call 98 -> 85 us, CPN + one CCN step 185 -> 162 us (medians of 60 alternating blocks, one
+    core of a slow VM)."""
 
     def __init__(self, state_dict: dict, pad_value: float):
         n = len([k for k in state_dict if k.startswith("weights.")])
@@ -68,6 +71,14 @@ class NumpyGroupedMLP:
             std = np.asarray(state_dict["feature_std"], np.float64)
             self.b[0] = self.b[0] - np.einsum("gi,gio->go", mean / std, self.W[0])
             self.W[0] = self.W[0] / std[:, :, None]
+        # Signs folded into the weights for the SiLU below: each hidden layer computes the negated
+        # pre-activation n = -a, so that exp(n) = exp(-a) needs no negation, and hands on -silu(a),
+        # which the next layer's weights take back (input sign times output sign, per layer).
+        last = n - 1
+        for k in range(n):
+            sign = (-1.0 if k > 0 else 1.0) * (-1.0 if k < last else 1.0)
+            self.W[k] = sign * self.W[k]
+            self.b[k] = (-1.0 if k < last else 1.0) * self.b[k]
         self.W = [np.ascontiguousarray(W, dtype=np.float32) for W in self.W]
         self.b = [np.asarray(b, dtype=np.float32)[:, None, :].copy() for b in self.b]
         self.gather = np.asarray(state_dict["gather"], dtype=np.int64)  # per MLP
@@ -120,11 +131,14 @@ class NumpyGroupedMLP:
             out, t = self._h[k], self._t[k]
             np.matmul(h, W, out=out)
             out += b
-            if k < last:  # SiLU in place, as t (1 + tanh t) with t = out / 2 (= out * sigmoid(out))
-                np.multiply(out, 0.5, out=t)
-                np.tanh(t, out=out)
-                out += 1.0
-                out *= t
+            if k < last:  # out = -a (signs in the weights): -silu(a) = out / (1 + exp(out)), in place
+                # numpy's float32 exp is vectorised and its tanh is not: 3.9 against 9.2 us for the
+                # 1280 units of a layer. Clipped at 80 first: exp(80) is finite in float32, and
+                # 80 / (1 + exp(80)) is 0 as silu(-80) is to float32.
+                np.minimum(out, 80.0, out=t)
+                np.exp(t, out=t)
+                t += 1.0
+                out /= t
             h = out
         res = h[:, 0, :].copy() if self.average is None else self.average @ h[:, 0, :]
         res[self.invalid] = self.pad_value
