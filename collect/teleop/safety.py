@@ -17,6 +17,11 @@ class JointSafetyFilter:
         self.vmax = np.broadcast_to(np.asarray(velocity_limit, float), n).copy()
         self.amax = np.broadcast_to(np.asarray(acceleration_limit, float), n).copy()
         self.dt = float(dt)
+        # The per-cycle constants, computed once (the same values, in the same order of operations,
+        # as written out in __call__'s comments: the results are bit for bit those).
+        adt = self.amax * self.dt
+        self._adt, self._neg_adt, self._neg_vmax = adt, -adt, -self.vmax
+        self._stop_c0, self._stop_c1, self._stop_c2 = adt * adt / 4, 2.0 * self.amax, adt / 2
         self.q: np.ndarray | None = None
         self.v = np.zeros(n)
         self.clipped_cycles = 0
@@ -40,14 +45,14 @@ class JointSafetyFilter:
         lower, upper, vmax, dt = self.lower, self.upper, self.vmax, self.dt
         goal = np.minimum(np.maximum(target, lower), upper)
         d = goal - self.q
-        # Fastest speed from which braking at amax (one step of amax*dt per cycle) still stops
-        # within |d|: v^2 / 2a + v dt / 2 <= |d|.
-        adt = self.amax * dt
-        v_stop = np.sqrt(adt * adt / 4 + 2.0 * self.amax * np.abs(d)) - adt / 2
+        # Fastest speed from which braking at amax (one step of adt = amax*dt per cycle) still
+        # stops within |d|: v^2 / 2a + v dt / 2 <= |d|, i.e.
+        # v_stop = sqrt(adt * adt / 4 + 2 amax |d|) - adt / 2 (the constants precomputed).
+        v_stop = np.sqrt(self._stop_c0 + self._stop_c1 * np.abs(d)) - self._stop_c2
         v_cap = np.minimum(vmax, v_stop)
         v_des = np.minimum(np.maximum(d / dt, -v_cap), v_cap)
-        v = self.v + np.minimum(np.maximum(v_des - self.v, -adt), adt)
-        v = np.minimum(np.maximum(v, -vmax), vmax)
+        v = self.v + np.minimum(np.maximum(v_des - self.v, self._neg_adt), self._adt)
+        v = np.minimum(np.maximum(v, self._neg_vmax), vmax)
         # Hard joint limits last (reached only if a target jumped next to a limit at speed).
         q = np.minimum(np.maximum(self.q + v * dt, lower), upper)
         # A goal within reach is sent as itself, not as q + (goal - q) / dt * dt (which differs in
