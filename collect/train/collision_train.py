@@ -33,7 +33,10 @@ class TrainConfig:
     # plane, the sum of the parallel flexion joints above it) instead of each joint's own angle.
     chain_angles: bool = False
     cpn_epochs: int = 20  # per group moved by one finger
-    cpn_pair_epochs: int | None = 60  # per group moved by two fingers (None: cpn_epochs)
+    # Per group moved by two fingers (None: cpn_epochs). 120 instead of 60, thumb-index on the
+    # shipped retrain's own 1648601 rows, same seed: 156 -> 151 errors on the 20000 near-boundary
+    # hands (training loss 0.129 -> 0.123), for twice the time: not the default.
+    cpn_pair_epochs: int | None = 60
     # More CCN epochs move less but cost the latency tail. On 1900 colliding benchmark inputs, beta
     # 0.01 at 8 epochs moved 3.7x the optimal projection's distance, at 150 (lr 3e-3) 1.9x, as
     # often collision-free; but the runtime then needed its extra CCN steps more often (validation:
