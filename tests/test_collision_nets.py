@@ -17,6 +17,12 @@ from collect.teleop.safety import CommandSafety, HoldIfUnsafe, JointSafetyFilter
 HAND = HandModel.project_right()
 
 
+def _runtime_meta(links, groups, **extra) -> dict:
+    """The weights file's meta that ``CollisionNets`` reads, for nets built in a test (one CCN step)."""
+    return {"links": links, "lower": list(map(float, HAND.lower)), "upper": list(map(float, HAND.upper)),
+            "ccn_steps": 1, "groups": groups_to_meta(groups), **extra}
+
+
 def test_labels_agree_with_the_exact_check_and_the_mix_is_balanced(tmp_path):
     ds = generate(400, 400, 400, seed=5, workers=2)
     assert ds.q.shape == (1200, 16) and ds.labels.shape == (1200, len(hand_links(HAND)))
@@ -144,8 +150,7 @@ def test_numpy_runtime_matches_the_torch_nets(with_chain, standardised, cpn_inpu
             extra = cpn_input_features(cpn(fit[:16] * 0.3), clip) if cpn_inputs else None
         ccn.fit_feature_scale(fit[:16] * 0.3, extra=extra)
         assert not torch.allclose(cpn.feature_std, torch.ones_like(cpn.feature_std))
-    meta = {"links": links, "lower": list(map(float, HAND.lower)), "upper": list(map(float, HAND.upper)),
-            "ccn_steps": 1, "groups": groups_to_meta(groups), "ccn_cpn_inputs": clip if cpn_inputs else None}
+    meta = _runtime_meta(links, groups, ccn_cpn_inputs=clip if cpn_inputs else None)
     nets = CollisionNets(_payload(cpn, ccn, meta))
     q = np.random.default_rng(1).uniform(HAND.lower, HAND.upper, (20, 16))
     u = torch.tensor(norm.to_unit(q.astype(np.float32)))
@@ -187,15 +192,15 @@ def test_numpy_silu_saturates_like_torchs_without_overflow_warnings():
         for W in cpn.weights:
             W.mul_(200.0)  # pre-activations far beyond exp's float32 range (|a| > 88)
     ccn = build_ccn(groups, 8, 2, HAND.lower, HAND.upper)
-    meta = {"links": links, "lower": list(map(float, HAND.lower)), "upper": list(map(float, HAND.upper)),
-            "ccn_steps": 1, "groups": groups_to_meta(groups), "ccn_cpn_inputs": None}
+    meta = _runtime_meta(links, groups, ccn_cpn_inputs=None)
     nets = CollisionNets(_payload(cpn, ccn, meta))
     norm = Normaliser(HAND.lower, HAND.upper)
     q = np.random.default_rng(2).uniform(HAND.lower, HAND.upper, (10, 16))
+    u = torch.tensor(norm.to_unit(q.astype(np.float32)))
     with torch.no_grad():
-        z = cpn(torch.tensor(norm.to_unit(q.astype(np.float32)))).numpy()
-        a = cpn.features(torch.tensor(norm.to_unit(q.astype(np.float32))))
-        a = torch.einsum("bgi,gio->bgo", (a - cpn.feature_mean) / cpn.feature_std, cpn.weights[0]) + cpn.biases[0]
+        z = cpn(u).numpy()
+        f = (cpn.features(u) - cpn.feature_mean) / cpn.feature_std
+        a = torch.einsum("bgi,gio->bgo", f, cpn.weights[0]) + cpn.biases[0]
     assert a.abs().max() > 200  # the first layer alone already saturates
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -237,8 +242,7 @@ def test_an_ensemble_cpn_averages_its_members_in_torch_and_numpy():
         if len(members) == 2:  # initialised apart: an average of two different nets
             assert not torch.allclose(alone[members[0]], alone[members[1]])
     ccn = build_ccn(groups, 16, 2, HAND.lower, HAND.upper)
-    meta = {"links": links, "lower": list(map(float, HAND.lower)), "upper": list(map(float, HAND.upper)),
-            "ccn_steps": 1, "groups": groups_to_meta(groups), "hidden": 16, "layers": 2}
+    meta = _runtime_meta(links, groups, hidden=16, layers=2)
     payload = _payload(cpn, ccn, meta)
     nets = CollisionNets(payload)
     for i in range(len(q)):
@@ -319,8 +323,7 @@ def test_a_ccn_reading_cpn_logits_refuses_to_run_without_them():
     u = torch.zeros(2, 16)
     with pytest.raises(ValueError, match="extra inputs"):
         ccn(u)
-    meta = {"links": links, "lower": list(map(float, HAND.lower)), "upper": list(map(float, HAND.upper)),
-            "ccn_steps": 1, "groups": groups_to_meta(groups)}
+    meta = _runtime_meta(links, groups)
     with pytest.raises(ValueError, match="ccn_cpn_inputs"):  # a file whose meta does not say so
         CollisionNets(_payload(cpn, ccn, {**meta, "ccn_cpn_inputs": None}))
     with pytest.raises(ValueError, match="ccn_cpn_inputs"):  # nor the other way round
