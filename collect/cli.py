@@ -715,6 +715,17 @@ def train_train(data: list[Path] = typer.Option(
                 ccn_penalty: str = typer.Option("hinge", "--ccn-penalty",
                                                 help="The CCN's CPN penalty: hinge or softplus (of the logit + margin)."),
                 ccn_margin: float = typer.Option(1.2, "--ccn-margin", help="Logits added to the CPN's before the penalty."),
+                ccn_target_margin: float = typer.Option(
+                    0.0, "--ccn-target-margin",
+                    help="mm: the CCN's MSE pulls toward the exact nearest configuration this far from contact "
+                         "(SLSQP on coal's distances, ~20 ms a colliding training hand on one core) instead of "
+                         "toward its input (0: the paper's loss)."),
+                ccn_samples: int = typer.Option(
+                    300000, "--ccn-samples", help="Colliding and near-boundary training rows the CCN learns from."),
+                ccn_targets_file: Optional[Path] = typer.Option(
+                    None, "--ccn-targets",
+                    help="With --ccn-target-margin: keep the CCN's targets in this file, and read them from it "
+                         "when it was made from the same rows and margin."),
                 cpn_far_keep: float = typer.Option(
                     0.1, "--cpn-far-keep",
                     help="Each CPN group trains on its samples within 10 mm of its own boundary and this share of "
@@ -763,6 +774,12 @@ def train_train(data: list[Path] = typer.Option(
         fail(f"--ccn-margin must be >= 0, got {ccn_margin}")
     if not (distance_weight >= 0):
         fail(f"--distance-weight must be >= 0, got {distance_weight}")
+    if not (ccn_target_margin >= 0):
+        fail(f"--ccn-target-margin must be >= 0 mm, got {ccn_target_margin}")
+    if ccn_samples < 1:
+        fail(f"--ccn-samples must be >= 1, got {ccn_samples}")
+    if ccn_targets_file is not None and not ccn_target_margin:
+        fail("--ccn-targets keeps the targets of --ccn-target-margin: give the margin too")
     if urdf is not None and out is None:
         fail("--urdf needs --out: the shipped weights belong to the project's LEAP model")
     if cpn_group and cpn_from is None:
@@ -813,14 +830,16 @@ def train_train(data: list[Path] = typer.Option(
                       ccn_epochs=ccn_epochs, ccn_lr=ccn_lr, seed=seed, threads=threads,
                       ccn_hidden=ccn_hidden, distance_weight=distance_weight, ccn_cpn_inputs=ccn_cpn_inputs or None,
                       ccn_penalty=ccn_penalty, ccn_margin_logit=ccn_margin, workers=workers, cpn_far_keep=cpn_far_keep,
-                      cpn_twins=cpn_twins, cpn_retrain=tuple(sorted({g - 1 for g in cpn_group or ()})))
+                      cpn_twins=cpn_twins, cpn_retrain=tuple(sorted({g - 1 for g in cpn_group or ()})),
+                      ccn_target_margin_mm=ccn_target_margin or None, ccn_samples=ccn_samples)
     if beta:
         cfg.grid = tuple((1.0, float(b)) for b in beta)
     target = out or DEFAULT_WEIGHTS
     if cpn is not None:
         cfg.hidden, cfg.layers = cpn_record["hidden"], cpn_record["layers"]
     try:
-        manifest = train_all(ds, val, hand, cfg, target, show=True, log=console.print, cpn=cpn, cpn_record=cpn_record)
+        manifest = train_all(ds, val, hand, cfg, target, show=True, log=console.print, cpn=cpn, cpn_record=cpn_record,
+                             urdf_path=u, ccn_targets_cache=ccn_targets_file)
     except ValueError as exc:
         fail(f"{data}: {exc}")
     m = manifest["metrics"]

@@ -967,3 +967,25 @@ def test_cpn_group_needs_a_trained_cpn_and_a_real_group(tmp_path):
     r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-from", DEFAULT_WEIGHTS,
                 "--cpn-group", "11")
     assert r.returncode != 0 and "1..10" in r.stderr + r.stdout and not out.exists()
+
+
+def test_train_cli_pulls_the_ccn_toward_exact_projections_when_asked(tmp_path):
+    """`--ccn-target-margin 1 --ccn-targets F`: the CCN's targets are computed for its training
+    rows, kept in F (each clear of 1 mm, the rows' digest with them) and named in the manifest."""
+    import json
+
+    from conftest import run_cli
+
+    data = tmp_path / "tiny.npz"
+    generate(0, 300, 0, seed=6, workers=1).save(data)
+    out, cache = tmp_path / "w.pt", tmp_path / "targets.npz"
+    r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-from", DEFAULT_WEIGHTS,
+                "--ccn-epochs", "1", "--beta", "0.01", "--ccn-samples", "40", "--ccn-target-margin", "1",
+                "--ccn-targets", cache, "--workers", "1", timeout=600)
+    assert r.returncode == 0, r.stderr
+    manifest = json.loads(out.with_suffix(".json").read_text())
+    assert manifest["train_config"]["ccn_target_margin_mm"] == 1.0
+    with np.load(cache) as z:
+        target, margin = z["target"], float(z["margin_m"])
+    assert target.shape == (40, 16) and margin == 0.001
+    assert all(HAND.min_distance(q) >= 0.001 - 1e-5 for q in target)

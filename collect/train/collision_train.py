@@ -114,6 +114,9 @@ class TrainConfig:
     # Benchmark with it: p99 0.453 ms (min of 3 passes 0.355 ms; 150000: 0.435 / 0.337 ms in an
     # earlier run, dex-retargeting's p99 was 8% lower there too), a second CCN step on 1 of 2200 frames.
     ccn_samples: int = 300000
+    # The CCN's MSE pulls its output toward the exact nearest configuration this far from contact
+    # (mm; ccn_targets, projection.py) instead of toward its input (None: the paper's loss).
+    ccn_target_margin_mm: float | None = None
     min_free_frac: float = 0.99  # grid choice: least deviation among those whose first CCN step is this often free
     # With the data's per-group signed distances (``generate --distance``): near the boundary
     # (|d| < distance_clip_mm) each group's largest logit is also fitted to -d / distance_scale_mm
@@ -476,7 +479,7 @@ def _train_cpn_group(job: dict):
 def _train_ccn_point(job: dict):
     """One point of the CCN grid (a worker's job): (index, CCN, losses)."""
     ccn, losses = train_ccn(job["train"], job["cpn"], _WORKER["cfg"], job["norm"], job["groups"], job["alpha"],
-                            job["beta"], job["show"])
+                            job["beta"], job["show"], job.get("target"))
     return job["i"], ccn, losses
 
 
@@ -507,8 +510,10 @@ def ccn_penalty(z, cfg: TrainConfig):
 
 
 def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, alpha: float, beta: float,
-              show: bool = True):
-    """The CCN reads the same features as the CPN (its chain angles)."""
+              show: bool = True, target: np.ndarray | None = None):
+    """The CCN reads the same features as the CPN (its chain angles). ``target``: per row, the
+    configuration its output is pulled toward by the MSE (``ccn_targets``: the exact nearest one
+    clear of contact); None: the row itself, the paper's alpha * MSE(q_hat, q)."""
     import torch
 
     from collect.train.grouped_mlp import apply_correction, build_ccn, cpn_input_features
@@ -529,16 +534,70 @@ def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, a
     if cfg.standardise_features:
         net.fit_feature_scale(x, extra=extra)
     half = torch.tensor(norm.half)
+    x_target = x if target is None else torch.tensor(norm.to_unit(np.asarray(target, np.float32)))
+    if x_target.shape != x.shape:
+        raise ValueError(f"CCN targets {tuple(x_target.shape)} for {tuple(x.shape)} training rows")
 
     def batch_loss(idx):
         u = x[idx]
         u_hat = apply_correction(net, u, gate[idx], None if extra is None else extra[idx])
-        mse = (((u_hat - u) * half) ** 2).mean()  # in rad^2
+        mse = (((u_hat - x_target[idx]) * half) ** 2).mean()  # in rad^2
         pen = ccn_penalty(cpn(u_hat).amax(dim=(1, 2)), cfg).mean()
         return alpha * mse + beta * pen
 
     losses = _fit(net, len(x), batch_loss, cfg.ccn_epochs, cfg.ccn_lr, cfg.batch, f"CCN a={alpha} b={beta}", show)
     return net, losses
+
+
+def ccn_training_set(train: Dataset, cfg: TrainConfig) -> Dataset:
+    """What the CCN learns from: the colliding and near-boundary samples, ``cfg.ccn_samples`` of them
+    drawn with ``cfg.seed``."""
+    keep = np.flatnonzero(train.any | (train.kind == KINDS["boundary"]))
+    if len(keep) > cfg.ccn_samples:
+        keep = np.sort(np.random.default_rng(cfg.seed).choice(keep, cfg.ccn_samples, replace=False))
+    return Dataset(train.q[keep], train.labels[keep], train.kind[keep],
+                   train.distance[keep] if len(train.distance) else train.distance, train.links, train.seed)
+
+
+def ccn_targets(ds: Dataset, margin_m: float, urdf_path: str | None = None, workers: int | None = None,
+                cache: Path | None = None, show: bool = True, log=print) -> np.ndarray:
+    """The exact nearest configuration at least ``margin_m`` from contact for every row of ``ds``
+    (``projection.project_many``; the row itself where it already is). ``cache``: a file that keeps
+    them (~20 ms a colliding hand on one core of this VM): read when it was made from the same rows
+    and margin, written otherwise."""
+    from collect.train.projection import project_many
+
+    digest = ds.digest()
+    if cache is not None and Path(cache).exists():
+        try:
+            with np.load(cache, allow_pickle=False) as z:
+                same = str(z["rows_digest"]) == digest and float(z["margin_m"]) == margin_m
+                target = z["target"] if same else None
+        except Exception as exc:
+            raise ValueError(f"{cache}: not a CCN targets file ({type(exc).__name__}: {exc})") from exc
+        if target is not None and target.shape == ds.q.shape:
+            log(f"CCN targets: {cache} (made from these {len(ds.q)} rows at {margin_m * 1e3:g} mm)")
+            return target
+        log(f"CCN targets: {cache} was made from other rows or another margin; computing them again")
+    bar = _progress(f"CCN targets (exact projection, {margin_m * 1e3:g} mm)", len(ds.q), show)
+
+    def progress(done, total):
+        if bar:
+            bar.update(bar.task_ids[0], completed=done)
+
+    t0 = time.time()
+    try:
+        target = project_many(ds.q, margin_m, urdf_path, workers, progress)
+    finally:
+        if bar:
+            bar.stop()
+    log(f"CCN targets: {len(ds.q)} rows projected in {time.time() - t0:.0f} s")
+    if cache is not None:
+        Path(cache).parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(cache).with_suffix(".partial.npz")
+        np.savez(tmp, rows_digest=digest, margin_m=margin_m, target=target)
+        tmp.replace(cache)
+    return target
 
 
 CCN_SETS = ("boundary", "glove")  # what a teleop stream collides with; uniform hands are rarer
@@ -612,9 +671,12 @@ def model_hash(hand) -> str:
 
 
 def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, out: Path, show: bool = True,
-              log=print, cpn=None, cpn_record: dict | None = None) -> dict:
+              log=print, cpn=None, cpn_record: dict | None = None, urdf_path: str | None = None,
+              ccn_targets_cache: Path | None = None) -> dict:
     """Train the CPN (unless a trained one is given, with ``cpn_record``: how it was trained, for
-    the manifest) and the CCN grid; save weights + manifest."""
+    the manifest) and the CCN grid; save weights + manifest. ``urdf_path``: the hand's URDF (None:
+    the project's model), for the processes that compute the CCN's targets; ``ccn_targets_cache``:
+    where they are kept (``ccn_targets``)."""
     import torch
 
     torch.set_num_threads(cfg.threads)
@@ -661,15 +723,14 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
             "groups": groups_to_meta(groups)}
     # Grid over (alpha, beta), judged on validation by the exact collision-free rate of the CCN's
     # first step, then deviation (choose_grid_point).
-    keep = train.any | (train.kind == KINDS["boundary"])  # what the CCN learns from: colliding and near-boundary
-    keep = np.flatnonzero(keep)
-    if len(keep) > cfg.ccn_samples:
-        keep = np.sort(np.random.default_rng(cfg.seed).choice(keep, cfg.ccn_samples, replace=False))
-    colliding_train = Dataset(train.q[keep], train.labels[keep], train.kind[keep],
-                              train.distance[keep] if len(train.distance) else train.distance, train.links, train.seed)
+    colliding_train = ccn_training_set(train, cfg)
+    target = None
+    if cfg.ccn_target_margin_mm is not None:
+        target = ccn_targets(colliding_train, cfg.ccn_target_margin_mm * 1e-3, urdf_path, cfg.workers, ccn_targets_cache,
+                             show, log)
     # The grid's points are independent (each seeds its own generator): trained side by side.
-    jobs = [{"i": i, "alpha": a, "beta": b, "train": colliding_train, "cpn": cpn, "norm": norm, "groups": groups}
-            for i, (a, b) in enumerate(cfg.grid)]
+    jobs = [{"i": i, "alpha": a, "beta": b, "train": colliding_train, "cpn": cpn, "norm": norm, "groups": groups,
+             "target": target} for i, (a, b) in enumerate(cfg.grid)]
     done = dict((i, (ccn, losses)) for i, ccn, losses in _map_jobs(_train_ccn_point, jobs, {}, cfg, show, "CCN grid"))
     grid, trained = [], []
     for i, (alpha, beta) in enumerate(cfg.grid):
@@ -694,6 +755,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
                                                       "cpn_lr", "ccn_epochs", "batch",
                                                       "ccn_lr", "seed", "chain_angles", "distance_weight",
                                                       "ccn_margin_logit", "ccn_penalty", "ccn_gate_offset", "ccn_cpn_inputs", "ccn_samples", "ccn_steps",
+                                                      "ccn_target_margin_mm",
                                                       "cpn_far_keep", "cpn_far_mm", "cpn_twins", "standardise_features")},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
     }
