@@ -718,8 +718,9 @@ def train_train(data: list[Path] = typer.Option(
                 ccn_target_margin: float = typer.Option(
                     0.0, "--ccn-target-margin",
                     help="mm: the CCN's MSE pulls toward the exact nearest configuration this far from contact "
-                         "(SLSQP on coal's distances, ~20 ms a colliding training hand on one core) instead of "
-                         "toward its input (0: the paper's loss)."),
+                         "(SLSQP on coal's distances, ~20-40 ms a training row on one core) instead of "
+                         "toward its input (0: the paper's loss; 1 mm measured 1.94x the optimal projection "
+                         "against its 1.84x, see README)."),
                 ccn_samples: int = typer.Option(
                     300000, "--ccn-samples", help="Colliding and near-boundary training rows the CCN learns from."),
                 ccn_targets_file: Optional[Path] = typer.Option(

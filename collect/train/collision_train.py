@@ -115,7 +115,10 @@ class TrainConfig:
     # earlier run, dex-retargeting's p99 was 8% lower there too), a second CCN step on 1 of 2200 frames.
     ccn_samples: int = 300000
     # The CCN's MSE pulls its output toward the exact nearest configuration this far from contact
-    # (mm; ccn_targets, projection.py) instead of toward its input (None: the paper's loss).
+    # (mm; ccn_targets, projection.py) instead of toward its input (None: the paper's loss). At 1 mm
+    # on 100000 rows of the default data (shipped CPN, beta 0.01) the retarget benchmark's CCN moved
+    # 1.94x the optimal projection, 99.63% free, where the paper's loss on the same rows gave 1.84x,
+    # 99.79% (README): off.
     ccn_target_margin_mm: float | None = None
     min_free_frac: float = 0.99  # grid choice: least deviation among those whose first CCN step is this often free
     # With the data's per-group signed distances (``generate --distance``): near the boundary
