@@ -74,7 +74,7 @@ def test_projection_clears_the_margin_and_moves_no_more_than_the_reference_optim
 
 
 def test_deep_contacts_are_cleared_from_a_feasible_start_where_solving_from_the_input_fails():
-    """Deep in contact (15-30 mm, a sixth of the CCN's colliding training hands) SLSQP from the
+    """Deep in contact (15-30 mm, 5.2% of the CCN's training rows) SLSQP from the
     input stalls; the projector then starts from a clear point on the way to the open hand."""
     p = ExactProjector(HAND)
     margin = 0.001
@@ -86,7 +86,7 @@ def test_deep_contacts_are_cleared_from_a_feasible_start_where_solving_from_the_
     for q in deep:
         cand = p.candidate_pairs(q, margin + p.window)
         d, _ = p.distances(q, cand)
-        direct = p._solve(q, q, margin, cand[d < margin + p.near])
+        direct, _ = p._solve(q, q, margin, cand[d < margin + p.near])
         stalled += HAND.min_distance(direct) < margin - 1e-5
         start = p.feasible_start(q, margin)
         assert HAND.min_distance(start) >= margin

@@ -566,7 +566,7 @@ def ccn_targets(ds: Dataset, margin_m: float, urdf_path: str | None = None, work
                 cache: Path | None = None, show: bool = True, log=print) -> np.ndarray:
     """The exact nearest configuration at least ``margin_m`` from contact for every row of ``ds``
     (``projection.project_many``; the row itself where it already is). ``cache``: a file that keeps
-    them (~20 ms a colliding hand on one core of this VM): read when it was made from the same rows
+    them (~20-40 ms a row on one core of this VM, ~0.15-0.4 s for the deepest): read when it was made from the same rows
     and margin, written otherwise."""
     from collect.train.projection import project_many
 

@@ -10,9 +10,9 @@ The retarget benchmark's reference optimizer (``optimal_projection``) has one co
 smallest distance over all pairs, with finite-difference gradients: ~880 distance calls and
 ~0.5 s a hand. This one, on the benchmark's colliding inputs, took ~8 ms a hand and found the
 same answer on 39 of 40 (1.6x farther on the other, a different local minimum), collision-free on
-all 40 where the reference was on 39. On the CCN's training hands, deeper in contact (median
-13 mm), solving from the hand itself ended in contact on 17% of them (15-30 mm deep: the pairs'
-linearised constraints contradict each other); those are solved again from a clear point on the
+all 40 where the reference was on 39. On the CCN's training rows, deeper in contact (median
+13 mm), solving from the hand itself ended within the margin on 5.2% of 100000 (15-30 mm deep: the
+pairs' linearised constraints contradict each other); those are solved again from a clear point on the
 way to the open hand (``feasible_start``), which cleared 40 of 40 such hands in a check
 (~0.15-0.4 s each on this VM).
 """
@@ -109,21 +109,19 @@ class ExactProjector:
     def feasible_start(self, q_raw: np.ndarray, margin: float, steps: int = 12) -> np.ndarray:
         """A point clear of ``margin`` on the segment from ``q_raw`` to the open hand (all joints at
         zero, inside the limits), by bisection: the solver's start where starting from ``q_raw``
-        fails. Deep in contact (~15-30 mm, a sixth of the colliding training hands) the pairs'
-        linearised constraints contradict each other and SLSQP stops where it began; from a free
-        point it only has to slide along the boundary toward ``q_raw``."""
+        fails. Deep in contact (~15-30 mm, 5.2% of the CCN's training rows) the pairs' linearised
+        constraints contradict each other and SLSQP stops where it began; from a free point it only
+        has to slide along the boundary toward ``q_raw``."""
+        from collect.teleop.safety import bisect_segment
+
         q_open = np.clip(np.zeros_like(q_raw), self.hand.lower, self.hand.upper)
         window = margin + self.window
         if self.min_distance(q_open, window) < margin:
             return q_open  # the model's open hand is itself in contact: nothing better to offer
-        lo, hi = 0.0, 1.0  # q_raw + t (q_open - q_raw): in contact at lo, clear at hi
-        for _ in range(steps):
-            mid = 0.5 * (lo + hi)
-            if self.min_distance(q_raw + mid * (q_open - q_raw), window) >= margin:
-                hi = mid
-            else:
-                lo = mid
-        return q_raw + hi * (q_open - q_raw)
+        toward_open = q_open - q_raw  # clear at fraction 1, in contact at 0
+        clear, _ = bisect_segment(lambda q: self.min_distance(q, window) < margin, q_raw, toward_open, 1.0, 0.0,
+                                  steps)
+        return q_raw + clear * toward_open
 
     def project(self, q_raw: np.ndarray, margin: float) -> np.ndarray:
         """The nearest configuration to ``q_raw`` whose exact distances are all >= ``margin`` (m), as
@@ -139,22 +137,24 @@ class ExactProjector:
         if d.min() >= margin:
             return q_raw.copy()
         pairs = cand[d < margin + self.near]
-        q = self._solve(q_raw, q_raw, margin, pairs)
+        q, d_min = self._solve(q_raw, q_raw, margin, pairs)
         tol = 1e-5  # SLSQP's answers sit on the margin, to within its tolerance
-        if self.min_distance(q, window) >= margin - tol:
+        if d_min >= margin - tol:
             return q
         start = self.feasible_start(q_raw, margin)
         cand = self.candidate_pairs(start, window)
         if len(cand):  # the pairs in contact at q_raw and those near the start
             d, _ = self.distances(start, cand)
             pairs = np.union1d(pairs, cand[d < margin + self.near])
-        q = self._solve(q_raw, start, margin, pairs)
-        clear = self.min_distance(q, window) >= margin - tol
+        q, d_min = self._solve(q_raw, start, margin, pairs)
+        clear = d_min >= margin - tol
         return q if clear and np.linalg.norm(q - q_raw) <= np.linalg.norm(start - q_raw) else start
 
-    def _solve(self, q_raw: np.ndarray, q_start: np.ndarray, margin: float, pairs: np.ndarray) -> np.ndarray:
+    def _solve(self, q_raw: np.ndarray, q_start: np.ndarray, margin: float,
+               pairs: np.ndarray) -> tuple[np.ndarray, float]:
         """SLSQP from ``q_start`` with ``pairs`` as constraints; solved again with more pairs where
-        its answer brings others within the margin."""
+        its answer brings others within the margin. Returns the answer and its ``min_distance``
+        (computed here to decide whether to solve again)."""
         from scipy.optimize import minimize
 
         window = margin + self.window
@@ -177,12 +177,12 @@ class ExactProjector:
             q = np.clip(res.x, self.hand.lower, self.hand.upper)
             cand = self.candidate_pairs(q, window)
             if not len(cand):
-                break
+                return q, window  # as min_distance: nothing within the window
             d, _ = self.distances(q, cand)
             if not np.setdiff1d(cand[d < margin - 1e-6], pairs).size:
                 break
             pairs = np.union1d(pairs, cand[d < margin + self.near])
-        return q
+        return q, float(d.min())
 
 
 _WORKER: dict = {}
