@@ -168,6 +168,14 @@ def test_numpy_runtime_matches_the_torch_nets(with_chain, standardised, cpn_inpu
         zl = [max(float(z[i, g, grp.links.index(lk)]) for g, grp in enumerate(groups) if lk in grp.links) for lk in links]
         assert np.allclose(nets.link_probabilities(q[i]), 1 / (1 + np.exp(-np.array(zl))), atol=1e-5)
     assert not np.allclose(u_hat.numpy(), u.numpy())
+    # The CCN reads the CPN's features (same joints, same angles); asked about a configuration the
+    # CPN did not see last, it computes them itself and gives the same correction.
+    assert nets.ccn._feature_source is nets.cpn
+    extra5 = extra[5].numpy() if cpn_inputs else None
+    nets.group_logits(q[6])
+    alone = nets.ccn(u[5].numpy(), extra5)
+    nets.ccn._feature_source, nets.ccn._last_key = nets.ccn, None
+    assert np.array_equal(alone, nets.ccn(u[5].numpy(), extra5))
     # The last-input memo: asking again gives the same answer, and a caller changing what it got
     # back does not change the next answer.
     first = nets.group_logits(q[3])
@@ -628,7 +636,8 @@ class _FixedStep:
 def test_line_search_finds_the_boundary_nearest_the_hand_with_few_exact_checks(boundary):
     """The corrector's bisection between the operator's hand (colliding) and the CCN's output
     (free): the result is free, within 1/2^steps of the segment from the true boundary, and costs
-    ``refine_steps`` exact checks when the boundary is in the first half, one more otherwise."""
+    ``refine_steps`` exact checks, one more (the CCN's output itself) only when every bisection point
+    collided, i.e. the boundary is within the last 1/2^steps of the segment."""
     q_raw, q_c = np.zeros(16), np.full(16, 0.2)
     calls = []
 
@@ -641,7 +650,7 @@ def test_line_search_finds_the_boundary_nearest_the_hand_with_few_exact_checks(b
     out = corrector.correct(q_raw)
     t = out[0] / 0.2
     assert not colliding(out) and boundary <= t <= boundary + 1 / 2 ** steps + 1e-12
-    assert len(calls) - 1 == (steps if boundary < 0.5 else steps + 1)
+    assert len(calls) - 1 == (steps if boundary <= 1 - 1 / 2 ** steps else steps + 1)
 
 
 class _Steps:
@@ -681,7 +690,8 @@ def test_a_first_step_that_falls_short_is_followed_by_one_more_ccn_step_then_the
     assert not colliding(out) and 0.25 / 0.4 <= t <= 0.25 / 0.4 + 1 / 2 ** 2 + 1e-12
     assert np.allclose(out, t * second)  # on the segment from the hand to the second step
     assert nets.asked == [1, 2] and corrector.slow == 1 and corrector.extended == 0
-    assert len(calls) - 1 == 3 + 1 + 2  # midpoint, step, double; the second step; 2 bisection checks
+    # midpoint, 3 bisection checks, step, double; the second step; 2 bisection checks
+    assert len(calls) - 1 == 1 + 3 + 1 + 1 + 1 + 2
 
 
 def test_line_search_leaves_a_colliding_ccn_output_to_the_safety_chain():

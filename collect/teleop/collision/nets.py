@@ -104,6 +104,36 @@ class NumpyGroupedMLP:
         self._t = [np.empty_like(h) for h in self._h]
         self._last_key = None
         self._last_out = None
+        self._feature_key = None
+        self._features = None
+        # Whose ``features`` this net reads: its own, or those of another net with the same gather,
+        # normalisation and chain (``share_features_with``: the CCN reads the CPN's, computed for the
+        # same configuration one call earlier).
+        self._feature_source = self
+
+    def feature_layout(self) -> tuple:
+        return (self.gather, self.mid, self.half, self.chain_T)
+
+    def share_features_with(self, other: "NumpyGroupedMLP") -> bool:
+        """Read ``other``'s features (and its one-entry cache) when both nets build the same ones."""
+        same = all((a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
+                   for a, b in zip(self.feature_layout(), other.feature_layout()))
+        if same:
+            self._feature_source = other
+        return same
+
+    def features(self, u: np.ndarray, key: bytes) -> np.ndarray:
+        """(G, 3 n_in): each group's [u, sin, cos] of its joints; the last answer is kept (read only)."""
+        if key == self._feature_key:
+            return self._features
+        x = self._x
+        x[:-1] = u
+        a = x * self.half + self.mid
+        if self.chain_T is not None:
+            a = a @ self.chain_T
+        h = np.concatenate([x, np.sin(a), np.cos(a)])[self._feature_index]
+        self._feature_key, self._features = key, h
+        return h
 
     def __call__(self, u: np.ndarray, extra: np.ndarray | None = None) -> np.ndarray:
         """``extra`` (groups, n_extra): the inputs beside the joint angles, for a net that has them."""
@@ -117,12 +147,7 @@ class NumpyGroupedMLP:
             key += extra.tobytes()
         if key == self._last_key:
             return self._last_out.copy()
-        x = self._x
-        x[:-1] = u
-        a = x * self.half + self.mid
-        if self.chain_T is not None:
-            a = a @ self.chain_T
-        h = np.concatenate([x, np.sin(a), np.cos(a)])[self._feature_index]  # (G, 3 n_in)
+        h = self._feature_source.features(u, u.tobytes() if self.n_extra else key)  # (G, 3 n_in)
         if self.n_extra:
             h = np.concatenate([h, extra], axis=1)
         h = h[:, None, :]
@@ -166,6 +191,9 @@ class CollisionNets:
         self._scatter[np.arange(self.ccn.gather.size), self.ccn.gather.ravel()] = 1.0
         self.gate_offset = self.meta.get("ccn_gate_offset", 0.0)
         self.cpn_input_clip = self.meta.get("ccn_cpn_inputs")  # None: the CCN reads q alone
+        # The CCN's first step reads the configuration the CPN has just read: the same features
+        # (sin/cos of the same joints), computed once (~6 us of the step).
+        self.ccn.share_features_with(self.cpn)
         if (self.cpn_input_clip is None) != (self.ccn.n_extra == 0):
             raise ValueError(f"the CCN reads {self.ccn.n_extra} extra inputs per group but the meta's "
                              f"ccn_cpn_inputs is {self.cpn_input_clip}")

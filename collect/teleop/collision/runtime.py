@@ -22,12 +22,15 @@ class CollisionCorrector:
     """``in_collision``: the exact check. With it, a CCN output that the check calls free is pulled
     back toward the operator's hand along the CCN's own direction, by ``refine_steps`` bisection
     steps on the exact check: the CCN finds a way out, the exact geometry says how far is enough.
-    (On the retarget benchmark's 235 colliding inputs, the shipped CCN alone moved 1.63x the
-    optimal projection's distance, refined 0.95x: the line search stops at the collision surface,
-    the optimizer 0.5 mm before it; 1.17x held to that margin.) Each step is one exact check (~25 us), so the
-    steps are few."""
+    Each step is one exact check (~30 us), about a tenth of a corrected frame, so the steps are few.
+    On the retarget benchmark's 235 colliding inputs the shipped CCN alone moves 1.63x the optimal
+    projection's distance; refined by 3 steps 1.01x (1.23x held to the optimizer's 0.5 mm margin:
+    the line search stops at the collision surface), by 4 steps 0.95x (1.17x), by 5 0.92x (1.13x),
+    by 2 1.11x (1.36x). 3, not 4: one exact check fewer on every corrected frame (their median
+    0.372 -> 0.339 ms on the benchmark's stream, medians of 5 alternating processes on one core),
+    and still within the 1.3x the issue asks of the CCN itself."""
 
-    def __init__(self, nets: CollisionNets, in_collision=None, refine_steps: int = 4):
+    def __init__(self, nets: CollisionNets, in_collision=None, refine_steps: int = 3):
         self.nets = nets
         self.in_collision = in_collision
         self.refine_steps = refine_steps
@@ -40,7 +43,7 @@ class CollisionCorrector:
         self.upper = np.asarray(nets.meta["upper"], float)
 
     @classmethod
-    def load(cls, path: str | Path, in_collision=None, refine_steps: int = 4) -> "CollisionCorrector":
+    def load(cls, path: str | Path, in_collision=None, refine_steps: int = 3) -> "CollisionCorrector":
         return cls(CollisionNets.load(path), in_collision, refine_steps)
 
     def refine(self, q_raw: np.ndarray, q_free: np.ndarray, known_free: bool = False) -> np.ndarray:
@@ -69,31 +72,38 @@ class CollisionCorrector:
         """The correction of a hand the CPN calls colliding (the CPN's gate is in ``__call__``)."""
         if self.in_collision is None:
             return self.nets.correct(q)
-        # One CCN step, then a bisection on the exact check between the operator's hand and it.
-        # The CCN overshoots (the free point nearest the hand is usually in the first half of
-        # the segment), so the bisection starts at the midpoint, and the step's own output is
-        # checked only when the midpoint collides: ``refine_steps`` checks in the usual case.
+        # One CCN step, then a bisection on the exact check between the operator's hand and it,
+        # starting at the midpoint: ``refine_steps`` checks in the usual case. The step's own output
+        # is checked only when every bisection point collided (the free point is within the last
+        # 1 / 2^steps of the step, or beyond it): on the retarget benchmark's stream the free point
+        # nearest the hand is past the midpoint in 80% of predicted frames (median 0.70 of the
+        # step), and checking the step's output first cost one exact check more on each of them.
         q = np.asarray(q, float)
         q_c = self.nets.correct(q, max_steps=1)
         if self.refine_steps > 0:
             d = q_c - q
             if not self.in_collision(q + 0.5 * d):
                 return self._bisect(q, d, 0.0, 0.5, self.refine_steps - 1)
+            hi, _ = bisect_segment(self.in_collision, q, d, 1.0, 0.5, self.refine_steps - 1)
+            if hi < 1.0:  # a checked free point
+                self.refined += 1
+                return q + hi * d
             if not self.in_collision(q_c):
-                return self._bisect(q, d, 0.5, 1.0, self.refine_steps - 1)
+                return q_c
             # The step fell short: the same direction, twice as far (one exact check instead of
             # more CCN steps; measured on the retarget benchmark's stream: of the 26 predicted frames
-            # whose first step still collided, this freed 25 and three CCN steps 24).
+            # whose first step still collided, this freed 25 and three CCN steps 24). The first half
+            # of that segment is the step itself, checked colliding: the bisection covers the second.
             q_far = np.clip(q + 2.0 * d, self.lower, self.upper)
             if not self.in_collision(q_far):
                 self.extended += 1
-                return self._bisect(q, q_far - q, 0.0, 1.0, self.refine_steps - 1)
+                return self._bisect(q, q_far - q, 0.5, 1.0, max(self.refine_steps - 2, 0))
         elif not self.in_collision(q_c):
             return q_c
         self.slow += 1
         # A second CCN step from the first one's output (one more CPN and CCN call: the CPN's gate
         # at the new point, where the first step may have pushed another finger into contact), then
-        # a bisection two checks shorter: this path has spent 4 checks already and sets the p99.
+        # a bisection two checks shorter: this path has spent refine_steps + 3 checks already.
         # Measured on 1907 colliding inputs with a 150-epoch CCN: 36 needed this path; two steps
         # freed 32, three steps no more. With a 400-epoch CCN on the benchmark stream (43 frames
         # here), 2 bisection checks instead of 3: p99 CPU time 0.478 -> 0.460 ms (min of 3), mean
