@@ -114,13 +114,11 @@ class NumpyGroupedMLP:
     def feature_layout(self) -> tuple:
         return (self.gather, self.mid, self.half, self.chain_T)
 
-    def share_features_with(self, other: "NumpyGroupedMLP") -> bool:
+    def share_features_with(self, other: "NumpyGroupedMLP") -> None:
         """Read ``other``'s features (and its one-entry cache) when both nets build the same ones."""
-        same = all((a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
-                   for a, b in zip(self.feature_layout(), other.feature_layout()))
-        if same:
+        if all(a is b or (a is not None and b is not None and np.array_equal(a, b))
+               for a, b in zip(self.feature_layout(), other.feature_layout())):
             self._feature_source = other
-        return same
 
     def features(self, u: np.ndarray, key: bytes) -> np.ndarray:
         """(G, 3 n_in): each group's [u, sin, cos] of its joints; the last answer is kept (read only)."""

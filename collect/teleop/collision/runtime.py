@@ -103,7 +103,8 @@ class CollisionCorrector:
         self.slow += 1
         # A second CCN step from the first one's output (one more CPN and CCN call: the CPN's gate
         # at the new point, where the first step may have pushed another finger into contact), then
-        # a bisection two checks shorter: this path has spent refine_steps + 3 checks already.
+        # a bisection two checks shorter: this path has spent refine_steps + 2 checks already
+        # (the midpoint, the bisection, the step, its double).
         # Measured on 1907 colliding inputs with a 150-epoch CCN: 36 needed this path; two steps
         # freed 32, three steps no more. With a 400-epoch CCN on the benchmark stream (43 frames
         # here), 2 bisection checks instead of 3: p99 CPU time 0.478 -> 0.460 ms (min of 3), mean
