@@ -748,7 +748,12 @@ def train_train(data: list[Path] = typer.Option(
                     None, "--cpn-group",
                     help="With --cpn-from: train this CPN group again on the data and keep the file's others "
                          "(repeat for several; numbered as `train` logs them, 'CPN group N/10'; a group and its "
-                         "twin are one MLP). For data made near some groups (generate --boundary-group).")):
+                         "twin are one MLP). For data made near some groups (generate --boundary-group)."),
+                cpn_warm: bool = typer.Option(
+                    False, "--cpn-warm/--cpn-fresh",
+                    help="With --cpn-group: those groups' MLPs start from --cpn-from's and go on fitting on the data "
+                         "(fresh data continues their fit; use a lower --cpn-lr), instead of a fresh start."),
+                cpn_lr: float = typer.Option(1e-2, "--cpn-lr", help="The CPN's peak learning rate (one-cycle).")):
     """Train the CPN (BCE) and the CCN (alpha * MSE + beta * CPN, grid over alpha/beta); write the
     weights and their manifest (model hash, data seed, metrics)."""
     from collect.robots.leap import HandModel
@@ -785,6 +790,10 @@ def train_train(data: list[Path] = typer.Option(
         fail("--urdf needs --out: the shipped weights belong to the project's LEAP model")
     if cpn_group and cpn_from is None:
         fail("--cpn-group retrains groups of a trained CPN: name it with --cpn-from")
+    if cpn_warm and not cpn_group:
+        fail("--cpn-warm goes on fitting the groups named by --cpn-group: name them")
+    if not (cpn_lr > 0):
+        fail(f"--cpn-lr must be > 0, got {cpn_lr}")
     trains_cpn = cpn_from is None or cpn_members > 1 or bool(cpn_group)  # what the data must hold depends on it
     parts = []
     for path in data:
@@ -832,7 +841,8 @@ def train_train(data: list[Path] = typer.Option(
                       ccn_hidden=ccn_hidden, distance_weight=distance_weight, ccn_cpn_inputs=ccn_cpn_inputs or None,
                       ccn_penalty=ccn_penalty, ccn_margin_logit=ccn_margin, workers=workers, cpn_far_keep=cpn_far_keep,
                       cpn_twins=cpn_twins, cpn_retrain=tuple(sorted({g - 1 for g in cpn_group or ()})),
-                      ccn_target_margin_mm=ccn_target_margin or None, ccn_samples=ccn_samples)
+                      ccn_target_margin_mm=ccn_target_margin or None, ccn_samples=ccn_samples, cpn_warm=cpn_warm,
+                      cpn_lr=cpn_lr)
     if beta:
         cfg.grid = tuple((1.0, float(b)) for b in beta)
     target = out or DEFAULT_WEIGHTS

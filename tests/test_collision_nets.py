@@ -966,6 +966,36 @@ def test_retraining_some_cpn_groups_keeps_the_others_bit_for_bit(tmp_path):
     assert "cpn_retrain" not in manifest["train_config"]  # the record above says it, 1-based
 
 
+def test_warm_retraining_goes_on_from_the_kept_groups():
+    """train --cpn-from F --cpn-group N --cpn-warm: the named groups start from F's MLPs (weights
+    and feature scaling), not from a fresh draw, and the others stay F's bit for bit."""
+    import torch
+
+    from collect.train.collision_train import train_cpn
+
+    train = generate(200, 400, 100, seed=76, workers=2, with_distance=True, n_group_boundary=600)
+    norm, groups = Normaliser(HAND.lower, HAND.upper), pair_groups(HAND, train.links)[0]
+    cfg = TrainConfig(hidden=16, layers=2, cpn_epochs=2, cpn_pair_epochs=6, batch=256, workers=1)
+    base, _ = train_cpn(train, cfg, norm, groups, show=False, log=lambda *a: None)
+    more = generate(0, 300, 0, seed=77, workers=2, with_distance=True, n_group_boundary=300, boundary_groups=(4,))
+    step = TrainConfig(hidden=16, layers=2, cpn_epochs=2, cpn_pair_epochs=1, batch=256, workers=1, cpn_lr=1e-5)
+    fresh, (fresh_first, _) = train_cpn(more, step, norm, groups, show=False, log=lambda *a: None, keep=base,
+                                        retrain=(4,))
+    step.cpn_warm = True
+    warm, (warm_first, _) = train_cpn(more, step, norm, groups, show=False, log=lambda *a: None, keep=base,
+                                      retrain=(4,))
+    # One epoch at a tiny rate: the warm MLP is still (nearly) F's; the fresh one is a new draw.
+    for a, b, c in zip(warm.group(4).parameters(), base.group(4).parameters(), fresh.group(4).parameters()):
+        assert torch.allclose(a, b, atol=1e-3) and not torch.allclose(c, b, atol=1e-3)
+    assert torch.equal(warm.feature_mean[4], base.feature_mean[4]) and torch.equal(warm.feature_std[4], base.feature_std[4])
+    assert warm_first < fresh_first  # it starts from a fit, not from chance
+    for k in range(10):
+        if k != 4:
+            assert all(torch.equal(a, b) for a, b in zip(warm.group(k).parameters(), base.group(k).parameters()))
+    with pytest.raises(ValueError, match="name them"):
+        train_cpn(more, step, norm, groups, show=False, log=lambda *a: None, keep=base)
+
+
 def test_cpn_group_needs_a_trained_cpn_and_a_real_group(tmp_path):
     from conftest import run_cli
 
@@ -977,6 +1007,10 @@ def test_cpn_group_needs_a_trained_cpn_and_a_real_group(tmp_path):
     r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-from", DEFAULT_WEIGHTS,
                 "--cpn-group", "11")
     assert r.returncode != 0 and "1..10" in r.stderr + r.stdout and not out.exists()
+    r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-from", DEFAULT_WEIGHTS, "--cpn-warm")
+    assert r.returncode != 0 and "--cpn-group" in r.stderr + r.stdout and not out.exists()
+    r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-lr", "0")
+    assert r.returncode != 0 and "--cpn-lr" in r.stderr + r.stdout and not out.exists()
 
 
 def test_train_cli_pulls_the_ccn_toward_exact_projections_when_asked(tmp_path):

@@ -184,6 +184,19 @@ class TrainConfig:
     # With a trained CPN given (train --cpn-from F --cpn-group N ...): these groups (0-based) are
     # trained again on the data, F's others kept as they are (train_cpn's ``retrain``).
     cpn_retrain: tuple = ()
+    # With cpn_retrain: the retrained groups start from the kept CPN's MLPs (and their feature
+    # scaling) instead of a fresh initialisation, so fresh data continues their fit: the cost is
+    # the new data's epochs, not the whole recipe's again. Measured on fresh whole-hand boundary
+    # data (generate --uniform 0 --boundary N --glove 0 --group-boundary 0: 1.5M in 10 min on 2
+    # cores), errors on the retarget benchmark's 20000 near-boundary hands against the 5.38M-sample
+    # file's (thumb-index 155, index-middle 138 + middle-ring 130, middle-thumb 79):
+    #   thumb-index, warm on 1.5M, lr 2e-3, 10 epochs: 158; lr 1e-3, 30 epochs: 161
+    #   thumb-index, fresh on the same 1.5M, 60 epochs: 192 (256 wide: 180)
+    #   middle-thumb, warm on 4.5M, lr 3e-3, 30 epochs: 79; fresh, 60 epochs: 86
+    #   thumb-index and index-middle (with its twin), warm on 7.5M, lr 3e-3, 20 epochs (28 min on
+    #   2 processes): 139, 114 + 114; balanced accuracy 0.9763 -> 0.9786 (shipped, README)
+    # Fresh data smaller than the fit's own only pulls it toward a fit of that data alone.
+    cpn_warm: bool = False
     # torch's CPU threads. These matmuls are too small to split: on this 2-core VM a two-finger CPN
     # group took ~9 min of 60 epochs with 2 threads and ~3 min with 1 (each beside other work).
     threads: int = 1
@@ -278,7 +291,8 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
     ``retrain`` (with ``keep``): these groups' MLPs (0-based, every member of each) are trained
     again on ``train``; the kept CPN's other MLPs are kept bit for bit. A group and its twin are
     one MLP, so naming either retrains both. For data made near some groups only
-    (``generate --boundary-group``), whose other groups would gain nothing from it.
+    (``generate --boundary-group``), whose other groups would gain nothing from it. With
+    ``cfg.cpn_warm`` they start from the kept MLPs (weights and feature scaling) and go on fitting.
 
     ``twins``: {twin: group} (``collision_data.twin_groups``): each twin's MLPs are copies of its
     group's, which are fitted on both groups' samples, the twin's with its joints in the group's
@@ -297,6 +311,8 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
     kept = 0 if keep is None else len(keep.member_of)
     twin_of = dict(twins or {})  # twin -> the group whose MLPs it copies
     twin_in = {a: b for b, a in twin_of.items()}
+    if cfg.cpn_warm and retrain is None:
+        raise ValueError("cpn_warm continues the fit of retrained groups: name them (cpn_retrain)")
     if retrain is not None:
         if keep is None:
             raise ValueError("retraining some CPN groups needs the trained CPN that holds the others")
@@ -315,7 +331,7 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
     net = build_cpn(groups, cfg.hidden, cfg.layers, norm.lower, norm.upper, chain, member_of=member_of)
     if cfg.standardise_features:
         net.fit_feature_scale(x)
-    for k in kept_mlps:
+    for k in range(kept) if cfg.cpn_warm else kept_mlps:  # warm: the retrained ones go on from the kept fit too
         net.set_group(k, keep.group(k))
     if tuple(y.shape[1:]) != (len(groups), net.valid.shape[1]):
         raise ValueError(f"the training data's group labels {tuple(y.shape[1:])} do not fit this hand's groups "
@@ -708,7 +724,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
                                            "loss_first_last": [cpn_losses[0], cpn_losses[-1]],
                                            "twins": {str(b): a for b, a in twins.items()},
                                            **{k: getattr(cfg, k) for k in ("cpn_pair_epochs", "cpn_epochs", "batch",
-                                                                           "cpn_lr", "seed", "distance_weight",
+                                                                           "cpn_lr", "cpn_warm", "seed", "distance_weight",
                                                                            "cpn_far_keep", "cpn_far_mm", "cpn_twins")}}}
     elif cfg.cpn_members > 1:  # the given CPN's MLPs kept as the first members; the others trained here
         twins = twin_groups(hand) if cfg.cpn_twins else {}  # a twin's new member: a copy of its group's
