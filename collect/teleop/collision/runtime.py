@@ -23,10 +23,11 @@ class CollisionCorrector:
     back toward the operator's hand along the CCN's own direction, by ``refine_steps`` bisection
     steps on the exact check: the CCN finds a way out, the exact geometry says how far is enough.
     Each step is one exact check (~30 us), about a tenth of a corrected frame, so the steps are few.
-    On the retarget benchmark's 235 colliding inputs the shipped CCN alone moves 1.63x the optimal
-    projection's distance; refined by 3 steps 1.01x (1.23x held to the optimizer's 0.5 mm margin:
-    the line search stops at the collision surface), by 4 steps 0.95x (1.17x), by 5 0.92x (1.13x),
-    by 2 1.11x (1.36x). 3, not 4: one exact check fewer on every corrected frame (their median
+    On the retarget benchmark's 235 colliding inputs the CCN alone moved 1.63x the optimal
+    projection's distance (the weights before 2026-12-18's retrain, on which the step counts were
+    chosen); refined by 3 steps 1.01x (1.23x held to the optimizer's 0.5 mm margin: the line search
+    stops at the collision surface), by 4 steps 0.95x (1.17x), by 5 0.92x (1.13x), by 2 1.11x
+    (1.36x). The shipped CCN alone moves 1.54x, refined by 3 steps 0.97x (1.20x). 3, not 4: one exact check fewer on every corrected frame (their median
     0.372 -> 0.339 ms on the benchmark's stream, medians of 5 alternating processes on one core),
     and still within the 1.3x the issue asks of the CCN itself."""
 
