@@ -753,7 +753,12 @@ def train_train(data: list[Path] = typer.Option(
                     False, "--cpn-warm/--cpn-fresh",
                     help="With --cpn-group: those groups' MLPs start from --cpn-from's and go on fitting on the data "
                          "(fresh data continues their fit; use a lower --cpn-lr), instead of a fresh start."),
-                cpn_lr: float = typer.Option(1e-2, "--cpn-lr", help="The CPN's peak learning rate (one-cycle).")):
+                cpn_lr: float = typer.Option(1e-2, "--cpn-lr", help="The CPN's peak learning rate (one-cycle)."),
+                keep_ccn: bool = typer.Option(
+                    False, "--keep-ccn",
+                    help="With --cpn-group or --cpn-members: train no CCN; save the new CPN with --cpn-from's CCN "
+                         "(a stage: then train its CCN with --cpn-from the stage's file), so that a CPN step "
+                         "skips the CCN grid (~20 min) that the next step would replace.")):
     """Train the CPN (BCE) and the CCN (alpha * MSE + beta * CPN, grid over alpha/beta); write the
     weights and their manifest (model hash, data seed, metrics)."""
     from collect.robots.leap import HandModel
@@ -794,6 +799,9 @@ def train_train(data: list[Path] = typer.Option(
         fail("--cpn-warm goes on fitting the groups named by --cpn-group: name them")
     if not (cpn_lr > 0):
         fail(f"--cpn-lr must be > 0, got {cpn_lr}")
+    if keep_ccn and not (cpn_from is not None and (cpn_group or cpn_members > 1)):
+        fail("--keep-ccn keeps --cpn-from's CCN beside CPN groups or members trained here: give --cpn-from "
+             "with --cpn-group (or --cpn-members)")
     trains_cpn = cpn_from is None or cpn_members > 1 or bool(cpn_group)  # what the data must hold depends on it
     parts = []
     for path in data:
@@ -848,13 +856,22 @@ def train_train(data: list[Path] = typer.Option(
     target = out or DEFAULT_WEIGHTS
     if cpn is not None:
         cfg.hidden, cfg.layers = cpn_record["hidden"], cpn_record["layers"]
+    kept = None
+    if keep_ccn:
+        import json
+
+        import torch
+
+        kept = {"payload": torch.load(cpn_from, map_location="cpu", weights_only=True), "path": cpn_from,
+                "manifest": json.loads(cpn_from.with_suffix(".json").read_text())}  # both read by _load_cpn above
     try:
         manifest = train_all(ds, val, hand, cfg, target, show=True, log=console.print, cpn=cpn, cpn_record=cpn_record,
-                             urdf_path=u, ccn_targets_cache=ccn_targets_file)
+                             urdf_path=u, ccn_targets_cache=ccn_targets_file, kept_ccn=kept)
     except ValueError as exc:
         fail(f"{data}: {exc}")
     m = manifest["metrics"]
-    console.print(f"saved {target} and {target.with_suffix('.json')}")
+    console.print(f"saved {target} and {target.with_suffix('.json')}"
+                  + (f" (the CCN is {cpn_from}'s: train it again with --cpn-from {target})" if keep_ccn else ""))
     console.print(f"CPN balanced accuracy: boundary {m['cpn_boundary']['balanced_accuracy']:.4f}, "
                   f"uniform {m['cpn_uniform']['balanced_accuracy']:.4f}; CCN collision-free "
                   f"{m['ccn']['collision_free_frac']:.4f}, mean deviation {m['ccn']['mean_deviation_rad']:.4f} rad")

@@ -964,6 +964,7 @@ def test_retraining_some_cpn_groups_keeps_the_others_bit_for_bit(tmp_path):
     record = manifest["cpn"]["groups_retrained"]
     assert manifest["cpn"]["from"] == "base" and record["groups"] == [5] and record["twins"] == {"9": 5}
     assert "cpn_retrain" not in manifest["train_config"]  # the record above says it, 1-based
+    assert record["train_samples"] == len(more.q) and "groups_retrained_earlier" not in manifest["cpn"]
 
 
 def test_warm_retraining_goes_on_from_the_kept_groups():
@@ -1011,6 +1012,53 @@ def test_cpn_group_needs_a_trained_cpn_and_a_real_group(tmp_path):
     assert r.returncode != 0 and "--cpn-group" in r.stderr + r.stdout and not out.exists()
     r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-lr", "0")
     assert r.returncode != 0 and "--cpn-lr" in r.stderr + r.stdout and not out.exists()
+    r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-from", DEFAULT_WEIGHTS, "--keep-ccn")
+    assert r.returncode != 0 and "--cpn-group" in r.stderr + r.stdout and not out.exists()
+
+
+def test_a_cpn_stage_keeps_the_ccn_and_the_next_run_trains_it(tmp_path):
+    """`train --cpn-from F --cpn-group N --keep-ccn`: the named group is fitted again, F's CCN is
+    saved beside it bit for bit (no CCN grid), and the manifest keeps F's retrain records and names
+    the data of this one; `train --cpn-from` that stage then trains a CCN on that CPN, keeping the
+    CPN's whole record."""
+    import json
+
+    import torch
+
+    from conftest import run_cli
+
+    data = tmp_path / "tiny.npz"
+    generate(100, 300, 100, seed=78, workers=1, with_distance=True).save(data)
+    stage = tmp_path / "stage.pt"
+    r = run_cli("train-collision", "train", "--data", data, "--out", stage, "--cpn-from", DEFAULT_WEIGHTS,
+                "--cpn-group", "1", "--cpn-warm", "--cpn-lr", "1e-3", "--cpn-epochs", "1", "--keep-ccn",
+                "--workers", "1", timeout=600)
+    assert r.returncode == 0, r.stderr
+    shipped, staged = (torch.load(p, map_location="cpu", weights_only=True) for p in (DEFAULT_WEIGHTS, stage))
+    assert staged["ccn"].keys() == shipped["ccn"].keys()
+    assert all(torch.equal(staged["ccn"][k], shipped["ccn"][k]) for k in shipped["ccn"])
+    assert not all(torch.equal(staged["cpn"][k], shipped["cpn"][k]) for k in shipped["cpn"])
+    assert {k: v for k, v in staged["meta"].items() if k != "manifest_hash"} == \
+        {k: v for k, v in shipped["meta"].items() if k != "manifest_hash"}
+    before = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())["cpn"]
+    m = json.loads(stage.with_suffix(".json").read_text())
+    assert m["ccn_kept_from"]["path"] == str(DEFAULT_WEIGHTS) and m["ccn_grid"] == []
+    assert m["metrics"]["ccn"]["n"] > 0 and 0 <= m["metrics"]["ccn"]["collision_free_frac"] <= 1
+    retrained = m["cpn"]["groups_retrained"]
+    assert retrained["groups"] == [1] and retrained["cpn_warm"] is True and retrained["train_samples"] == 500
+    assert retrained["data_seed"] == 78 and retrained["train_digest"] == Dataset.load(data).digest()
+    earlier = [before[k] for k in ("groups_retrained_before", "groups_retrained") if k in before]
+    assert m["cpn"]["groups_retrained_earlier"] == before.get("groups_retrained_earlier", []) + earlier
+    out = tmp_path / "w.pt"
+    r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-from", stage, "--ccn-epochs", "1",
+                "--beta", "0.01", "--ccn-samples", "40", "--workers", "1", timeout=600)
+    assert r.returncode == 0, r.stderr
+    final = torch.load(out, map_location="cpu", weights_only=True)
+    assert all(torch.equal(final["cpn"][k], staged["cpn"][k]) for k in staged["cpn"])
+    assert not all(torch.equal(final["ccn"][k], shipped["ccn"][k]) for k in shipped["ccn"])
+    m2 = json.loads(out.with_suffix(".json").read_text())
+    assert "ccn_kept_from" not in m2 and len(m2["ccn_grid"]) == 1
+    assert m2["cpn"]["groups_retrained"] == retrained and m2["cpn"]["from"] == str(stage)
 
 
 def test_train_cli_pulls_the_ccn_toward_exact_projections_when_asked(tmp_path):

@@ -675,6 +675,60 @@ def choose_grid_point(grid: list[dict], cfg: TrainConfig) -> int:
     return max(range(len(grid)), key=key)
 
 
+def retrain_record(cpn_record: dict, retrained: dict) -> dict:
+    """``cpn_record`` (a CPN's manifest record) with ``retrained`` as its latest ``groups_retrained``;
+    the records of earlier retrains are kept, oldest first, in ``groups_retrained_earlier``."""
+    record = dict(cpn_record)
+    earlier = list(record.pop("groups_retrained_earlier", []))
+    for key in ("groups_retrained_before", "groups_retrained"):  # _before: a staged file's name for it
+        if key in record:
+            earlier.append(record.pop(key))
+    return {**record, **({"groups_retrained_earlier": earlier} if earlier else {}), "groups_retrained": retrained}
+
+
+CCN_CONFIG_KEYS = ("ccn_hidden", "ccn_epochs", "ccn_lr", "ccn_margin_logit", "ccn_penalty", "ccn_gate_offset",
+                   "ccn_cpn_inputs", "ccn_samples", "ccn_steps", "ccn_target_margin_mm")
+
+
+def _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept, t0) -> dict:
+    """The CPN trained here with the given file's CCN (its meta: alpha, beta, steps, gate, ...),
+    evaluated as it is and saved; the manifest says whose CCN it is."""
+    import torch
+
+    meta = {k: v for k, v in kept["payload"]["meta"].items() if k != "manifest_hash"}
+    if meta.get("groups") != groups_to_meta(pair_groups(hand, train.links)[0]) or meta.get("hidden") != cfg.hidden:
+        raise ValueError(f"{kept['path']}: its CCN was trained for another CPN layout")
+    payload = {"cpn": {k: v.detach().clone() for k, v in cpn.state_dict().items()},
+               "ccn": {k: v.clone() for k, v in kept["payload"]["ccn"].items()}, "meta": meta}
+    metrics = evaluate(CollisionNets(payload), hand, val)
+    km = kept["manifest"]
+    manifest = {
+        "model_hash": model_hash(hand), "data_seed": train.seed, "train_samples": int(len(train.q)),
+        "train_digest": train.digest(), **({"train_sources": train.sources} if train.sources else {}), "cpn": cpn_record,
+        # Trained on another CPN's logits: a stage, whose CCN `train --cpn-from` this file trains again.
+        "ccn_kept_from": {"path": str(kept["path"]), "train_digest": km.get("train_digest"),
+                          "train_config": {k: km.get("train_config", {}).get(k) for k in CCN_CONFIG_KEYS}},
+        "ccn_grid": [], "chosen": km.get("chosen", {"alpha": meta.get("alpha"), "beta": meta.get("beta")}),
+        "metrics": metrics,
+        "train_config": {k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs",
+                                                      "cpn_lr", "batch", "seed", "chain_angles", "distance_weight",
+                                                      "cpn_far_keep", "cpn_far_mm", "cpn_twins", "standardise_features")},
+        "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
+    }
+    return _write_weights(payload, manifest, out)
+
+
+def _write_weights(payload: dict, manifest: dict, out: Path) -> dict:
+    """The weights file (its meta holding the manifest's hash) and the manifest beside it."""
+    import torch
+
+    payload["meta"]["manifest_hash"] = hashlib.sha256(json.dumps(manifest, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(payload, out)
+    out.with_suffix(".json").write_text(json.dumps(manifest, indent=2, default=float))
+    return manifest
+
+
 def _payload(cpn, ccn, meta):
     return {"cpn": {k: v.detach().clone() for k, v in cpn.state_dict().items()},
             "ccn": {k: v.detach().clone() for k, v in ccn.state_dict().items()}, "meta": meta}
@@ -691,11 +745,14 @@ def model_hash(hand) -> str:
 
 def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, out: Path, show: bool = True,
               log=print, cpn=None, cpn_record: dict | None = None, urdf_path: str | None = None,
-              ccn_targets_cache: Path | None = None) -> dict:
+              ccn_targets_cache: Path | None = None, kept_ccn: dict | None = None) -> dict:
     """Train the CPN (unless a trained one is given, with ``cpn_record``: how it was trained, for
     the manifest) and the CCN grid; save weights + manifest. ``urdf_path``: the hand's URDF (None:
     the project's model), for the processes that compute the CCN's targets; ``ccn_targets_cache``:
-    where they are kept (``ccn_targets``)."""
+    where they are kept (``ccn_targets``). ``kept_ccn``: train no CCN, save the given CPN's file's
+    (``{"payload": torch.load of it, "manifest": its manifest, "path": where it is}``) beside the
+    CPN trained here: a stage whose CCN a later ``train --cpn-from`` it trains again, so that a
+    CPN retrain does not pay for a CCN grid that is thrown away."""
     import torch
 
     torch.set_num_threads(cfg.threads)
@@ -719,13 +776,15 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         twins = twin_groups(hand) if cfg.cpn_twins else {}
         cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, keep=cpn, twins=twins,
                                     retrain=tuple(cfg.cpn_retrain))
-        cpn_record = {**cpn_record, "cpn_members": cfg.cpn_members,
-                      "groups_retrained": {"groups": sorted(g + 1 for g in cfg.cpn_retrain),
-                                           "loss_first_last": [cpn_losses[0], cpn_losses[-1]],
-                                           "twins": {str(b): a for b, a in twins.items()},
-                                           **{k: getattr(cfg, k) for k in ("cpn_pair_epochs", "cpn_epochs", "batch",
-                                                                           "cpn_lr", "cpn_warm", "seed", "distance_weight",
-                                                                           "cpn_far_keep", "cpn_far_mm", "cpn_twins")}}}
+        cpn_record = retrain_record(cpn_record, {
+            "groups": sorted(g + 1 for g in cfg.cpn_retrain), "loss_first_last": [cpn_losses[0], cpn_losses[-1]],
+            "twins": {str(b): a for b, a in twins.items()},
+            **{k: getattr(cfg, k) for k in ("cpn_pair_epochs", "cpn_epochs", "batch", "cpn_lr", "cpn_warm", "seed",
+                                            "distance_weight", "cpn_far_keep", "cpn_far_mm", "cpn_twins")},
+            # The data these groups were fitted on: a later CCN-only run's manifest names its own.
+            "data_seed": train.seed, "train_samples": int(len(train.q)), "train_digest": train.digest(),
+            **({"train_sources": train.sources} if train.sources else {})})
+        cpn_record["cpn_members"] = cfg.cpn_members
     elif cfg.cpn_members > 1:  # the given CPN's MLPs kept as the first members; the others trained here
         twins = twin_groups(hand) if cfg.cpn_twins else {}  # a twin's new member: a copy of its group's
         cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, keep=cpn, twins=twins)
@@ -735,6 +794,8 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
                                         **{k: getattr(cfg, k) for k in ("cpn_pair_epochs", "cpn_epochs", "batch",
                                                                         "cpn_lr", "distance_weight", "cpn_far_keep",
                                                                         "cpn_far_mm", "cpn_twins")}}}
+    if kept_ccn is not None:
+        return _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept_ccn, t0)
     meta = {"links": train.links, "lower": [float(v) for v in hand.lower], "upper": [float(v) for v in hand.upper],
             "threshold": 0.5, "hidden": cfg.hidden, "ccn_hidden": cfg.ccn_hidden or cfg.hidden,
             "layers": cfg.layers, "ccn_steps": cfg.ccn_steps,
@@ -778,8 +839,4 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
                                                       "cpn_far_keep", "cpn_far_mm", "cpn_twins", "standardise_features")},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
     }
-    payload["meta"]["manifest_hash"] = hashlib.sha256(json.dumps(manifest, sort_keys=True, default=str).encode()).hexdigest()[:16]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(payload, out)
-    out.with_suffix(".json").write_text(json.dumps(manifest, indent=2, default=float))
-    return manifest
+    return _write_weights(payload, manifest, out)
