@@ -819,7 +819,8 @@ def train_train(data: list[Path] = typer.Option(
                  f"--distance --out {path} (or train with --distance-weight 0)")
         parts.append(part)
     try:
-        ds = Dataset.join(parts)
+        ds = Dataset.join(parts, consume=True)  # the parts' arrays let go as they are joined
+        del parts, part
     except ValueError as exc:
         fail(f"{' + '.join(map(str, data))}: {exc}")
     if ds.sources:

@@ -93,6 +93,16 @@ def test_datasets_join_into_one_training_set_and_refuse_another_hand():
         Dataset.join([a, other])
     with pytest.raises(ValueError, match="no datasets"):
         Dataset.join([])
+    # consume=True (the CLI's, for data near the memory's size): the same set; the parts let go of
+    # their arrays as they are joined.
+    a2, b2 = (Dataset(**{k: getattr(d, k) for k in ("q", "labels", "kind", "distance", "links", "seed",
+                                                     "link_distance", "group_labels", "group_distance")})
+              for d in (a, b))
+    consumed = Dataset.join([a2, b2], consume=True)
+    for name in ("q", "labels", "kind", "distance", "link_distance", "group_labels", "group_distance"):
+        assert np.array_equal(getattr(consumed, name), getattr(ab, name)), name
+        assert getattr(a2, name) is None and getattr(b2, name) is None
+    assert consumed.sources == ab.sources and consumed.digest() == ab.digest()
 
 
 def test_pair_groups_cover_every_pair_and_depend_only_on_their_joints():

@@ -331,10 +331,13 @@ class Dataset:
         return hashlib.sha256(self.q.tobytes() + self.labels.tobytes()).hexdigest()[:16]
 
     @classmethod
-    def join(cls, parts: list["Dataset"]) -> "Dataset":
+    def join(cls, parts: list["Dataset"], consume: bool = False) -> "Dataset":
         """One training set from several files (say, the default set and more made with another
         seed). They must label the same links; per-group labels and distances are kept only when
-        every part has them. ``seed``: the first part's; ``sources``: each part's seed, size, digest."""
+        every part has them. ``seed``: the first part's; ``sources``: each part's seed, size, digest.
+        ``consume``: each array is dropped from the parts once joined, so the peak is the joined
+        set and one field more, not twice the data (7.5M samples are ~10 GB: joined beside their
+        parts they did not fit this 23 GB VM with training's own memory on top)."""
         if not parts:
             raise ValueError("no datasets to join")
         if len(parts) == 1:
@@ -348,17 +351,23 @@ class Dataset:
                 raise ValueError(f"part {k + 1}'s group labels {p.group_labels.shape[1:]} differ from part 1's "
                                  f"{parts[0].group_labels.shape[1:]}")
 
+        sources = [{"seed": p.seed, "samples": int(len(p.q)), "digest": p.digest()} for p in parts]
+        with_distance = all(len(p.distance) == len(p.q) for p in parts)
+
         def cat(name):
             arrays = [getattr(p, name) for p in parts]
+            if consume:
+                for p in parts:
+                    setattr(p, name, None)
             return None if any(a is None for a in arrays) else np.concatenate(arrays)
 
-        distance = np.concatenate([p.distance for p in parts]) if all(len(p.distance) == len(p.q) for p in parts) \
-            else np.zeros(0)
-        joined = cls(np.concatenate([p.q for p in parts]), np.concatenate([p.labels for p in parts]),
-                     np.concatenate([p.kind for p in parts]), distance, parts[0].links, parts[0].seed,
-                     cat("link_distance"), cat("group_labels"), cat("group_distance"),
+        fields = {name: cat(name) for name in ("q", "labels", "kind", "distance", "link_distance", "group_labels",
+                                                "group_distance")}
+        if not with_distance:
+            fields["distance"] = np.zeros(0)
+        joined = cls(**fields, links=parts[0].links, seed=parts[0].seed,
                      distance_range=min(p.distance_range for p in parts))
-        joined.sources = [{"seed": p.seed, "samples": int(len(p.q)), "digest": p.digest()} for p in parts]
+        joined.sources = sources
         return joined
 
 
