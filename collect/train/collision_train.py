@@ -195,6 +195,9 @@ class TrainConfig:
     #   middle-thumb, warm on 4.5M, lr 3e-3, 30 epochs: 79; fresh, 60 epochs: 86
     #   thumb-index and index-middle (with its twin), warm on 7.5M, lr 3e-3, 20 epochs (28 min on
     #   2 processes): 139, 114 + 114; balanced accuracy 0.9763 -> 0.9786 (shipped, README)
+    #   the same again from that file, on 7.5M more (seeds 9-11; 25 min after 3 min of loading):
+    #   129, 119 + 101, balanced accuracy 0.9793; on 20000 other hands (seed 4242) 151 -> 140,
+    #   103 + 110 -> 99 + 116, 0.9780 -> 0.9786: 3% fewer errors where the first round took 10%
     # Fresh data smaller than the fit's own only pulls it toward a fit of that data alone.
     cpn_warm: bool = False
     # torch's CPU threads. These matmuls are too small to split: on this 2-core VM a two-finger CPN
