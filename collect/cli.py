@@ -663,7 +663,8 @@ def train_generate(out: Path = typer.Option(Path("datasets/collision/train.npz")
 
 
 def _load_cpn(path: Path, hand, links):
-    """The CPN of a weights file written by `train-collision train`, and its record for the manifest."""
+    """The CPN of a weights file written by `train-collision train`, its record for the manifest,
+    and the file as read ({"payload", "manifest", "path"}: what ``train_all``'s ``kept_ccn`` takes)."""
     import json
 
     import torch
@@ -681,7 +682,8 @@ def _load_cpn(path: Path, hand, links):
     if manifest.get("model_hash") != model_hash(hand) or meta.get("groups") != groups_to_meta(pair_groups(hand, links)[0]):
         fail(f"{path}: its CPN was trained for another hand model")
     cpn = cpn_from_payload(payload)
-    return cpn, {**manifest["cpn"], "from": str(path), "from_train_digest": manifest.get("train_digest")}
+    return (cpn, {**manifest["cpn"], "from": str(path), "from_train_digest": manifest.get("train_digest")},
+            {"payload": payload, "manifest": manifest, "path": path})
 
 
 @train_app.command("train")
@@ -829,7 +831,7 @@ def train_train(data: list[Path] = typer.Option(
         console.print(f"training data: {len(ds.q)} samples from {len(data)} files")
     data = data[0] if len(data) == 1 else " + ".join(map(str, data))  # for the messages below
     hand = HandModel.project_right() if urdf is None else HandModel.from_urdf_file(str(urdf), with_collision=True)
-    cpn, cpn_record = _load_cpn(cpn_from, hand, ds.links) if cpn_from is not None else (None, None)
+    cpn, cpn_record, cpn_file = _load_cpn(cpn_from, hand, ds.links) if cpn_from is not None else (None, None, None)
     if cpn_group:
         from collect.teleop.collision.structure import pair_groups
         from collect.train.collision_data import hand_links
@@ -857,17 +859,9 @@ def train_train(data: list[Path] = typer.Option(
     target = out or DEFAULT_WEIGHTS
     if cpn is not None:
         cfg.hidden, cfg.layers = cpn_record["hidden"], cpn_record["layers"]
-    kept = None
-    if keep_ccn:
-        import json
-
-        import torch
-
-        kept = {"payload": torch.load(cpn_from, map_location="cpu", weights_only=True), "path": cpn_from,
-                "manifest": json.loads(cpn_from.with_suffix(".json").read_text())}  # both read by _load_cpn above
     try:
         manifest = train_all(ds, val, hand, cfg, target, show=True, log=console.print, cpn=cpn, cpn_record=cpn_record,
-                             urdf_path=u, ccn_targets_cache=ccn_targets_file, kept_ccn=kept)
+                             urdf_path=u, ccn_targets_cache=ccn_targets_file, kept_ccn=cpn_file if keep_ccn else None)
     except ValueError as exc:
         fail(f"{data}: {exc}")
     m = manifest["metrics"]

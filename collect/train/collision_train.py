@@ -689,8 +689,19 @@ def retrain_record(cpn_record: dict, retrained: dict) -> dict:
     return {**record, **({"groups_retrained_earlier": earlier} if earlier else {}), "groups_retrained": retrained}
 
 
+# The TrainConfig fields a manifest's train_config records; the CCN's among them.
+TRAIN_CONFIG_KEYS = ("hidden", "ccn_hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs", "cpn_lr",
+                     "ccn_epochs", "batch", "ccn_lr", "seed", "chain_angles", "distance_weight", "ccn_margin_logit",
+                     "ccn_penalty", "ccn_gate_offset", "ccn_cpn_inputs", "ccn_samples", "ccn_steps",
+                     "ccn_target_margin_mm", "cpn_far_keep", "cpn_far_mm", "cpn_twins", "standardise_features")
 CCN_CONFIG_KEYS = ("ccn_hidden", "ccn_epochs", "ccn_lr", "ccn_margin_logit", "ccn_penalty", "ccn_gate_offset",
                    "ccn_cpn_inputs", "ccn_samples", "ccn_steps", "ccn_target_margin_mm")
+
+
+def _data_record(train: Dataset) -> dict:
+    """What a manifest says of the data a net was fitted on."""
+    return {"data_seed": train.seed, "train_samples": int(len(train.q)), "train_digest": train.digest(),
+            **({"train_sources": train.sources} if train.sources else {})}
 
 
 def _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept, t0) -> dict:
@@ -706,16 +717,13 @@ def _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept, t0) -
     metrics = evaluate(CollisionNets(payload), hand, val)
     km = kept["manifest"]
     manifest = {
-        "model_hash": model_hash(hand), "data_seed": train.seed, "train_samples": int(len(train.q)),
-        "train_digest": train.digest(), **({"train_sources": train.sources} if train.sources else {}), "cpn": cpn_record,
+        "model_hash": model_hash(hand), **_data_record(train), "cpn": cpn_record,
         # Trained on another CPN's logits: a stage, whose CCN `train --cpn-from` this file trains again.
         "ccn_kept_from": {"path": str(kept["path"]), "train_digest": km.get("train_digest"),
                           "train_config": {k: km.get("train_config", {}).get(k) for k in CCN_CONFIG_KEYS}},
         "ccn_grid": [], "chosen": km.get("chosen", {"alpha": meta.get("alpha"), "beta": meta.get("beta")}),
         "metrics": metrics,
-        "train_config": {k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs",
-                                                      "cpn_lr", "batch", "seed", "chain_angles", "distance_weight",
-                                                      "cpn_far_keep", "cpn_far_mm", "cpn_twins", "standardise_features")},
+        "train_config": {k: getattr(cfg, k) for k in TRAIN_CONFIG_KEYS if k not in CCN_CONFIG_KEYS},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
     }
     return _write_weights(payload, manifest, out)
@@ -785,8 +793,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
             **{k: getattr(cfg, k) for k in ("cpn_pair_epochs", "cpn_epochs", "batch", "cpn_lr", "cpn_warm", "seed",
                                             "distance_weight", "cpn_far_keep", "cpn_far_mm", "cpn_twins")},
             # The data these groups were fitted on: a later CCN-only run's manifest names its own.
-            "data_seed": train.seed, "train_samples": int(len(train.q)), "train_digest": train.digest(),
-            **({"train_sources": train.sources} if train.sources else {})})
+            **_data_record(train)})
         cpn_record["cpn_members"] = cfg.cpn_members
     elif cfg.cpn_members > 1:  # the given CPN's MLPs kept as the first members; the others trained here
         twins = twin_groups(hand) if cfg.cpn_twins else {}  # a twin's new member: a copy of its group's
@@ -831,15 +838,9 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
     nets = CollisionNets(payload)
     metrics = evaluate(nets, hand, val)
     manifest = {
-        "model_hash": model_hash(hand), "data_seed": train.seed, "train_samples": int(len(train.q)),
-        "train_digest": train.digest(), **({"train_sources": train.sources} if train.sources else {}), "cpn": cpn_record,
+        "model_hash": model_hash(hand), **_data_record(train), "cpn": cpn_record,
         "ccn_grid": grid, "chosen": {"alpha": alpha, "beta": beta}, "metrics": metrics,
-        "train_config": {k: getattr(cfg, k) for k in ("hidden", "ccn_hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs",
-                                                      "cpn_lr", "ccn_epochs", "batch",
-                                                      "ccn_lr", "seed", "chain_angles", "distance_weight",
-                                                      "ccn_margin_logit", "ccn_penalty", "ccn_gate_offset", "ccn_cpn_inputs", "ccn_samples", "ccn_steps",
-                                                      "ccn_target_margin_mm",
-                                                      "cpn_far_keep", "cpn_far_mm", "cpn_twins", "standardise_features")},
+        "train_config": {k: getattr(cfg, k) for k in TRAIN_CONFIG_KEYS},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
     }
     return _write_weights(payload, manifest, out)
