@@ -91,8 +91,21 @@ class TrainConfig:
     # 1.47x). A secant on the CPN's logit along the CCN's own step (one more CPN call) tightens the
     # landing but then trusts the CPN at 0.5-1 mm: 1.38x at 99.0% free, 1.26x at 97.2% (benchmark's
     # 1907 inputs); the two targets together need a more accurate CPN, so it is not used.
+    # The same from the CPN's gradients: the CCN's output projected onto every group's linearised
+    # logit level set (Dykstra over the ten groups and the joint limits, 3 linearisations; torch
+    # autograd), on 300 colliding near-boundary hands where the CCN moved 1.68x the optimal
+    # projection at 99.67% free: level -1.5 logits 1.08x at 94.3% free, -2 1.21x at 95.3%; kept
+    # only where the CPN's logit there then agreed within 0.5, -2: 1.29x at 99.0%. Ten CPN
+    # gradients a linearisation at batch 1, and the exact rate rests on the CPN's 0.5-1 mm again.
     ccn_penalty: str = "hinge"
     ccn_margin_logit: float = 1.2  # logits; with the distance term, 1.2 * distance_scale_mm = 0.6 mm
+    # The shipped CCN: margin 0.8 and 150 epochs (README recipe, last command; beta 0.01, 300000 rows
+    # of the default set and 3M fresh boundary samples, 50 min on one core). Same hour of the retarget
+    # benchmark against the file before it (margin 1.2, 60 epochs): 1.50x -> 1.30x the optimal
+    # projection, 99.84% -> 99.53% free before the fallback, 99.06% -> 98.43% after the first step,
+    # a second CCN step on 4 -> 2 of 2200 frames; validation 0.2526 -> 0.2384 rad, first step
+    # 97.15% -> 95.16%. At margin 1.2 and 150 epochs, validation 0.2456 rad, 95.86% (not
+    # benchmarked). Not the defaults: 2.5x the CCN's training time.
     # On the CPN trained on 2.38M samples (300000 CCN samples, beta 0.01): margin 1.6 1.63x, 99.69% /
     # 99.53% free, validation first step 98.20%; 1.2 1.58x, 99.74% / 99.69%, validation 98.07%. On the
     # CPN trained on 3.28M, margin 1.2: 1.53x, 99.63% / 99.32%, validation 97.77%. On the shipped 4.18M
@@ -198,6 +211,9 @@ class TrainConfig:
     #   the same again from that file, on 7.5M more (seeds 9-11; 25 min after 3 min of loading):
     #   129, 119 + 101, balanced accuracy 0.9793; on 20000 other hands (seed 4242) 151 -> 140,
     #   103 + 110 -> 99 + 116, 0.9780 -> 0.9786: 3% fewer errors where the first round took 10%
+    #   a third time from that file, on 6M more (seeds 12, 13; 18.5 min, 17.7 GB peak): 135, 110 +
+    #   103 on those hands (0.9793 -> 0.9791); on 2 x 20000 others (seeds 4242, 4243) 1068 -> 1075
+    #   errors in all groups: nothing gained, and not shipped. This lever is spent.
     # Fresh data smaller than the fit's own only pulls it toward a fit of that data alone.
     cpn_warm: bool = False
     # torch's CPU threads. These matmuls are too small to split: on this 2-core VM a two-finger CPN
@@ -806,6 +822,14 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
                                                                         "cpn_far_mm", "cpn_twins")}}}
     if kept_ccn is not None:
         return _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept_ccn, t0)
+    # The CPN's decision threshold stays at p = 0.5 (logit 0). Measured on the shipped CPN (second
+    # round), balanced accuracy of 'any collision' on fresh near-boundary hands: logit 0 is the
+    # best single threshold (+-0.25 loses 0.005-0.012 on 2 x 20000 hands). Per-group offsets
+    # fitted on two 20000-hand sets and tested on a third gained -0.0004, +0.0009 and +0.0004
+    # (three splits; the benchmark's 20000: 0.9793 -> 0.9796), within the sets' noise. Averaging a
+    # group's logits with the same group of earlier shipped files (git history: the round before,
+    # the 5.38M and 4.18M ones), one group at a time or all of them, gave 498-530 errors against 504
+    # on the benchmark's 20000 hands (and 521-569 against 524 on 20000 others): not used.
     meta = {"links": train.links, "lower": [float(v) for v in hand.lower], "upper": [float(v) for v in hand.upper],
             "threshold": 0.5, "hidden": cfg.hidden, "ccn_hidden": cfg.ccn_hidden or cfg.hidden,
             "layers": cfg.layers, "ccn_steps": cfg.ccn_steps,
