@@ -104,8 +104,10 @@ class TrainConfig:
     # benchmark against the file before it (margin 1.2, 60 epochs): 1.50x -> 1.30x the optimal
     # projection, 99.84% -> 99.53% free before the fallback, 99.06% -> 98.43% after the first step,
     # a second CCN step on 4 -> 2 of 2200 frames; validation 0.2526 -> 0.2384 rad, first step
-    # 97.15% -> 95.16%. At margin 1.2 and 150 epochs, validation 0.2456 rad, 95.86% (not
-    # benchmarked). Not the defaults: 2.5x the CCN's training time.
+    # 97.15% -> 95.16%. At margin 1.2 and 150 epochs (same data): validation 0.2456 rad, 95.86%;
+    # benchmark (the hour after) 1.39x, 99.58% free, 97.33% after the first step, a second CCN step
+    # on 17 of 2200 frames (p99 0.705 ms, min of 3 passes 0.562). So the epochs took 1.50x to 1.39x
+    # and the lower margin the rest, with fewer second steps. Not the defaults: 2.5x the CCN's time.
     # On the CPN trained on 2.38M samples (300000 CCN samples, beta 0.01): margin 1.6 1.63x, 99.69% /
     # 99.53% free, validation first step 98.20%; 1.2 1.58x, 99.74% / 99.69%, validation 98.07%. On the
     # CPN trained on 3.28M, margin 1.2: 1.53x, 99.63% / 99.32%, validation 97.77%. On the shipped 4.18M
