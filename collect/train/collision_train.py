@@ -712,6 +712,9 @@ TRAIN_CONFIG_KEYS = ("hidden", "ccn_hidden", "layers", "cpn_members", "cpn_epoch
                      "ccn_epochs", "batch", "ccn_lr", "seed", "chain_angles", "distance_weight", "ccn_margin_logit",
                      "ccn_penalty", "ccn_gate_offset", "ccn_cpn_inputs", "ccn_samples", "ccn_steps",
                      "ccn_target_margin_mm", "cpn_far_keep", "cpn_far_mm", "cpn_twins", "standardise_features")
+# What a record of CPN MLPs fitted on a given CPN (groups retrained, members added) says of the fit.
+CPN_FIT_KEYS = ("cpn_pair_epochs", "cpn_epochs", "batch", "cpn_lr", "distance_weight", "cpn_far_keep", "cpn_far_mm",
+                "cpn_twins")
 CCN_CONFIG_KEYS = ("ccn_hidden", "ccn_epochs", "ccn_lr", "ccn_margin_logit", "ccn_penalty", "ccn_gate_offset",
                    "ccn_cpn_inputs", "ccn_samples", "ccn_steps", "ccn_target_margin_mm")
 
@@ -808,8 +811,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         cpn_record = retrain_record(cpn_record, {
             "groups": sorted(g + 1 for g in cfg.cpn_retrain), "loss_first_last": [cpn_losses[0], cpn_losses[-1]],
             "twins": {str(b): a for b, a in twins.items()},
-            **{k: getattr(cfg, k) for k in ("cpn_pair_epochs", "cpn_epochs", "batch", "cpn_lr", "cpn_warm", "seed",
-                                            "distance_weight", "cpn_far_keep", "cpn_far_mm", "cpn_twins")},
+            **{k: getattr(cfg, k) for k in CPN_FIT_KEYS + ("cpn_warm", "seed")},
             # The data these groups were fitted on: a later CCN-only run's manifest names its own.
             **_data_record(train)})
         cpn_record["cpn_members"] = cfg.cpn_members
@@ -819,9 +821,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         cpn_record = {**cpn_record, "cpn_members": cfg.cpn_members,
                       "members_added": {"loss_first_last": [cpn_losses[0], cpn_losses[-1]], "seed": cfg.seed,
                                         "twins": {str(b): a for b, a in twins.items()},
-                                        **{k: getattr(cfg, k) for k in ("cpn_pair_epochs", "cpn_epochs", "batch",
-                                                                        "cpn_lr", "distance_weight", "cpn_far_keep",
-                                                                        "cpn_far_mm", "cpn_twins")}}}
+                                        **{k: getattr(cfg, k) for k in CPN_FIT_KEYS}}}
     if kept_ccn is not None:
         return _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept_ccn, t0)
     # The CPN's decision threshold stays at p = 0.5 (logit 0). Measured on the shipped CPN (second
