@@ -99,9 +99,15 @@ class TrainConfig:
     # gradients a linearisation at batch 1, and the exact rate rests on the CPN's 0.5-1 mm again.
     ccn_penalty: str = "hinge"
     ccn_margin_logit: float = 1.2  # logits; with the distance term, 1.2 * distance_scale_mm = 0.6 mm
-    # The shipped CCN: margin 0.8 and 150 epochs (README recipe, last command; beta 0.01, 300000 rows
-    # of the default set and 3M fresh boundary samples, 50 min on one core). Same hour of the retarget
-    # benchmark against the file before it (margin 1.2, 60 epochs): 1.50x -> 1.30x the optimal
+    # The shipped CCN: margin 0.7 and 150 epochs (README recipe, last command; beta 0.01, 300000 rows
+    # of the default set and 3M fresh boundary samples, 52-61 min on one core). Trained beside the
+    # same at margin 0.6; retarget benchmark, the three files one after the other: margin 0.8 (the
+    # file before) 1.303x, 99.53% free, 98.43% after the first step; 0.7 1.278x, 99.53%, 98.48%;
+    # 0.6 1.289x, 99.37%, 98.32%; a second CCN step on 2, 2, 3 of 2200 frames; validation 0.2384,
+    # 0.2370, 0.2362 rad, first step 95.16, 94.96, 94.63%. The same per-frame cost: p99 0.460,
+    # 0.463, 0.460 ms (medians of 5 alternating passes over the benchmark's stream, one core).
+    # Margin 0.8 and 150 epochs, against the file before it (margin 1.2, 60 epochs), same hour of
+    # the retarget benchmark: 1.50x -> 1.30x the optimal
     # projection, 99.84% -> 99.53% free before the fallback, 99.06% -> 98.43% after the first step,
     # a second CCN step on 4 -> 2 of 2200 frames; validation 0.2526 -> 0.2384 rad, first step
     # 97.15% -> 95.16%. At margin 1.2 and 150 epochs (same data): validation 0.2456 rad, 95.86%;

@@ -27,8 +27,9 @@ class CollisionCorrector:
     projection's distance (the weights before 2026-12-18's retrain, on which the step counts were
     chosen); refined by 3 steps 1.01x (1.23x held to the optimizer's 0.5 mm margin: the line search
     stops at the collision surface), by 4 steps 0.95x (1.17x), by 5 0.92x (1.13x), by 2 1.11x
-    (1.36x). The CCN before moved 1.50x, refined by 3 steps 0.96x (1.17x); the shipped one (150 epochs,
-    margin 0.8) 1.30x, refined 0.92x (1.23x). 3, not 4: one exact check fewer on every corrected frame (their median
+    (1.36x). The CCN before moved 1.50x, refined by 3 steps 0.96x (1.17x); the next one (150 epochs,
+    margin 0.8) 1.30x, refined 0.92x (1.23x); the shipped one (margin 0.7) 1.28x, refined 0.92x
+    (1.21x). 3, not 4: one exact check fewer on every corrected frame (their median
     0.372 -> 0.339 ms on the benchmark's stream, medians of 5 alternating processes on one core),
     and still within the 1.3x the issue asks of the CCN itself."""
 
