@@ -162,7 +162,16 @@ def ensemble_members(groups, members: int) -> list[int]:
     A second 128-wide member for each of the six two-finger groups of the 4.18M-sample CPN
     (`--cpn-from` it, `--cpn-members 2`, same data): 0.9756 -> 0.9776 on the 20000 hands, its CCN
     1.62x -> 1.56x the optimal projection, but the numpy CPN call 156 -> 252 us and the per-frame
-    p99 1.15 -> 1.29 ms in the same run (on a VM running ~2.5x slow): not shipped either."""
+    p99 1.15 -> 1.29 ms in the same run (on a VM running ~2.5x slow): not shipped either.
+    On the shipped CPN (0.9793 on the benchmark's 20000 hands), a second member for the thumb-index
+    group alone, the group with the most errors, fitted afresh on 6.58M samples (the default set
+    and two 3M whole-hand boundary sets, seeds 12 and 13; `--cpn-group 5 --seed 7 --keep-ccn`,
+    17.5 min, 19.3 GB peak): thumb-index errors 129 / 140 / 137 on three 20000-hand sets (seeds
+    779, 4242, 4243), alone 154 / 151 / 127, the two averaged 123 / 143 / 126; balanced accuracy
+    0.9793 / 0.9786 / 0.9777 -> 0.9797 / 0.9784 / 0.9784, +0.0003 on average, for one MLP more in
+    every CPN call: not used. The errors are spread over four groups (thumb-index, index-middle,
+    its twin middle-ring, middle-thumb: 79-143 each), and one group's member moves the whole
+    hand's rate little."""
     if members < 1:
         raise ValueError(f"members must be >= 1, got {members}")
     extra = [g for g, grp in enumerate(groups) if grp.branches > 1]
