@@ -1,6 +1,7 @@
 """The mode state machine, alone and inside the episode loop, under arbitrary pedal sequences."""
 
 import dataclasses
+from concurrent import futures
 
 import numpy as np
 from hypothesis import given, settings, strategies as st
@@ -174,6 +175,12 @@ def test_preview_holds_robot_and_align_reaches_preview_pose_then_resumes_without
     while clock.now_ns() < t0 + int(3.0e9):
         clock.advance(10_000_000)
         n = rig.arm.commands_received
+        if loop.plan_future is not None:
+            # The plan runs in wall time beside the loop, while this test's clock only moves when it
+            # is advanced: wait for the plan, so that the align starts at a fake time that does not
+            # depend on how loaded the machine is (on a busy CI VM the 1.6 s of fake time left ran out
+            # in wall time before the plan came back).
+            futures.wait([loop.plan_future], timeout=120)
         loop.step(clock.now_ns())
         modes.append(loop.modes.mode)
         if loop.modes.mode is Mode.PREVIEW:
