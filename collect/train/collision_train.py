@@ -107,8 +107,8 @@ class TrainConfig:
     # 0.2370, 0.2362 rad, first step 95.16, 94.96, 94.63%. The same per-frame cost: p99 0.460,
     # 0.463, 0.460 ms (medians of 5 alternating passes over the benchmark's stream, one core).
     # Margin 0.8 and 150 epochs, against the file before it (margin 1.2, 60 epochs), same hour of
-    # the retarget benchmark: 1.50x -> 1.30x the optimal
-    # projection, 99.84% -> 99.53% free before the fallback, 99.06% -> 98.43% after the first step,
+    # the retarget benchmark: 1.50x -> 1.30x the optimal projection, 99.84% -> 99.53% free before
+    # the fallback, 99.06% -> 98.43% after the first step,
     # a second CCN step on 4 -> 2 of 2200 frames; validation 0.2526 -> 0.2384 rad, first step
     # 97.15% -> 95.16%. At margin 1.2 and 150 epochs (same data): validation 0.2456 rad, 95.86%;
     # benchmark (the hour after) 1.39x, 99.58% free, 97.33% after the first step, a second CCN step
