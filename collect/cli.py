@@ -810,7 +810,7 @@ def train_train(data: list[Path] = typer.Option(
         if not path.exists():
             fail(f"{path}: no training data; run: collect train-collision generate --out {path}")
         try:
-            part = Dataset.load(path)
+            part = Dataset.load(path, link_distance=False)  # training reads the groups' distances, not these
         except Exception as exc:
             fail(f"{path}: not a collision dataset ({type(exc).__name__}: {exc})")
         if part.group_labels is None and trains_cpn:

@@ -36,6 +36,9 @@ def test_labels_agree_with_the_exact_check_and_the_mix_is_balanced(tmp_path):
     with_d = generate(0, 40, 0, seed=6, workers=1, with_distance=True)
     with_d.save(tmp_path / "e.npz")
     assert Dataset.load(tmp_path / "e.npz").distance_range == with_d.distance_range < 1.0
+    lean = Dataset.load(tmp_path / "e.npz", link_distance=False)  # what the trainer loads
+    assert lean.link_distance is None and with_d.link_distance is not None
+    assert np.array_equal(lean.group_distance, with_d.group_distance) and lean.digest() == with_d.digest()
     lab, dist, link_dist, glab, group_dist = label_batch(HAND, ds.q[:20], with_distance=True)
     assert np.all((dist <= 1e-9) == lab.any(axis=1))  # signed distance <= 0 exactly when colliding
     # Per link: the smallest distance of its pairs; the overall minimum is the links' minimum, and a
@@ -395,6 +398,15 @@ def test_feature_scale_standardises_each_groups_features_and_leaves_constants_al
     assert torch.allclose(x.mean(dim=0), torch.zeros_like(x[0]), atol=1e-4)
     assert torch.allclose(x.std(dim=0)[varying], torch.ones(int(varying.sum())), atol=1e-3)
     assert torch.all(net.feature_std[~varying] == 1.0)  # a constant is shifted to 0, not blown up
+    # Summed a chunk at a time (the trainer's memory), the same scale as from every feature at once,
+    # whatever the chunk (one that does not divide the samples included).
+    mean, std = net.feature_mean.clone(), net.feature_std.clone()
+    for chunk in (7, 2000, 1 << 16):
+        net.fit_feature_scale(u, chunk=chunk)
+        assert torch.allclose(net.feature_mean, mean, atol=1e-6) and torch.allclose(net.feature_std, std, rtol=1e-5)
+    assert torch.allclose(mean, raw.mean(dim=0), atol=1e-6)
+    with pytest.raises(ValueError, match="at least 2"):
+        net.fit_feature_scale(u[:1])
 
 
 def test_the_distance_term_makes_the_cpn_logit_track_the_exact_signed_distance():

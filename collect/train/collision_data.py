@@ -318,9 +318,11 @@ class Dataset:
                             links=np.array(self.links), seed=self.seed, **extra)
 
     @classmethod
-    def load(cls, path) -> "Dataset":
+    def load(cls, path, link_distance: bool = True) -> "Dataset":
+        """``link_distance=False``: leave the per-link distances in the file (the trainer reads the
+        groups' labels and distances; per link they are 136 of a sample's 457 bytes)."""
         with np.load(path, allow_pickle=False) as z:
-            ld = z["link_distance"] if "link_distance" in z.files else None
+            ld = z["link_distance"] if link_distance and "link_distance" in z.files else None
             gl = z["group_labels"] if "group_labels" in z.files else None
             gd = z["group_distance"] if "group_distance" in z.files else None
             rng = float(z["distance_range_m"]) if "distance_range_m" in z.files else float("inf")
@@ -328,7 +330,12 @@ class Dataset:
                        ld, gl, gd, distance_range=rng)
 
     def digest(self) -> str:
-        return hashlib.sha256(self.q.tobytes() + self.labels.tobytes()).hexdigest()[:16]
+        # The arrays' bytes fed in place (the same hash as of their joined copies, without the copies:
+        # 1.9 GB at 6.58M samples).
+        h = hashlib.sha256()
+        for a in (self.q, self.labels):
+            h.update(memoryview(np.ascontiguousarray(a)).cast("B"))
+        return h.hexdigest()[:16]
 
     @classmethod
     def join(cls, parts: list["Dataset"], consume: bool = False) -> "Dataset":

@@ -332,8 +332,10 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         raise ValueError("the training data has no per-group labels (made by an older generator); "
                          "run `collect train-collision generate` again")
     torch.manual_seed(cfg.seed)
-    x = torch.tensor(norm.to_unit(train.q.astype(np.float32)))
-    y = torch.tensor(train.group_labels.astype(np.float32))
+    x = torch.from_numpy(norm.to_unit(train.q.astype(np.float32)))
+    # The labels and distances stay in the data's own arrays (bool, float64) until a job takes its
+    # group's rows (job_data): as float32 tensors of every group at once they were another ~2 GB
+    # on 3.58M samples (10 groups, 8 slots), and the CPN's groups are fitted one at a time anyway.
     member_of = ensemble_members(groups, cfg.cpn_members)
     kept = 0 if keep is None else len(keep.member_of)
     twin_of = dict(twins or {})  # twin -> the group whose MLPs it copies
@@ -360,9 +362,9 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         net.fit_feature_scale(x)
     for k in range(kept) if cfg.cpn_warm else kept_mlps:  # warm: the retrained ones go on from the kept fit too
         net.set_group(k, keep.group(k))
-    if tuple(y.shape[1:]) != (len(groups), net.valid.shape[1]):
-        raise ValueError(f"the training data's group labels {tuple(y.shape[1:])} do not fit this hand's groups "
-                         f"{(len(groups), net.valid.shape[1])}: generate the data for this model")
+    if tuple(train.group_labels.shape[1:]) != (len(groups), net.valid.shape[1]):
+        raise ValueError(f"the training data's group labels {tuple(train.group_labels.shape[1:])} do not fit this "
+                         f"hand's groups {(len(groups), net.valid.shape[1])}: generate the data for this model")
     use_distance = cfg.distance_weight > 0
     if use_distance:
         if train.group_distance is None:
@@ -371,18 +373,19 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         if cfg.distance_clip_mm > train.distance_range * 1e3:
             raise ValueError(f"the distance term reads distances up to {cfg.distance_clip_mm} mm from contact, but "
                              f"the data's are exact only to {train.distance_range * 1e3:g} mm")
-        d_mm = torch.tensor(train.group_distance.astype(np.float32) * 1e3)
-        near = (d_mm.abs() < cfg.distance_clip_mm).float()
-        target = -d_mm / cfg.distance_scale_mm
     def label(k):  # "CPN group 5/10", and for a further member of it "CPN group 5/10 member 2"
         g, member = member_of[k], member_of[:k + 1].count(member_of[k])
         return f"CPN group {g + 1}/{len(groups)}" + (f" member {member}" if member > 1 else "")
 
     def job_data(g, k, n_slots):  # one group's samples for MLP k: rows, labels, distance targets, weights
         rows, weight = _cpn_rows(train, g, cfg, k)
-        return (rows, y[rows, g:g + 1, :n_slots].numpy(), target[rows, g].numpy() if use_distance else None,
-                near[rows, g].numpy() if use_distance else None,
-                np.ones(len(rows), np.float32) if weight is None else weight)
+        labels = train.group_labels[rows, g:g + 1, :n_slots].astype(np.float32)
+        target = near = None
+        if use_distance:
+            d_mm = train.group_distance[rows, g].astype(np.float32) * np.float32(1e3)
+            near = (np.abs(d_mm) < cfg.distance_clip_mm).astype(np.float32)
+            target = -d_mm / np.float32(cfg.distance_scale_mm)
+        return rows, labels, target, near, np.ones(len(rows), np.float32) if weight is None else weight
 
     jobs = []
     for k, g in enumerate(member_of):  # k: the MLP (an ensemble's members each on their own), g: its group

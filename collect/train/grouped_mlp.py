@@ -85,12 +85,24 @@ class GroupedMLP(nn.Module):
         return torch.cat(parts, dim=2)
 
     @torch.no_grad()
-    def fit_feature_scale(self, u: torch.Tensor, min_std: float = 1e-3, extra: torch.Tensor | None = None) -> None:
+    def fit_feature_scale(self, u: torch.Tensor, min_std: float = 1e-3, extra: torch.Tensor | None = None,
+                          chunk: int = 1 << 16) -> None:
         """Set each group's feature standardisation from sample inputs ``u`` (B, joints) (and their
         ``extra`` inputs), before training. A feature that hardly varies (a padding column, a
-        constant) keeps scale 1."""
-        f = self.features(u, extra)
-        mean, std = f.mean(dim=0), f.std(dim=0)
+        constant) keeps scale 1. The features are summed ``chunk`` rows at a time (in float64): all
+        of them at once are ~1 KB a sample (10 groups, 24 features, with torch's temporaries), which
+        on 3.58M samples made this the trainer's peak, 10.8 GB of the 23 GB VM."""
+        n = len(u)
+        if n < 2:
+            raise ValueError(f"the feature scale needs at least 2 samples, got {n}")
+        total = sq = None
+        for i in range(0, n, chunk):
+            f = self.features(u[i:i + chunk], None if extra is None else extra[i:i + chunk]).double()
+            s, s2 = f.sum(dim=0), (f * f).sum(dim=0)
+            total, sq = (s, s2) if total is None else (total + s, sq + s2)
+        mean = total / n
+        std = ((sq - n * mean * mean).clamp_min(0.0) / (n - 1)).sqrt()  # unbiased, as Tensor.std
+        mean, std = mean.float(), std.float()
         self.feature_mean.copy_(mean)
         self.feature_std.copy_(torch.where(std > min_std, std, torch.ones_like(std)))
 
