@@ -872,6 +872,51 @@ def train_train(data: list[Path] = typer.Option(
                   f"{m['ccn']['collision_free_frac']:.4f}, mean deviation {m['ccn']['mean_deviation_rad']:.4f} rad")
 
 
+@train_app.command("merge")
+def train_merge(into: Path = typer.Option(..., "--into", help="The weights file whose CCN and other CPN groups are kept."),
+                take: list[str] = typer.Option(
+                    ..., "--take", help="GROUP=FILE: pair group GROUP's CPN MLPs (1-based, as `train` logs them) from "
+                                        "FILE, a `train --cpn-from INTO --cpn-group GROUP --keep-ccn` output; repeat."),
+                out: Path = typer.Option(..., "--out"),
+                urdf: Optional[Path] = typer.Option(None, "--urdf"),
+                seed: int = typer.Option(0, "--seed", help="Seed of the validation sets the manifest's metrics are on.")):
+    """Merge CPN groups retrained side by side (one `train --cpn-group` process each) into one
+    weights file, with its manifest and metrics."""
+    from collect.robots.leap import HandModel
+    from collect.teleop.collision.nets import CollisionNets
+    from collect.train.collision_data import generate, hand_links
+    from collect.train.collision_train import _write_weights, evaluate, merge_cpn_groups
+
+    hand = HandModel.project_right() if urdf is None else HandModel.from_urdf_file(str(urdf), with_collision=True)
+    links = hand_links(hand)
+    for path in [into] + [Path(t.partition("=")[2]) for t in take]:
+        if not path.exists():
+            fail(f"{path}: no such weights file")
+    _, _, base = _load_cpn(into, hand, links)
+    takes = []
+    for t in take:
+        group, sep, path = t.partition("=")
+        if not sep or not group.strip().isdigit():
+            fail(f"--take {t!r}: give GROUP=FILE, e.g. --take 5=datasets/collision/g5.pt")
+        takes.append((int(group), _load_cpn(Path(path), hand, links)[2]))
+    try:
+        payload, manifest = merge_cpn_groups(base, takes)
+    except ValueError as exc:
+        fail(str(exc))
+    u = str(urdf) if urdf else None
+    val = {"boundary": generate(0, 4000, 0, seed=seed + 101, urdf_path=u),
+           "uniform": generate(4000, 0, 0, seed=seed + 102, urdf_path=u),
+           "glove": generate(0, 0, 4000, seed=seed + 103, urdf_path=u)}
+    manifest["metrics"] = evaluate(CollisionNets(payload), hand, val)
+    _write_weights(payload, manifest, out)
+    m = manifest["metrics"]
+    console.print(f"saved {out} and {out.with_suffix('.json')}: groups "
+                  f"{', '.join(str(g) for g, _ in takes)} from {', '.join(str(d['path']) for _, d in takes)}")
+    console.print(f"CPN balanced accuracy: boundary {m['cpn_boundary']['balanced_accuracy']:.4f}, "
+                  f"uniform {m['cpn_uniform']['balanced_accuracy']:.4f}; CCN collision-free "
+                  f"{m['ccn']['collision_free_frac']:.4f}, mean deviation {m['ccn']['mean_deviation_rad']:.4f} rad")
+
+
 @bench_app.command("retarget")
 def bench_retarget():
     """Ours vs dex-retargeting (vector, DexPilot): latency and self-collision of the output."""

@@ -1103,3 +1103,77 @@ def test_train_cli_pulls_the_ccn_toward_exact_projections_when_asked(tmp_path):
         target, margin = z["target"], float(z["margin_m"])
     assert target.shape == (40, 16) and margin == 0.001
     assert all(HAND.min_distance(q) >= 0.001 - 1e-5 for q in target)
+
+
+def test_merging_groups_retrained_side_by_side_takes_each_groups_mlps_bit_for_bit():
+    """`train-collision merge`: the named groups' MLPs (a twin's with its group's) come from their
+    donors, everything else (other groups, the CCN, the meta) from the base file; the manifest keeps
+    the base's retrain records as earlier ones and names each donor's."""
+    import copy
+    import json
+
+    import torch
+
+    from collect.train.collision_train import merge_cpn_groups
+
+    payload = torch.load(DEFAULT_WEIGHTS, map_location="cpu", weights_only=True)
+    manifest = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    base = {"payload": payload, "manifest": manifest, "path": DEFAULT_WEIGHTS}
+    n = len(payload["cpn"]["gather"])
+
+    def donor(group, shift, **meta):
+        p = copy.deepcopy(payload)
+        for v in p["cpn"].values():
+            if v.is_floating_point() and v.ndim and v.shape[0] == n:
+                v.add_(shift)  # every MLP differs from the base's: only the named group's may be taken
+        p["meta"].update(meta)
+        m = copy.deepcopy(manifest)
+        m["cpn"]["groups_retrained"] = {"groups": [group], "train_samples": 1000 + group}
+        return {"payload": p, "manifest": m, "path": f"g{group}.pt"}
+
+    d6, d5 = donor(6, 0.1), donor(5, 0.2)
+    merged, m = merge_cpn_groups(base, [(6, d6), (5, d5)])
+    twins = {int(b): a for b, a in manifest["cpn"]["twins"].items()}
+    assert twins == {9: 5}  # middle-ring (10) is index-middle's (6) twin: one MLP
+    source = {5: d6, 9: d6, 4: d5}
+    for key, value in merged["cpn"].items():
+        if value.ndim and value.shape[0] == n:
+            for k in range(n):
+                assert torch.equal(value[k], source.get(k, base)["payload"]["cpn"][key][k]), (key, k)
+    assert all(torch.equal(merged["ccn"][k], payload["ccn"][k]) for k in payload["ccn"])
+    assert merged["meta"] == payload["meta"]
+    q = np.random.default_rng(3).uniform(HAND.lower, HAND.upper, (20, 16))
+    nets = {name: CollisionNets(p) for name, p in (("merged", merged), ("base", payload), ("d6", d6["payload"]),
+                                                     ("d5", d5["payload"]))}
+    for x in q:
+        z = {name: net.group_logits(x) for name, net in nets.items()}
+        assert np.allclose(z["merged"][[5, 9]], z["d6"][[5, 9]]) and np.allclose(z["merged"][4], z["d5"][4])
+        rest = [g for g in range(10) if g not in (4, 5, 9)]
+        assert np.allclose(z["merged"][rest], z["base"][rest])
+    record = m["cpn"]["groups_retrained"]["merged"]
+    assert [r["groups"] for r in record] == [[6], [5]] and [r["file"] for r in record] == ["g6.pt", "g5.pt"]
+    assert record[0]["train_samples"] == 1006 and "metrics" not in m
+    assert m["cpn"]["groups_retrained_earlier"][-1] == manifest["cpn"]["groups_retrained"]
+    assert payload["cpn"]["weights.0"].equal(base["payload"]["cpn"]["weights.0"])  # the base is not modified
+    with pytest.raises(ValueError, match="not retrained"):
+        merge_cpn_groups(base, [(8, d6)])
+    with pytest.raises(ValueError, match="twice"):
+        merge_cpn_groups(base, [(6, d6), (10, donor(10, 0.3))])  # 10 is 6's twin
+    with pytest.raises(ValueError, match="layout"):
+        merge_cpn_groups(base, [(6, donor(6, 0.1, hidden=64))])
+    with pytest.raises(ValueError, match="1..10"):
+        merge_cpn_groups(base, [(11, d6)])
+    with pytest.raises(ValueError, match="nothing to merge"):
+        merge_cpn_groups(base, [])
+
+
+def test_merge_cli_refuses_a_bad_take_in_one_line(tmp_path):
+    from conftest import run_cli
+
+    out = tmp_path / "m.pt"
+    r = run_cli("train-collision", "merge", "--into", DEFAULT_WEIGHTS, "--take", "five=x.pt", "--out", out)
+    assert r.returncode != 0 and "x.pt: no such weights file" in r.stderr + r.stdout and not out.exists()
+    r = run_cli("train-collision", "merge", "--into", DEFAULT_WEIGHTS, "--take", f"five={DEFAULT_WEIGHTS}", "--out", out)
+    assert r.returncode != 0 and "GROUP=FILE" in r.stderr + r.stdout and not out.exists()
+    r = run_cli("train-collision", "merge", "--into", DEFAULT_WEIGHTS, "--take", f"8={DEFAULT_WEIGHTS}", "--out", out)
+    assert r.returncode != 0 and "group 8 was not retrained there" in r.stderr + r.stdout and not out.exists()

@@ -716,6 +716,59 @@ def retrain_record(cpn_record: dict, retrained: dict) -> dict:
     return {**record, **({"groups_retrained_earlier": earlier} if earlier else {}), "groups_retrained": retrained}
 
 
+
+def merge_cpn_groups(base: dict, takes: list[tuple[int, dict]]) -> tuple[dict, dict]:
+    """One weights file from groups retrained side by side: ``base`` ({"payload", "manifest",
+    "path"}, as the CLI's ``_load_cpn`` reads a file) with, for each ``(group, donor)`` of
+    ``takes`` (group 1-based, donor as ``base``), that group's MLPs (every member, and its twin's,
+    which is the same MLP) taken from the donor bit for bit; base's CCN and other MLPs stay.
+
+    A group's MLP depends only on its own data, seed and index (``train_cpn``: the kept ones are
+    kept bit for bit), so retraining groups 5 and 6 of a file in two processes, each ``train
+    --cpn-from F --cpn-group N --keep-ccn``, and merging them gives what one process retraining
+    both would on each one's data, on two cores and with each group's own data.
+    Returns (payload, manifest without metrics); the manifest's ``groups_retrained`` lists each
+    donor's record of its group (data, fit), the base's own records kept as earlier ones."""
+    import copy
+
+    meta = {k: v for k, v in base["payload"]["meta"].items() if k != "manifest_hash"}
+    payload = copy.deepcopy(base["payload"])
+    cpn = payload["cpn"]
+    member_of = cpn["member_of"].tolist() if "member_of" in cpn else list(range(len(cpn["gather"])))
+    twins = {int(b): int(a) for b, a in base["manifest"]["cpn"].get("twins", {}).items()}  # twin -> group, 0-based
+    n_groups = len(meta["groups"])
+    records, taken = [], set()
+    for group, donor in takes:
+        where = donor["path"]
+        if not 1 <= group <= n_groups:
+            raise ValueError(f"group {group}: this hand's pair groups are 1..{n_groups}")
+        if {k: v for k, v in donor["payload"]["meta"].items() if k != "manifest_hash"} != meta \
+                or donor["payload"]["cpn"].keys() != cpn.keys() \
+                or any(donor["payload"]["cpn"][k].shape != v.shape for k, v in cpn.items()):
+            raise ValueError(f"{where}: another CPN layout than {base['path']} (groups, width, members or CCN settings)")
+        record = donor["manifest"]["cpn"].get("groups_retrained")
+        if not record or group not in record.get("groups", []):
+            raise ValueError(f"{where}: group {group} was not retrained there (its manifest's groups_retrained: "
+                             f"{record.get('groups') if record else 'none'})")
+        g = group - 1
+        group_set = {g} | {t for t, a in twins.items() if a == g} | ({twins[g]} if g in twins else set())
+        if group_set & taken:
+            raise ValueError(f"group {group} (or its twin) is taken twice")
+        taken |= group_set
+        mlps = [k for k, m in enumerate(member_of) if m in group_set]
+        for key, value in cpn.items():
+            if key in ("gather", "valid", "member_of") or value.ndim == 0 or value.shape[0] != len(member_of):
+                continue
+            value[mlps] = donor["payload"]["cpn"][key][mlps]
+        records.append({**record, "groups": [group], "from": str(donor["manifest"]["cpn"].get("from")),
+                        "file": str(where)})
+    if not records:
+        raise ValueError("nothing to merge: name at least one group and the file it was retrained in")
+    m = dict(base["manifest"])
+    m["cpn"] = retrain_record(m["cpn"], {"merged": records})
+    m.pop("metrics", None)
+    return payload, m
+
 # The TrainConfig fields a manifest's train_config records; the CCN's among them.
 TRAIN_CONFIG_KEYS = ("hidden", "ccn_hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs", "cpn_lr",
                      "ccn_epochs", "batch", "ccn_lr", "seed", "chain_angles", "distance_weight", "ccn_margin_logit",
