@@ -60,7 +60,8 @@ class NumpyGroupedMLP:
     (4 calls, not 5) saved ~4 us, a bias folded into the matmul cost more than it saved. SiLU by
     exp instead of tanh (the signs folded into the weights, so no negation): the shipped CPN's
     call 98 -> 85 us, CPN + one CCN step 185 -> 162 us (medians of 60 alternating blocks, one
-    core of a slow VM)."""
+    core of a slow VM). ONNX Runtime (the CPN exported from torch, one intra-op thread) took 75 us a
+    call at batch 1 against this class's 76 us in the same run: no gain for another dependency."""
 
     def __init__(self, state_dict: dict, pad_value: float):
         n = len([k for k in state_dict if k.startswith("weights.")])
