@@ -31,6 +31,12 @@ class TrainConfig:
     ccn_hidden: int | None = 64  # the CCN's width (None: hidden); it runs on every predicted frame
     # Features: sin/cos of the chain angles (structure.chain_angles: a link's angle in its finger's
     # plane, the sum of the parallel flexion joints above it) instead of each joint's own angle.
+    # Not the default: thumb-index fitted afresh on 3M fresh boundary samples (seed 7, 60 epochs,
+    # the other groups kept), each joint's own angle against chain angles, errors of that group on
+    # the benchmark's 20000 near-boundary hands 163 -> 157, on 20000 others 164 -> 160, on the
+    # benchmark's 3000 27 -> 19: ~3% on the large sets, the size of a seed's spread, and the shipped
+    # MLP (trained longer on more data) has 129 and 140. A per-MLP chain in the runtime for that
+    # is not worth it.
     chain_angles: bool = False
     cpn_epochs: int = 20  # per group moved by one finger
     # Per group moved by two fingers (None: cpn_epochs). 120 instead of 60, thumb-index on the
