@@ -36,7 +36,9 @@ class TrainConfig:
     # the benchmark's 20000 near-boundary hands 163 -> 157, on 20000 others 164 -> 160, on the
     # benchmark's 3000 27 -> 19: ~3% on the large sets, the size of a seed's spread, and the shipped
     # MLP (trained longer on more data) has 129 and 140. A per-MLP chain in the runtime for that
-    # is not worth it.
+    # is not worth it. Geometry features did worse on the same data and fit: beside the joints, per
+    # index-thumb link pair, each link's box centre in the other's frame and their distance (112,
+    # from pinocchio's FK): 179, 190 and 24 errors, training loss 0.125 against 0.111.
     chain_angles: bool = False
     cpn_epochs: int = 20  # per group moved by one finger
     # Per group moved by two fingers (None: cpn_epochs). 120 instead of 60, thumb-index on the
