@@ -19,7 +19,12 @@ from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector
 
 @dataclass
 class TrainConfig:
-    hidden: int = 128  # per group
+    # Per group. Thumb-index fitted afresh at 256 wide on 3M fresh boundary samples (seed 7, 60
+    # epochs; the others kept): errors on the benchmark's 20000 near-boundary hands 163 -> 139, on
+    # 20000 others 164 -> 152, on its 3000 27 -> 15, training loss 0.111 -> 0.082, for 4.5x the fit's
+    # time (35 min on 2 threads). Every group shares this width (GroupedMLP), and 256 for all would
+    # cost the runtime's CPN call ~3x; one wider group needs per-group widths first.
+    hidden: int = 128
     layers: int = 3
     # MLPs per two-finger group, independently initialised and shuffled, their logits averaged
     # (grouped_mlp.ensemble_members, where the measurements are): two give ~15% fewer errors in
