@@ -23,7 +23,8 @@ class TrainConfig:
     # epochs; the others kept): errors on the benchmark's 20000 near-boundary hands 163 -> 139, on
     # 20000 others 164 -> 152, on its 3000 27 -> 15, training loss 0.111 -> 0.082, for 4.5x the fit's
     # time (35 min on 2 threads). Every group shares this width (GroupedMLP), and 256 for all would
-    # cost the runtime's CPN call ~3x; one wider group needs per-group widths first.
+    # cost the runtime's CPN call ~3x (by multiply-adds, not measured); one wider group needs
+    # per-group widths first.
     hidden: int = 128
     layers: int = 3
     # MLPs per two-finger group, independently initialised and shuffled, their logits averaged
