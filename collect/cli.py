@@ -700,6 +700,11 @@ def train_train(data: list[Path] = typer.Option(
                 beta: Optional[list[float]] = typer.Option(
                     None, "--beta", help="The CCN grid's betas (alpha 1; repeat the option; default 0.003, 0.01)."),
                 hidden: int = typer.Option(128, "--hidden", help="Hidden width of each pair group's MLP."),
+                cpn_group_hidden: Optional[list[str]] = typer.Option(
+                    None, "--cpn-group-hidden",
+                    help="GROUP=WIDTH: that CPN group's MLP (1-based, as `train` logs them; a twin's too) at its own "
+                         "width instead of --hidden (repeat for several). With --cpn-from, name the group with "
+                         "--cpn-group too; with --cpn-warm a wider MLP starts as the kept one widened."),
                 ccn_hidden: int = typer.Option(64, "--ccn-hidden", help="The CCN's width."),
                 layers: int = typer.Option(3, "--layers"),
                 cpn_members: int = typer.Option(
@@ -804,6 +809,16 @@ def train_train(data: list[Path] = typer.Option(
     if keep_ccn and not (cpn_from is not None and (cpn_group or cpn_members > 1)):
         fail("--keep-ccn keeps --cpn-from's CCN beside CPN groups or members trained here: give --cpn-from "
              "with --cpn-group (or --cpn-members)")
+    group_hidden = []
+    for item in cpn_group_hidden or ():
+        g, sep, h = item.partition("=")
+        if not sep or not g.strip().isdigit() or not h.strip().isdigit() or int(h) < 1:
+            fail(f"--cpn-group-hidden {item!r}: give GROUP=WIDTH, e.g. --cpn-group-hidden 5=256")
+        group_hidden.append((int(g) - 1, int(h)))
+    if len({g for g, _ in group_hidden}) != len(group_hidden):
+        fail("--cpn-group-hidden names a group twice")
+    if group_hidden and cpn_from is not None and not {g + 1 for g, _ in group_hidden} <= set(cpn_group or ()):
+        fail("--cpn-group-hidden with --cpn-from: the groups made wider are trained again; name them with --cpn-group")
     trains_cpn = cpn_from is None or cpn_members > 1 or bool(cpn_group)  # what the data must hold depends on it
     parts = []
     for path in data:
@@ -832,11 +847,15 @@ def train_train(data: list[Path] = typer.Option(
     data = data[0] if len(data) == 1 else " + ".join(map(str, data))  # for the messages below
     hand = HandModel.project_right() if urdf is None else HandModel.from_urdf_file(str(urdf), with_collision=True)
     cpn, cpn_record, cpn_file = _load_cpn(cpn_from, hand, ds.links) if cpn_from is not None else (None, None, None)
-    if cpn_group:
+    if cpn_group or group_hidden:
         from collect.teleop.collision.structure import pair_groups
         from collect.train.collision_data import hand_links
 
         n_groups = len(pair_groups(hand, hand_links(hand))[0])
+        if any(not 1 <= g + 1 <= n_groups for g, _ in group_hidden):
+            fail(f"--cpn-group-hidden: the groups are 1..{n_groups} (this hand's pair groups), got "
+                 f"{', '.join(str(g + 1) for g, _ in group_hidden)}")
+    if cpn_group:
         if any(not 1 <= g <= n_groups for g in cpn_group):
             fail(f"--cpn-group must be 1..{n_groups} (this hand's pair groups), got {', '.join(map(str, cpn_group))}")
         if cpn_members < int(cpn_record.get("cpn_members", 1)):
@@ -853,7 +872,7 @@ def train_train(data: list[Path] = typer.Option(
                       ccn_penalty=ccn_penalty, ccn_margin_logit=ccn_margin, workers=workers, cpn_far_keep=cpn_far_keep,
                       cpn_twins=cpn_twins, cpn_retrain=tuple(sorted({g - 1 for g in cpn_group or ()})),
                       ccn_target_margin_mm=ccn_target_margin or None, ccn_samples=ccn_samples, cpn_warm=cpn_warm,
-                      cpn_lr=cpn_lr)
+                      cpn_lr=cpn_lr, cpn_group_hidden=tuple(sorted(group_hidden)))
     if beta:
         cfg.grid = tuple((1.0, float(b)) for b in beta)
     target = out or DEFAULT_WEIGHTS

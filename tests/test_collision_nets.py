@@ -381,6 +381,128 @@ def test_one_group_of_a_grouped_mlp_trains_alone_and_goes_back_in_its_place():
     assert torch.allclose(after[:, g], sub(u)[:, 0]) and not torch.allclose(after[:, g], before[:, g])
 
 
+def test_mlps_of_several_widths_agree_in_torch_numpy_and_files_and_train_apart():
+    """Per-MLP widths: each MLP computes at its own width (its group alone gives the same), the numpy
+    runtime and a file round trip give the same logits, the file packs each MLP at its width (no
+    padding to the widest), a training step leaves the padding zero, and a packed layer that does
+    not fit its widths is refused in one line."""
+    import torch
+
+    from collect.teleop.collision.nets import NumpyGroupedMLP
+    from collect.train.collision_train import _payload
+    from collect.train.grouped_mlp import build_ccn, build_cpn, cpn_from_payload
+
+    links = hand_links(HAND)
+    groups, _ = pair_groups(HAND, links)
+    widths = [16, 16, 16, 16, 48, 16, 24, 16, 16, 16]
+    torch.manual_seed(4)
+    cpn = build_cpn(groups, widths, 2, HAND.lower, HAND.upper)
+    assert cpn.widths == widths and cpn.hidden == 48 and cpn.weights[1].shape == (10, 48, 48)
+    norm = Normaliser(HAND.lower, HAND.upper)
+    q = np.random.default_rng(6).uniform(HAND.lower, HAND.upper, (24, 16))
+    u = torch.tensor(norm.to_unit(q.astype(np.float32)))
+    cpn.fit_feature_scale(u)
+    with torch.no_grad():
+        z = cpn(u)
+        for k in (0, 4, 6):
+            sub = cpn.group(k)
+            assert sub.widths == [widths[k]] and sub.weights[1].shape == (1, widths[k], widths[k])
+            assert torch.allclose(sub(u)[:, 0], z[:, k], atol=1e-6)
+    state = cpn.file_state()
+    assert state["weights.1"].numel() == sum(h * h for h in widths)  # packed: 48 * 48 for one MLP, not ten
+    payload = _payload(cpn, build_ccn(groups, 16, 2, HAND.lower, HAND.upper), _runtime_meta(links, groups, hidden=16, layers=2))
+    nets = CollisionNets(payload)
+    assert [len(c[1][0]) for c in nets.cpn._classes] == [8, 1, 1]  # one batch per width: 16, 24, 48
+    for i in range(len(q)):
+        assert np.allclose(nets.group_logits(q[i]), z[i].numpy(), atol=1e-4)
+    back = cpn_from_payload(payload)
+    assert back.widths == widths
+    assert all(torch.equal(a, b) for a, b in zip(back.state_dict().values(), cpn.state_dict().values()))
+    # One optimiser step on the whole net: the padded weights get no gradient and stay zero.
+    opt = torch.optim.AdamW(cpn.parameters(), lr=1e-2, weight_decay=1e-5)
+    cpn(u).pow(2).mean().backward()
+    opt.step()
+    with torch.no_grad():
+        W, b = cpn.weights[1], cpn.biases[0]
+        assert W[0, 16:].abs().max() == 0 and W[0, :, 16:].abs().max() == 0 and b[6, 24:].abs().max() == 0
+        assert not torch.allclose(cpn(u), z)  # and the real ones moved
+    bad = {k: v.numpy() for k, v in state.items()}
+    bad["weights.1"] = bad["weights.1"][:-1]
+    with pytest.raises(ValueError, match="layer 1"):
+        NumpyGroupedMLP(bad, -30.0)
+    with pytest.raises(ValueError, match="width"):
+        build_cpn(groups, widths[:3], 2, HAND.lower, HAND.upper)
+    with pytest.raises(ValueError, match="wide"):  # an MLP goes back only into a slot of its width
+        cpn.set_group(0, cpn.group(4))
+
+
+def test_a_widened_mlp_computes_what_the_narrow_one_did_and_then_learns_apart():
+    """``widen`` (Net2WiderNet): 16 -> 40 wide, the same function; the copies of a unit are split
+    unequally, so training moves them apart; narrowing is refused."""
+    import torch
+
+    from collect.train.grouped_mlp import build_cpn, widen
+
+    groups, _ = pair_groups(HAND, hand_links(HAND))
+    torch.manual_seed(5)
+    net = build_cpn(groups, 16, 3, HAND.lower, HAND.upper)
+    norm = Normaliser(HAND.lower, HAND.upper)
+    u = torch.tensor(norm.to_unit(np.random.default_rng(8).uniform(HAND.lower, HAND.upper, (64, 16)).astype(np.float32)))
+    net.fit_feature_scale(u)
+    sub = net.group(4)
+    wide = widen(sub, 40)
+    assert wide.widths == [40] and wide.weights[2].shape == (1, 40, 40)
+    with torch.no_grad():
+        assert torch.allclose(wide(u), sub(u), atol=1e-5)
+    opt = torch.optim.Adam(wide.parameters(), lr=1e-2)
+    for _ in range(5):
+        opt.zero_grad()
+        (wide(u)[..., :8] - 1.0).pow(2).mean().backward()
+        opt.step()
+    W = wide.weights[0][0].detach()
+    assert not torch.allclose(W[:, 0], W[:, 16])  # unit 16 began as a copy of unit 0
+    with pytest.raises(ValueError, match="narrowed"):
+        widen(wide, 20)
+
+
+def test_cpn_group_hidden_trains_a_wider_group_fresh_or_warm_and_keeps_the_rest():
+    """cpn_group_hidden: the named group (and its twin) trains at its own width; retraining it wider
+    warm starts from the kept MLP widened (its first loss is the kept fit's, not chance's); a kept
+    group cannot change width without being retrained."""
+    import torch
+
+    from collect.train.collision_train import train_cpn
+
+    train = generate(200, 400, 100, seed=78, workers=2, with_distance=True, n_group_boundary=600)
+    norm, groups = Normaliser(HAND.lower, HAND.upper), pair_groups(HAND, train.links)[0]
+    cfg = TrainConfig(hidden=16, layers=2, cpn_epochs=2, cpn_pair_epochs=4, batch=256, workers=1,
+                      cpn_group_hidden=((5, 24),))
+    base, _ = train_cpn(train, cfg, norm, groups, show=False, log=lambda *a: None, twins={9: 5})
+    assert base.widths == [16] * 5 + [24] + [16] * 3 + [24]  # 6 and its twin 10: one MLP
+    for a, b in zip(base.group(5).parameters(), base.group(9).parameters()):
+        assert torch.equal(a, b)
+    more = generate(0, 300, 0, seed=79, workers=2, with_distance=True, n_group_boundary=300, boundary_groups=(4,))
+    step = TrainConfig(hidden=16, layers=2, cpn_epochs=2, cpn_pair_epochs=1, batch=256, workers=1, cpn_lr=1e-5,
+                       cpn_group_hidden=((4, 40),))
+    fresh, (fresh_first, _) = train_cpn(more, step, norm, groups, show=False, log=lambda *a: None, keep=base,
+                                        retrain=(4,))
+    step.cpn_warm = True
+    warm, (warm_first, _) = train_cpn(more, step, norm, groups, show=False, log=lambda *a: None, keep=base,
+                                      retrain=(4,))
+    assert fresh.widths[4] == warm.widths[4] == 40 and warm.widths[5] == 24  # the kept width of 6 stays
+    assert warm_first < fresh_first
+    x = torch.tensor(norm.to_unit(more.q[:200].astype(np.float32)))
+    with torch.no_grad():
+        assert torch.allclose(warm(x)[:, 4], base(x)[:, 4], atol=0.05)  # one epoch at 1e-5: still the kept fit
+        assert torch.equal(warm(x)[:, [0, 1, 2, 3, 5, 6, 7, 8, 9]], base(x)[:, [0, 1, 2, 3, 5, 6, 7, 8, 9]])
+    step.cpn_group_hidden = ((4, 40), (6, 32))
+    with pytest.raises(ValueError, match="kept as it is"):
+        train_cpn(more, step, norm, groups, show=False, log=lambda *a: None, keep=base, retrain=(4,))
+    step.cpn_group_hidden = ((10, 32),)
+    with pytest.raises(ValueError, match="1..10"):
+        train_cpn(more, step, norm, groups, show=False, log=lambda *a: None, keep=base, retrain=(4,))
+
+
 def test_feature_scale_standardises_each_groups_features_and_leaves_constants_alone():
     import torch
 
@@ -1036,6 +1158,13 @@ def test_cpn_group_needs_a_trained_cpn_and_a_real_group(tmp_path):
     assert r.returncode != 0 and "--cpn-lr" in r.stderr + r.stdout and not out.exists()
     r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-from", DEFAULT_WEIGHTS, "--keep-ccn")
     assert r.returncode != 0 and "--cpn-group" in r.stderr + r.stdout and not out.exists()
+    r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-group-hidden", "5:256")
+    assert r.returncode != 0 and "GROUP=WIDTH" in r.stderr + r.stdout and not out.exists()
+    r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-group-hidden", "11=256")
+    assert r.returncode != 0 and "1..10" in r.stderr + r.stdout and not out.exists()
+    r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-from", DEFAULT_WEIGHTS,
+                "--cpn-group", "5", "--cpn-group-hidden", "6=256")
+    assert r.returncode != 0 and "trained again" in r.stderr + r.stdout and not out.exists()
 
 
 def test_a_cpn_stage_keeps_the_ccn_and_the_next_run_trains_it(tmp_path):
@@ -1165,6 +1294,50 @@ def test_merging_groups_retrained_side_by_side_takes_each_groups_mlps_bit_for_bi
         merge_cpn_groups(base, [(11, d6)])
     with pytest.raises(ValueError, match="nothing to merge"):
         merge_cpn_groups(base, [])
+
+
+def test_merge_takes_a_group_retrained_wider_and_packs_the_file():
+    """A group retrained at another width (--cpn-group-hidden) merges in at its width; the others stay
+    the base's, bit for bit, and the runtime reads the packed file."""
+    import copy
+    import json
+
+    import torch
+
+    from collect.train.collision_train import merge_cpn_groups
+    from collect.train.grouped_mlp import build_cpn, cpn_from_payload
+
+    payload = torch.load(DEFAULT_WEIGHTS, map_location="cpu", weights_only=True)
+    manifest = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    base = {"payload": payload, "manifest": manifest, "path": DEFAULT_WEIGHTS}
+    shipped = cpn_from_payload(payload)
+    groups = pair_groups(HAND, hand_links(HAND))[0]
+    widths = list(shipped.widths)
+    widths[4] = 2 * widths[4]
+    torch.manual_seed(9)
+    wider = build_cpn(groups, widths, len(shipped.weights) - 1, HAND.lower, HAND.upper, shipped.chain[:-1, :-1].numpy())
+    for k in range(10):
+        if k != 4:
+            wider.set_group(k, shipped.group(k))
+    d = copy.deepcopy(payload)
+    d["cpn"] = wider.file_state()
+    m = copy.deepcopy(manifest)
+    m["cpn"]["groups_retrained"] = {"groups": [5], "train_samples": 7}
+    merged, _ = merge_cpn_groups(base, [(5, {"payload": d, "manifest": m, "path": "g5w.pt"})])
+    assert merged["cpn"]["width"].tolist() == widths and merged["cpn"]["weights.1"].ndim == 1
+    net = cpn_from_payload(merged)
+    for k in range(10):
+        src = wider if k == 4 else shipped
+        assert all(torch.equal(a, b) for a, b in zip(net.group(k).parameters(), src.group(k).parameters())), k
+    q = np.random.default_rng(4).uniform(HAND.lower, HAND.upper, (10, 16))
+    nets, base_nets = CollisionNets(merged), CollisionNets(payload)
+    u = torch.tensor(Normaliser(HAND.lower, HAND.upper).to_unit(q.astype(np.float32)))
+    with torch.no_grad():
+        zw = wider(u).numpy()
+    for i, x in enumerate(q):
+        z, zb = nets.group_logits(x), base_nets.group_logits(x)
+        assert np.allclose(z[4], zw[i, 4], atol=1e-4) and not np.allclose(z[4], zb[4], atol=1e-2)
+        assert np.array_equal(z[[0, 1, 2, 3, 5, 6, 7, 8, 9]], zb[[0, 1, 2, 3, 5, 6, 7, 8, 9]])
 
 
 def test_merge_cli_refuses_a_bad_take_in_one_line(tmp_path):

@@ -22,10 +22,13 @@ class TrainConfig:
     # Per group. Thumb-index fitted afresh at 256 wide on 3M fresh boundary samples (seed 7, 60
     # epochs; the others kept): errors on the benchmark's 20000 near-boundary hands 163 -> 139, on
     # 20000 others 164 -> 152, on its 3000 27 -> 15, training loss 0.111 -> 0.082, for 4.5x the fit's
-    # time (35 min on 2 threads). Every group shares this width (GroupedMLP), and 256 for all would
-    # cost the runtime's CPN call ~3x (by multiply-adds, not measured); one wider group needs
-    # per-group widths first.
+    # time (35 min on 2 threads). 256 for every group would cost the runtime's CPN call ~2.7x
+    # (measured on a loaded VM: 167 -> 455 us); one group wider: cpn_group_hidden.
     hidden: int = 128
+    # ((group, width), ...), groups 0-based (`train --cpn-group-hidden 5=256`, 1-based): these
+    # groups' MLPs (a twin's too: one MLP) at their own width instead of ``hidden``. The runtime
+    # runs one batch per width (nets.NumpyGroupedMLP), the file packs each MLP at its own width.
+    cpn_group_hidden: tuple = ()
     layers: int = 3
     # MLPs per two-finger group, independently initialised and shuffled, their logits averaged
     # (grouped_mlp.ensemble_members, where the measurements are): two give ~15% fewer errors in
@@ -340,7 +343,7 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
     places."""
     import torch
 
-    from collect.train.grouped_mlp import build_cpn, ensemble_members
+    from collect.train.grouped_mlp import build_cpn, ensemble_members, widen
 
     if train.group_labels is None:
         raise ValueError("the training data has no per-group labels (made by an older generator); "
@@ -371,11 +374,14 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         chain = keep.chain[:-1, :-1].numpy()
     # The MLPs taken from ``keep`` as they are: all of its own, or those of the groups not retrained.
     kept_mlps = {k for k in range(kept) if retrain is None or member_of[k] not in retrain}
-    net = build_cpn(groups, cfg.hidden, cfg.layers, norm.lower, norm.upper, chain, member_of=member_of)
+    widths = cpn_widths(cfg, member_of, twin_of, keep, kept_mlps)
+    net = build_cpn(groups, widths, cfg.layers, norm.lower, norm.upper, chain, member_of=member_of)
     if cfg.standardise_features:
         net.fit_feature_scale(x)
     for k in range(kept) if cfg.cpn_warm else kept_mlps:  # warm: the retrained ones go on from the kept fit too
-        net.set_group(k, keep.group(k))
+        sub = keep.group(k)
+        # Warm at a larger width: the kept MLP widened (its function unchanged), then fitted on.
+        net.set_group(k, sub if sub.widths == [widths[k]] else widen(sub, widths[k], seed=cfg.seed * 1000 + k))
     if tuple(train.group_labels.shape[1:]) != (len(groups), net.valid.shape[1]):
         raise ValueError(f"the training data's group labels {tuple(train.group_labels.shape[1:])} do not fit this "
                          f"hand's groups {(len(groups), net.valid.shape[1])}: generate the data for this model")
@@ -436,6 +442,29 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         net.set_group(k, net.group(source))
         log(f"{label(k)} (joints {list(groups[g].joints)}): the MLP of {label(source)}, its twin, fitted on both")
     return net, [first, last]
+
+
+def cpn_widths(cfg: TrainConfig, member_of: list[int], twin_of: dict[int, int], keep=None,
+               kept_mlps: set[int] = frozenset()) -> list[int]:
+    """Each CPN MLP's width: ``cfg.cpn_group_hidden``'s for its group (or its twin's: one MLP), else
+    the kept CPN's for an MLP it had, else ``cfg.hidden``. An MLP kept as it is keeps its width."""
+    n_groups = max(member_of) + 1
+    wide = {}
+    for g, h in cfg.cpn_group_hidden:
+        if not 0 <= g < n_groups or int(h) < 1:
+            raise ValueError(f"cpn_group_hidden: group {g + 1} at width {h}: the groups are 1..{n_groups}, "
+                             f"a width >= 1")
+        for same in {g, twin_of.get(g, g)} | {t for t, a in twin_of.items() if a == g}:
+            wide[same] = int(h)
+    kept = 0 if keep is None else len(keep.member_of)
+    widths = []
+    for k, g in enumerate(member_of):
+        h = wide.get(g, keep.widths[k] if k < kept else cfg.hidden)
+        if k in kept_mlps and h != keep.widths[k]:
+            raise ValueError(f"CPN group {g + 1} is kept as it is, {keep.widths[k]} wide: retrain it "
+                             f"(cpn_retrain, --cpn-group {g + 1}) to make it {h} wide")
+        widths.append(h)
+    return widths
 
 
 def _cpn_rows(train: Dataset, g: int, cfg: TrainConfig, k: int):
@@ -745,20 +774,30 @@ def merge_cpn_groups(base: dict, takes: list[tuple[int, dict]]) -> tuple[dict, d
     donor's record of its group (data, fit), the base's own records kept as earlier ones."""
     import copy
 
+    import torch
+
+    from collect.train.grouped_mlp import build_cpn, cpn_from_payload
+    from collect.teleop.collision.structure import groups_from_meta
+
     meta = {k: v for k, v in base["payload"]["meta"].items() if k != "manifest_hash"}
     payload = copy.deepcopy(base["payload"])
-    cpn = payload["cpn"]
-    member_of = cpn["member_of"].tolist() if "member_of" in cpn else list(range(len(cpn["gather"])))
+    base_net = cpn_from_payload(payload)
+    member_of = base_net.member_of.tolist()
     twins = {int(b): int(a) for b, a in base["manifest"]["cpn"].get("twins", {}).items()}  # twin -> group, 0-based
     n_groups = len(meta["groups"])
     records, taken = [], set()
+    source = {}  # MLP -> the donor net it is taken from
     for group, donor in takes:
         where = donor["path"]
         if not 1 <= group <= n_groups:
             raise ValueError(f"group {group}: this hand's pair groups are 1..{n_groups}")
-        if {k: v for k, v in donor["payload"]["meta"].items() if k != "manifest_hash"} != meta \
-                or donor["payload"]["cpn"].keys() != cpn.keys() \
-                or any(donor["payload"]["cpn"][k].shape != v.shape for k, v in cpn.items()):
+        donor_net = None
+        if {k: v for k, v in donor["payload"]["meta"].items() if k != "manifest_hash"} == meta:
+            donor_net = cpn_from_payload(donor["payload"])
+        # The same MLPs reading the same features; a retrained group may have another width.
+        if donor_net is None or donor_net.member_of.tolist() != member_of \
+                or any(not torch.equal(getattr(donor_net, b), getattr(base_net, b)) for b in ("gather", "valid", "chain")) \
+                or len(donor_net.weights) != len(base_net.weights):
             raise ValueError(f"{where}: another CPN layout than {base['path']} (groups, width, members or CCN settings)")
         record = donor["manifest"]["cpn"].get("groups_retrained")
         if not record or group not in record.get("groups", []):
@@ -769,27 +808,29 @@ def merge_cpn_groups(base: dict, takes: list[tuple[int, dict]]) -> tuple[dict, d
         if group_set & taken:
             raise ValueError(f"group {group} (or its twin) is taken twice")
         taken |= group_set
-        mlps = [k for k, m in enumerate(member_of) if m in group_set]
-        for key, value in cpn.items():
-            if key in ("gather", "valid", "member_of") or value.ndim == 0 or value.shape[0] != len(member_of):
-                continue
-            value[mlps] = donor["payload"]["cpn"][key][mlps]
+        source.update({k: donor_net for k, m in enumerate(member_of) if m in group_set})
         records.append({**record, "groups": [group], "from": str(donor["manifest"]["cpn"].get("from")),
                         "file": str(where)})
     if not records:
         raise ValueError("nothing to merge: name at least one group and the file it was retrained in")
+    widths = [source.get(k, base_net).widths[k] for k in range(len(member_of))]
+    merged = build_cpn(groups_from_meta(meta["groups"]), widths, len(base_net.weights) - 1, meta["lower"], meta["upper"],
+                       base_net.chain[:-1, :-1].numpy(), member_of=member_of)
+    for k in range(len(member_of)):  # each MLP bit for bit from its file (features' scaling too)
+        merged.set_group(k, source.get(k, base_net).group(k))
+    payload["cpn"] = merged.file_state()
     m = dict(base["manifest"])
     m["cpn"] = retrain_record(m["cpn"], {"merged": records})
     m.pop("metrics", None)
     return payload, m
 
 # The TrainConfig fields a manifest's train_config records; the CCN's among them.
-TRAIN_CONFIG_KEYS = ("hidden", "ccn_hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs", "cpn_lr",
+TRAIN_CONFIG_KEYS = ("hidden", "cpn_group_hidden", "ccn_hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs", "cpn_lr",
                      "ccn_epochs", "batch", "ccn_lr", "seed", "chain_angles", "distance_weight", "ccn_margin_logit",
                      "ccn_penalty", "ccn_gate_offset", "ccn_cpn_inputs", "ccn_samples", "ccn_steps",
                      "ccn_target_margin_mm", "cpn_far_keep", "cpn_far_mm", "cpn_twins", "standardise_features")
 # What a record of CPN MLPs fitted on a given CPN (groups retrained, members added) says of the fit.
-CPN_FIT_KEYS = ("cpn_pair_epochs", "cpn_epochs", "batch", "cpn_lr", "distance_weight", "cpn_far_keep", "cpn_far_mm",
+CPN_FIT_KEYS = ("cpn_group_hidden", "cpn_pair_epochs", "cpn_epochs", "batch", "cpn_lr", "distance_weight", "cpn_far_keep", "cpn_far_mm",
                 "cpn_twins")
 CCN_CONFIG_KEYS = ("ccn_hidden", "ccn_epochs", "ccn_lr", "ccn_margin_logit", "ccn_penalty", "ccn_gate_offset",
                    "ccn_cpn_inputs", "ccn_samples", "ccn_steps", "ccn_target_margin_mm")
@@ -809,8 +850,7 @@ def _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept, t0) -
     meta = {k: v for k, v in kept["payload"]["meta"].items() if k != "manifest_hash"}
     if meta.get("groups") != groups_to_meta(pair_groups(hand, train.links)[0]) or meta.get("hidden") != cfg.hidden:
         raise ValueError(f"{kept['path']}: its CCN was trained for another CPN layout")
-    payload = {"cpn": {k: v.detach().clone() for k, v in cpn.state_dict().items()},
-               "ccn": {k: v.clone() for k, v in kept["payload"]["ccn"].items()}, "meta": meta}
+    payload = {"cpn": cpn.file_state(), "ccn": {k: v.clone() for k, v in kept["payload"]["ccn"].items()}, "meta": meta}
     metrics = evaluate(CollisionNets(payload), hand, val)
     km = kept["manifest"]
     manifest = {
@@ -838,8 +878,7 @@ def _write_weights(payload: dict, manifest: dict, out: Path) -> dict:
 
 
 def _payload(cpn, ccn, meta):
-    return {"cpn": {k: v.detach().clone() for k, v in cpn.state_dict().items()},
-            "ccn": {k: v.detach().clone() for k, v in ccn.state_dict().items()}, "meta": meta}
+    return {"cpn": cpn.file_state(), "ccn": ccn.file_state(), "meta": meta}
 
 
 def model_hash(hand) -> str:
@@ -873,7 +912,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, chain=chain, twins=twins)
         cpn_record = {"loss_first_last": [cpn_losses[0], cpn_losses[-1]], "trained_here": True,
                       "twins": {str(b): a for b, a in twins.items()},
-                      **{k: getattr(cfg, k) for k in ("hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs", "batch",
+                      **{k: getattr(cfg, k) for k in ("hidden", "cpn_group_hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs", "batch",
                                                       "cpn_lr", "seed",
                                                       "chain_angles", "distance_weight", "distance_scale_mm",
                                                       "distance_clip_mm", "cpn_far_keep", "cpn_far_mm",

@@ -17,13 +17,16 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from collect.teleop.collision.nets import member_average
+from collect.teleop.collision.nets import member_average, mlp_layers
 
 
 class GroupedMLP(nn.Module):
-    def __init__(self, gather: list[list[int]], n_out: list[int], hidden: int, layers: int, lower, upper,
+    def __init__(self, gather: list[list[int]], n_out: list[int], hidden, layers: int, lower, upper,
                  pad_value: float, chain=None, n_extra: int = 0, member_of: list[int] | None = None):
         """``gather``: per group, the joint indices it reads; ``n_out``: per group, its outputs;
+        ``hidden``: the hidden layers' width, one for every MLP or a list (per MLP). MLPs of several
+        widths are held padded to the widest (the padding zero, never read: ``forward`` runs one
+        batch per width) and packed in files (``file_state``);
         ``lower``/``upper``: joint limits, for the sin/cos features of the joint angles;
         ``pad_value``: what a group's unused output slots read (-30 logits, or a 0 correction);
         ``chain``: (joints, joints) ``structure.chain_angles``, the angles whose sin/cos are
@@ -33,6 +36,9 @@ class GroupedMLP(nn.Module):
         the same group are an ensemble: independently initialised and fitted, their outputs averaged
         (``ensemble_members``)."""
         super().__init__()
+        widths = [int(hidden)] * len(gather) if np.ndim(hidden) == 0 else [int(h) for h in hidden]
+        if len(widths) != len(gather) or min(widths) < 1:
+            raise ValueError(f"hidden: one width >= 1, or one per MLP ({len(gather)}), got {hidden}")
         n_in, n_slots = max(len(g) for g in gather), max(n_out)
         n_joints = len(lower)
         # A group with fewer joints reads index n_joints (a constant) as padding.
@@ -63,12 +69,70 @@ class GroupedMLP(nn.Module):
         self.register_buffer("feature_mean", torch.zeros(len(gather), 3 * n_in + self.n_extra))
         self.register_buffer("feature_std", torch.ones(len(gather), 3 * n_in + self.n_extra))
         self.pad_value = float(pad_value)
-        dims = [3 * n_in + self.n_extra] + [hidden] * layers + [n_slots]
+        self.n_slots = n_slots
+        self._set_widths(widths)
+        dims = [3 * n_in + self.n_extra] + [self.hidden] * layers + [n_slots]
         self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
-        for a, b in zip(dims[:-1], dims[1:]):  # nn.Linear's default initialisation, per group
-            bound = 1.0 / np.sqrt(a)
-            self.weights.append(nn.Parameter(torch.empty(len(gather), a, b).uniform_(-bound, bound)))
-            self.biases.append(nn.Parameter(torch.empty(len(gather), b).uniform_(-bound, bound)))
+        for k, (a, b) in enumerate(zip(dims[:-1], dims[1:])):  # nn.Linear's default initialisation, per group
+            if self.width_classes is None:
+                bound = 1.0 / np.sqrt(a)
+                self.weights.append(nn.Parameter(torch.empty(len(gather), a, b).uniform_(-bound, bound)))
+                self.biases.append(nn.Parameter(torch.empty(len(gather), b).uniform_(-bound, bound)))
+                continue
+            W, c = torch.empty(len(gather), a, b).uniform_(-1, 1), torch.empty(len(gather), b).uniform_(-1, 1)
+            for m, h in enumerate(widths):  # each MLP's block at its own fan-in, the padding zero
+                fan_in, fan_out = (a if k == 0 else h), (h if k < layers else b)
+                W[m] /= np.sqrt(fan_in)
+                c[m] /= np.sqrt(fan_in)
+                W[m, fan_in:], W[m, :, fan_out:], c[m, fan_out:] = 0.0, 0.0, 0.0
+            self.weights.append(nn.Parameter(W))
+            self.biases.append(nn.Parameter(c))
+
+    def _set_widths(self, widths: list[int]) -> None:
+        """Per-MLP widths: ``widths``, ``hidden`` (the widest), and for several widths the ``width``
+        buffer (saved: files of one width have none) and ``width_classes`` (per width, its MLPs)."""
+        self.widths, self.hidden = list(widths), max(widths)
+        if len(set(widths)) == 1:
+            self.width_classes = None
+            self._buffers.pop("width", None)
+            return
+        self.register_buffer("width", torch.tensor(widths))
+        self.width_classes = [(torch.tensor([m for m, w in enumerate(widths) if w == h]), h)
+                              for h in sorted(set(widths))]
+        self._class_order = torch.argsort(torch.cat([idx for idx, _ in self.width_classes]))
+
+    def layer_blocks(self, m: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """MLP ``m``'s layers without the padding: per layer (weights (in, out), biases (out,)), views."""
+        h, last = self.widths[m], len(self.weights) - 1
+        return [(W[m, :(W.shape[1] if k == 0 else h), :(h if k < last else W.shape[2])],
+                 b[m, :(h if k < last else b.shape[1])]) for k, (W, b) in enumerate(zip(self.weights, self.biases))]
+
+    def file_state(self) -> dict:
+        """The state as a weights file holds it (detached copies): ``state_dict()``, with the layers of
+        MLPs of several widths packed (``nets.mlp_layers``: each MLP's block alone, flattened)."""
+        state = {k: v.detach().clone() for k, v in self.state_dict().items()}
+        if self.width_classes is not None:
+            for k in range(len(self.weights)):
+                blocks = [self.layer_blocks(m)[k] for m in range(len(self.widths))]
+                state[f"weights.{k}"] = torch.cat([W.detach().reshape(-1) for W, _ in blocks])
+                state[f"biases.{k}"] = torch.cat([b.detach().reshape(-1) for _, b in blocks])
+        return state
+
+    def load_file_state(self, state: dict) -> None:
+        """``load_state_dict`` of a ``file_state`` (packed layers too)."""
+        state = dict(state)
+        if "width" in state:
+            if [int(h) for h in state["width"].tolist()] != self.widths:
+                raise ValueError(f"the file's MLPs are {state['width'].tolist()} wide, this net's {self.widths}")
+            padded = [torch.zeros_like(W) for W in self.weights], [torch.zeros_like(b) for b in self.biases]
+            for idx, Ws, bs in mlp_layers({k: v.numpy() for k, v in state.items()}):
+                for k, (W, b) in enumerate(zip(Ws, bs)):
+                    for j, m in enumerate(idx):
+                        padded[0][k][m, :W.shape[1], :W.shape[2]] = torch.from_numpy(W[j])
+                        padded[1][k][m, :b.shape[1]] = torch.from_numpy(b[j])
+            for k in range(len(self.weights)):
+                state[f"weights.{k}"], state[f"biases.{k}"] = padded[0][k], padded[1][k]
+        self.load_state_dict(state)
 
     def features(self, u: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
         """(B, joints) normalised -> (B, groups, 3 * n_in + n_extra): each group's joints, with sin
@@ -109,13 +173,28 @@ class GroupedMLP(nn.Module):
     def forward(self, u: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
         x = (self.features(u, extra) - self.feature_mean) / self.feature_std
         last = len(self.weights) - 1
-        for k, (W, b) in enumerate(zip(self.weights, self.biases)):
-            x = torch.einsum("bgi,gio->bgo", x, W) + b
-            if k < last:
-                x = nn.functional.silu(x)
+        if self.width_classes is None:
+            x = self._layers(x, self.weights, self.biases)
+        else:  # one batch per width, on each MLP's own block of the padded weights
+            parts = []
+            for idx, h in self.width_classes:
+                Ws = [W[idx, :(W.shape[1] if k == 0 else h), :(h if k < last else W.shape[2])]
+                      for k, W in enumerate(self.weights)]
+                bs = [b[idx, :(h if k < last else b.shape[1])] for k, b in enumerate(self.biases)]
+                parts.append(self._layers(x[:, idx], Ws, bs))
+            x = torch.cat(parts, dim=1)[:, self._class_order]
         x = torch.where(self.valid, x, torch.full_like(x, self.pad_value))
         if self.average is not None:  # an ensemble: each group's members averaged
             x = torch.einsum("gh,bhs->bgs", self.average.to(x.dtype), x)
+        return x
+
+    @staticmethod
+    def _layers(x, weights, biases):
+        last = len(weights) - 1
+        for k, (W, b) in enumerate(zip(weights, biases)):
+            x = torch.einsum("bgi,gio->bgo", x, W) + b
+            if k < last:
+                x = nn.functional.silu(x)
         return x
 
     def _set_average(self) -> None:
@@ -133,16 +212,20 @@ class GroupedMLP(nn.Module):
             setattr(sub, name, getattr(self, name)[g:g + 1].clone())
         sub.member_of = torch.zeros(1, dtype=self.member_of.dtype)
         sub._set_average()
-        for params in (sub.weights, sub.biases):
-            for k, p in enumerate(params):
-                params[k] = nn.Parameter(p.detach()[g:g + 1].clone())
+        sub._set_widths([self.widths[g]])
+        for k, (W, b) in enumerate(self.layer_blocks(g)):
+            sub.weights[k] = nn.Parameter(W.detach()[None].clone())
+            sub.biases[k] = nn.Parameter(b.detach()[None].clone())
         return sub
 
     def set_group(self, g: int, sub: "GroupedMLP") -> None:
-        """Write a one-group MLP (from ``group``) back as group ``g``."""
+        """Write a one-group MLP (from ``group``, of MLP ``g``'s width) back as group ``g``."""
+        if sub.widths != [self.widths[g]]:
+            raise ValueError(f"MLP {g} is {self.widths[g]} wide, the one given {sub.widths}")
         with torch.no_grad():
-            for mine, theirs in zip(list(self.weights) + list(self.biases), list(sub.weights) + list(sub.biases)):
-                mine[g] = theirs[0]
+            for (W, b), (W_sub, b_sub) in zip(self.layer_blocks(g), sub.layer_blocks(0)):
+                W.copy_(W_sub)
+                b.copy_(b_sub)
             self.feature_mean[g] = sub.feature_mean[0]
             self.feature_std[g] = sub.feature_std[0]
 
@@ -190,8 +273,9 @@ def ensemble_members(groups, members: int) -> list[int]:
     return list(range(len(groups))) + extra * (members - 1)
 
 
-def build_cpn(groups, hidden: int, layers: int, lower, upper, chain=None, member_of: list[int] | None = None) -> GroupedMLP:
-    """``member_of``: see ``GroupedMLP`` (``ensemble_members`` for the trainer's)."""
+def build_cpn(groups, hidden, layers: int, lower, upper, chain=None, member_of: list[int] | None = None) -> GroupedMLP:
+    """``hidden``: one width, or one per MLP; ``member_of``: see ``GroupedMLP`` (``ensemble_members``
+    for the trainer's)."""
     order = range(len(groups)) if member_of is None else member_of
     return GroupedMLP([groups[g].joints for g in order], [len(groups[g].links) for g in order], hidden, layers, lower,
                       upper, -30.0, chain, member_of=member_of)
@@ -204,14 +288,43 @@ def cpn_from_payload(payload: dict) -> GroupedMLP:
     meta = payload["meta"]
     state = dict(payload["cpn"])
     member_of = state["member_of"].tolist() if "member_of" in state else None  # older files: one MLP per group
-    net = build_cpn(groups_from_meta(meta["groups"]), meta["hidden"], meta["layers"], meta["lower"], meta["upper"],
+    hidden = state["width"].tolist() if "width" in state else meta["hidden"]  # MLPs of several widths
+    net = build_cpn(groups_from_meta(meta["groups"]), hidden, meta["layers"], meta["lower"], meta["upper"],
                     member_of=member_of)
     state.setdefault("member_of", net.member_of)
     state.setdefault("chain", net.chain)  # weights written before chain angles: each joint's own
     for name in ("feature_mean", "feature_std"):  # weights written before standardised features
         state.setdefault(name, getattr(net, name))
-    net.load_state_dict(state)
+    net.load_file_state(state)
     return net
+
+
+def widen(sub: GroupedMLP, width: int, seed: int = 0) -> GroupedMLP:
+    """A one-group MLP ``width`` wide computing what ``sub`` (narrower or as wide) computes: each
+    hidden unit copied (Net2WiderNet, Chen et al. 2016), the next layer's weights from a unit
+    split between its copies in random shares (0.4-0.6 of two), so the copies learn apart. A
+    wider MLP can then go on from a trained one's fit (``train --cpn-warm``) instead of from a
+    fresh start. Exact up to float rounding."""
+    (h,) = sub.widths
+    if width < h:
+        raise ValueError(f"widen: a {h}-wide MLP cannot be narrowed to {width}")
+    wide = copy.deepcopy(sub)
+    wide._set_widths([width])
+    gen = torch.Generator().manual_seed(seed)
+    source = torch.arange(width) % h  # the unit each new unit copies
+    blocks, last = sub.layer_blocks(0), len(sub.weights) - 1
+    with torch.no_grad():
+        for k, (W, b) in enumerate(blocks):
+            W, b = W.detach().clone(), b.detach().clone()
+            if k > 0:  # the inputs are the copies: each one's share of its unit's weights
+                share = 1.0 + 0.2 * (torch.rand(width, W.shape[1], generator=gen) - 0.5)
+                total = torch.zeros(h, W.shape[1]).index_add_(0, source, share)
+                W = W[source] * share / total[source]
+            if k < last:
+                W, b = W[:, source], b[source]
+            wide.weights[k] = nn.Parameter(W[None].contiguous())
+            wide.biases[k] = nn.Parameter(b[None].contiguous())
+    return wide
 
 
 def build_ccn(groups, hidden: int, layers: int, lower, upper, chain=None, cpn_inputs: bool = False) -> GroupedMLP:

@@ -50,6 +50,51 @@ def member_average(member_of) -> np.ndarray | None:
     return A / A.sum(axis=1, keepdims=True)
 
 
+def mlp_layers(state: dict) -> list[tuple[list[int], list[np.ndarray], list[np.ndarray]]]:
+    """A grouped MLP's layers (``GroupedMLP``'s state, as numpy arrays) by width, narrowest first:
+    per width, (its MLPs' indices, per layer their stacked weights (n, in, out), biases (n, out)).
+
+    A state without ``width`` holds every MLP at one width, each layer's weights stacked
+    (MLPs, in, out). One with ``width`` (MLPs,) holds each layer packed: each MLP's own block
+    (in x out: the features x its width, its width x its width, its width x its slots), flattened,
+    one MLP after another, and its biases likewise, so that one wide MLP does not pad the others
+    to its width in the file."""
+    n = len([k for k in state if k.startswith("weights.")])
+    if "width" not in state:
+        return [(list(range(len(state["weights.0"]))), [state[f"weights.{k}"] for k in range(n)],
+                 [state[f"biases.{k}"] for k in range(n)])]
+    width = [int(h) for h in np.asarray(state["width"]).ravel()]
+    n_mlps = len(width)
+    if n < 2 or n_mlps == 0 or min(width) < 1:
+        raise ValueError(f"a packed grouped MLP needs at least 2 layers and a width >= 1 per MLP, got "
+                         f"{n} layers, widths {width}")
+    flat_w = [np.asarray(state[f"weights.{k}"]).ravel() for k in range(n)]
+    flat_b = [np.asarray(state[f"biases.{k}"]).ravel() for k in range(n)]
+    n_in, rem_in = divmod(len(flat_w[0]), sum(width))
+    n_slots, rem_slots = divmod(len(flat_b[-1]), n_mlps)
+    if rem_in or rem_slots:
+        raise ValueError(f"packed grouped MLP: {len(flat_w[0])} first-layer weights and {len(flat_b[-1])} output "
+                         f"biases do not fit the widths {width}")
+    blocks_w, blocks_b = [[] for _ in range(n)], [[] for _ in range(n)]
+    for k in range(n):
+        dims = [(n_in if k == 0 else h, h if k < n - 1 else n_slots) for h in width]
+        need_w, need_b = sum(a * c for a, c in dims), sum(c for _, c in dims)
+        if len(flat_w[k]) != need_w or len(flat_b[k]) != need_b:
+            raise ValueError(f"packed grouped MLP, layer {k}: {len(flat_w[k])} weights and {len(flat_b[k])} biases, "
+                             f"the widths {width} need {need_w} and {need_b}")
+        i = j = 0
+        for a, c in dims:
+            blocks_w[k].append(flat_w[k][i:i + a * c].reshape(a, c))
+            blocks_b[k].append(flat_b[k][j:j + c])
+            i, j = i + a * c, j + c
+    out = []
+    for h in sorted(set(width)):
+        idx = [m for m, w in enumerate(width) if w == h]
+        out.append((idx, [np.stack([blocks_w[k][m] for m in idx]) for k in range(n)],
+                    [np.stack([blocks_b[k][m] for m in idx]) for k in range(n)]))
+    return out
+
+
 class NumpyGroupedMLP:
     """A ``GroupedMLP``'s weights evaluated with numpy for one configuration, in float32 as trained
     (SiLU hidden layers, linear output): (groups, slots). Written for batch 1, where numpy's call
@@ -64,24 +109,35 @@ class NumpyGroupedMLP:
     call at batch 1 against this class's 76 us in the same run: no gain for another dependency."""
 
     def __init__(self, state_dict: dict, pad_value: float):
-        n = len([k for k in state_dict if k.startswith("weights.")])
-        self.W = [np.asarray(state_dict[f"weights.{k}"], dtype=np.float64) for k in range(n)]
-        self.b = [np.asarray(state_dict[f"biases.{k}"], dtype=np.float64) for k in range(n)]
-        if "feature_mean" in state_dict:  # the features' standardisation, folded into the first layer
-            mean = np.asarray(state_dict["feature_mean"], np.float64)
-            std = np.asarray(state_dict["feature_std"], np.float64)
-            self.b[0] = self.b[0] - np.einsum("gi,gio->go", mean / std, self.W[0])
-            self.W[0] = self.W[0] / std[:, :, None]
-        # Signs folded into the weights for the SiLU below: each hidden layer computes the negated
-        # pre-activation n = -a, so that exp(n) = exp(-a) needs no negation, and hands on -silu(a),
-        # which the next layer's weights take back (input sign times output sign, per layer).
-        last = n - 1
-        for k in range(n):
-            sign = (-1.0 if k > 0 else 1.0) * (-1.0 if k < last else 1.0)
-            self.W[k] = sign * self.W[k]
-            self.b[k] = (-1.0 if k < last else 1.0) * self.b[k]
-        self.W = [np.ascontiguousarray(W, dtype=np.float32) for W in self.W]
-        self.b = [np.asarray(b, dtype=np.float32)[:, None, :].copy() for b in self.b]
+        # MLPs of one width are evaluated as one batched matmul per layer. A net whose MLPs have
+        # several widths (GroupedMLP's per-MLP widths) runs one batch per width: ``_classes`` holds,
+        # per width, its MLPs' indices (None: every MLP, in order), its layers' stacked weights and
+        # biases, and their buffers.
+        self._classes = []
+        by_width = mlp_layers(state_dict)
+        for idx, W, b in by_width:
+            W = [np.asarray(w, np.float64) for w in W]
+            b = [np.asarray(v, np.float64) for v in b]
+            if "feature_mean" in state_dict:  # the features' standardisation, folded into the first layer
+                mean = np.asarray(state_dict["feature_mean"], np.float64)[idx]
+                std = np.asarray(state_dict["feature_std"], np.float64)[idx]
+                b[0] = b[0] - np.einsum("gi,gio->go", mean / std, W[0])
+                W[0] = W[0] / std[:, :, None]
+            # Signs folded into the weights for the SiLU below: each hidden layer computes the negated
+            # pre-activation n = -a, so that exp(n) = exp(-a) needs no negation, and hands on -silu(a),
+            # which the next layer's weights take back (input sign times output sign, per layer).
+            n = len(W)
+            last = n - 1
+            for k in range(n):
+                sign = (-1.0 if k > 0 else 1.0) * (-1.0 if k < last else 1.0)
+                W[k] = sign * W[k]
+                b[k] = (-1.0 if k < last else 1.0) * b[k]
+            W = [np.ascontiguousarray(w, dtype=np.float32) for w in W]
+            b = [np.asarray(v, dtype=np.float32)[:, None, :].copy() for v in b]
+            h = [np.empty((len(idx), 1, w.shape[2]), np.float32) for w in W]
+            self._classes.append((None if len(by_width) == 1 else np.asarray(idx), W, b, h, [np.empty_like(x) for x in h]))
+        self.W, self.b = self._classes[0][1], self._classes[0][2]  # (the first width's; all of them for one)
+        self.n_slots = self.W[-1].shape[2]
         self.gather = np.asarray(state_dict["gather"], dtype=np.int64)  # per MLP
         self.invalid = ~np.asarray(state_dict["valid"], bool)
         # An ensemble (several MLPs for a group, grouped_mlp.ensemble_members): its members' outputs
@@ -101,8 +157,6 @@ class NumpyGroupedMLP:
         self._feature_index = np.concatenate([self.gather, self.gather + m, self.gather + 2 * m], axis=1)
         self.n_extra = self.W[0].shape[1] - self._feature_index.shape[1]  # inputs beside the angles
         self._x = np.zeros(m, np.float32)
-        self._h = [np.empty((len(self.gather), 1, W.shape[2]), np.float32) for W in self.W]
-        self._t = [np.empty_like(h) for h in self._h]
         self._last_key = None
         self._last_out = None
         self._feature_key = None
@@ -149,12 +203,28 @@ class NumpyGroupedMLP:
         h = self._feature_source.features(u, u.tobytes() if self.n_extra else key)  # (G, 3 n_in)
         if self.n_extra:
             h = np.concatenate([h, extra], axis=1)
+        if len(self._classes) == 1:
+            out = self._layers(h, *self._classes[0][1:])
+            res = out.copy() if self.average is None else self.average @ out
+        else:
+            res = np.empty((len(self.gather), self.n_slots), np.float32)
+            for idx, *cls in self._classes:
+                res[idx] = self._layers(h[idx], *cls)
+            if self.average is not None:
+                res = self.average @ res
+        res[self.invalid] = self.pad_value
+        self._last_key, self._last_out = key, res
+        return res.copy()
+
+    @staticmethod
+    def _layers(h: np.ndarray, W: list, b: list, bufs: list, tmp: list) -> np.ndarray:
+        """(n, F) features of n MLPs of one width -> (n, slots), a view of the last buffer."""
         h = h[:, None, :]
-        last = len(self.W) - 1
-        for k, (W, b) in enumerate(zip(self.W, self.b)):
-            out, t = self._h[k], self._t[k]
-            np.matmul(h, W, out=out)
-            out += b
+        last = len(W) - 1
+        for k in range(len(W)):
+            out, t = bufs[k], tmp[k]
+            np.matmul(h, W[k], out=out)
+            out += b[k]
             if k < last:  # out = -a (signs in the weights): -silu(a) = out / (1 + exp(out)), in place
                 # numpy's float32 exp is vectorised and its tanh is not: 3.9 against 9.2 us for the
                 # 1280 units of a layer. Clipped at 80 first: exp(80) is finite in float32, and
@@ -164,10 +234,7 @@ class NumpyGroupedMLP:
                 t += 1.0
                 out /= t
             h = out
-        res = h[:, 0, :].copy() if self.average is None else self.average @ h[:, 0, :]
-        res[self.invalid] = self.pad_value
-        self._last_key, self._last_out = key, res
-        return res.copy()
+        return h[:, 0, :]
 
 
 class CollisionNets:
