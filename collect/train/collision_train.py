@@ -28,6 +28,20 @@ class TrainConfig:
     # ((group, width), ...), groups 0-based (`train --cpn-group-hidden 5=256`, 1-based): these
     # groups' MLPs (a twin's too: one MLP) at their own width instead of ``hidden``. The runtime
     # runs one batch per width (nets.NumpyGroupedMLP), the file packs each MLP at its own width.
+    # Measured from the shipped file, with cpn_warm (the 128-wide MLP widened, grouped_mlp.widen,
+    # then fitted on 3M fresh whole-hand boundary samples, seed 14; lr 3e-3, seed 7, the other
+    # groups kept), a group's errors on the benchmark's 20000 near-boundary hands / 20000 others
+    # (seed 4242) / the benchmark's 3000, against the shipped 128-wide MLP's:
+    #   thumb-index (5)   shipped 129 / 140 / 16; 256, 20 epochs 118 / 139 / 12 (CLI: 119 / 139 / 13);
+    #                     256, 40 epochs 109 / 126 / 14; 192, 20 epochs 133 / 146 / 11;
+    #                     256 fresh (no warm start), 60 epochs: 139 / 152 / 15
+    #   middle-thumb (8)  shipped 79 / 99 / 14; 256, 20 epochs 67 / 81 / 9 and 70 / 80 / 9 (two
+    #                     draws of the widening's split); 40 epochs 72 / 80 / 11; 192: 82 / 90 / 10
+    # Both at 256, 40 epochs (`--cpn-group 5 --cpn-group 8 --cpn-group-hidden 5=256
+    # --cpn-group-hidden 8=256 --cpn-warm --cpn-lr 3e-3 --cpn-pair-epochs 40`, 12 min on 2
+    # processes): hand errors 413 -> 385 / 427 -> 402 / 66 -> 66, balanced accuracy 0.9793 ->
+    # 0.9807 / 0.9786 -> 0.9799 / 0.978 -> 0.978. At 128 wide a third warm round on 6M fresh
+    # samples of this kind gained nothing (cpn_warm): the wider MLP fits what more data did not.
     cpn_group_hidden: tuple = ()
     layers: int = 3
     # MLPs per two-finger group, independently initialised and shuffled, their logits averaged

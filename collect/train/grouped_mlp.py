@@ -69,7 +69,6 @@ class GroupedMLP(nn.Module):
         self.register_buffer("feature_mean", torch.zeros(len(gather), 3 * n_in + self.n_extra))
         self.register_buffer("feature_std", torch.ones(len(gather), 3 * n_in + self.n_extra))
         self.pad_value = float(pad_value)
-        self.n_slots = n_slots
         self._set_widths(widths)
         dims = [3 * n_in + self.n_extra] + [self.hidden] * layers + [n_slots]
         self.weights, self.biases = nn.ParameterList(), nn.ParameterList()

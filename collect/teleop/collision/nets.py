@@ -138,6 +138,8 @@ class NumpyGroupedMLP:
             self._classes.append((None if len(by_width) == 1 else np.asarray(idx), W, b, h, [np.empty_like(x) for x in h]))
         self.W, self.b = self._classes[0][1], self._classes[0][2]  # (the first width's; all of them for one)
         self.n_slots = self.W[-1].shape[2]
+        if len(self._classes) > 1:
+            self._mixed_buffers()
         self.gather = np.asarray(state_dict["gather"], dtype=np.int64)  # per MLP
         self.invalid = ~np.asarray(state_dict["valid"], bool)
         # An ensemble (several MLPs for a group, grouped_mlp.ensemble_members): its members' outputs
@@ -207,14 +209,46 @@ class NumpyGroupedMLP:
             out = self._layers(h, *self._classes[0][1:])
             res = out.copy() if self.average is None else self.average @ out
         else:
-            res = np.empty((len(self.gather), self.n_slots), np.float32)
-            for idx, *cls in self._classes:
-                res[idx] = self._layers(h[idx], *cls)
+            res = self._mixed_layers(h)
             if self.average is not None:
                 res = self.average @ res
         res[self.invalid] = self.pad_value
         self._last_key, self._last_out = key, res
         return res.copy()
+
+    def _mixed_buffers(self) -> None:
+        """Several widths: per layer, one flat buffer holding every width's outputs one after
+        another (each width's matmul writes its own view), so that the bias and the SiLU are one
+        set of calls over all of them, not one per width; the last layer's rows, in width order,
+        go back to MLP order by one index."""
+        self._flat, self._flat_t, self._flat_b, self._views = [], [], [], []
+        for k in range(len(self.W)):
+            sizes = [W[k].size // W[k].shape[1] for _, W, *_ in self._classes]  # n * out per width
+            flat = np.empty(sum(sizes), np.float32)
+            offsets = np.cumsum([0] + sizes)
+            self._views.append([flat[a:b].reshape(len(W[k]), 1, W[k].shape[2])
+                                for (_, W, *_), a, b in zip(self._classes, offsets[:-1], offsets[1:])])
+            self._flat.append(flat)
+            self._flat_t.append(np.empty_like(flat))
+            self._flat_b.append(np.concatenate([b[k].ravel() for _, _, b, *_ in self._classes]))
+        self._mlp_order = np.argsort(np.concatenate([idx for idx, *_ in self._classes]))
+
+    def _mixed_layers(self, h: np.ndarray) -> np.ndarray:
+        """(MLPs, F) features -> (MLPs, slots), for MLPs of several widths (``_mixed_buffers``)."""
+        ins = [h[idx][:, None, :] for idx, *_ in self._classes]
+        last = len(self.W) - 1
+        for k in range(len(self.W)):
+            for x, (_, W, *_), out in zip(ins, self._classes, self._views[k]):
+                np.matmul(x, W[k], out=out)
+            out, t = self._flat[k], self._flat_t[k]
+            out += self._flat_b[k]
+            if k < last:  # as in _layers
+                np.minimum(out, 80.0, out=t)
+                np.exp(t, out=t)
+                t += 1.0
+                out /= t
+            ins = self._views[k]
+        return out.reshape(len(self._mlp_order), self.n_slots)[self._mlp_order]
 
     @staticmethod
     def _layers(h: np.ndarray, W: list, b: list, bufs: list, tmp: list) -> np.ndarray:
