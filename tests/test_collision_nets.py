@@ -495,6 +495,9 @@ def test_cpn_group_hidden_trains_a_wider_group_fresh_or_warm_and_keeps_the_rest(
     with torch.no_grad():
         assert torch.allclose(warm(x)[:, 4], base(x)[:, 4], atol=0.05)  # one epoch at 1e-5: still the kept fit
         assert torch.equal(warm(x)[:, [0, 1, 2, 3, 5, 6, 7, 8, 9]], base(x)[:, [0, 1, 2, 3, 5, 6, 7, 8, 9]])
+    from collect.train.collision_train import config_value
+
+    assert config_value(step, "cpn_group_hidden") == {"5": 40}  # manifests name groups 1-based, as the CLI
     step.cpn_group_hidden = ((4, 40), (6, 32))
     with pytest.raises(ValueError, match="kept as it is"):
         train_cpn(more, step, norm, groups, show=False, log=lambda *a: None, keep=base, retrain=(4,))
@@ -1244,6 +1247,7 @@ def test_merging_groups_retrained_side_by_side_takes_each_groups_mlps_bit_for_bi
     import torch
 
     from collect.train.collision_train import merge_cpn_groups
+    from collect.train.grouped_mlp import cpn_from_payload
 
     payload = torch.load(DEFAULT_WEIGHTS, map_location="cpu", weights_only=True)
     manifest = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
@@ -1252,9 +1256,11 @@ def test_merging_groups_retrained_side_by_side_takes_each_groups_mlps_bit_for_bi
 
     def donor(group, shift, **meta):
         p = copy.deepcopy(payload)
-        for v in p["cpn"].values():
-            if v.is_floating_point() and v.ndim and v.shape[0] == n:
-                v.add_(shift)  # every MLP differs from the base's: only the named group's may be taken
+        net = cpn_from_payload(p)
+        with torch.no_grad():  # every MLP differs from the base's: only the named group's may be taken
+            for v in list(net.parameters()) + [net.feature_mean]:
+                v.add_(shift)
+        p["cpn"] = net.file_state()  # (packed, if the file's MLPs have several widths)
         p["meta"].update(meta)
         m = copy.deepcopy(manifest)
         m["cpn"]["groups_retrained"] = {"groups": [group], "train_samples": 1000 + group}
@@ -1265,10 +1271,12 @@ def test_merging_groups_retrained_side_by_side_takes_each_groups_mlps_bit_for_bi
     twins = {int(b): a for b, a in manifest["cpn"]["twins"].items()}
     assert twins == {9: 5}  # middle-ring (10) is index-middle's (6) twin: one MLP
     source = {5: d6, 9: d6, 4: d5}
-    for key, value in merged["cpn"].items():
-        if value.ndim and value.shape[0] == n:
-            for k in range(n):
-                assert torch.equal(value[k], source.get(k, base)["payload"]["cpn"][key][k]), (key, k)
+    nets_of = {id(d): cpn_from_payload(d["payload"]) for d in (base, d6, d5)}
+    merged_net = cpn_from_payload(merged)
+    for k in range(n):
+        mine, theirs = merged_net.group(k), nets_of[id(source.get(k, base))].group(k)
+        assert all(torch.equal(a, b) for a, b in zip(mine.parameters(), theirs.parameters())), k
+        assert torch.equal(mine.feature_mean, theirs.feature_mean) and torch.equal(mine.feature_std, theirs.feature_std)
     assert all(torch.equal(merged["ccn"][k], payload["ccn"][k]) for k in payload["ccn"])
     assert merged["meta"] == payload["meta"]
     q = np.random.default_rng(3).uniform(HAND.lower, HAND.upper, (20, 16))

@@ -850,6 +850,14 @@ CCN_CONFIG_KEYS = ("ccn_hidden", "ccn_epochs", "ccn_lr", "ccn_margin_logit", "cc
                    "ccn_cpn_inputs", "ccn_samples", "ccn_steps", "ccn_target_margin_mm")
 
 
+def config_value(cfg: TrainConfig, key: str):
+    """A TrainConfig field as a manifest records it: groups 1-based, as the CLI and the logs name
+    them (cpn_group_hidden: {"5": 256}), the rest as they are."""
+    if key == "cpn_group_hidden":
+        return {str(g + 1): int(h) for g, h in cfg.cpn_group_hidden}
+    return getattr(cfg, key)
+
+
 def _data_record(train: Dataset) -> dict:
     """What a manifest says of the data a net was fitted on."""
     return {"data_seed": train.seed, "train_samples": int(len(train.q)), "train_digest": train.digest(),
@@ -874,7 +882,7 @@ def _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept, t0) -
                           "train_config": {k: km.get("train_config", {}).get(k) for k in CCN_CONFIG_KEYS}},
         "ccn_grid": [], "chosen": km.get("chosen", {"alpha": meta.get("alpha"), "beta": meta.get("beta")}),
         "metrics": metrics,
-        "train_config": {k: getattr(cfg, k) for k in TRAIN_CONFIG_KEYS if k not in CCN_CONFIG_KEYS},
+        "train_config": {k: config_value(cfg, k) for k in TRAIN_CONFIG_KEYS if k not in CCN_CONFIG_KEYS},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
     }
     return _write_weights(payload, manifest, out)
@@ -926,7 +934,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, chain=chain, twins=twins)
         cpn_record = {"loss_first_last": [cpn_losses[0], cpn_losses[-1]], "trained_here": True,
                       "twins": {str(b): a for b, a in twins.items()},
-                      **{k: getattr(cfg, k) for k in ("hidden", "cpn_group_hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs", "batch",
+                      **{k: config_value(cfg, k) for k in ("hidden", "cpn_group_hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs", "batch",
                                                       "cpn_lr", "seed",
                                                       "chain_angles", "distance_weight", "distance_scale_mm",
                                                       "distance_clip_mm", "cpn_far_keep", "cpn_far_mm",
@@ -940,7 +948,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         cpn_record = retrain_record(cpn_record, {
             "groups": sorted(g + 1 for g in cfg.cpn_retrain), "loss_first_last": [cpn_losses[0], cpn_losses[-1]],
             "twins": {str(b): a for b, a in twins.items()},
-            **{k: getattr(cfg, k) for k in CPN_FIT_KEYS + ("cpn_warm", "seed")},
+            **{k: config_value(cfg, k) for k in CPN_FIT_KEYS + ("cpn_warm", "seed")},
             # The data these groups were fitted on: a later CCN-only run's manifest names its own.
             **_data_record(train)})
         cpn_record["cpn_members"] = cfg.cpn_members
@@ -950,7 +958,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         cpn_record = {**cpn_record, "cpn_members": cfg.cpn_members,
                       "members_added": {"loss_first_last": [cpn_losses[0], cpn_losses[-1]], "seed": cfg.seed,
                                         "twins": {str(b): a for b, a in twins.items()},
-                                        **{k: getattr(cfg, k) for k in CPN_FIT_KEYS}}}
+                                        **{k: config_value(cfg, k) for k in CPN_FIT_KEYS}}}
     if kept_ccn is not None:
         return _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept_ccn, t0)
     # The CPN's decision threshold stays at p = 0.5 (logit 0). Measured on the shipped CPN (second
@@ -995,7 +1003,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
     manifest = {
         "model_hash": model_hash(hand), **_data_record(train), "cpn": cpn_record,
         "ccn_grid": grid, "chosen": {"alpha": alpha, "beta": beta}, "metrics": metrics,
-        "train_config": {k: getattr(cfg, k) for k in TRAIN_CONFIG_KEYS},
+        "train_config": {k: config_value(cfg, k) for k in TRAIN_CONFIG_KEYS},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
     }
     return _write_weights(payload, manifest, out)

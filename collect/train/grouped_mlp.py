@@ -7,6 +7,8 @@ each reading only its group's joints, all evaluated as one batched matmul per la
 - as the CCN, each gives a correction of its own joints, summed over the groups (see
   ``nets.CollisionNets.correct``).
 The runtime evaluates the same weights in numpy (``nets.NumpyGroupedMLP``).
+MLPs may differ in width (``hidden`` per MLP): the shipped CPN's thumb-index and middle-thumb
+groups, where its errors were, are 256 wide and the others 128 (``TrainConfig.cpn_group_hidden``).
 """
 
 from __future__ import annotations
