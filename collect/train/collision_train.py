@@ -49,7 +49,8 @@ class TrainConfig:
     # those groups, about what twice the data gives, for twice their training time and, at 128
     # wide, twice the runtime's CPN call (47 -> 95 us); at 96 wide two cost what one 128 does and
     # gave ~10% fewer errors (thumb-index, 580000 samples), but on the whole recipe (3280000) only
-    # -5%, a CPN no better than one 128-wide MLP and a worse CCN. The shipped file has 1 (128 wide).
+    # -5%, a CPN no better than one 128-wide MLP and a worse CCN. The shipped file has 1 (128 wide;
+    # thumb-index and middle-thumb 256: cpn_group_hidden).
     cpn_members: int = 1
     ccn_hidden: int | None = 64  # the CCN's width (None: hidden); it runs on every predicted frame
     # Features: sin/cos of the chain angles (structure.chain_angles: a link's angle in its finger's
