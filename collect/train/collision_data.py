@@ -179,6 +179,12 @@ def _labels_from_pairs(hand, qs: np.ndarray, with_distance: bool, colliding, dis
     return labels, dist, link_dist, glabels, gdist
 
 
+def with_twins(g: int, twin_of: dict[int, int]) -> set[int]:
+    """Group ``g`` and the groups that are one MLP with it (``twin_groups``' {twin: group}): its
+    twins, or, for a twin, its group."""
+    return {g} | {t for t, a in twin_of.items() if a == g} | ({twin_of[g]} if g in twin_of else set())
+
+
 def twin_groups(hand, n: int = 300, tolerance_m: float = 2.5e-4, seed: int = 0) -> dict[int, int]:
     """Pair groups whose collision geometry is the same function of their joints, as {twin: group}:
     the twin's joints (in order) can stand for the group's, and its labels and distances for the

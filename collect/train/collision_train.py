@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from collect.train.collision_data import KINDS, Dataset, cpu_workers, twin_groups
+from collect.train.collision_data import KINDS, Dataset, cpu_workers, twin_groups, with_twins
 from collect.teleop.collision.nets import CollisionNets, Normaliser
 from collect.teleop.collision.structure import chain_angles, groups_to_meta, pair_groups
 from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector  # noqa: F401  (DEFAULT_WEIGHTS: re-exported for the CLI)
@@ -380,8 +380,7 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         bad = [g for g in retrain if not 0 <= g < len(groups)]
         if bad or not retrain:
             raise ValueError(f"the groups to retrain must be 1..{len(groups)}, got {[g + 1 for g in retrain]}")
-        retrain = set(retrain)
-        retrain |= {twin_of[g] for g in retrain if g in twin_of} | {twin_in[g] for g in retrain if g in twin_in}
+        retrain = set().union(*(with_twins(g, twin_of) for g in retrain))
     if keep is not None:
         if keep.member_of.tolist() != member_of[:kept] or (kept >= len(member_of) and retrain is None):
             raise ValueError(f"the kept CPN's MLPs (groups {keep.member_of.tolist()}) are not the first of "
@@ -469,7 +468,7 @@ def cpn_widths(cfg: TrainConfig, member_of: list[int], twin_of: dict[int, int], 
         if not 0 <= g < n_groups or int(h) < 1:
             raise ValueError(f"cpn_group_hidden: group {g + 1} at width {h}: the groups are 1..{n_groups}, "
                              f"a width >= 1")
-        for same in {g, twin_of.get(g, g)} | {t for t, a in twin_of.items() if a == g}:
+        for same in with_twins(g, twin_of):
             wide[same] = int(h)
     kept = 0 if keep is None else len(keep.member_of)
     widths = []
@@ -819,7 +818,7 @@ def merge_cpn_groups(base: dict, takes: list[tuple[int, dict]]) -> tuple[dict, d
             raise ValueError(f"{where}: group {group} was not retrained there (its manifest's groups_retrained: "
                              f"{record.get('groups') if record else 'none'})")
         g = group - 1
-        group_set = {g} | {t for t, a in twins.items() if a == g} | ({twins[g]} if g in twins else set())
+        group_set = with_twins(g, twins)
         if group_set & taken:
             raise ValueError(f"group {group} (or its twin) is taken twice")
         taken |= group_set

@@ -80,14 +80,17 @@ class GroupedMLP(nn.Module):
                 self.weights.append(nn.Parameter(torch.empty(len(gather), a, b).uniform_(-bound, bound)))
                 self.biases.append(nn.Parameter(torch.empty(len(gather), b).uniform_(-bound, bound)))
                 continue
-            W, c = torch.empty(len(gather), a, b).uniform_(-1, 1), torch.empty(len(gather), b).uniform_(-1, 1)
-            for m, h in enumerate(widths):  # each MLP's block at its own fan-in, the padding zero
-                fan_in, fan_out = (a if k == 0 else h), (h if k < layers else b)
-                W[m] /= np.sqrt(fan_in)
-                c[m] /= np.sqrt(fan_in)
-                W[m, fan_in:], W[m, :, fan_out:], c[m, fan_out:] = 0.0, 0.0, 0.0
-            self.weights.append(nn.Parameter(W))
-            self.biases.append(nn.Parameter(c))
+            self.weights.append(nn.Parameter(torch.empty(len(gather), a, b).uniform_(-1, 1)))
+            self.biases.append(nn.Parameter(torch.empty(len(gather), b).uniform_(-1, 1)))
+        if self.width_classes is not None:  # each MLP's block at its own fan-in, the padding zero
+            with torch.no_grad():
+                raw = [p.clone() for p in self.weights], [p.clone() for p in self.biases]
+                for p in self.parameters():
+                    p.zero_()
+                for m, h in enumerate(widths):
+                    for (W, c), (W0, c0) in zip(self.layer_blocks(m), self._blocks(*raw, m, h)):
+                        W.copy_(W0 / np.sqrt(W0.shape[0]))
+                        c.copy_(c0 / np.sqrt(W0.shape[0]))
 
     def _set_widths(self, widths: list[int]) -> None:
         """Per-MLP widths: ``widths``, ``hidden`` (the widest), and for several widths the ``width``
@@ -102,21 +105,28 @@ class GroupedMLP(nn.Module):
                               for h in sorted(set(widths))]
         self._class_order = torch.argsort(torch.cat([idx for idx, _ in self.width_classes]))
 
+    @staticmethod
+    def _blocks(weights, biases, index, h: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The layers of the MLPs ``index`` (one, or a tensor of several, all ``h`` wide) without the
+        padding: per layer (weights, biases). The first layer reads every feature, the last gives
+        every slot; the hidden units are the first ``h``."""
+        last = len(weights) - 1
+        return [(W[index, :(W.shape[1] if k == 0 else h), :(h if k < last else W.shape[2])],
+                 b[index, :(h if k < last else b.shape[1])]) for k, (W, b) in enumerate(zip(weights, biases))]
+
     def layer_blocks(self, m: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """MLP ``m``'s layers without the padding: per layer (weights (in, out), biases (out,)), views."""
-        h, last = self.widths[m], len(self.weights) - 1
-        return [(W[m, :(W.shape[1] if k == 0 else h), :(h if k < last else W.shape[2])],
-                 b[m, :(h if k < last else b.shape[1])]) for k, (W, b) in enumerate(zip(self.weights, self.biases))]
+        return self._blocks(self.weights, self.biases, m, self.widths[m])
 
     def file_state(self) -> dict:
         """The state as a weights file holds it (detached copies): ``state_dict()``, with the layers of
         MLPs of several widths packed (``nets.mlp_layers``: each MLP's block alone, flattened)."""
         state = {k: v.detach().clone() for k, v in self.state_dict().items()}
         if self.width_classes is not None:
+            blocks = [self.layer_blocks(m) for m in range(len(self.widths))]  # per MLP, per layer
             for k in range(len(self.weights)):
-                blocks = [self.layer_blocks(m)[k] for m in range(len(self.widths))]
-                state[f"weights.{k}"] = torch.cat([W.detach().reshape(-1) for W, _ in blocks])
-                state[f"biases.{k}"] = torch.cat([b.detach().reshape(-1) for _, b in blocks])
+                state[f"weights.{k}"] = torch.cat([mlp[k][0].detach().reshape(-1) for mlp in blocks])
+                state[f"biases.{k}"] = torch.cat([mlp[k][1].detach().reshape(-1) for mlp in blocks])
         return state
 
     def load_file_state(self, state: dict) -> None:
@@ -127,10 +137,10 @@ class GroupedMLP(nn.Module):
                 raise ValueError(f"the file's MLPs are {state['width'].tolist()} wide, this net's {self.widths}")
             padded = [torch.zeros_like(W) for W in self.weights], [torch.zeros_like(b) for b in self.biases]
             for idx, Ws, bs in mlp_layers({k: v.numpy() for k, v in state.items()}):
-                for k, (W, b) in enumerate(zip(Ws, bs)):
-                    for j, m in enumerate(idx):
-                        padded[0][k][m, :W.shape[1], :W.shape[2]] = torch.from_numpy(W[j])
-                        padded[1][k][m, :b.shape[1]] = torch.from_numpy(b[j])
+                for j, m in enumerate(idx):  # each MLP's block into its place, the padding zero
+                    for (W, b), W_file, b_file in zip(self._blocks(*padded, m, self.widths[m]), Ws, bs):
+                        W.copy_(torch.from_numpy(W_file[j]))
+                        b.copy_(torch.from_numpy(b_file[j]))
             for k in range(len(self.weights)):
                 state[f"weights.{k}"], state[f"biases.{k}"] = padded[0][k], padded[1][k]
         self.load_state_dict(state)
@@ -173,15 +183,12 @@ class GroupedMLP(nn.Module):
 
     def forward(self, u: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
         x = (self.features(u, extra) - self.feature_mean) / self.feature_std
-        last = len(self.weights) - 1
         if self.width_classes is None:
             x = self._layers(x, self.weights, self.biases)
         else:  # one batch per width, on each MLP's own block of the padded weights
             parts = []
             for idx, h in self.width_classes:
-                Ws = [W[idx, :(W.shape[1] if k == 0 else h), :(h if k < last else W.shape[2])]
-                      for k, W in enumerate(self.weights)]
-                bs = [b[idx, :(h if k < last else b.shape[1])] for k, b in enumerate(self.biases)]
+                Ws, bs = zip(*self._blocks(self.weights, self.biases, idx, h))
                 parts.append(self._layers(x[:, idx], Ws, bs))
             x = torch.cat(parts, dim=1)[:, self._class_order]
         x = torch.where(self.valid, x, torch.full_like(x, self.pad_value))

@@ -111,8 +111,7 @@ class NumpyGroupedMLP:
     def __init__(self, state_dict: dict, pad_value: float):
         # MLPs of one width are evaluated as one batched matmul per layer. A net whose MLPs have
         # several widths (GroupedMLP's per-MLP widths) runs one batch per width: ``_classes`` holds,
-        # per width, its MLPs' indices (None: every MLP, in order), its layers' stacked weights and
-        # biases, and their buffers.
+        # per width, its MLPs' indices, its layers' stacked weights and biases.
         self._classes = []
         by_width = mlp_layers(state_dict)
         for idx, W, b in by_width:
@@ -134,11 +133,13 @@ class NumpyGroupedMLP:
                 b[k] = (-1.0 if k < last else 1.0) * b[k]
             W = [np.ascontiguousarray(w, dtype=np.float32) for w in W]
             b = [np.asarray(v, dtype=np.float32)[:, None, :].copy() for v in b]
-            h = [np.empty((len(idx), 1, w.shape[2]), np.float32) for w in W]
-            self._classes.append((None if len(by_width) == 1 else np.asarray(idx), W, b, h, [np.empty_like(x) for x in h]))
+            self._classes.append((np.asarray(idx), W, b))
         self.W, self.b = self._classes[0][1], self._classes[0][2]  # (the first width's; all of them for one)
         self.n_slots = self.W[-1].shape[2]
-        if len(self._classes) > 1:
+        if len(self._classes) == 1:  # each layer's output buffer, and one for the SiLU's temporaries
+            self._h = [np.empty((len(W), 1, W.shape[2]), np.float32) for W in self.W]
+            self._t = [np.empty_like(h) for h in self._h]
+        else:
             self._mixed_buffers()
         self.gather = np.asarray(state_dict["gather"], dtype=np.int64)  # per MLP
         self.invalid = ~np.asarray(state_dict["valid"], bool)
@@ -206,7 +207,7 @@ class NumpyGroupedMLP:
         if self.n_extra:
             h = np.concatenate([h, extra], axis=1)
         if len(self._classes) == 1:
-            out = self._layers(h, *self._classes[0][1:])
+            out = self._layers(h, self.W, self.b, self._h, self._t)
             res = out.copy() if self.average is None else self.average @ out
         else:
             res = self._mixed_layers(h)
@@ -223,22 +224,22 @@ class NumpyGroupedMLP:
         go back to MLP order by one index."""
         self._flat, self._flat_t, self._flat_b, self._views = [], [], [], []
         for k in range(len(self.W)):
-            sizes = [W[k].size // W[k].shape[1] for _, W, *_ in self._classes]  # n * out per width
+            sizes = [W[k].size // W[k].shape[1] for _, W, _ in self._classes]  # n * out per width
             flat = np.empty(sum(sizes), np.float32)
             offsets = np.cumsum([0] + sizes)
             self._views.append([flat[a:b].reshape(len(W[k]), 1, W[k].shape[2])
-                                for (_, W, *_), a, b in zip(self._classes, offsets[:-1], offsets[1:])])
+                                for (_, W, _), a, b in zip(self._classes, offsets[:-1], offsets[1:])])
             self._flat.append(flat)
             self._flat_t.append(np.empty_like(flat))
-            self._flat_b.append(np.concatenate([b[k].ravel() for _, _, b, *_ in self._classes]))
-        self._mlp_order = np.argsort(np.concatenate([idx for idx, *_ in self._classes]))
+            self._flat_b.append(np.concatenate([b[k].ravel() for _, _, b in self._classes]))
+        self._mlp_order = np.argsort(np.concatenate([idx for idx, _, _ in self._classes]))
 
     def _mixed_layers(self, h: np.ndarray) -> np.ndarray:
         """(MLPs, F) features -> (MLPs, slots), for MLPs of several widths (``_mixed_buffers``)."""
-        ins = [h[idx][:, None, :] for idx, *_ in self._classes]
+        ins = [h[idx][:, None, :] for idx, _, _ in self._classes]
         last = len(self.W) - 1
         for k in range(len(self.W)):
-            for x, (_, W, *_), out in zip(ins, self._classes, self._views[k]):
+            for x, (_, W, _), out in zip(ins, self._classes, self._views[k]):
                 np.matmul(x, W[k], out=out)
             out, t = self._flat[k], self._flat_t[k]
             out += self._flat_b[k]
