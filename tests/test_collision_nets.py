@@ -11,7 +11,7 @@ from collect.train.collision_data import KINDS, Dataset, generate, hand_links, l
 from collect.teleop.collision.nets import CollisionNets, Normaliser
 from collect.teleop.collision.structure import groups_to_meta, link_labels_from_groups, pair_groups
 from collect.teleop.collision.runtime import CollisionCorrector
-from collect.train.collision_train import DEFAULT_WEIGHTS, TrainConfig, binary_metrics, train_all
+from collect.train.collision_train import DEFAULT_WEIGHTS, TrainConfig, binary_metrics, kept_ccn_record, train_all
 from collect.teleop.safety import CommandSafety, HoldIfUnsafe, JointSafetyFilter
 
 HAND = HandModel.project_right()
@@ -1196,7 +1196,8 @@ def test_a_cpn_stage_keeps_the_ccn_and_the_next_run_trains_it(tmp_path):
         {k: v for k, v in shipped["meta"].items() if k != "manifest_hash"}
     before = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())["cpn"]
     m = json.loads(stage.with_suffix(".json").read_text())
-    assert m["ccn_kept_from"]["path"] == str(DEFAULT_WEIGHTS) and m["ccn_grid"] == []
+    shipped_manifest = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    assert m["ccn_kept_from"] == kept_ccn_record(DEFAULT_WEIGHTS, shipped_manifest) and m["ccn_grid"] == []
     assert m["metrics"]["ccn"]["n"] > 0 and 0 <= m["metrics"]["ccn"]["collision_free_frac"] <= 1
     retrained = m["cpn"]["groups_retrained"]
     assert retrained["groups"] == [1] and retrained["cpn_warm"] is True and retrained["train_samples"] == 500
@@ -1213,6 +1214,19 @@ def test_a_cpn_stage_keeps_the_ccn_and_the_next_run_trains_it(tmp_path):
     m2 = json.loads(out.with_suffix(".json").read_text())
     assert "ccn_kept_from" not in m2 and len(m2["ccn_grid"]) == 1
     assert m2["cpn"]["groups_retrained"] == retrained and m2["cpn"]["from"] == str(stage)
+
+
+def test_a_ccn_kept_through_several_stages_names_the_file_that_trained_it():
+    """A file that keeps another's CCN names where that CCN was trained; keeping it again from that
+    file must still name the first (the second file's digest and CCN settings are not the CCN's)."""
+    trained = {"train_digest": "aaaa", "train_config": {"ccn_epochs": 150, "ccn_margin_logit": 0.7, "hidden": 128}}
+    first = kept_ccn_record("trained.pt", trained)
+    assert first["path"] == "trained.pt" and first["train_digest"] == "aaaa"
+    assert first["train_config"]["ccn_epochs"] == 150 and "hidden" not in first["train_config"]
+    stage = {"train_digest": "bbbb", "train_config": {"hidden": 128}, "ccn_kept_from": first}
+    assert kept_ccn_record("stage.pt", stage) == first
+    stage2 = {"train_digest": "cccc", "ccn_kept_from": kept_ccn_record("stage.pt", stage)}
+    assert kept_ccn_record("stage2.pt", stage2) == first
 
 
 def test_train_cli_pulls_the_ccn_toward_exact_projections_when_asked(tmp_path):

@@ -864,6 +864,17 @@ def _data_record(train: Dataset) -> dict:
             **({"train_sources": train.sources} if train.sources else {})}
 
 
+def kept_ccn_record(path, manifest: dict) -> dict:
+    """Where a kept CCN was trained: the file it comes from, that file's data digest and CCN
+    settings; or, when that file had kept its CCN too, the record it carries (the file that trained
+    the CCN, not the last one to copy it: that one's digest and settings are of its CPN's data and
+    say nothing of the CCN's)."""
+    if manifest.get("ccn_kept_from"):
+        return dict(manifest["ccn_kept_from"])
+    return {"path": str(path), "train_digest": manifest.get("train_digest"),
+            "train_config": {k: manifest.get("train_config", {}).get(k) for k in CCN_CONFIG_KEYS}}
+
+
 def _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept, t0) -> dict:
     """The CPN trained here with the given file's CCN (its meta: alpha, beta, steps, gate, ...),
     evaluated as it is and saved; the manifest says whose CCN it is."""
@@ -878,8 +889,7 @@ def _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept, t0) -
     manifest = {
         "model_hash": model_hash(hand), **_data_record(train), "cpn": cpn_record,
         # Trained on another CPN's logits: a stage, whose CCN `train --cpn-from` this file trains again.
-        "ccn_kept_from": {"path": str(kept["path"]), "train_digest": km.get("train_digest"),
-                          "train_config": {k: km.get("train_config", {}).get(k) for k in CCN_CONFIG_KEYS}},
+        "ccn_kept_from": kept_ccn_record(kept["path"], km),
         "ccn_grid": [], "chosen": km.get("chosen", {"alpha": meta.get("alpha"), "beta": meta.get("beta")}),
         "metrics": metrics,
         "train_config": {k: config_value(cfg, k) for k in TRAIN_CONFIG_KEYS if k not in CCN_CONFIG_KEYS},
