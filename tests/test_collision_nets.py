@@ -1370,6 +1370,6 @@ def test_merge_cli_refuses_a_bad_take_in_one_line(tmp_path):
     assert r.returncode != 0 and "x.pt: no such weights file" in r.stderr + r.stdout and not out.exists()
     r = run_cli("train-collision", "merge", "--into", DEFAULT_WEIGHTS, "--take", f"five={DEFAULT_WEIGHTS}", "--out", out)
     assert r.returncode != 0 and "GROUP=FILE" in r.stderr + r.stdout and not out.exists()
-    # (The shipped file's last retrain was of groups 5 and 8: group 7 was not retrained there.)
+    # (The shipped file's last retrain was of group 6 and its twin 10: group 7 was not retrained there.)
     r = run_cli("train-collision", "merge", "--into", DEFAULT_WEIGHTS, "--take", f"7={DEFAULT_WEIGHTS}", "--out", out)
     assert r.returncode != 0 and "group 7 was not retrained there" in r.stderr + r.stdout and not out.exists()

@@ -42,6 +42,19 @@ class TrainConfig:
     # processes): hand errors 413 -> 385 / 427 -> 402 / 66 -> 66, balanced accuracy 0.9793 ->
     # 0.9807 / 0.9786 -> 0.9799 / 0.978 -> 0.978. At 128 wide a third warm round on 6M fresh
     # samples of this kind gained nothing (cpn_warm): the wider MLP fits what more data did not.
+    # Then index-middle (6) and its twin middle-ring (10), one MLP, at 256, 40 epochs, from that
+    # file (`--cpn-group 6 --cpn-group-hidden 6=256`, the rest as above; 38 min on one process:
+    # the twin's samples double the group's): 119 + 101 -> 90 + 94 / 99 + 116 -> 83 + 95 /
+    # 22 + 11 -> 19 + 7; hand errors 385 -> 361 / 402 -> 379 / 66 -> 59, balanced accuracy 0.9807
+    # -> 0.9819 / 0.9799 -> 0.9810 / 0.978 -> 0.9803. Its price: the MLP is two runtime slots, so
+    # 0.8 MB more weights read per CPN call (p50 +15% per frame on the benchmark's stream). To pay
+    # for it the one-finger groups (1-4) retrained narrower, fresh on the same data, lost accuracy
+    # and the kept CCN's validation: at 96 hand errors 385 -> 397 / 402 -> 408 / 66 -> 67 (CCN
+    # 99.14% -> 95.59% free), at 64 385 -> 395 / 402 -> 415 / 66 -> 69 (97.58%). Not used. Nor is
+    # one weight set for twins at runtime (nets.NumpyGroupedMLP): a (1, 2, 256) matmul read the
+    # shared weights once, 17 against 35 us per layer with the caches flushed, but on the
+    # benchmark's stream the pipeline was slower with it (mean 0.285 -> 0.318 ms, 20 alternating
+    # passes; again with one BLAS thread).
     cpn_group_hidden: tuple = ()
     layers: int = 3
     # MLPs per two-finger group, independently initialised and shuffled, their logits averaged
@@ -50,7 +63,7 @@ class TrainConfig:
     # wide, twice the runtime's CPN call (47 -> 95 us); at 96 wide two cost what one 128 does and
     # gave ~10% fewer errors (thumb-index, 580000 samples), but on the whole recipe (3280000) only
     # -5%, a CPN no better than one 128-wide MLP and a worse CCN. The shipped file has 1 (128 wide;
-    # thumb-index and middle-thumb 256: cpn_group_hidden).
+    # thumb-index, index-middle with its twin and middle-thumb 256: cpn_group_hidden).
     cpn_members: int = 1
     ccn_hidden: int | None = 64  # the CCN's width (None: hidden); it runs on every predicted frame
     # Features: sin/cos of the chain angles (structure.chain_angles: a link's angle in its finger's
