@@ -120,3 +120,32 @@ def test_ccn_targets_are_cached_for_the_same_rows_and_margin_only(tmp_path, coll
     cache.write_bytes(b"not an npz")
     with pytest.raises(ValueError, match="not a CCN targets file"):
         ccn_targets(ds, 0.001, workers=1, cache=cache, show=False, log=logs.append)
+
+
+def test_a_solve_from_another_answer_clears_the_margin_and_the_best_of_the_solves_moves_least(colliding):
+    """``project_from`` finds a clear hand from a given start (the CCN's answer, in the benchmark);
+    ``best_projection`` keeps the least-moving clear answer of its solves and says which it was."""
+    from collect.bench.retarget import best_projection, optimal_projection
+
+    p = ExactProjector(HAND)
+    margin = 0.0005
+    checked = 0
+    for q in colliding[:4]:
+        toward_open = q + 0.6 * (np.clip(np.zeros(16), HAND.lower, HAND.upper) - q)
+        start = p.feasible_start(q, margin)  # a clear point on the way to the open hand
+        q_s = p.project_from(q, start, margin)
+        if q_s is None:
+            continue
+        checked += 1
+        assert HAND.min_distance(q_s) >= margin - 1e-5 and not HAND.in_collision(q_s)
+        assert np.linalg.norm(q_s - q) <= np.linalg.norm(start - q) + 1e-9  # it moved back toward the hand
+        best, k = best_projection(HAND, p, q, (start, toward_open), margin)
+        assert best is not None and 0 <= k <= 3 and HAND.min_distance(best) >= margin - 1e-5
+        others = [optimal_projection(HAND, q, margin), p.project(q, margin), q_s]
+        clear = [c for c in others if HAND.min_distance(c) >= margin - 1e-5]
+        assert np.linalg.norm(best - q) <= min(np.linalg.norm(c - q) for c in clear) + 1e-9
+    assert checked >= 3
+    # An input already clear is its own projection.
+    q_free = np.clip(np.zeros(16), HAND.lower, HAND.upper)
+    assert not HAND.in_collision(q_free)
+    assert np.array_equal(p.project_from(q_free, q_free, margin), q_free)

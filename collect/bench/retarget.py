@@ -29,6 +29,7 @@ from collect.sim.operator import ScriptedOperator, calibration_glove_values
 from collect.train.collision_data import generate
 from collect.teleop.collision.runtime import CollisionCorrector
 from collect.train.collision_train import DEFAULT_WEIGHTS, binary_metrics, ccn_metrics
+from collect.train.projection import ExactProjector
 from collect.teleop.hand import LeapAdapter
 from collect.teleop.safety import CommandSafety, HoldIfUnsafe, JointSafetyFilter
 from collect.teleop.skeleton import Skeleton
@@ -109,13 +110,40 @@ def _pct(a, p):
     return float(np.percentile(np.asarray(a) * 1e3, p))
 
 
-def optimal_projection(hand, q_raw, margin=0.0005):
-    """The nearest configuration (joint space) whose exact signed distance is >= margin (SLSQP)."""
+def optimal_projection(hand, q_raw, margin=0.0005, maxiter: int = 300):
+    """The nearest configuration (joint space) whose exact signed distance is >= margin (SLSQP).
+
+    Run to convergence: at 60 iterations ~3% of inputs stopped at the limit, and which ones did
+    depended on the BLAS's rounding (the number of threads it started with: a run pinned to one
+    core before numpy loaded gave other iterates than one pinned after), so the set the CCN was
+    compared on changed between runs of the same weights (ratio 1.29 in one, 1.32 in the next).
+    At 300 every one of 60 such inputs converged, and both ways gave the same mean to 0.1%."""
     cons = {"type": "ineq", "fun": lambda q: hand.min_distance(q) - margin}
     res = minimize(lambda q: float(np.sum((q - q_raw) ** 2)), q_raw, jac=lambda q: 2 * (q - q_raw),
                    method="SLSQP", bounds=list(zip(hand.lower, hand.upper)), constraints=[cons],
-                   options={"maxiter": 60, "ftol": 1e-7})
+                   options={"maxiter": maxiter, "ftol": 1e-7})
     return res.x
+
+
+def best_projection(hand, projector, q_raw, starts=(), margin=0.0005) -> tuple[np.ndarray | None, int]:
+    """The optimal projection as the least-moving clear answer (min distance >= margin, to 1e-5 m)
+    of four local solves: the reference SLSQP (one min-distance constraint, ``optimal_projection``)
+    and the per-pair projector (``ExactProjector.project``) from the hand itself, and the projector
+    from each of ``starts`` (the CCN's and the runtime's answers: a minimum in their basins that
+    the solves from the hand may miss). Returns it and which solve gave it (0-3), or (None, -1).
+
+    Why more than one: the problem is not convex, and one solver's answer depended on the run. The
+    reference alone, on the same 240 inputs and weights, gave a mean deviation of 0.0603 rad in one
+    process and 0.0579 in another whose BLAS had started one thread (ratio 1.28 vs 1.33)."""
+    cands = [optimal_projection(hand, q_raw, margin), projector.project(q_raw, margin)]
+    cands += [projector.project_from(q_raw, s, margin) for s in starts]
+    best, best_k = None, -1
+    for k, q in enumerate(cands):
+        if q is None or hand.min_distance(q) < margin - 1e-5:
+            continue
+        if best is None or np.linalg.norm(q - q_raw) < np.linalg.norm(best - q_raw):
+            best, best_k = q, k
+    return best, best_k
 
 
 def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int = 240) -> dict:
@@ -233,14 +261,18 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     rng = np.random.default_rng(1)
     pick = rng.choice(len(colliding), min(n_projection, len(colliding)), replace=False)
     dev_ccn, dev_opt, dev_run, solved = [], [], [], []
+    projector = ExactProjector(hand)
+    opt_from = np.zeros(4, int)  # which start gave the optimum (the table's last line)
     for i in pick:
-        q_opt = optimal_projection(hand, colliding[i])
-        if hand.in_collision(q_opt):
-            continue  # the optimizer failed on this one; compare only where it found a free q
+        q_raw, q_run = colliding[i], corrector.correct(colliding[i])
+        q_opt, k = best_projection(hand, projector, q_raw, (ccn_out[i], q_run))
+        if q_opt is None:
+            continue  # no start found a clear q; compare only where one did
+        opt_from[k] += 1
         solved.append(i)
-        dev_opt.append(np.linalg.norm(q_opt - colliding[i]))
-        dev_ccn.append(np.linalg.norm(ccn_out[i] - colliding[i]))
-        dev_run.append(np.linalg.norm(corrector.correct(colliding[i]) - colliding[i]))
+        dev_opt.append(np.linalg.norm(q_opt - q_raw))
+        dev_ccn.append(np.linalg.norm(ccn_out[i] - q_raw))
+        dev_run.append(np.linalg.norm(q_run - q_raw))
     dev_ratio = float(np.mean(dev_ccn) / max(np.mean(dev_opt), 1e-9)) if dev_opt else float("nan")
     run_ratio = float(np.mean(dev_run) / max(np.mean(dev_opt), 1e-9)) if dev_opt else float("nan")
     # The same line search held to the optimizer's margin (min distance >= 0.5 mm), for a fair
@@ -322,6 +354,9 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
           f"{np.mean(dev_opt) if dev_opt else float('nan'):.4f} rad over {len(dev_opt)} inputs (ratio {dev_ratio:.2f}); "
           f"CCN + exact line search (what the runtime sends) {np.mean(dev_run) if dev_run else float('nan'):.4f} rad "
           f"(ratio {run_ratio:.2f}; held to the optimizer's 0.5 mm margin: ratio {fair_ratio:.2f})")
+    print(f"  the optimal projection per input: the least-moving clear answer of 4 solves (reference SLSQP / "
+          f"per-pair projector from the hand / from the CCN's answer / from the runtime's): "
+          f"{' / '.join(str(int(n)) for n in opt_from)} inputs")
     print(f"CPN at batch 1: numpy {numpy_us:.1f} us, torch {torch_us:.1f} us (ratio {torch_us / numpy_us:.1f})")
     print(json.dumps(figures))
     return figures

@@ -150,6 +150,24 @@ class ExactProjector:
         clear = d_min >= margin - tol
         return q if clear and np.linalg.norm(q - q_raw) <= np.linalg.norm(start - q_raw) else start
 
+    def project_from(self, q_raw: np.ndarray, q_start: np.ndarray, margin: float) -> np.ndarray | None:
+        """The nearest configuration to ``q_raw`` clear by ``margin``, solved from ``q_start`` (e.g.
+        another method's answer: a local minimum in its basin); None where it ends within the margin.
+        The constraints are the pairs near the margin at ``q_raw`` and at the start."""
+        q_raw, q_start = np.asarray(q_raw, float), np.asarray(q_start, float)
+        window = margin + self.window
+        pairs = [np.zeros(0, dtype=np.int64)]
+        for q in (q_raw, q_start):
+            cand = self.candidate_pairs(q, window)
+            if len(cand):
+                d, _ = self.distances(q, cand)
+                pairs.append(cand[d < margin + self.near])
+        pairs = np.unique(np.concatenate(pairs))
+        if not len(pairs):
+            return q_raw.copy()
+        q, d_min = self._solve(q_raw, q_start, margin, pairs)
+        return q if d_min >= margin - 1e-5 else None
+
     def _solve(self, q_raw: np.ndarray, q_start: np.ndarray, margin: float,
                pairs: np.ndarray) -> tuple[np.ndarray, float]:
         """SLSQP from ``q_start`` with ``pairs`` as constraints; solved again with more pairs where
