@@ -117,7 +117,9 @@ def optimal_projection(hand, q_raw, margin=0.0005, maxiter: int = 300):
     depended on the BLAS's rounding (the number of threads it started with: a run pinned to one
     core before numpy loaded gave other iterates than one pinned after), so the set the CCN was
     compared on changed between runs of the same weights (ratio 1.29 in one, 1.32 in the next).
-    At 300 every one of 60 such inputs converged, and both ways gave the same mean to 0.1%."""
+    At 300 all 240 of the benchmark's inputs converged, but to answers that still depended on the
+    BLAS (mean 0.0603 against 0.0579 rad): the benchmark takes the best of several solves
+    (``best_projection``)."""
     cons = {"type": "ineq", "fun": lambda q: hand.min_distance(q) - margin}
     res = minimize(lambda q: float(np.sum((q - q_raw) ** 2)), q_raw, jac=lambda q: 2 * (q - q_raw),
                    method="SLSQP", bounds=list(zip(hand.lower, hand.upper)), constraints=[cons],
@@ -262,7 +264,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     pick = rng.choice(len(colliding), min(n_projection, len(colliding)), replace=False)
     dev_ccn, dev_opt, dev_run, solved = [], [], [], []
     projector = ExactProjector(hand)
-    opt_from = np.zeros(4, int)  # which start gave the optimum (the table's last line)
+    opt_from = np.zeros(4, int)  # which of best_projection's 4 solves gave each optimum (printed below)
     for i in pick:
         q_raw, q_run = colliding[i], corrector.correct(colliding[i])
         q_opt, k = best_projection(hand, projector, q_raw, (ccn_out[i], q_run))
