@@ -761,6 +761,11 @@ def train_train(data: list[Path] = typer.Option(
                     help="With --cpn-group: those groups' MLPs start from --cpn-from's and go on fitting on the data "
                          "(fresh data continues their fit; use a lower --cpn-lr), instead of a fresh start."),
                 cpn_lr: float = typer.Option(1e-2, "--cpn-lr", help="The CPN's peak learning rate (one-cycle)."),
+                ccn_warm: bool = typer.Option(
+                    False, "--ccn-warm/--ccn-fresh",
+                    help="With --cpn-from: the CCN starts from that file's (same --ccn-hidden and --ccn-cpn-inputs) "
+                         "and goes on fitting under this run's loss and data (use a lower --ccn-lr), instead of a "
+                         "fresh start."),
                 keep_ccn: bool = typer.Option(
                     False, "--keep-ccn",
                     help="With --cpn-group or --cpn-members: train no CCN; save the new CPN with --cpn-from's CCN "
@@ -809,6 +814,8 @@ def train_train(data: list[Path] = typer.Option(
     if keep_ccn and not (cpn_from is not None and (cpn_group or cpn_members > 1)):
         fail("--keep-ccn keeps --cpn-from's CCN beside CPN groups or members trained here: give --cpn-from "
              "with --cpn-group (or --cpn-members)")
+    if ccn_warm and (cpn_from is None or keep_ccn):
+        fail("--ccn-warm goes on fitting --cpn-from's CCN: give --cpn-from, and not --keep-ccn (which trains no CCN)")
     group_hidden = []
     for item in cpn_group_hidden or ():
         g, sep, h = item.partition("=")
@@ -871,7 +878,7 @@ def train_train(data: list[Path] = typer.Option(
                       ccn_hidden=ccn_hidden, distance_weight=distance_weight, ccn_cpn_inputs=ccn_cpn_inputs or None,
                       ccn_penalty=ccn_penalty, ccn_margin_logit=ccn_margin, workers=workers, cpn_far_keep=cpn_far_keep,
                       cpn_twins=cpn_twins, cpn_retrain=tuple(sorted({g - 1 for g in cpn_group or ()})),
-                      ccn_target_margin_mm=ccn_target_margin or None, ccn_samples=ccn_samples, cpn_warm=cpn_warm,
+                      ccn_target_margin_mm=ccn_target_margin or None, ccn_samples=ccn_samples, cpn_warm=cpn_warm, ccn_warm=ccn_warm,
                       cpn_lr=cpn_lr, cpn_group_hidden=tuple(sorted(group_hidden)))
     if beta:
         cfg.grid = tuple((1.0, float(b)) for b in beta)
@@ -880,7 +887,8 @@ def train_train(data: list[Path] = typer.Option(
         cfg.hidden, cfg.layers = cpn_record["hidden"], cpn_record["layers"]
     try:
         manifest = train_all(ds, val, hand, cfg, target, show=True, log=console.print, cpn=cpn, cpn_record=cpn_record,
-                             urdf_path=u, ccn_targets_cache=ccn_targets_file, kept_ccn=cpn_file if keep_ccn else None)
+                             urdf_path=u, ccn_targets_cache=ccn_targets_file, kept_ccn=cpn_file if keep_ccn else None,
+                             ccn_init=cpn_file if ccn_warm else None)
     except ValueError as exc:
         fail(f"{data}: {exc}")
     m = manifest["metrics"]

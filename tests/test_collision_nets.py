@@ -841,6 +841,32 @@ def test_a_first_step_that_falls_short_is_followed_by_one_more_ccn_step_then_the
     assert len(calls) - 1 == 1 + 3 + 1 + 1 + 1 + 2
 
 
+def test_the_ccn_steps_again_on_a_hand_the_cpn_barely_calls_free():
+    """A first step that lands just inside free space by the CPN (logit in (restep_logit, 0]) gets
+    one more step, which lands deeper; stopping at the decision threshold keeps the first step."""
+    import torch
+
+    from collect.teleop.collision.nets import RESTEP_LOGIT
+
+    payload = torch.load(DEFAULT_WEIGHTS, map_location="cpu", weights_only=True)
+    nets, at_threshold = CollisionNets(payload), CollisionNets(payload, restep_logit=0.0)
+    ds = generate(0, 800, 0, seed=81, workers=1)
+    shallow = []
+    for q in ds.q[ds.any]:
+        z1 = nets.group_logits(nets.correct(q, max_steps=1)).max()
+        if RESTEP_LOGIT < z1 <= 0.0:
+            shallow.append(q)
+    assert shallow, "no first step landed within 0.5 logits of the threshold on 800 near-boundary hands"
+    for q in shallow:
+        one = nets.correct(q, max_steps=1)
+        assert np.array_equal(at_threshold.correct(q), one)
+        more = nets.correct(q)
+        assert not np.array_equal(more, one)
+        assert nets.group_logits(more).max() < nets.group_logits(one).max()
+    with pytest.raises(ValueError, match="decision threshold"):
+        CollisionNets(payload, restep_logit=0.5)
+
+
 def test_line_search_leaves_a_colliding_ccn_output_to_the_safety_chain():
     q_c = np.full(16, 0.2)
     corrector = CollisionCorrector(_FixedStep(q_c), lambda q: True, refine_steps=4)
@@ -1216,6 +1242,62 @@ def test_a_cpn_stage_keeps_the_ccn_and_the_next_run_trains_it(tmp_path):
     assert m2["cpn"]["groups_retrained"] == retrained and m2["cpn"]["from"] == str(stage)
 
 
+def test_a_warm_ccn_goes_on_from_the_files_ccn_and_the_manifest_names_it(tmp_path):
+    """`train --cpn-from F --ccn-warm`: the CCN starts from F's (weights and feature scaling), so
+    one epoch at a tiny rate leaves it F's within rounding where a fresh start is a new net; the
+    manifest names the file that trained the CCN it went on from."""
+    import json
+
+    import torch
+
+    from conftest import run_cli
+
+    data = tmp_path / "tiny.npz"
+    generate(0, 300, 0, seed=79, workers=1).save(data)
+    outs = {}
+    for mode in ("--ccn-warm", "--ccn-fresh"):
+        outs[mode] = tmp_path / f"{mode[6:]}.pt"
+        r = run_cli("train-collision", "train", "--data", data, "--out", outs[mode], "--cpn-from", DEFAULT_WEIGHTS,
+                    mode, "--ccn-epochs", "1", "--ccn-lr", "1e-6", "--beta", "0.01", "--ccn-samples", "60",
+                    "--ccn-margin", "0.7", "--workers", "1", timeout=600)
+        assert r.returncode == 0, r.stderr
+    shipped = torch.load(DEFAULT_WEIGHTS, map_location="cpu", weights_only=True)["ccn"]
+    warm, fresh = (torch.load(outs[m], map_location="cpu", weights_only=True)["ccn"] for m in ("--ccn-warm", "--ccn-fresh"))
+    assert all(torch.allclose(warm[k], shipped[k], atol=1e-4) for k in shipped)
+    assert torch.equal(warm["feature_std"], shipped["feature_std"])
+    assert not all(torch.allclose(fresh[k], shipped[k], atol=1e-2) for k in shipped)
+    m = json.loads(outs["--ccn-warm"].with_suffix(".json").read_text())
+    shipped_manifest = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    assert m["train_config"]["ccn_warm"] is True
+    assert m["ccn_warm_from"] == kept_ccn_record(DEFAULT_WEIGHTS, shipped_manifest)
+    # The file that trained the shipped CCN is the one named (the shipped file, or, had it kept
+    # its CCN from another, that one), with the fits that CCN itself went on from.
+    trained_it = shipped_manifest.get("ccn_kept_from", {}).get("path", str(DEFAULT_WEIGHTS))
+    assert m["ccn_warm_from"]["path"] == trained_it
+    if "ccn_warm_from" in shipped_manifest:
+        assert m["ccn_warm_from"]["ccn_warm_from"] == shipped_manifest["ccn_warm_from"]
+    assert "ccn_warm_from" not in json.loads(outs["--ccn-fresh"].with_suffix(".json").read_text())
+
+
+def test_a_warm_ccn_refuses_a_file_of_another_layout_and_a_run_without_one(tmp_path):
+    import torch
+
+    from conftest import run_cli
+    from collect.train.collision_train import train_ccn
+    from collect.train.grouped_mlp import cpn_from_payload
+
+    payload = torch.load(DEFAULT_WEIGHTS, map_location="cpu", weights_only=True)
+    train = generate(0, 200, 0, seed=80, workers=1)
+    norm, groups = Normaliser(HAND.lower, HAND.upper), pair_groups(HAND, train.links)[0]
+    cfg = TrainConfig(ccn_hidden=32, ccn_epochs=1, batch=64, workers=1)  # the file's CCN is 64 wide
+    with pytest.raises(ValueError, match="another layout"):
+        train_ccn(train, cpn_from_payload(payload), cfg, norm, groups, 1.0, 0.01, show=False, init=payload["ccn"])
+    out = tmp_path / "w.pt"
+    for extra in ((), ("--cpn-from", DEFAULT_WEIGHTS, "--cpn-group", "1", "--keep-ccn")):
+        r = run_cli("train-collision", "train", "--out", out, "--ccn-warm", *extra)
+        assert r.returncode != 0 and "--ccn-warm" in r.stderr + r.stdout and not out.exists()
+
+
 def test_a_ccn_kept_through_several_stages_names_the_file_that_trained_it():
     """A file that keeps another's CCN names where that CCN was trained; keeping it again from that
     file must still name the first (the second file's digest and CCN settings are not the CCN's)."""
@@ -1227,6 +1309,11 @@ def test_a_ccn_kept_through_several_stages_names_the_file_that_trained_it():
     assert kept_ccn_record("stage.pt", stage) == first
     stage2 = {"train_digest": "cccc", "ccn_kept_from": kept_ccn_record("stage.pt", stage)}
     assert kept_ccn_record("stage2.pt", stage2) == first
+    # A CCN that went on from the first (ccn_warm) names its own fit and carries the first's record.
+    warm = {"train_digest": "dddd", "train_config": {"ccn_epochs": 100, "ccn_warm": True}, "ccn_warm_from": first}
+    record = kept_ccn_record("warm.pt", warm)
+    assert record["path"] == "warm.pt" and record["train_config"]["ccn_warm"] is True
+    assert record["ccn_warm_from"] == first and "ccn_warm_from" not in first
 
 
 def test_train_cli_pulls_the_ccn_toward_exact_projections_when_asked(tmp_path):

@@ -164,7 +164,7 @@ class TrainConfig:
     # CPN trained on 3.28M, margin 1.2: 1.53x, 99.63% / 99.32%, validation 97.77%. On the shipped 4.18M
     # CPN (the README's recipe), margin 1.2: 1.64x where that one read 1.60x on the same (regenerated)
     # inputs, 99.63% free both, 99.42% after the first step; validation 97.92%.
-    ccn_steps: int = 3  # runtime: CCN re-applied while the CPN still predicts a collision
+    ccn_steps: int = 3  # runtime: CCN re-applied while the CPN barely calls the hand free (nets.RESTEP_LOGIT)
     # Each group's correction is scaled by sigmoid(its CPN logit + offset): a group far inside free
     # space moves nothing, one near its boundary (where the CPN is least sure) still moves. Measured
     # on the retarget benchmark's near-boundary set (beta 0.003): offset 0 left 98.0% collision-free, 2 99.3%
@@ -186,6 +186,21 @@ class TrainConfig:
     # 1.94x the optimal projection, 99.63% free, where the paper's loss on the same rows gave 1.84x,
     # 99.79% (README): off.
     ccn_target_margin_mm: float | None = None
+    # The CCN starts from a trained one (the --cpn-from file's, same layout) and goes on fitting
+    # under this run's loss and data instead of a fresh start (``train_all``'s ``ccn_init``).
+    # From the 150-epoch file (beta 0.01), on the default set + 3M boundary samples (seed 14), lr
+    # 1e-3; retarget benchmark's method on its 240 / 1907 colliding inputs, the re-step at logit
+    # -0.5 (nets.RESTEP_LOGIT) unless said:
+    #   the file itself:                               1.418x, 99.63% free (re-step at 0), 99.74%
+    #   beta 0.01, 100 epochs more:                     1.417x, 99.74% (re-step at 0): converged
+    #   beta 0.005, 100 epochs (46 min, one core):      1.339x, 99.00% (re-step at 0), 1.342x, 99.74%
+    #   from that, beta 0.003, 60 epochs (30 min):      1.290x, 99.63% (shipped, README)
+    #   from that, beta 0.002, 60 epochs:               1.263x, 99.69%
+    # The lower betas land shallower, so the step falls short more often on deep collisions: the
+    # runtime's second CCN step (its slow path) on 2, 21 and 38 of the benchmark's 2200 frames for
+    # the file, 0.003 and 0.002; p99 of the per-frame minimum over 6 alternating passes on one core
+    # 0.548, 0.648 and 0.836 ms. 0.002 was not shipped for that.
+    ccn_warm: bool = False
     min_free_frac: float = 0.99  # grid choice: least deviation among those whose first CCN step is this often free
     # With the data's per-group signed distances (``generate --distance``): near the boundary
     # (|d| < distance_clip_mm) each group's largest logit is also fitted to -d / distance_scale_mm
@@ -598,7 +613,7 @@ def _train_cpn_group(job: dict):
 def _train_ccn_point(job: dict):
     """One point of the CCN grid (a worker's job): (index, CCN, losses)."""
     ccn, losses = train_ccn(job["train"], job["cpn"], _WORKER["cfg"], job["norm"], job["groups"], job["alpha"],
-                            job["beta"], job["show"], job.get("target"))
+                            job["beta"], job["show"], job.get("target"), job.get("init"))
     return job["i"], ccn, losses
 
 
@@ -629,10 +644,11 @@ def ccn_penalty(z, cfg: TrainConfig):
 
 
 def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, alpha: float, beta: float,
-              show: bool = True, target: np.ndarray | None = None):
+              show: bool = True, target: np.ndarray | None = None, init: dict | None = None):
     """The CCN reads the same features as the CPN (its chain angles). ``target``: per row, the
     configuration its output is pulled toward by the MSE (``ccn_targets``: the exact nearest one
-    clear of contact); None: the row itself, the paper's alpha * MSE(q_hat, q)."""
+    clear of contact); None: the row itself, the paper's alpha * MSE(q_hat, q). ``init``: a trained
+    CCN's file state of the same layout (its feature scaling too) to go on fitting from."""
     import torch
 
     from collect.train.grouped_mlp import apply_correction, build_ccn, cpn_input_features
@@ -650,7 +666,13 @@ def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, a
     extra = None if cfg.ccn_cpn_inputs is None else cpn_input_features(z_in, cfg.ccn_cpn_inputs)
     net = build_ccn(groups, cfg.ccn_hidden or cfg.hidden, cfg.layers, norm.lower, norm.upper, cpn.chain[:-1, :-1].numpy(),
                     cpn_inputs=extra is not None)
-    if cfg.standardise_features:
+    if init is not None:
+        try:
+            net.load_file_state(init)
+        except (RuntimeError, KeyError, ValueError) as exc:  # load_state_dict's size mismatch is a RuntimeError
+            raise ValueError("the CCN to start from has another layout than this run's (its width, "
+                             f"its CPN inputs, the hand's groups): {str(exc).splitlines()[0]}") from exc
+    elif cfg.standardise_features:
         net.fit_feature_scale(x, extra=extra)
     half = torch.tensor(norm.half)
     x_target = x if target is None else torch.tensor(norm.to_unit(np.asarray(target, np.float32)))
@@ -855,12 +877,12 @@ def merge_cpn_groups(base: dict, takes: list[tuple[int, dict]]) -> tuple[dict, d
 TRAIN_CONFIG_KEYS = ("hidden", "cpn_group_hidden", "ccn_hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs", "cpn_lr",
                      "ccn_epochs", "batch", "ccn_lr", "seed", "chain_angles", "distance_weight", "ccn_margin_logit",
                      "ccn_penalty", "ccn_gate_offset", "ccn_cpn_inputs", "ccn_samples", "ccn_steps",
-                     "ccn_target_margin_mm", "cpn_far_keep", "cpn_far_mm", "cpn_twins", "standardise_features")
+                     "ccn_target_margin_mm", "ccn_warm", "cpn_far_keep", "cpn_far_mm", "cpn_twins", "standardise_features")
 # What a record of CPN MLPs fitted on a given CPN (groups retrained, members added) says of the fit.
 CPN_FIT_KEYS = ("cpn_group_hidden", "cpn_pair_epochs", "cpn_epochs", "batch", "cpn_lr", "distance_weight", "cpn_far_keep", "cpn_far_mm",
                 "cpn_twins")
 CCN_CONFIG_KEYS = ("ccn_hidden", "ccn_epochs", "ccn_lr", "ccn_margin_logit", "ccn_penalty", "ccn_gate_offset",
-                   "ccn_cpn_inputs", "ccn_samples", "ccn_steps", "ccn_target_margin_mm")
+                   "ccn_cpn_inputs", "ccn_samples", "ccn_steps", "ccn_target_margin_mm", "ccn_warm")
 
 
 def config_value(cfg: TrainConfig, key: str):
@@ -885,7 +907,9 @@ def kept_ccn_record(path, manifest: dict) -> dict:
     if manifest.get("ccn_kept_from"):
         return dict(manifest["ccn_kept_from"])
     return {"path": str(path), "train_digest": manifest.get("train_digest"),
-            "train_config": {k: manifest.get("train_config", {}).get(k) for k in CCN_CONFIG_KEYS}}
+            "train_config": {k: manifest.get("train_config", {}).get(k) for k in CCN_CONFIG_KEYS},
+            # a CCN that went on from another file's (ccn_warm): that fit's record too
+            **({"ccn_warm_from": manifest["ccn_warm_from"]} if manifest.get("ccn_warm_from") else {})}
 
 
 def _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept, t0) -> dict:
@@ -937,14 +961,16 @@ def model_hash(hand) -> str:
 
 def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, out: Path, show: bool = True,
               log=print, cpn=None, cpn_record: dict | None = None, urdf_path: str | None = None,
-              ccn_targets_cache: Path | None = None, kept_ccn: dict | None = None) -> dict:
+              ccn_targets_cache: Path | None = None, kept_ccn: dict | None = None,
+              ccn_init: dict | None = None) -> dict:
     """Train the CPN (unless a trained one is given, with ``cpn_record``: how it was trained, for
     the manifest) and the CCN grid; save weights + manifest. ``urdf_path``: the hand's URDF (None:
     the project's model), for the processes that compute the CCN's targets; ``ccn_targets_cache``:
     where they are kept (``ccn_targets``). ``kept_ccn``: train no CCN, save the given CPN's file's
     (``{"payload": torch.load of it, "manifest": its manifest, "path": where it is}``) beside the
     CPN trained here: a stage whose CCN a later ``train --cpn-from`` it trains again, so that a
-    CPN retrain does not pay for a CCN grid that is thrown away."""
+    CPN retrain does not pay for a CCN grid that is thrown away. ``ccn_init``: a file as
+    ``kept_ccn`` is given, whose CCN every grid point starts from (``cfg.ccn_warm``)."""
     import torch
 
     torch.set_num_threads(cfg.threads)
@@ -1005,8 +1031,11 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         target = ccn_targets(colliding_train, cfg.ccn_target_margin_mm * 1e-3, urdf_path, cfg.workers, ccn_targets_cache,
                              show, log)
     # The grid's points are independent (each seeds its own generator): trained side by side.
+    if cfg.ccn_warm and ccn_init is None:
+        raise ValueError("ccn_warm goes on fitting a trained CCN: give the file it is in (ccn_init)")
+    init = ccn_init["payload"]["ccn"] if cfg.ccn_warm else None
     jobs = [{"i": i, "alpha": a, "beta": b, "train": colliding_train, "cpn": cpn, "norm": norm, "groups": groups,
-             "target": target} for i, (a, b) in enumerate(cfg.grid)]
+             "target": target, "init": init} for i, (a, b) in enumerate(cfg.grid)]
     done = dict((i, (ccn, losses)) for i, ccn, losses in _map_jobs(_train_ccn_point, jobs, {}, cfg, show, "CCN grid"))
     grid, trained = [], []
     for i, (alpha, beta) in enumerate(cfg.grid):
@@ -1026,6 +1055,8 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
     manifest = {
         "model_hash": model_hash(hand), **_data_record(train), "cpn": cpn_record,
         "ccn_grid": grid, "chosen": {"alpha": alpha, "beta": beta}, "metrics": metrics,
+        # A warm CCN's earlier fit: the file that trained the CCN it started from.
+        **({"ccn_warm_from": kept_ccn_record(ccn_init["path"], ccn_init["manifest"])} if cfg.ccn_warm else {}),
         "train_config": {k: config_value(cfg, k) for k in TRAIN_CONFIG_KEYS},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
     }

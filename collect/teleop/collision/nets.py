@@ -272,10 +272,21 @@ class NumpyGroupedMLP:
         return h[:, 0, :]
 
 
-class CollisionNets:
-    """CPN + CCN at runtime (numpy), from a weights file written by the trainer."""
+# The CCN is applied again while the CPN's largest logit is above this (logits; with the distance
+# term, -0.5 is 0.25 mm inside free space): a hand the CPN barely calls free gets one more step.
+# Measured with the 0.005-beta CCN on the retarget benchmark's 1907 colliding inputs (up to 3 steps):
+# stopping at the decision threshold (logit 0) left 99.00% collision-free, at -0.5 99.74%, for
+# 1.339x -> 1.342x the optimal projection (-1: 99.74%, 1.389x). The shipped 0.01-beta CCN, which
+# lands deeper: 99.63% -> 99.74%, 1.418x -> 1.428x. Only the CCN's own steps read it: the runtime's
+# fast path is one step and the exact line search (``CollisionCorrector``).
+RESTEP_LOGIT = -0.5
 
-    def __init__(self, payload: dict):
+
+class CollisionNets:
+    """CPN + CCN at runtime (numpy), from a weights file written by the trainer. ``restep_logit``:
+    the CPN logit above which ``correct`` applies the CCN again (``RESTEP_LOGIT``)."""
+
+    def __init__(self, payload: dict, restep_logit: float = RESTEP_LOGIT):
         self.meta = payload["meta"]
         self.norm = Normaliser(self.meta["lower"], self.meta["upper"])
         self.cpn = NumpyGroupedMLP({k: v.numpy() for k, v in payload["cpn"].items()}, -30.0)
@@ -283,6 +294,10 @@ class CollisionNets:
         self.threshold = float(self.meta.get("threshold", 0.5))
         self.logit_threshold = float(np.log(self.threshold / (1.0 - self.threshold)))
         self.max_steps = int(self.meta.get("ccn_steps", 1))
+        if not restep_logit <= self.logit_threshold:
+            raise ValueError(f"restep_logit {restep_logit} is above the CPN's decision threshold "
+                             f"{self.logit_threshold}: the CCN would stop on hands the CPN calls colliding")
+        self.restep_logit = float(restep_logit)
         self.links = list(self.meta["links"])
         # (link, group, slot) of every group output, for the per-link view.
         self._link_slots = [[(g, grp["links"].index(lk)) for g, grp in enumerate(self.meta["groups"]) if lk in grp["links"]]
@@ -326,9 +341,10 @@ class CollisionNets:
         return np.minimum(u_new, 1.0, out=u_new)
 
     def correct(self, q: np.ndarray, max_steps: int | None = None) -> np.ndarray:
-        """CCN, applied again (up to ``max_steps`` in all) while the CPN still predicts a collision:
-        each step is a small learned move toward free space, so a few of them approach the nearest
-        free configuration instead of one large jump."""
+        """CCN, applied again (up to ``max_steps`` in all) while the CPN still predicts a collision
+        or barely calls the hand free (its logit above ``restep_logit``): each step is a small
+        learned move toward free space, so a few of them approach the nearest free configuration
+        instead of one large jump."""
         steps = self.max_steps if max_steps is None else max_steps
         u = self.norm.to_unit(np.asarray(q, np.float32))
         z = self.cpn(u)
@@ -336,6 +352,6 @@ class CollisionNets:
             u = self._step(u, z)
             if k + 1 < steps:
                 z = self.cpn(u)
-                if z.max() <= self.logit_threshold:
+                if z.max() <= self.restep_logit:
                     break
         return self.norm.from_unit(u).astype(np.float64)
