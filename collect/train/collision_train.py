@@ -164,7 +164,7 @@ class TrainConfig:
     # CPN trained on 3.28M, margin 1.2: 1.53x, 99.63% / 99.32%, validation 97.77%. On the shipped 4.18M
     # CPN (the README's recipe), margin 1.2: 1.64x where that one read 1.60x on the same (regenerated)
     # inputs, 99.63% free both, 99.42% after the first step; validation 97.92%.
-    ccn_steps: int = 3  # runtime: CCN re-applied while the CPN barely calls the hand free (nets.RESTEP_LOGIT)
+    ccn_steps: int = 3  # runtime: CCN re-applied while the CPN calls the hand colliding or barely free (nets.RESTEP_LOGIT)
     # Each group's correction is scaled by sigmoid(its CPN logit + offset): a group far inside free
     # space moves nothing, one near its boundary (where the CPN is least sure) still moves. Measured
     # on the retarget benchmark's near-boundary set (beta 0.003): offset 0 left 98.0% collision-free, 2 99.3%
