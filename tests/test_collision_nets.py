@@ -674,13 +674,20 @@ def test_runtime_never_returns_a_colliding_hand_on_adversarial_targets():
                            [HoldIfUnsafe(HAND.in_collision, "self-collision", bisect_steps=5)])
     safety.reset(np.zeros(16))
     rng = np.random.default_rng(0)
+    held = np.repeat(rng.uniform(HAND.lower, HAND.upper, (15, 16)), 10, axis=0)
     targets = np.concatenate([rng.uniform(HAND.lower, HAND.upper, (150, 16)),  # mostly colliding
-                              np.repeat(rng.uniform(HAND.lower, HAND.upper, (15, 16)), 10, axis=0),  # held
+                              held,  # held
+                              np.clip(held + rng.normal(0, 0.02, held.shape), HAND.lower, HAND.upper),  # held, trembling
                               np.tile([HAND.upper, HAND.lower], (20, 1))])  # bang-bang between extremes
     for q_t in targets:
+        carried = corrector.temporal if corrector is not None else 0
         q_in = corrector(q_t) if corrector is not None else q_t
+        if corrector is not None and corrector.temporal > carried:
+            assert not HAND.in_collision(q_in)  # a carried correction passed the exact check
         q = safety(q_in)
         assert q is not None and not HAND.in_collision(q)
+    if corrector is not None:  # the held hands went on the last frame's correction (from_previous)
+        assert corrector.temporal > 0
 
 
 def test_exact_line_search_pulls_the_ccn_output_back_and_stays_free():
@@ -1460,3 +1467,111 @@ def test_merge_cli_refuses_a_bad_take_in_one_line(tmp_path):
     # (The shipped file's last retrain was of group 6 and its twin 10: group 7 was not retrained there.)
     r = run_cli("train-collision", "merge", "--into", DEFAULT_WEIGHTS, "--take", f"7={DEFAULT_WEIGHTS}", "--out", out)
     assert r.returncode != 0 and "group 7 was not retrained there" in r.stderr + r.stdout and not out.exists()
+
+
+class _HalfSpace:
+    """Stands in for the nets: the CPN calls a hand colliding below ``boundary`` on joint 0, and one
+    CCN step moves it to ``boundary + 0.05`` on joint 0 and by ``side`` on joint 1 (a way out with a
+    detour); counts the CCN's steps."""
+
+    def __init__(self, boundary=0.2, side=0.03):
+        self.boundary, self.side = boundary, side
+        self.meta = {"lower": HAND.lower, "upper": HAND.upper}
+        self.steps = 0
+
+    def predicts_collision(self, q):
+        return bool(q[0] < self.boundary)
+
+    def correct(self, q, max_steps=None):
+        self.steps += 1
+        out = np.array(q, float)
+        out[0] = max(out[0], self.boundary + 0.05)
+        out[1] += self.side
+        return out
+
+
+def _half_space_corrector(**kw):
+    nets = _HalfSpace()
+    checks = []
+
+    def colliding(q):  # the exact check agrees with the CPN
+        checks.append(np.array(q))
+        return bool(q[0] < nets.boundary)
+
+    return nets, checks, CollisionCorrector(nets, colliding, **kw)
+
+
+def test_a_held_collision_goes_on_the_last_frames_correction_without_the_ccn():
+    """A hand held in collision, trembling: the first frame asks the CCN, the next
+    ``temporal_frames`` go along the last frame's correction (one exact check for the carried offset,
+    then the usual bisection: no CCN step), then the CCN is asked again. Every answer is free by the
+    exact check and lies on the segment from the hand along the carried offset."""
+    nets, checks, corrector = _half_space_corrector(refine_steps=3, temporal_frames=4)
+    rng = np.random.default_rng(0)
+    hands = np.zeros((10, 16))
+    hands[:, 0] = 0.1 + rng.uniform(-0.01, 0.01, 10)
+    previous = None
+    for k, q in enumerate(hands):
+        steps, n_checks = nets.steps, len(checks)
+        out = corrector(q)
+        assert out[0] >= nets.boundary  # free by the exact check
+        carried = k % 5 != 0  # frames 0 and 5: the CCN; 1-4 and 6-9: carried
+        assert nets.steps - steps == (0 if carried else 1)
+        if carried:
+            assert len(checks) - n_checks == 1 + 3  # the carried offset, then the bisection
+            offset = previous[1] - previous[0]
+            t = (out[:2] - q[:2]) / offset[:2]  # on the segment q -> q + reach * offset (joints 0, 1 move)
+            assert np.allclose(t, t[0]) and 0 < t[0] <= 1.25 + 1e-12
+            assert np.allclose(out[2:], q[2:])
+        previous = (q, out)
+    assert corrector.temporal == 8 and nets.steps == 2 and corrector.temporal_misses == 0
+    # ``correct`` is per frame: no memory read or written.
+    before = corrector._previous
+    corrector.correct(hands[0])
+    assert corrector._previous is before and nets.steps == 3
+
+
+def test_the_last_frames_correction_is_dropped_on_a_jump_a_free_frame_or_a_miss():
+    nets, checks, corrector = _half_space_corrector(refine_steps=3)
+    hand = np.zeros(16)
+    hand[0] = 0.15
+    corrector(hand)
+    assert nets.steps == 1
+    # A jump beyond temporal_radius on one joint (joint 5, which the collision does not involve).
+    jumped = hand.copy()
+    jumped[5] += 0.2
+    corrector(jumped)
+    assert nets.steps == 2 and corrector.temporal == 0
+    # A frame the CPN calls free clears the memory: the next colliding frame asks the CCN.
+    free = hand.copy()
+    free[0] = 0.3
+    assert np.array_equal(corrector(free), free)
+    corrector(hand)
+    assert nets.steps == 3 and corrector.temporal == 0
+    # Deeper by 0.09 (within the radius): the carried offset (~0.05 on joint 0) still collides there,
+    # one exact check is spent on it and the CCN answers, free.
+    deeper = hand.copy()
+    deeper[0] = 0.06
+    out = corrector(deeper)
+    assert corrector.temporal_misses == 1 and nets.steps == 4 and out[0] >= nets.boundary
+    # forget(): a new stream.
+    corrector.forget()
+    corrector(deeper)
+    assert nets.steps == 5
+    # temporal_radius 0: every colliding frame asks the CCN.
+    nets, _, off = _half_space_corrector(temporal_radius=0.0)
+    for _ in range(3):
+        off(hand)
+    assert nets.steps == 3 and off.temporal == 0
+
+
+def test_a_correction_the_exact_check_rejects_is_not_carried():
+    """The CCN's every answer collides (the safety chain's fallback takes it): nothing is carried
+    to the next frame, which asks the CCN again."""
+    nets = _HalfSpace()
+    corrector = CollisionCorrector(nets, lambda q: True, refine_steps=3)
+    hand = np.zeros(16)
+    corrector(hand)
+    asked = nets.steps
+    corrector(hand)
+    assert corrector._previous is None and corrector.temporal == 0 and nets.steps == 2 * asked

@@ -176,6 +176,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     # (ours_p99_cold_ms). dex-retargeting gets the same warm-up below.
     def timed_pass() -> np.ndarray:
         safety.reset(adapter.open_q)
+        corrector.forget()
         t_pass = []
         for v in stream:
             t0 = time.perf_counter()
@@ -184,7 +185,8 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         return np.array(t_pass)
 
     cold_t = timed_pass()
-    corrector.predicted = corrector.slow = 0
+    corrector.predicted = corrector.slow = corrector.temporal = corrector.temporal_misses = 0
+    corrector.forget()
     safety.reset(adapter.open_q)
     ours_t, ours_cpu, ours_out, raw, ours_checks, ours_pred = [], [], [], [], [], []
     for v in stream:
@@ -201,11 +203,24 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         ours_pred.append(corrector.predicted > predicted)
     ours_out, raw = np.array(ours_out), np.array(raw)
     ours_slow = corrector.slow  # frames whose first CCN step fell short: the latency tail
+    ours_temporal, ours_temporal_misses = corrector.temporal, corrector.temporal_misses
     # Two more passes over the same stream (the pipeline is deterministic: the same work per frame);
     # the per-frame minimum of the three separates what the work costs from this VM's stalls.
     passes = [np.array(ours_t), timed_pass(), timed_pass()]
     ours_min3 = np.min(passes, axis=0)
     ours_col = np.mean([hand.in_collision(q) for q in ours_out])
+    # What carrying the last frame's correction (CollisionCorrector.from_previous) costs in
+    # deviation: the corrector's answers on the stream's predicted frames, frame to frame as the
+    # pipeline runs it, against each frame corrected on its own (``correct``), before the joint filter.
+    corrector.forget()
+    carried = []
+    for q in raw:
+        predicted = corrector.predicted
+        q_sent = corrector(q)
+        if corrector.predicted > predicted:
+            carried.append((q_sent, corrector.correct(q), q))
+    corrector.forget()
+    stream_dev = [np.mean([np.linalg.norm(c[k] - c[2]) for c in carried]) if carried else float("nan") for k in (0, 1)]
     raw_col = np.mean([hand.in_collision(q) for q in raw])
 
     # dex-retargeting, same stream as keypoints.
@@ -323,6 +338,8 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         "ours_p99_min_of_3_ms": round(_pct(ours_min3, 99), 4),
         "ours_p99_cold_ms": round(_pct(cold_t, 99), 4),
         "ours_second_step_frames": int(ours_slow),
+        "ours_carried_frames": int(ours_temporal),
+        "ours_stream_deviation_vs_per_frame": round(stream_dev[0] / max(stream_dev[1], 1e-12), 3),
         **{f"cpn_balanced_accuracy_beyond_{b}mm": round(v, 4) for b, v in beyond.items()},
     }
     print(f"retarget benchmark: {len(stream)} glove frames (tasks, calibration motion, random hands); "
@@ -341,6 +358,9 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
           f"{np.percentile(t_ms[ours_pred], 50) if ours_pred.any() else float('nan'):.3f} ms; the others p50 "
           f"{np.percentile(t_ms[~ours_pred], 50):.3f} ms; exact checks a frame: mean {ours_checks.mean():.2f}, "
           f"p99 {np.percentile(ours_checks, 99):.0f}; a second CCN step on {ours_slow} frames")
+    print(f"ours, frame to frame: {ours_temporal} frames corrected along the last frame's correction (no CCN "
+          f"call), {ours_temporal_misses} tried and collided; mean deviation on the predicted frames "
+          f"{stream_dev[0]:.4f} rad against {stream_dev[1]:.4f} with each frame corrected on its own")
     print(f"CPN 'any collision' near the boundary: {cpn_b}")
     print(f"CPN 'any collision' uniform: {cpn_u}")
     print(f"CPN 'any collision' on {len(large_b.q)} more near-boundary hands: {cpn_large}")

@@ -33,6 +33,12 @@ class Normaliser:
         return u * self.half + self.mid
 
 
+# The in-place SiLU's constants as float32 scalars: a Python float is converted on every call,
+# ~0.8 us each, four per layer (measured on 1792 float32 units: 9.4 -> 7.0 us a layer).
+_EXP_CLIP = np.float32(80.0)
+_ONE = np.float32(1.0)
+
+
 def sigmoid(x):
     # The tanh form: no overflow to guard against, one numpy call fewer than 1 / (1 + exp(-x)).
     return 0.5 + 0.5 * np.tanh(0.5 * x)
@@ -244,9 +250,9 @@ class NumpyGroupedMLP:
             out, t = self._flat[k], self._flat_t[k]
             out += self._flat_b[k]
             if k < last:  # as in _layers
-                np.minimum(out, 80.0, out=t)
+                np.minimum(out, _EXP_CLIP, out=t)
                 np.exp(t, out=t)
-                t += 1.0
+                t += _ONE
                 out /= t
             ins = self._views[k]
         return out.reshape(len(self._mlp_order), self.n_slots)[self._mlp_order]
@@ -264,9 +270,9 @@ class NumpyGroupedMLP:
                 # numpy's float32 exp is vectorised and its tanh is not: 3.9 against 9.2 us for the
                 # 1280 units of a layer. Clipped at 80 first: exp(80) is finite in float32, and
                 # 80 / (1 + exp(80)) is 0 as silu(-80) is to float32.
-                np.minimum(out, 80.0, out=t)
+                np.minimum(out, _EXP_CLIP, out=t)
                 np.exp(t, out=t)
-                t += 1.0
+                t += _ONE
                 out /= t
             h = out
         return h[:, 0, :]
@@ -337,8 +343,8 @@ class CollisionNets:
             extra = np.minimum(np.maximum(z, -self.cpn_input_clip), self.cpn_input_clip)
         delta = (gate * self.ccn(u, extra)).ravel() @ self._scatter
         u_new = u + delta[:len(u)]
-        np.maximum(u_new, -1.0, out=u_new)  # np.clip costs ~2 us more at this size
-        return np.minimum(u_new, 1.0, out=u_new)
+        np.maximum(u_new, -_ONE, out=u_new)  # np.clip costs ~2 us more at this size
+        return np.minimum(u_new, _ONE, out=u_new)
 
     def correct(self, q: np.ndarray, max_steps: int | None = None) -> np.ndarray:
         """CCN, applied again (up to ``max_steps`` in all) while the CPN still predicts a collision

@@ -17,6 +17,22 @@ from collect.teleop.safety import bisect_segment
 # The shipped weights for the project's LEAP model, written by `collect train-collision train`.
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "leap_right.pt"
 
+# Frame to frame (CollisionCorrector.from_previous): the last frame's correction is tried on a hand
+# that moved at most this far on every joint (rad) since, its offset this many times as long, for
+# this many consecutive frames; then the CCN is asked again (its answer is carried next).
+# Measured on the retarget benchmark's stream (407 of 2200 frames predicted colliding; its random
+# hands are independent, >= 0.2 rad apart, and are never carried; the calibration motion moves
+# <= 0.041 rad a frame), the shipped file:
+#   the CCN's second step (the latency tail) on 21 frames -> 6; p99 of the per-frame minimum of
+#   8 alternating passes on one core 0.675 -> 0.562 ms (no limit on the frames: 0.569);
+#   mean deviation on the predicted frames against each frame corrected on its own: 1.000x
+#   (144 frames carried). With no limit 1.025x (163 carried; 1.065x on the carried frames, 1.10x
+#   with 6 bisection checks: the carried direction goes stale, it is not the bisection's grain);
+#   every 4th frame 1.002x, every 2nd 0.998x. Reach 1.1 / 1.5 (no limit): 1.033x / 1.050x.
+TEMPORAL_RADIUS = 0.1
+TEMPORAL_REACH = 1.25
+TEMPORAL_FRAMES = 8
+
 
 class CollisionCorrector:
     """``in_collision``: the exact check. With it, a CCN output that the check calls free is pulled
@@ -31,12 +47,25 @@ class CollisionCorrector:
     margin 0.8) 1.30x, refined 0.92x (1.23x); the shipped one (margin 0.7) 1.28x, refined 0.92x
     (1.21x). 3, not 4: one exact check fewer on every corrected frame (their median
     0.372 -> 0.339 ms on the benchmark's stream, medians of 5 alternating processes on one core),
-    and still within the 1.3x the issue asks of the CCN itself."""
+    and still within the 1.3x the issue asks of the CCN itself.
 
-    def __init__(self, nets: CollisionNets, in_collision=None, refine_steps: int = 3):
+    Called frame by frame (``__call__``) it remembers the last frame's correction while the hand
+    stays in collision and close (``from_previous``): a held collision costs one exact check instead
+    of a CCN step. ``correct`` is the same correction of one hand, with no memory."""
+
+    def __init__(self, nets: CollisionNets, in_collision=None, refine_steps: int = 3,
+                 temporal_radius: float = TEMPORAL_RADIUS, temporal_frames: int = TEMPORAL_FRAMES):
         self.nets = nets
         self.in_collision = in_collision
         self.refine_steps = refine_steps
+        # Frame to frame (``__call__``): the last frame's correction, while the hand stays in
+        # collision and within ``temporal_radius`` (rad, every joint) of where it was; 0: off.
+        self.temporal_radius = float(temporal_radius)
+        self.temporal_frames = int(temporal_frames)
+        self._previous: tuple[np.ndarray, np.ndarray] | None = None  # (hand, its correction's offset)
+        self._carried = 0  # consecutive frames corrected along a carried offset
+        self.temporal = 0  # corrections found along the last frame's (no CCN call)
+        self.temporal_misses = 0  # ... tried and collided (one exact check spent, then the CCN)
         self.predicted = 0
         self.calls = 0
         self.refined = 0
@@ -46,8 +75,13 @@ class CollisionCorrector:
         self.upper = np.asarray(nets.meta["upper"], float)
 
     @classmethod
-    def load(cls, path: str | Path, in_collision=None, refine_steps: int = 3) -> "CollisionCorrector":
-        return cls(CollisionNets.load(path), in_collision, refine_steps)
+    def load(cls, path: str | Path, in_collision=None, refine_steps: int = 3,
+             temporal_radius: float = TEMPORAL_RADIUS, temporal_frames: int = TEMPORAL_FRAMES) -> "CollisionCorrector":
+        return cls(CollisionNets.load(path), in_collision, refine_steps, temporal_radius, temporal_frames)
+
+    def forget(self) -> None:
+        """Drop the last frame's correction (a new stream: the next colliding frame asks the CCN)."""
+        self._previous = None
 
     def refine(self, q_raw: np.ndarray, q_free: np.ndarray, known_free: bool = False) -> np.ndarray:
         """The point nearest q_raw on the segment q_raw -> q_free that the exact check calls free
@@ -65,16 +99,55 @@ class CollisionCorrector:
         return q_raw + hi * d
 
     def __call__(self, q: np.ndarray) -> np.ndarray:
+        """One frame of a stream: the CPN's gate, then the correction. A frame that goes on a
+        correction (the hand still colliding, close to the last frame's) first tries the last
+        frame's offset (``from_previous``); ``correct`` otherwise."""
         self.calls += 1
         if not self.nets.predicts_collision(q):
+            self._previous = None
             return q
         self.predicted += 1
-        return self.correct(q)
+        q = np.asarray(q, float)
+        out = None
+        if self._previous is not None and self._carried < self.temporal_frames:
+            out = self.from_previous(q)
+        free = out is not None
+        self._carried = self._carried + 1 if free else 0
+        if out is None:
+            out, free = self._correct(q)
+        # Only a correction the exact check passed is carried to the next frame.
+        self._previous = (q, out - q) if free and self.temporal_radius > 0 else None
+        return out
+
+    def from_previous(self, q: np.ndarray) -> np.ndarray | None:
+        """The last frame's correction carried to this hand, or None (the hand moved further than
+        ``temporal_radius`` on some joint, or the carried offset collides here).
+
+        In a sustained collision (a fist held, a pinch pressed on) the way out barely changes from
+        one frame to the next, so the last frame's offset, TEMPORAL_REACH times as long (room for a
+        hand that went deeper), is tried with one exact check instead of a CCN step, then the same
+        bisection back toward the hand as ``correct``'s. It is the CCN's answer carried on, not a
+        new one: a miss (the carried offset collides) goes to the CCN, whose answer is carried next."""
+        q_prev, offset = self._previous
+        if self.in_collision is None or np.max(np.abs(q - q_prev)) > self.temporal_radius:
+            return None
+        q_far = np.clip(q + TEMPORAL_REACH * offset, self.lower, self.upper)
+        if self.in_collision(q_far):
+            self.temporal_misses += 1
+            return None
+        self.temporal += 1
+        return self._bisect(q, q_far - q, 0.0, 1.0, self.refine_steps)
 
     def correct(self, q: np.ndarray) -> np.ndarray:
-        """The correction of a hand the CPN calls colliding (the CPN's gate is in ``__call__``)."""
+        """The correction of a hand the CPN calls colliding (the CPN's gate is in ``__call__``), on
+        its own: no memory of earlier frames."""
+        return self._correct(q)[0]
+
+    def _correct(self, q: np.ndarray) -> tuple[np.ndarray, bool]:
+        """``correct``'s answer, and whether the exact check passed it (False: no exact check, or
+        every way tried still collides)."""
         if self.in_collision is None:
-            return self.nets.correct(q)
+            return self.nets.correct(q), False
         # One CCN step, then a bisection on the exact check between the operator's hand and it,
         # starting at the midpoint: ``refine_steps`` checks in the usual case. The step's own output
         # is checked only when every bisection point collided (the free point is within the last
@@ -86,13 +159,13 @@ class CollisionCorrector:
         if self.refine_steps > 0:
             d = q_c - q
             if not self.in_collision(q + 0.5 * d):
-                return self._bisect(q, d, 0.0, 0.5, self.refine_steps - 1)
+                return self._bisect(q, d, 0.0, 0.5, self.refine_steps - 1), True
             hi, _ = bisect_segment(self.in_collision, q, d, 1.0, 0.5, self.refine_steps - 1)
             if hi < 1.0:  # a checked free point
                 self.refined += 1
-                return q + hi * d
+                return q + hi * d, True
             if not self.in_collision(q_c):
-                return q_c
+                return q_c, True
             # The step fell short: the same direction, twice as far (one exact check instead of
             # more CCN steps; measured on the retarget benchmark's stream: of the 26 predicted frames
             # whose first step still collided, this freed 25 and three CCN steps 24). The first half
@@ -100,9 +173,9 @@ class CollisionCorrector:
             q_far = np.clip(q + 2.0 * d, self.lower, self.upper)
             if not self.in_collision(q_far):
                 self.extended += 1
-                return self._bisect(q, q_far - q, 0.5, 1.0, max(self.refine_steps - 2, 0))
+                return self._bisect(q, q_far - q, 0.5, 1.0, max(self.refine_steps - 2, 0)), True
         elif not self.in_collision(q_c):
-            return q_c
+            return q_c, True
         self.slow += 1
         # A second CCN step from the first one's output (one more CPN and CCN call: the CPN's gate
         # at the new point, where the first step may have pushed another finger into contact), then
@@ -114,8 +187,8 @@ class CollisionCorrector:
         # correction 0.0222 -> 0.0223 rad.
         q_c = self.nets.correct(q, max_steps=2)
         if not self.in_collision(q_c):
-            return self._bisect(q, q_c - q, 0.0, 1.0, max(self.refine_steps - 2, 0))
+            return self._bisect(q, q_c - q, 0.0, 1.0, max(self.refine_steps - 2, 0)), True
         q_c = self.nets.correct(q)
         if self.in_collision(q_c):
-            return q_c  # the safety chain's exact check and fallback take it from here
-        return self.refine(q, q_c, known_free=True)
+            return q_c, False  # the safety chain's exact check and fallback take it from here
+        return self.refine(q, q_c, known_free=True), True
