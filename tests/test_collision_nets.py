@@ -782,6 +782,9 @@ class _FixedStep:
         self.q_c = np.asarray(q_c, float)
         self.meta = {"lower": HAND.lower, "upper": HAND.upper}
 
+    def group_logits(self, q):  # shallow: the corrector checks the step's midpoint first
+        return np.zeros((1, 1))
+
     def correct(self, q, max_steps=None):
         return self.q_c.copy()
 
@@ -807,6 +810,29 @@ def test_line_search_finds_the_boundary_nearest_the_hand_with_few_exact_checks(b
     assert len(calls) - 1 == (steps if boundary <= 1 - 1 / 2 ** steps else steps + 1)
 
 
+class _DeepFixedStep(_FixedStep):
+    def group_logits(self, q):  # the CPN calls the hand deep in collision
+        return np.full((1, 1), 20.0)
+
+
+@pytest.mark.parametrize("deep_logit", [None, 12.0])
+def test_a_hand_the_cpn_calls_deep_skips_the_midpoint_check(deep_logit):
+    """Past the CPN's deep_logit the corrector does not check the CCN step's midpoint (the free point
+    is past it on deep hands): one exact check fewer, the bisection over the step's second half."""
+    q_raw, q_c = np.zeros(16), np.full(16, 0.2)
+    calls = []
+
+    def colliding(q):
+        calls.append(q)
+        return float(q[0] / 0.2) < 0.8
+
+    corrector = CollisionCorrector(_DeepFixedStep(q_c), colliding, refine_steps=3, deep_logit=deep_logit)
+    out = corrector.correct(q_raw)
+    t = out[0] / 0.2
+    assert not colliding(out) and 0.8 <= t <= 0.875 + 1e-12
+    assert len(calls) - 1 == (3 if deep_logit is None else 2)
+
+
 class _Steps:
     """Stands in for the nets: k CCN steps land on ``ends[k - 1]`` (the last for more steps)."""
 
@@ -814,6 +840,9 @@ class _Steps:
         self.ends = [np.asarray(e, float) for e in ends]
         self.meta = {"lower": HAND.lower, "upper": HAND.upper}
         self.asked = []
+
+    def group_logits(self, q):  # shallow: the corrector checks the step's midpoint first
+        return np.zeros((1, 1))
 
     def correct(self, q, max_steps=None):
         self.asked.append(max_steps)
@@ -1481,6 +1510,9 @@ class _HalfSpace:
 
     def predicts_collision(self, q):
         return bool(q[0] < self.boundary)
+
+    def group_logits(self, q):
+        return np.full((1, 1), 1.0)
 
     def correct(self, q, max_steps=None):
         self.steps += 1

@@ -32,6 +32,13 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "leap_right.pt"
 TEMPORAL_RADIUS = 0.1
 TEMPORAL_REACH = 1.25
 TEMPORAL_FRAMES = 8
+# A hand the CPN calls this deep (its largest logit; ~6 mm with the distance term) skips the check of
+# the CCN step's midpoint: the free point nearest the hand is past it. On the benchmark's stream
+# that midpoint was free on 0 of 115 predicted frames this deep (7 of 156 at logits 8-12, 22 of 25
+# below 2). Exact checks per predicted frame (each frame on its own) 3.58 -> 3.30, mean deviation
+# unchanged (0.11998 rad); on 1907 colliding near-boundary inputs 3.20 -> 3.11 checks, 0.05532 ->
+# 0.05534 rad. At 8: 2.92 checks, +0.2% deviation. The bisection then covers the step's second half.
+DEEP_LOGIT = 12.0
 
 
 class CollisionCorrector:
@@ -54,8 +61,10 @@ class CollisionCorrector:
     of a CCN step. ``correct`` is the same correction of one hand, with no memory."""
 
     def __init__(self, nets: CollisionNets, in_collision=None, refine_steps: int = 3,
-                 temporal_radius: float = TEMPORAL_RADIUS, temporal_frames: int = TEMPORAL_FRAMES):
+                 temporal_radius: float = TEMPORAL_RADIUS, temporal_frames: int = TEMPORAL_FRAMES,
+                 deep_logit: float | None = DEEP_LOGIT):
         self.nets = nets
+        self.deep_logit = deep_logit
         self.in_collision = in_collision
         self.refine_steps = refine_steps
         # Frame to frame (``__call__``): the last frame's correction, while the hand stays in
@@ -108,28 +117,31 @@ class CollisionCorrector:
             return q
         self.predicted += 1
         q = np.asarray(q, float)
-        out = None
-        if self._previous is not None and self._carried < self.temporal_frames:
-            out = self.from_previous(q)
-        free = out is not None
-        self._carried = self._carried + 1 if free else 0
-        if out is None:
+        out = self.from_previous(q) if self._carried < self.temporal_frames else None
+        if out is not None:
+            self._carried += 1
+            free = True
+        else:  # the CCN: no frame to carry, a miss, or ``temporal_frames`` carried frames in a row
+            self._carried = 0
             out, free = self._correct(q)
         # Only a correction the exact check passed is carried to the next frame.
         self._previous = (q, out - q) if free and self.temporal_radius > 0 else None
         return out
 
     def from_previous(self, q: np.ndarray) -> np.ndarray | None:
-        """The last frame's correction carried to this hand, or None (the hand moved further than
-        ``temporal_radius`` on some joint, or the carried offset collides here).
+        """The last frame's correction carried to this hand, or None (no last frame's, the hand
+        moved further than ``temporal_radius`` on some joint, or the carried offset collides here).
 
         In a sustained collision (a fist held, a pinch pressed on) the way out barely changes from
         one frame to the next, so the last frame's offset, TEMPORAL_REACH times as long (room for a
         hand that went deeper), is tried with one exact check instead of a CCN step, then the same
         bisection back toward the hand as ``correct``'s. It is the CCN's answer carried on, not a
         new one: a miss (the carried offset collides) goes to the CCN, whose answer is carried next."""
+        if self._previous is None or self.in_collision is None:
+            return None
+        q = np.asarray(q, float)
         q_prev, offset = self._previous
-        if self.in_collision is None or np.max(np.abs(q - q_prev)) > self.temporal_radius:
+        if np.max(np.abs(q - q_prev)) > self.temporal_radius:
             return None
         q_far = np.clip(q + TEMPORAL_REACH * offset, self.lower, self.upper)
         if self.in_collision(q_far):
@@ -158,7 +170,8 @@ class CollisionCorrector:
         q_c = self.nets.correct(q, max_steps=1)
         if self.refine_steps > 0:
             d = q_c - q
-            if not self.in_collision(q + 0.5 * d):
+            deep = self.deep_logit is not None and self.nets.group_logits(q).max() >= self.deep_logit
+            if not deep and not self.in_collision(q + 0.5 * d):
                 return self._bisect(q, d, 0.0, 0.5, self.refine_steps - 1), True
             hi, _ = bisect_segment(self.in_collision, q, d, 1.0, 0.5, self.refine_steps - 1)
             if hi < 1.0:  # a checked free point
