@@ -217,3 +217,28 @@ def test_a_driver_fault_ends_the_episode_as_aborted_and_stops_commands():
     assert len(sent_in) == n
     events = [p for topic, _, p in log.records if topic == "/episode/events" and p.get("event") == "device_fault"]
     assert events and events[0]["code"] == 22
+
+
+def test_an_episode_starts_with_no_anchors_and_no_carried_hand_correction():
+    """The pipeline lives across episodes: begin() drops the wrist's anchors and the hand
+    corrector's memory of the last frame's correction."""
+    clock = FakeClock()
+    rig, loop, log, sent_in = make_loop(clock)
+    loop.begin(clock.now_ns())
+    for _ in range(20):
+        clock.advance(10_000_000)
+        loop.step(clock.now_ns())
+    pipe = loop.pipeline
+    assert pipe.mapper.anchored
+    forgotten = []
+
+    class Corrector:  # the hand corrector's interface as the pipeline sees it
+        def __call__(self, q):
+            return q
+
+        def forget(self):
+            forgotten.append(True)
+
+    pipe.corrector = Corrector()
+    loop.begin(clock.now_ns())
+    assert not pipe.mapper.anchored and forgotten == [True]

@@ -123,7 +123,7 @@ class EpisodeLoop:
         self.ee_safety.reset(self.cmd_ee)
         self.preview_arm, self.preview_ee = self.cmd_arm.copy(), self.cmd_ee.copy()
         self.need_anchor = True
-        self.pipeline.mapper.reset()  # the pipeline lives across episodes; its anchors do not
+        self.pipeline.reset()  # the pipeline lives across episodes; its anchors and hand memory do not
         self.traj = None
         self.seg_start = now_ns
         self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "start"})

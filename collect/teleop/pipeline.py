@@ -38,6 +38,13 @@ class TeleopPipeline:
         self.ik_failures = 0
         self.last_ee_q = adapter.open_q.copy()
 
+    def reset(self) -> None:
+        """A new episode: the wrist's anchors and the hand corrector's memory of the last frame's
+        correction go (the pipeline lives across episodes)."""
+        self.mapper.reset()
+        if self.corrector is not None and hasattr(self.corrector, "forget"):
+            self.corrector.forget()
+
     def wrist_pose(self, body: BodyFrame):
         return self.skeleton.joint_pose(body.local_rotvec, body.root_trans, self.wrist_joint)
 
