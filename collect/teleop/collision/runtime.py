@@ -85,8 +85,9 @@ class CollisionCorrector:
 
     @classmethod
     def load(cls, path: str | Path, in_collision=None, refine_steps: int = 3,
-             temporal_radius: float = TEMPORAL_RADIUS, temporal_frames: int = TEMPORAL_FRAMES) -> "CollisionCorrector":
-        return cls(CollisionNets.load(path), in_collision, refine_steps, temporal_radius, temporal_frames)
+             temporal_radius: float = TEMPORAL_RADIUS, temporal_frames: int = TEMPORAL_FRAMES,
+             deep_logit: float | None = DEEP_LOGIT) -> "CollisionCorrector":
+        return cls(CollisionNets.load(path), in_collision, refine_steps, temporal_radius, temporal_frames, deep_logit)
 
     def forget(self) -> None:
         """Drop the last frame's correction (a new stream: the next colliding frame asks the CCN)."""
