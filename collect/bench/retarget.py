@@ -164,6 +164,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
 
     corrector = CollisionCorrector.load(weights, in_collision)
     stream = glove_stream(n_random)
+    n_moving = len(stream) - n_random  # glove_stream: the moving hand's frames, then the random hands
     dt = 1.0 / rig.control_rate_hz
 
     # Ours: map -> CPN -> CCN -> exact line search back toward the glove -> joint filter -> exact
@@ -339,6 +340,10 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         "ours_p99_cold_ms": round(_pct(cold_t, 99), 4),
         "ours_second_step_frames": int(ours_slow),
         "ours_carried_frames": int(ours_temporal),
+        # The stream's first part only (the tasks' scripted operator and the calibration motion):
+        # a moving hand, as a glove streams it; the random hands after it are independent frames.
+        "ours_p99_moving_hand_ms": round(_pct(ours_t[:n_moving], 99), 4),
+        "ours_p99_moving_hand_min_of_3_ms": round(_pct(ours_min3[:n_moving], 99), 4),
         "ours_stream_deviation_vs_per_frame": round(stream_dev[0] / max(stream_dev[1], 1e-12), 3),
         **{f"cpn_balanced_accuracy_beyond_{b}mm": round(v, 4) for b, v in beyond.items()},
     }
@@ -358,6 +363,8 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
           f"{np.percentile(t_ms[ours_pred], 50) if ours_pred.any() else float('nan'):.3f} ms; the others p50 "
           f"{np.percentile(t_ms[~ours_pred], 50):.3f} ms; exact checks a frame: mean {ours_checks.mean():.2f}, "
           f"p99 {np.percentile(ours_checks, 99):.0f}; a second CCN step on {ours_slow} frames")
+    print(f"ours on the moving hand alone (the stream's first {n_moving} frames: tasks and calibration motion): "
+          f"p99 {_pct(ours_t[:n_moving], 99):.3f} ms, per-frame minimum of 3 passes {_pct(ours_min3[:n_moving], 99):.3f} ms")
     print(f"ours, frame to frame: {ours_temporal} frames corrected along the last frame's correction (no CCN "
           f"call), {ours_temporal_misses} tried and collided; mean deviation on the predicted frames "
           f"{stream_dev[0]:.4f} rad against {stream_dev[1]:.4f} with each frame corrected on its own")
