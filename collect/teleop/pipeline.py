@@ -32,7 +32,8 @@ class TeleopPipeline:
     def __init__(self, skeleton: Skeleton, mapper: WristMapper, kin, adapter,
                  side: str = "right", corrector=None):
         self.skeleton, self.mapper, self.kin, self.adapter = skeleton, mapper, kin, adapter
-        self.corrector = corrector  # CPN -> CCN on the mapped hand q (the exact check comes later)
+        # CPN -> CCN on the mapped hand q (the exact check comes later): called per frame, forget() per episode
+        self.corrector = corrector
         self.ik = DlsIk(kin)
         self.wrist_joint = f"{side}_wrist"
         self.ik_failures = 0
@@ -42,7 +43,7 @@ class TeleopPipeline:
         """A new episode: the wrist's anchors and the hand corrector's memory of the last frame's
         correction go (the pipeline lives across episodes)."""
         self.mapper.reset()
-        if self.corrector is not None and hasattr(self.corrector, "forget"):
+        if self.corrector is not None:
             self.corrector.forget()
 
     def wrist_pose(self, body: BodyFrame):
