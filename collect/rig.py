@@ -154,7 +154,7 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
             path = None  # the shipped nets fit the project's model only; the exact check still guards
         if path is not None:
             try:
-                corrector = CollisionCorrector.load(path, hand_model.in_collision)
+                corrector = CollisionCorrector.load(path, hand_model.in_collision, hand=hand_model)
             except Exception as exc:  # missing or foreign file
                 raise ConfigError(src, "end_effector.collision_nets", nets,
                                   f"a weights file written by collect train-collision ({type(exc).__name__}: {exc})") from None

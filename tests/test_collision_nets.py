@@ -605,6 +605,8 @@ def test_tiny_training_learns_something_measurable(tmp_path):
     assert m["accuracy"] > max(m["positive_frac"], 1 - m["positive_frac"])
     nets = CollisionNets.load(out)
     assert nets.links == hand_links(HAND) and out.with_suffix(".json").exists()
+    # What the trainer writes is what a rig pointing at it accepts for this hand (its manifest's hash).
+    CollisionCorrector.load(out, HAND.in_collision, hand=HAND)
     # The CCN has its own width, and both nets read the chain angles, in the file as trained.
     assert nets.cpn.W[1].shape[1:] == (64, 64) and nets.ccn.W[1].shape[1:] == (32, 32)
     assert nets.cpn.chain_T is not None and nets.ccn.chain_T is not None
@@ -1607,3 +1609,81 @@ def test_a_correction_the_exact_check_rejects_is_not_carried():
     asked = nets.steps
     corrector(hand)
     assert corrector._previous is None and corrector.temporal == 0 and nets.steps == 2 * asked
+
+
+def _shipped_copy(tmp_path, name="mine.pt", **manifest_changes):
+    """The shipped weights written again by the trainer's writer (its manifest beside it, the meta
+    holding its hash), with ``manifest_changes``: a file as `train-collision train` would leave it."""
+    import json
+
+    import torch
+
+    from collect.train.collision_train import _write_weights
+
+    payload = torch.load(DEFAULT_WEIGHTS, map_location="cpu", weights_only=True)
+    manifest = {**json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text()), **manifest_changes}
+    out = tmp_path / name
+    _write_weights(payload, manifest, out)
+    return out
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped weights in this checkout")
+def test_the_runtime_refuses_nets_that_were_not_trained_for_its_hand(tmp_path):
+    import shutil
+
+    ok = _shipped_copy(tmp_path)
+    assert CollisionCorrector.load(ok, HAND.in_collision, hand=HAND).nets.links == CollisionNets.load(DEFAULT_WEIGHTS).links
+    # Another hand model's file: its manifest names another model.
+    other = _shipped_copy(tmp_path, "other.pt", model_hash="0123456789abcdef")
+    with pytest.raises(ValueError, match="trained for another hand model"):
+        CollisionCorrector.load(other, HAND.in_collision, hand=HAND)
+    # Without the hand, the file loads as before (the benchmark, the trainer's validation).
+    assert CollisionCorrector.load(other, HAND.in_collision).nets is not None
+    # No manifest beside the weights.
+    bare = tmp_path / "bare.pt"
+    shutil.copy(ok, bare)
+    with pytest.raises(ValueError, match="no manifest bare.json"):
+        CollisionCorrector.load(bare, HAND.in_collision, hand=HAND)
+    # Another file's manifest copied beside it: the meta's hash tells.
+    shutil.copy(_shipped_copy(tmp_path, "seed9.pt", data_seed=9).with_suffix(".json"), bare.with_suffix(".json"))
+    with pytest.raises(ValueError, match="belongs to another weights file"):
+        CollisionCorrector.load(bare, HAND.in_collision, hand=HAND)
+    # A manifest cut short (a copy interrupted).
+    bare.with_suffix(".json").write_text(ok.with_suffix(".json").read_text()[:100])
+    with pytest.raises(ValueError, match="unreadable.*JSONDecodeError"):
+        CollisionCorrector.load(bare, HAND.in_collision, hand=HAND)
+    # Groups the nets were built on that this code does not find on the hand (an older file's).
+    import torch
+
+    payload = torch.load(ok, map_location="cpu", weights_only=True)
+    payload["meta"]["groups"] = payload["meta"]["groups"][:-1]
+    torch.save(payload, ok)
+    with pytest.raises(ValueError, match="link-pair groups"):
+        CollisionCorrector.load(ok, HAND.in_collision, hand=HAND)
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped weights in this checkout")
+def test_a_rig_pointing_at_another_hands_nets_fails_in_one_line_naming_the_key(tmp_path):
+    import dataclasses
+
+    from collect.config import ConfigError, load_rig, load_task
+    from collect.rig import build_rig
+    from conftest import SHORT_TASK, FakeClock
+
+    base = load_rig()
+    task = load_task(str(SHORT_TASK))
+    for path, fragment in ((_shipped_copy(tmp_path, "other.pt", model_hash="0123456789abcdef"), "another hand model"),
+                           (tmp_path / "missing.pt", "FileNotFoundError")):
+        cfg = dataclasses.replace(base, cameras=(), end_effector=dataclasses.replace(
+            base.end_effector, collision_nets=str(path)))
+        with pytest.raises(ConfigError) as err:
+            build_rig(cfg, task, FakeClock(), keyboard=False)
+        msg = str(err.value)
+        assert "\n" not in msg and "end_effector.collision_nets" in msg and fragment in msg, msg
+    cfg = dataclasses.replace(base, cameras=(), end_effector=dataclasses.replace(
+        base.end_effector, collision_nets=str(_shipped_copy(tmp_path))))
+    rig = build_rig(cfg, task, FakeClock(), keyboard=False)
+    try:
+        assert rig.new_pipeline().corrector is not None
+    finally:
+        rig.close()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import dataclass
@@ -12,8 +11,8 @@ import numpy as np
 
 from collect.train.collision_data import KINDS, Dataset, cpu_workers, twin_groups, with_twins
 from collect.teleop.collision.nets import CollisionNets, Normaliser
-from collect.teleop.collision.structure import chain_angles, groups_to_meta, pair_groups
-from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector  # noqa: F401  (DEFAULT_WEIGHTS: re-exported for the CLI)
+from collect.teleop.collision.structure import chain_angles, groups_to_meta, model_hash, pair_groups  # noqa: F401  (model_hash: re-exported)
+from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector, manifest_hash  # noqa: F401  (DEFAULT_WEIGHTS: re-exported for the CLI)
 
 
 
@@ -939,24 +938,18 @@ def _write_weights(payload: dict, manifest: dict, out: Path) -> dict:
     """The weights file (its meta holding the manifest's hash) and the manifest beside it."""
     import torch
 
-    payload["meta"]["manifest_hash"] = hashlib.sha256(json.dumps(manifest, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    text = json.dumps(manifest, indent=2, default=float)
+    # Hashed as it is read back (numpy numbers written as floats), so that the runtime's check of
+    # the manifest beside a weights file (runtime.check_weights_fit) finds this file's.
+    payload["meta"]["manifest_hash"] = manifest_hash(json.loads(text))
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(payload, out)
-    out.with_suffix(".json").write_text(json.dumps(manifest, indent=2, default=float))
+    out.with_suffix(".json").write_text(text)
     return manifest
 
 
 def _payload(cpn, ccn, meta):
     return {"cpn": cpn.file_state(), "ccn": ccn.file_state(), "meta": meta}
-
-
-def model_hash(hand) -> str:
-    """Hash of the hand model the nets were trained for: joint limits and collision geometry."""
-    h = hashlib.sha256()
-    h.update(np.asarray(hand.lower).tobytes() + np.asarray(hand.upper).tobytes())
-    for g in hand.geom_model.geometryObjects:
-        h.update(g.name.encode() + np.asarray(g.placement.homogeneous).tobytes())
-    return h.hexdigest()[:16]
 
 
 def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, out: Path, show: bool = True,

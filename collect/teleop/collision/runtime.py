@@ -7,11 +7,14 @@ is always a configuration the exact check accepts, within the velocity limits.
 
 from __future__ import annotations
 
+import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
 
 from collect.teleop.collision.nets import CollisionNets
+from collect.teleop.collision.structure import groups_to_meta, model_hash, pair_groups
 from collect.teleop.safety import bisect_segment
 
 # The shipped weights for the project's LEAP model, written by `collect train-collision train`.
@@ -39,6 +42,35 @@ TEMPORAL_FRAMES = 8
 # unchanged (0.11998 rad); on 1907 colliding near-boundary inputs 3.20 -> 3.11 checks, 0.05532 ->
 # 0.05534 rad. At 8: 2.92 checks, +0.2% deviation. The bisection then covers the step's second half.
 DEEP_LOGIT = 12.0
+
+
+def manifest_hash(manifest: dict) -> str:
+    """The hash of a weights file's manifest that the file's meta holds (``manifest_hash``)."""
+    return hashlib.sha256(json.dumps(manifest, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def check_weights_fit(path: str | Path, meta: dict, hand) -> None:
+    """ValueError unless the weights file at ``path`` (its ``meta``) was trained for ``hand``: the
+    manifest beside it (``train-collision train`` writes both) is this file's, it names this hand
+    model (joint limits and collision geometry, ``structure.model_hash``), and the link-pair groups
+    the nets were built on are the ones this code finds on this hand. Nets trained for another hand would
+    still be guarded by the exact check, but their corrections would be another hand's."""
+    path = Path(path)
+    manifest_path = path.with_suffix(".json")
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"no manifest {manifest_path.name} beside it (collect train-collision train writes the "
+                         "weights file and its manifest together)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"its manifest {manifest_path.name} is unreadable ({type(exc).__name__}: {exc})") from None
+    if not isinstance(manifest, dict) or manifest_hash(manifest) != meta.get("manifest_hash"):
+        raise ValueError(f"the manifest {manifest_path.name} beside it belongs to another weights file")
+    if manifest.get("model_hash") != model_hash(hand):
+        raise ValueError(f"trained for another hand model (model hash {manifest.get('model_hash')}, this hand's "
+                         f"{model_hash(hand)}): train its own with collect train-collision")
+    if meta.get("groups") != groups_to_meta(pair_groups(hand, list(meta["links"]))[0]):
+        raise ValueError("its link-pair groups are not this hand's")
 
 
 class CollisionCorrector:
@@ -86,8 +118,13 @@ class CollisionCorrector:
     @classmethod
     def load(cls, path: str | Path, in_collision=None, refine_steps: int = 3,
              temporal_radius: float = TEMPORAL_RADIUS, temporal_frames: int = TEMPORAL_FRAMES,
-             deep_logit: float | None = DEEP_LOGIT) -> "CollisionCorrector":
-        return cls(CollisionNets.load(path), in_collision, refine_steps, temporal_radius, temporal_frames, deep_logit)
+             deep_logit: float | None = DEEP_LOGIT, hand=None) -> "CollisionCorrector":
+        """``hand``: the hand model the nets will run for; given, the file must have been trained
+        for it (``check_weights_fit``)."""
+        nets = CollisionNets.load(path)
+        if hand is not None:
+            check_weights_fit(path, nets.meta, hand)
+        return cls(nets, in_collision, refine_steps, temporal_radius, temporal_frames, deep_logit)
 
     def forget(self) -> None:
         """Drop the last frame's correction (a new stream: the next colliding frame asks the CCN)."""

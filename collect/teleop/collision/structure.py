@@ -15,6 +15,7 @@ the LEAP hand; a model from another URDF gets its own groups.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -119,3 +120,13 @@ def chain_angles(hand) -> np.ndarray:
                 row += np.sign(dot) * C[named[p]]
         C[named[j]] = row
     return C
+
+
+def model_hash(hand) -> str:
+    """Hash of the hand model the nets were trained for: joint limits and collision geometry
+    (written in a weights file's manifest; the runtime refuses a file whose hash is not its hand's)."""
+    h = hashlib.sha256()
+    h.update(np.asarray(hand.lower).tobytes() + np.asarray(hand.upper).tobytes())
+    for g in hand.geom_model.geometryObjects:
+        h.update(g.name.encode() + np.asarray(g.placement.homogeneous).tobytes())
+    return h.hexdigest()[:16]
