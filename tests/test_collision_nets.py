@@ -189,11 +189,12 @@ def test_numpy_runtime_matches_the_torch_nets(with_chain, standardised, cpn_inpu
     alone = nets.ccn(u[5].numpy(), extra5)
     nets.ccn._feature_source, nets.ccn._last_key = nets.ccn, None
     assert np.array_equal(alone, nets.ccn(u[5].numpy(), extra5))
-    # The last-input memo: asking again gives the same answer, and a caller changing what it got
-    # back does not change the next answer.
+    # The last-input memo: asking again gives the same answer, which is read only: a caller cannot
+    # change what the next caller gets.
     first = nets.group_logits(q[3])
-    first[:] = 123.0
-    assert np.allclose(nets.group_logits(q[3]), z[3].numpy(), atol=1e-4)
+    with pytest.raises(ValueError, match="read-only"):
+        first[:] = 123.0
+    assert nets.group_logits(q[3]) is first and np.allclose(nets.group_logits(q[3]), z[3].numpy(), atol=1e-4)
     assert np.allclose(nets.group_logits(q[4]), z[4].numpy(), atol=1e-4)
 
 
@@ -777,7 +778,23 @@ def test_training_leaves_the_processor_able_to_represent_subnormal_floats():
     assert float(torch.tensor([1e-40], dtype=torch.float32)[0]) > 0.0
 
 
-class _FixedStep:
+class _NetsStandIn:
+    """What the corrector reads of ``CollisionNets`` beside ``correct``, for the stand-ins below,
+    from their ``group_logits`` and ``correct`` (their q is not normalised: the gate's u is q)."""
+
+    logit_threshold = 0.0
+
+    def predicts_collision(self, q):
+        return bool(self.group_logits(q).max() > self.logit_threshold)
+
+    def gate(self, q):
+        return np.asarray(q, float), (self.group_logits(q) if self.predicts_collision(q) else np.full((1, 1), -1.0))
+
+    def first_step(self, u, z):
+        return self.correct(u, max_steps=1)
+
+
+class _FixedStep(_NetsStandIn):
     """Stands in for the nets: one CCN step always lands on ``q_c``."""
 
     def __init__(self, q_c):
@@ -835,7 +852,7 @@ def test_a_hand_the_cpn_calls_deep_skips_the_midpoint_check(deep_logit):
     assert len(calls) - 1 == (3 if deep_logit is None else 2)
 
 
-class _Steps:
+class _Steps(_NetsStandIn):
     """Stands in for the nets: k CCN steps land on ``ends[k - 1]`` (the last for more steps)."""
 
     def __init__(self, ends):
@@ -1500,7 +1517,7 @@ def test_merge_cli_refuses_a_bad_take_in_one_line(tmp_path):
     assert r.returncode != 0 and "group 7 was not retrained there" in r.stderr + r.stdout and not out.exists()
 
 
-class _HalfSpace:
+class _HalfSpace(_NetsStandIn):
     """Stands in for the nets: the CPN calls a hand colliding below ``boundary`` on joint 0, and one
     CCN step moves it to ``boundary + 0.05`` on joint 0 and by ``side`` on joint 1 (a way out with a
     detour); counts the CCN's steps."""

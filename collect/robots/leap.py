@@ -98,6 +98,13 @@ class HandModel:
     # safety chain then checks the same array again (when the joint filter left it as it was):
     # the second answer is known. The check is deterministic, so bit-equal input, same answer.
     _last_free: bytes | None = field(default=None, repr=False, compare=False)  # the last q found free
+    # pinocchio's q from the named q by one gather, when the 16 named joints are all of its q (a
+    # permutation; the exact check runs this several times a frame): None otherwise.
+    _from_named: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self):
+        if self.model.nq == len(self.index) and np.array_equal(np.sort(self.index), np.arange(self.model.nq)):
+            self._from_named = np.argsort(self.index)
 
     @classmethod
     def from_urdf_string(cls, urdf: str, with_collision: bool = True) -> "HandModel":
@@ -148,6 +155,10 @@ class HandModel:
         return cls(model, data, geom, gdata, index, lower, upper, broad)
 
     def to_pin(self, q_named: np.ndarray) -> np.ndarray:
+        if self._from_named is not None:
+            q = np.asarray(q_named, float)
+            if q.shape == self._from_named.shape:
+                return q[self._from_named]
         q = np.zeros(self.model.nq)
         q[self.index] = q_named
         return q

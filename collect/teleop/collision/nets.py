@@ -120,6 +120,8 @@ class NumpyGroupedMLP:
         # per width, its MLPs' indices, its layers' stacked weights and biases.
         self._classes = []
         by_width = mlp_layers(state_dict)
+        invalid = ~np.asarray(state_dict["valid"], bool)  # per MLP
+        ensemble = member_average(state_dict.get("member_of", np.arange(len(invalid)))) is not None
         for idx, W, b in by_width:
             W = [np.asarray(w, np.float64) for w in W]
             b = [np.asarray(v, np.float64) for v in b]
@@ -137,6 +139,10 @@ class NumpyGroupedMLP:
                 sign = (-1.0 if k > 0 else 1.0) * (-1.0 if k < last else 1.0)
                 W[k] = sign * W[k]
                 b[k] = (-1.0 if k < last else 1.0) * b[k]
+            if not ensemble:  # a padding slot's output is the pad value itself: no write after the call
+                pad = invalid[np.asarray(idx)]  # (n, slots)
+                W[last] = W[last] * ~pad[:, None, :]
+                b[last] = np.where(pad, pad_value, b[last])
             W = [np.ascontiguousarray(w, dtype=np.float32) for w in W]
             b = [np.asarray(v, dtype=np.float32)[:, None, :].copy() for v in b]
             self._classes.append((np.asarray(idx), W, b))
@@ -148,7 +154,7 @@ class NumpyGroupedMLP:
         else:
             self._mixed_buffers()
         self.gather = np.asarray(state_dict["gather"], dtype=np.int64)  # per MLP
-        self.invalid = ~np.asarray(state_dict["valid"], bool)
+        self.invalid = invalid
         # An ensemble (several MLPs for a group, grouped_mlp.ensemble_members): its members' outputs
         # are averaged by one (groups, MLPs) matmul; None: one MLP per group, as in older files.
         self.average = member_average(state_dict.get("member_of", np.arange(len(self.gather))))
@@ -165,6 +171,12 @@ class NumpyGroupedMLP:
         # Features of every group from one vector [u, sin(q), cos(q)] (3 m) by one gather.
         self._feature_index = np.concatenate([self.gather, self.gather + m, self.gather + 2 * m], axis=1)
         self.n_extra = self.W[0].shape[1] - self._feature_index.shape[1]  # inputs beside the angles
+        # Each width's first-layer input (n, 1, inputs) gathered straight from that vector, the
+        # extra inputs (MLP by MLP) appended to it: one gather per width, no (MLPs, inputs) array.
+        mlps = len(self.gather)
+        extra_index = 3 * m + np.arange(mlps * self.n_extra).reshape(mlps, self.n_extra)
+        full_index = np.concatenate([self._feature_index, extra_index], axis=1)
+        self._inputs = [full_index[idx][:, None, :] for idx, _, _ in self._classes]
         self._x = np.zeros(m, np.float32)
         self._last_key = None
         self._last_out = None
@@ -185,7 +197,8 @@ class NumpyGroupedMLP:
             self._feature_source = other
 
     def features(self, u: np.ndarray, key: bytes) -> np.ndarray:
-        """(G, 3 n_in): each group's [u, sin, cos] of its joints; the last answer is kept (read only)."""
+        """(3 m,): [u, sin, cos] of the angles, which every group's features are gathered from;
+        the last answer is kept (read only)."""
         if key == self._feature_key:
             return self._features
         x = self._x
@@ -193,9 +206,9 @@ class NumpyGroupedMLP:
         a = x * self.half + self.mid
         if self.chain_T is not None:
             a = a @ self.chain_T
-        h = np.concatenate([x, np.sin(a), np.cos(a)])[self._feature_index]
-        self._feature_key, self._features = key, h
-        return h
+        v = np.concatenate([x, np.sin(a), np.cos(a)])
+        self._feature_key, self._features = key, v
+        return v
 
     def __call__(self, u: np.ndarray, extra: np.ndarray | None = None) -> np.ndarray:
         """``extra`` (groups, n_extra): the inputs beside the joint angles, for a net that has them."""
@@ -208,20 +221,23 @@ class NumpyGroupedMLP:
             extra = np.asarray(extra, np.float32)
             key += extra.tobytes()
         if key == self._last_key:
-            return self._last_out.copy()
-        h = self._feature_source.features(u, u.tobytes() if self.n_extra else key)  # (G, 3 n_in)
+            return self._last_out
+        v = self._feature_source.features(u, u.tobytes() if self.n_extra else key)  # (3 m,)
         if self.n_extra:
-            h = np.concatenate([h, extra], axis=1)
+            v = np.concatenate([v, extra.ravel()])
         if len(self._classes) == 1:
-            out = self._layers(h, self.W, self.b, self._h, self._t)
+            out = self._layers(v[self._inputs[0]], self.W, self.b, self._h, self._t)
             res = out.copy() if self.average is None else self.average @ out
         else:
-            res = self._mixed_layers(h)
+            res = self._mixed_layers(v)
             if self.average is not None:
                 res = self.average @ res
-        res[self.invalid] = self.pad_value
+        if self.average is not None:  # (one MLP per group: the padding is in the last layer)
+            res[self.invalid] = self.pad_value
+        # Returned as kept, read only (the runtime asks for the same configuration more than once).
+        res.flags.writeable = False
         self._last_key, self._last_out = key, res
-        return res.copy()
+        return res
 
     def _mixed_buffers(self) -> None:
         """Several widths: per layer, one flat buffer holding every width's outputs one after
@@ -240,9 +256,10 @@ class NumpyGroupedMLP:
             self._flat_b.append(np.concatenate([b[k].ravel() for _, _, b in self._classes]))
         self._mlp_order = np.argsort(np.concatenate([idx for idx, _, _ in self._classes]))
 
-    def _mixed_layers(self, h: np.ndarray) -> np.ndarray:
-        """(MLPs, F) features -> (MLPs, slots), for MLPs of several widths (``_mixed_buffers``)."""
-        ins = [h[idx][:, None, :] for idx, _, _ in self._classes]
+    def _mixed_layers(self, v: np.ndarray) -> np.ndarray:
+        """The feature vector (``features``, extra inputs appended) -> (MLPs, slots), for MLPs of
+        several widths (``_mixed_buffers``)."""
+        ins = [v[index] for index in self._inputs]
         last = len(self.W) - 1
         for k in range(len(self.W)):
             for x, (_, W, _), out in zip(ins, self._classes, self._views[k]):
@@ -259,8 +276,7 @@ class NumpyGroupedMLP:
 
     @staticmethod
     def _layers(h: np.ndarray, W: list, b: list, bufs: list, tmp: list) -> np.ndarray:
-        """(n, F) features of n MLPs of one width -> (n, slots), a view of the last buffer."""
-        h = h[:, None, :]
+        """(n, 1, F) features of n MLPs of one width -> (n, slots), a view of the last buffer."""
         last = len(W) - 1
         for k in range(len(W)):
             out, t = bufs[k], tmp[k]
@@ -327,7 +343,17 @@ class CollisionNets:
         return cls(torch.load(path, map_location="cpu", weights_only=True))
 
     def group_logits(self, q: np.ndarray) -> np.ndarray:
+        """(groups, slots) CPN logits, read only."""
         return self.cpn(self.norm.to_unit(np.asarray(q, np.float32)))
+
+    def gate(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(q normalised, its CPN logits): what the runtime's gate reads and its CCN step takes on."""
+        u = self.norm.to_unit(np.asarray(q, np.float32))
+        return u, self.cpn(u)
+
+    def first_step(self, u: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """``correct(q, max_steps=1)`` from ``gate(q)``'s answer (float64 joint angles)."""
+        return self.norm.from_unit(self._step(u, z)).astype(np.float64)
 
     def link_probabilities(self, q: np.ndarray) -> np.ndarray:
         z = self.group_logits(q)

@@ -150,7 +150,9 @@ class CollisionCorrector:
         correction (the hand still colliding, close to the last frame's) first tries the last
         frame's offset (``from_previous``); ``correct`` otherwise."""
         self.calls += 1
-        if not self.nets.predicts_collision(q):
+        u, z = self.nets.gate(q)
+        z_max = z.max()
+        if not z_max > self.nets.logit_threshold:
             self._previous = None
             return q
         self.predicted += 1
@@ -161,7 +163,7 @@ class CollisionCorrector:
             free = True
         else:  # the CCN: no frame to carry, a miss, or ``temporal_frames`` carried frames in a row
             self._carried = 0
-            out, free = self._correct(q)
+            out, free = self._correct(q, (u, z, z_max))
         # Only a correction the exact check passed is carried to the next frame.
         self._previous = (q, out - q) if free and self.temporal_radius > 0 else None
         return out
@@ -193,9 +195,9 @@ class CollisionCorrector:
         its own: no memory of earlier frames."""
         return self._correct(q)[0]
 
-    def _correct(self, q: np.ndarray) -> tuple[np.ndarray, bool]:
+    def _correct(self, q: np.ndarray, gated=None) -> tuple[np.ndarray, bool]:
         """``correct``'s answer, and whether the exact check passed it (False: no exact check, or
-        every way tried still collides)."""
+        every way tried still collides). ``gated``: the gate's (u, z, z.max()) for this q, when it ran."""
         if self.in_collision is None:
             return self.nets.correct(q), False
         # One CCN step, then a bisection on the exact check between the operator's hand and it,
@@ -205,10 +207,13 @@ class CollisionCorrector:
         # nearest the hand is past the midpoint in 80% of predicted frames (median 0.70 of the
         # step), and checking the step's output first cost one exact check more on each of them.
         q = np.asarray(q, float)
-        q_c = self.nets.correct(q, max_steps=1)
+        if gated is None:
+            u, z = self.nets.gate(q)
+            gated = (u, z, z.max())
+        q_c = self.nets.first_step(gated[0], gated[1])
         if self.refine_steps > 0:
             d = q_c - q
-            deep = self.deep_logit is not None and self.nets.group_logits(q).max() >= self.deep_logit
+            deep = self.deep_logit is not None and gated[2] >= self.deep_logit
             if not deep and not self.in_collision(q + 0.5 * d):
                 return self._bisect(q, d, 0.0, 0.5, self.refine_steps - 1), True
             hi, _ = bisect_segment(self.in_collision, q, d, 1.0, 0.5, self.refine_steps - 1)
