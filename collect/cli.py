@@ -119,6 +119,8 @@ def record(
     console.print(f"  pedal: {the_rig.pedal.description}")
     console.print(f"  body: {the_rig.body.description}; glove: {the_rig.hand.description}; "
                   f"glove map: {the_rig.glove_map}", highlight=False)
+    if the_rig.hand_collision:
+        console.print(f"  hand self-collision: {the_rig.hand_collision}", highlight=False)
     if the_rig.viewer is not None:
         console.print(f"  viewer: {the_rig.viewer.url}  (views, mode, timer; pedal buttons and keys)")
     mgr = EpisodeManager(sess, the_rig, task_cfg, condition, status)

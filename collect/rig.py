@@ -52,6 +52,9 @@ class Rig:
     glove_map: str = ""
     corrector: object | None = None
     planner: object | None = None
+    # What guards the hand against self-collision, for the start-up lines and each episode's
+    # metadata: the nets' file and its manifest's hash, or why there are none ("" without a hand model).
+    hand_collision: str = ""
     world: WorldProcesses | None = None  # the sim rig's rendered world (None on a real rig)
     geometry: RobotGeometry | None = None  # the robot's meshes, for the preview
     preview: object | None = None  # collect.preview.service.PreviewService, when the preview runs
@@ -148,16 +151,25 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
                               f"'leap_right' or a loadable hand URDF with joints '0'..'15' ({exc})") from None
     corrector = None
     nets = cfg.end_effector.collision_nets
+    hand_collision = ""
+    if hand_model is not None:
+        hand_collision = "exact check only (end_effector.collision_nets = off)"
     if hand_model is not None and nets != "off":
         path = DEFAULT_WEIGHTS if nets == "default" else Path(nets)
         if nets == "default" and (cfg.end_effector.model != "leap_right" or not DEFAULT_WEIGHTS.exists()):
             path = None  # the shipped nets fit the project's model only; the exact check still guards
+            hand_collision = ("exact check only (the shipped nets are the project's model's: collect "
+                              "train-collision generate/train --urdf trains this hand's)"
+                              if cfg.end_effector.model != "leap_right" else
+                              f"exact check only (no shipped nets at {DEFAULT_WEIGHTS})")
         if path is not None:
             try:
                 corrector = CollisionCorrector.load(path, hand_model.in_collision, hand=hand_model)
             except Exception as exc:  # missing or foreign file
                 raise ConfigError(src, "end_effector.collision_nets", nets,
                                   f"a weights file written by collect train-collision ({type(exc).__name__}: {exc})") from None
+            hand_collision = (f"CPN + CCN {path} (manifest {corrector.nets.meta.get('manifest_hash')}), "
+                              "then the exact check")
     lower = hand_model.lower if hand_model is not None else LEAP_LOWER
     upper = hand_model.upper if hand_model is not None else LEAP_UPPER
     glove_map = cfg.end_effector.glove_map
@@ -213,7 +225,7 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
                               timeout_s=cfg.arm.planning_timeout_s, check_dt=1.0 / cfg.control_rate_hz)
         planner.warm_up()
     rig = Rig(cfg, clock, kin, adapter, arm, ee, body, hand, pedal, [], operator, scripted_pedal, ee_vmax,
-              hand_model, glove_map, corrector, planner)
+              hand_model, glove_map, corrector, planner, hand_collision=hand_collision)
     rig.geometry = RobotGeometry(kin, hand_model if adapter.kind == "leap" else None,
                                  cfg.end_effector.collision_box_m,
                                  hand_urdf_path=None if cfg.end_effector.model == "leap_right" else cfg.end_effector.model)

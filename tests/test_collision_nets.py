@@ -1702,5 +1702,39 @@ def test_a_rig_pointing_at_another_hands_nets_fails_in_one_line_naming_the_key(t
     rig = build_rig(cfg, task, FakeClock(), keyboard=False)
     try:
         assert rig.new_pipeline().corrector is not None
+        assert rig.hand_collision.startswith(f"CPN + CCN {tmp_path / 'mine.pt'} (manifest ")
     finally:
         rig.close()
+    cfg = dataclasses.replace(base, cameras=(), end_effector=dataclasses.replace(base.end_effector, collision_nets="off"))
+    rig = build_rig(cfg, task, FakeClock(), keyboard=False)
+    try:
+        assert rig.corrector is None and rig.hand_collision == "exact check only (end_effector.collision_nets = off)"
+    finally:
+        rig.close()
+
+
+VENDOR_LEAP = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "robots" / "leap_hand" / "leap_hand_right.urdf"
+
+
+@pytest.mark.skipif(not VENDOR_LEAP.exists(), reason="../shared/robots (vendor LEAP URDF) not on this machine")
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped weights in this checkout")
+def test_a_lab_urdf_gets_the_exact_check_by_default_and_the_shipped_nets_are_refused_for_it():
+    """A rig on the vendor's URDF (meshes, not the project's boxes): with the default nets setting
+    only the exact check guards, and says so; pointed at the shipped nets, the rig refuses them."""
+    import dataclasses
+
+    from collect.config import ConfigError, load_rig, load_task
+    from collect.rig import build_rig
+    from conftest import SHORT_TASK, FakeClock
+
+    base = load_rig()
+    task = load_task(str(SHORT_TASK))
+    ee = dataclasses.replace(base.end_effector, model=str(VENDOR_LEAP))
+    rig = build_rig(dataclasses.replace(base, cameras=(), end_effector=ee), task, FakeClock(), keyboard=False)
+    try:
+        assert rig.corrector is None and rig.hand_collision.startswith("exact check only (the shipped nets are the project's")
+    finally:
+        rig.close()
+    cfg = dataclasses.replace(base, cameras=(), end_effector=dataclasses.replace(ee, collision_nets=str(DEFAULT_WEIGHTS)))
+    with pytest.raises(ConfigError, match="trained for another hand model"):
+        build_rig(cfg, task, FakeClock(), keyboard=False)

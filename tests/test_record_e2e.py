@@ -6,6 +6,8 @@ import pytest
 from mcap.reader import make_reader
 
 from collect.episode.reader import check_segments, read_episode
+from collect.teleop.collision.nets import CollisionNets
+from collect.teleop.collision.runtime import DEFAULT_WEIGHTS
 from conftest import SMALL_RIG, run_cli
 
 pytestmark = pytest.mark.slow
@@ -21,6 +23,8 @@ def test_record_hang_two_episodes(tmp_path):
                 "--operator", "u01", "--rig", SMALL_RIG, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "pedal: scripted pedal" in r.stdout and "terminal keys: off" in r.stdout
+    manifest_hash = CollisionNets.load(DEFAULT_WEIGHTS).meta["manifest_hash"]
+    assert f"hand self-collision: CPN + CCN {DEFAULT_WEIGHTS} (manifest {manifest_hash})" in r.stdout, r.stdout
     session = _session(tmp_path)
     manifest = json.loads((session / "session.json").read_text())
     assert manifest["operator"] == "u01" and manifest["condition"] == "preview"
@@ -47,6 +51,8 @@ def test_record_hang_two_episodes(tmp_path):
         for name in ("session", "task", "rig", "episode", "outcome", "loop"):
             assert name in ep.metadata
         assert ep.metadata["loop"]["cycles"] > 0
+        # Which nets shaped the hand's commands: the file and its manifest's hash, with the data.
+        assert manifest_hash in ep.metadata["episode"]["hand_collision"]
         # No command reached the robot during a preview segment.
         with open(f, "rb") as fh:
             reader = make_reader(fh)

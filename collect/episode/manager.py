@@ -189,7 +189,7 @@ class EpisodeManager:
                                  "control_rate_hz": rig.cfg.control_rate_hz, "clock_speed": clock.speed,
                                  "pedal": rig.pedal.description, "instruction": task.instruction,
                                  "body_source": rig.body.description, "hand_source": rig.hand.description,
-                                 "glove_map": rig.glove_map})
+                                 "glove_map": rig.glove_map, "hand_collision": rig.hand_collision})
         for cam in rig.cameras:
             _camera_messages(log, cam, t0)
             cam.reset_counters()
