@@ -64,7 +64,10 @@ def check_weights_fit(path: str | Path, meta: dict, hand) -> None:
                          "weights file and its manifest together)") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"its manifest {manifest_path.name} is unreadable ({type(exc).__name__}: {exc})") from None
-    if not isinstance(manifest, dict) or manifest_hash(manifest) != meta.get("manifest_hash"):
+    if "manifest_hash" not in meta:
+        raise ValueError("written before weights files held their manifest's hash: train it again with "
+                         "collect train-collision train")
+    if not isinstance(manifest, dict) or manifest_hash(manifest) != meta["manifest_hash"]:
         raise ValueError(f"the manifest {manifest_path.name} beside it belongs to another weights file")
     if manifest.get("model_hash") != model_hash(hand):
         raise ValueError(f"trained for another hand model (model hash {manifest.get('model_hash')}, this hand's "
