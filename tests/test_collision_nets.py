@@ -1675,6 +1675,7 @@ def test_the_runtime_refuses_nets_that_were_not_trained_for_its_hand(tmp_path):
     payload = torch.load(ok, map_location="cpu", weights_only=True)
     older = {**payload, "meta": {k: v for k, v in payload["meta"].items() if k != "manifest_hash"}}
     torch.save(older, bare)
+    shutil.copy(ok.with_suffix(".json"), bare.with_suffix(".json"))
     with pytest.raises(ValueError, match="train it again"):
         CollisionCorrector.load(bare, HAND.in_collision, hand=HAND)
     payload["meta"]["groups"] = payload["meta"]["groups"][:-1]
