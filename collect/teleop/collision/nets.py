@@ -105,8 +105,9 @@ class NumpyGroupedMLP:
     """A ``GroupedMLP``'s weights evaluated with numpy for one configuration, in float32 as trained
     (SiLU hidden layers, linear output): (groups, slots). Written for batch 1, where numpy's call
     overhead is most of the cost: one gather builds every group's features, each layer works in
-    place in preallocated buffers, and the last input's answer is kept (the runtime asks for the
-    same configuration more than once per frame: the gate, then the corrector). Measured per CPN
+    place in preallocated buffers, and the last input's answer is kept and returned read only (the
+    runtime asks for the same configuration more than once per frame: the gate, then the
+    corrector). Measured per CPN
     call (10 groups, 128 wide): ~26 us of matmuls, ~17 us of bias and SiLU; SiLU in its tanh form
     (4 calls, not 5) saved ~4 us, a bias folded into the matmul cost more than it saved. SiLU by
     exp instead of tanh (the signs folded into the weights, so no negation): the shipped CPN's
