@@ -239,8 +239,12 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         r = _dex(cfg_name)
         names = list(r.joint_names)
         order = [names.index(n) for n in JOINT_NAMES]
-        for kp in kps:  # warm-up: the same pass, untimed
-            r.retarget(_ref(r, kp))
+        warm = []
+        for kp in kps:  # warm-up: the same pass (timed too, for the per-frame minimum below)
+            ref = _ref(r, kp)
+            t0 = time.perf_counter()
+            r.retarget(ref)
+            warm.append(time.perf_counter() - t0)
         r.reset()  # the timed pass starts from the same solver state as an untouched one
         times, outs = [], []
         for kp in kps:
@@ -250,7 +254,8 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
             times.append(time.perf_counter() - t0)
             outs.append(np.asarray(qpos)[order])
         outs = np.array(outs)
-        results[label] = {"times": times, "collision_frac": float(np.mean([hand.in_collision(q) for q in outs]))}
+        results[label] = {"times": times, "collision_frac": float(np.mean([hand.in_collision(q) for q in outs])),
+                          "min_of_2": np.minimum(warm, times)}
 
     # CPN on fresh near-boundary and uniform samples; CCN before the fallback on colliding inputs.
     fresh_b = generate(0, 3000, 0, seed=777, workers=1, with_distance=True)
@@ -325,6 +330,12 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         "dex_vector_p99_ms": round(_pct(results["vector"]["times"], 99), 3),
         "dex_dexpilot_p99_ms": round(_pct(results["dexpilot"]["times"], 99), 3),
         "speedup_vs_dex_vector": round(_pct(results["vector"]["times"], 99) / max(_pct(ours_t, 99), 1e-9), 1),
+        # The same ratio with each side's p99 of the per-frame minimum of 2 passes (ours: the timed
+        # pass and the next; dex-retargeting: its warm-up and timed pass, the same computation from
+        # the same solver state): the passes run minutes apart, and a slow stretch of this VM that
+        # falls on one side's single pass moves the ratio above (this session: 23.3x to 40.5x).
+        "speedup_vs_dex_vector_min_of_2": round(_pct(results["vector"]["min_of_2"], 99)
+                                                / max(_pct(np.minimum(passes[0], passes[1]), 99), 1e-9), 1),
         "ours_collision_frac": float(ours_col),
         "dex_vector_collision_frac": round(results["vector"]["collision_frac"], 4),
         "dex_dexpilot_collision_frac": round(results["dexpilot"]["collision_frac"], 4),
