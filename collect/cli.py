@@ -671,8 +671,7 @@ def _load_cpn(path: Path, hand, links):
 
     import torch
 
-    from collect.teleop.collision.structure import groups_to_meta, pair_groups
-    from collect.train.collision_train import model_hash
+    from collect.teleop.collision.runtime import hand_mismatch
     from collect.train.grouped_mlp import cpn_from_payload
 
     try:
@@ -681,7 +680,7 @@ def _load_cpn(path: Path, hand, links):
         manifest = json.loads(path.with_suffix(".json").read_text())
     except Exception as exc:
         fail(f"{path}: not a collision weights file with its manifest ({type(exc).__name__}: {exc})")
-    if manifest.get("model_hash") != model_hash(hand) or meta.get("groups") != groups_to_meta(pair_groups(hand, links)[0]):
+    if hand_mismatch(manifest, meta, hand, links) is not None:
         fail(f"{path}: its CPN was trained for another hand model")
     cpn = cpn_from_payload(payload)
     return (cpn, {**manifest["cpn"], "from": str(path), "from_train_digest": manifest.get("train_digest")},

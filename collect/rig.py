@@ -153,15 +153,16 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
     nets = cfg.end_effector.collision_nets
     hand_collision = ""
     if hand_model is not None:
-        hand_collision = "exact check only (end_effector.collision_nets = off)"
-    if hand_model is not None and nets != "off":
-        path = DEFAULT_WEIGHTS if nets == "default" else Path(nets)
-        if nets == "default" and (cfg.end_effector.model != "leap_right" or not DEFAULT_WEIGHTS.exists()):
-            path = None  # the shipped nets fit the project's model only; the exact check still guards
+        path = None  # without nets the exact check still guards
+        if nets == "off":
+            hand_collision = "exact check only (end_effector.collision_nets = off)"
+        elif nets == "default" and cfg.end_effector.model != "leap_right":  # the shipped nets fit the project's model only
             hand_collision = ("exact check only (the shipped nets are the project's model's: collect "
-                              "train-collision generate/train --urdf trains this hand's)"
-                              if cfg.end_effector.model != "leap_right" else
-                              f"exact check only (no shipped nets at {DEFAULT_WEIGHTS})")
+                              "train-collision generate/train --urdf trains this hand's)")
+        elif nets == "default" and not DEFAULT_WEIGHTS.exists():
+            hand_collision = f"exact check only (no shipped nets at {DEFAULT_WEIGHTS})"
+        else:
+            path = DEFAULT_WEIGHTS if nets == "default" else Path(nets)
         if path is not None:
             try:
                 corrector = CollisionCorrector.load(path, hand_model.in_collision, hand=hand_model)

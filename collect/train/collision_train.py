@@ -11,7 +11,7 @@ import numpy as np
 
 from collect.train.collision_data import KINDS, Dataset, cpu_workers, twin_groups, with_twins
 from collect.teleop.collision.nets import CollisionNets, Normaliser
-from collect.teleop.collision.structure import chain_angles, groups_to_meta, model_hash, pair_groups  # noqa: F401  (model_hash: re-exported)
+from collect.teleop.collision.structure import chain_angles, groups_to_meta, model_hash, pair_groups
 from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector, manifest_hash  # noqa: F401  (DEFAULT_WEIGHTS: re-exported for the CLI)
 
 

@@ -107,8 +107,7 @@ class NumpyGroupedMLP:
     overhead is most of the cost: one gather builds every group's features, each layer works in
     place in preallocated buffers, and the last input's answer is kept and returned read only (the
     runtime asks for the same configuration more than once per frame: the gate, then the
-    corrector). Measured per CPN
-    call (10 groups, 128 wide): ~26 us of matmuls, ~17 us of bias and SiLU; SiLU in its tanh form
+    corrector). Measured per CPN call (10 groups, 128 wide): ~26 us of matmuls, ~17 us of bias and SiLU; SiLU in its tanh form
     (4 calls, not 5) saved ~4 us, a bias folded into the matmul cost more than it saved. SiLU by
     exp instead of tanh (the signs folded into the weights, so no negation): the shipped CPN's
     call 98 -> 85 us, CPN + one CCN step 185 -> 162 us (medians of 60 alternating blocks, one
@@ -122,7 +121,10 @@ class NumpyGroupedMLP:
         self._classes = []
         by_width = mlp_layers(state_dict)
         invalid = ~np.asarray(state_dict["valid"], bool)  # per MLP
-        ensemble = member_average(state_dict.get("member_of", np.arange(len(invalid)))) is not None
+        # An ensemble (several MLPs for a group, grouped_mlp.ensemble_members): its members' outputs
+        # are averaged by one (groups, MLPs) matmul; None: one MLP per group, as in older files.
+        self.average = member_average(state_dict.get("member_of", np.arange(len(invalid))))
+        ensemble = self.average is not None
         for idx, W, b in by_width:
             W = [np.asarray(w, np.float64) for w in W]
             b = [np.asarray(v, np.float64) for v in b]
@@ -156,10 +158,7 @@ class NumpyGroupedMLP:
             self._mixed_buffers()
         self.gather = np.asarray(state_dict["gather"], dtype=np.int64)  # per MLP
         self.invalid = invalid
-        # An ensemble (several MLPs for a group, grouped_mlp.ensemble_members): its members' outputs
-        # are averaged by one (groups, MLPs) matmul; None: one MLP per group, as in older files.
-        self.average = member_average(state_dict.get("member_of", np.arange(len(self.gather))))
-        if self.average is not None:  # a group's padding, from its first member (all share it)
+        if ensemble:  # a group's padding, from its first member (all share it)
             self.invalid = self.invalid[np.argmax(self.average > 0, axis=1)]
         self.mid = np.asarray(state_dict["q_mid"], np.float32)
         self.half = np.asarray(state_dict["q_half"], np.float32)

@@ -69,11 +69,22 @@ def check_weights_fit(path: str | Path, meta: dict, hand) -> None:
                          "collect train-collision train")
     if not isinstance(manifest, dict) or manifest_hash(manifest) != meta["manifest_hash"]:
         raise ValueError(f"the manifest {manifest_path.name} beside it belongs to another weights file")
-    if manifest.get("model_hash") != model_hash(hand):
-        raise ValueError(f"trained for another hand model (model hash {manifest.get('model_hash')}, this hand's "
-                         f"{model_hash(hand)}): train its own with collect train-collision")
-    if meta.get("groups") != groups_to_meta(pair_groups(hand, list(meta["links"]))[0]):
-        raise ValueError("its link-pair groups are not this hand's")
+    reason = hand_mismatch(manifest, meta, hand, list(meta["links"]))
+    if reason is not None:
+        raise ValueError(reason)
+
+
+def hand_mismatch(manifest: dict, meta: dict, hand, links: list[str]) -> str | None:
+    """Why a weights file (its ``manifest`` and ``meta``) was not made for ``hand``, or None: its
+    manifest names another hand model (``structure.model_hash``), or its nets' link-pair groups are
+    not the ones this code finds on ``hand`` for ``links``."""
+    mine = model_hash(hand)
+    if manifest.get("model_hash") != mine:
+        return (f"trained for another hand model (model hash {manifest.get('model_hash')}, this hand's "
+                f"{mine}): train its own with collect train-collision")
+    if meta.get("groups") != groups_to_meta(pair_groups(hand, links)[0]):
+        return "its link-pair groups are not this hand's"
+    return None
 
 
 class CollisionCorrector:
