@@ -961,6 +961,17 @@ def bench_retarget():
     bench_main()
 
 
+@bench_app.command("cpn-precision")
+def bench_cpn_precision(weights: Optional[Path] = typer.Option(None, "--weights", help="CPN/CCN weights file (default: the shipped one).")):
+    """The CPN's weights rounded to fp16 / bf16 / int8: decisions flipped, accuracy; batch-1 kernel times."""
+    from collect.bench.cpn_precision import DEFAULT_WEIGHTS, main as bench_main
+
+    path = weights or DEFAULT_WEIGHTS
+    if not Path(path).is_file():
+        fail(f"{path}: no such weights file")
+    bench_main(Path(path))
+
+
 @bench_app.command("labels")
 def bench_labels(n: int = typer.Option(600, "--n", help="Hands labelled by both labellers."),
                  generate_n: int = typer.Option(20000, "--generate", help="Samples generate() makes for its throughput.")):

@@ -1743,3 +1743,35 @@ def test_a_lab_urdf_gets_the_exact_check_by_default_and_the_shipped_nets_are_ref
     cfg = dataclasses.replace(base, cameras=(), end_effector=dataclasses.replace(ee, collision_nets=str(DEFAULT_WEIGHTS)))
     with pytest.raises(ConfigError, match="trained for another hand model"):
         build_rig(cfg, task, FakeClock(), keyboard=False)
+
+
+def test_the_precision_benchmark_rounds_as_torch_does_and_rounds_the_runtime_weights():
+    """collect bench cpn-precision: its bfloat16 rounding is torch's (round half to even), its int8
+    keeps every weight within half a step of its unit's scale, and a rounded file's CPN moves its
+    logits a little but not at all in the first and last layers when only the hidden ones are rounded."""
+    import torch
+
+    from collect.bench.cpn_precision import kernel_times, round_bf16, round_fp16, round_int8, rounded_nets
+
+    times = kernel_times(width=32, n=20)
+    assert set(times) == {"numpy_fp32", "torch_fp32", "torch_bf16", "torch_int8"} and min(times.values()) > 0
+
+    rng = np.random.default_rng(3)
+    w = (rng.standard_normal((3, 40, 24)) * rng.uniform(0.01, 10, (3, 1, 24))).astype(np.float32)
+    assert np.array_equal(round_bf16(w), torch.from_numpy(w).bfloat16().float().numpy())
+    assert np.array_equal(round_fp16(w), w.astype(np.float16).astype(np.float32))
+    q = round_int8(w)
+    step = np.abs(w).max(axis=1, keepdims=True) / 127
+    assert np.all(np.abs(q - w) <= step / 2 * (1 + 1e-5)) and not np.array_equal(q, w)
+    assert len(np.unique(q[0, :, 0])) <= 255
+
+    if not DEFAULT_WEIGHTS.exists():
+        return
+    base = CollisionNets.load(DEFAULT_WEIGHTS)
+    nets = rounded_nets(DEFAULT_WEIGHTS, round_bf16, "hidden")
+    for (_, W0, _), (_, W1, _) in zip(base.cpn._classes, nets.cpn._classes):
+        assert np.array_equal(W0[0], W1[0]) and np.array_equal(W0[-1], W1[-1])
+        assert not np.array_equal(W0[1], W1[1])
+    qs = rng.uniform(base.norm.lower, base.norm.upper, (50, 16))
+    dz = np.array([np.abs(nets.group_logits(q) - base.group_logits(q)).max() for q in qs])
+    assert dz.max() > 0 and np.median(dz) < 1.0
