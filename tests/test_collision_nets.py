@@ -1775,3 +1775,38 @@ def test_the_precision_benchmark_rounds_as_torch_does_and_rounds_the_runtime_wei
     qs = rng.uniform(base.norm.lower, base.norm.upper, (50, 16))
     dz = np.array([np.abs(nets.group_logits(q) - base.group_logits(q)).max() for q in qs])
     assert dz.max() > 0 and np.median(dz) < 1.0
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped weights in this checkout")
+def test_the_retarget_benchmarks_anatomy_pass_times_each_part_and_puts_the_pipeline_back():
+    """collect bench retarget's per-part pass: every exact check the pipeline makes is counted (the
+    same number as a counting checker sees), the parts fit in each frame's total, the CPN runs on
+    every frame, the CCN only on predicted ones, and afterwards the pipeline is its own again."""
+    from collect.bench.retarget import PARTS, frame_anatomy, glove_stream
+    from collect.config import load_rig
+    from collect.teleop.hand import LeapAdapter
+
+    rig = load_rig()
+    hand = HandModel.project_right()
+    adapter = LeapAdapter(rig.end_effector.glove_map, hand.lower, hand.upper)
+    counted = [0]
+
+    def check(q):
+        counted[0] += 1
+        return hand.in_collision(q)
+
+    corrector = CollisionCorrector.load(DEFAULT_WEIGHTS, check)
+    safety = CommandSafety(JointSafetyFilter(hand.lower, hand.upper, 8.48, 1e6, 1 / rig.control_rate_hz),
+                           [HoldIfUnsafe(check, "self-collision", bisect_steps=5)])
+    stream = glove_stream(n_random=40)[-240:]  # the calibration motion's end, then random hands
+    parts = (corrector.nets.cpn, corrector.nets.ccn, corrector.in_collision, safety.joint_filter)
+    counted[0] = 0
+    a = frame_anatomy(stream, adapter, corrector, safety, adapter.open_q)
+    checks_in_pass = counted[0] - 1  # less the reset's check of the open hand
+    assert (corrector.nets.cpn, corrector.nets.ccn, corrector.in_collision, safety.joint_filter) == parts
+    assert safety.guards[0].is_unsafe is check
+    assert a["exact_checks"].sum() == checks_in_pass > len(stream)
+    assert a["predicted"].any() and not a["predicted"].all()
+    assert np.all(a["cpn"] > 0) and np.all(a["map"] > 0) and np.all(a["filter"] > 0)
+    assert np.all(a["ccn"][~a["predicted"]] == 0) and np.any(a["ccn"][a["predicted"]] > 0)
+    assert np.all(sum(a[p] for p in PARTS) <= a["total"]) and np.all(a["rest"] >= 0)

@@ -148,6 +148,63 @@ def best_projection(hand, projector, q_raw, starts=(), margin=0.0005) -> tuple[n
     return best, best_k
 
 
+class _Timed:
+    """A callable timed into ``spent[name]`` (ns), its other attributes passed through: swapped in
+    for one part of the pipeline during the anatomy pass (``frame_anatomy``), then swapped back."""
+
+    def __init__(self, inner, spent: dict, name: str):
+        self._inner, self._spent, self._name = inner, spent, name
+
+    def __call__(self, *args):
+        t0 = time.perf_counter_ns()
+        out = self._inner(*args)
+        self._spent[self._name] += time.perf_counter_ns() - t0
+        self._spent[self._name + "_calls"] += 1
+        return out
+
+    def __getattr__(self, attr):
+        return getattr(self._inner, attr)
+
+
+PARTS = ("map", "cpn", "ccn", "exact", "filter")
+
+
+def frame_anatomy(stream, adapter, corrector, safety, open_q) -> dict[str, np.ndarray]:
+    """One more pass of the stream with each part of the pipeline timed, frame by frame: the glove
+    map, the CPN and CCN calls, the exact checks (the corrector's and the safety chain's), the
+    joint filter, and the rest (the corrector's and the guard's own Python: gates, bisection
+    arithmetic, copies), as ns per frame, with ``predicted`` (the CPN called the hand colliding)
+    and ``total``. Its timers add ~0.1 us a call: the headline figures come from untimed passes."""
+    spent = dict.fromkeys([*PARTS, *(p + "_calls" for p in PARTS)], 0)
+    nets, guard = corrector.nets, safety.guards[0]
+    saved = (nets.cpn, nets.ccn, corrector.in_collision, guard.is_unsafe, safety.joint_filter)
+    check = _Timed(corrector.in_collision, spent, "exact")
+    timed_map = _Timed(adapter, spent, "map")
+    safety.reset(open_q)
+    corrector.forget()
+    nets.cpn, nets.ccn = _Timed(nets.cpn, spent, "cpn"), _Timed(nets.ccn, spent, "ccn")
+    corrector.in_collision = guard.is_unsafe = check
+    safety.joint_filter = _Timed(safety.joint_filter, spent, "filter")
+    rows = []
+    try:
+        for v in stream:
+            for k in spent:
+                spent[k] = 0
+            predicted = corrector.predicted
+            t0 = time.perf_counter_ns()
+            safety(corrector(timed_map(v)))
+            total = time.perf_counter_ns() - t0
+            rows.append([total, corrector.predicted > predicted, *(spent[p] for p in PARTS), spent["exact_calls"]])
+    finally:
+        nets.cpn, nets.ccn, corrector.in_collision, guard.is_unsafe, safety.joint_filter = saved
+        corrector.forget()
+    a = np.array(rows, float)
+    out = {"total": a[:, 0], "predicted": a[:, 1].astype(bool), "exact_checks": a[:, -1]}
+    out.update({p: a[:, 2 + i] for i, p in enumerate(PARTS)})
+    out["rest"] = out["total"] - sum(out[p] for p in PARTS)
+    return out
+
+
 def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int = 240) -> dict:
     try:
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
@@ -209,6 +266,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     # the per-frame minimum of the three separates what the work costs from this VM's stalls.
     passes = [np.array(ours_t), timed_pass(), timed_pass()]
     ours_min3 = np.min(passes, axis=0)
+    anatomy = frame_anatomy(stream, adapter, corrector, safety, adapter.open_q)
     ours_col = np.mean([hand.in_collision(q) for q in ours_out])
     # What carrying the last frame's correction (CollisionCorrector.from_previous) costs in
     # deviation: the corrector's answers on the stream's predicted frames, frame to frame as the
@@ -346,6 +404,9 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         "ccn_deviation_ratio_vs_optimal": round(dev_ratio, 3),
         "runtime_deviation_ratio_vs_optimal": round(run_ratio, 3),
         "runtime_deviation_ratio_same_margin": round(fair_ratio, 3),
+        **{f"ours_predicted_{p}_us": round(float(np.median(anatomy[p][anatomy["predicted"]])) / 1e3, 1)
+           for p in (*PARTS, "rest", "total")},
+        "ours_predicted_exact_checks": round(float(np.mean(anatomy["exact_checks"][anatomy["predicted"]])), 2),
         "ours_p99_cpu_ms": round(_pct(ours_cpu, 99), 4),
         "ours_p99_min_of_3_ms": round(_pct(ours_min3, 99), 4),
         "ours_p99_cold_ms": round(_pct(cold_t, 99), 4),
@@ -379,6 +440,16 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     print(f"ours, frame to frame: {ours_temporal} frames corrected along the last frame's correction (no CCN "
           f"call), {ours_temporal_misses} tried and collided; mean deviation on the predicted frames "
           f"{stream_dev[0]:.4f} rad against {stream_dev[1]:.4f} with each frame corrected on its own")
+    pred = anatomy["predicted"]
+    slowest = anatomy["total"] >= np.percentile(anatomy["total"], 99)
+    print("ours, where a frame's time goes (a pass with each part timed; us): "
+          + "; ".join(f"{label} " + ", ".join(f"{p} {np.median(anatomy[p][m]) / 1e3 if med else np.mean(anatomy[p][m]) / 1e3:.0f}"
+                                              for p in (*PARTS, "rest", "total"))
+                      for label, m, med in (("predicted frames, median", pred, True),
+                                            ("the others, median", ~pred, True),
+                                            (f"the slowest 1% ({int(slowest.sum())}), mean", slowest, False)))
+          + f"; exact checks per predicted frame {np.mean(anatomy['exact_checks'][pred]):.2f}, "
+          f"per slowest frame {np.mean(anatomy['exact_checks'][slowest]):.2f}")
     print(f"CPN 'any collision' near the boundary: {cpn_b}")
     print(f"CPN 'any collision' uniform: {cpn_u}")
     print(f"CPN 'any collision' on {len(large_b.q)} more near-boundary hands: {cpn_large}")
