@@ -10,9 +10,9 @@ by numbers on the machine at hand, not assumed.
 (a) The shipped CPN's runtime weights (the standardisation and signs already folded in, as
 ``NumpyGroupedMLP`` holds them) are rounded to float16, bfloat16 or int8 (symmetric, one scale per
 output unit), the hidden layers only or every layer; activations stay float32. Each variant's
-largest logit is compared with the float32 CPN's on the retarget benchmark's sets (near-boundary
-seeds 777 and 779, uniform seed 778): how far the logits move, the fraction of 'any collision'
-decisions that flip, and the balanced accuracy against the exact labels.
+largest logit is compared with the float32 CPN's on the retarget benchmark's sets
+(``retarget.cpn_eval_sets``): how far the logits move, the fraction of 'any collision' decisions
+that flip, and the balanced accuracy against the exact labels.
 (b) One 256 x 256 layer at batch 1 on one core: numpy float32 (the runtime's), torch float32,
 torch bfloat16 (oneDNN, native bf16 dot products where the CPU has them) and torch's int8
 weight-only kernel (``torch._weight_int8pack_mm``, bfloat16 activations).
@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from collect.bench.retarget import cpn_eval_sets
 from collect.teleop.collision.nets import CollisionNets
-from collect.train.collision_data import generate
 from collect.train.collision_train import DEFAULT_WEIGHTS, binary_metrics
 
 
@@ -109,9 +109,8 @@ def main(weights: Path = DEFAULT_WEIGHTS) -> dict:
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     except (AttributeError, OSError):
         pass
-    sets = {"boundary_3k": generate(0, 3000, 0, seed=777, workers=1),
-            "boundary_20k": generate(0, 20000, 0, seed=779, workers=1),
-            "uniform_3k": generate(3000, 0, 0, seed=778, workers=1)}
+    boundary, uniform, boundary_20k = cpn_eval_sets()
+    sets = {"boundary_3k": boundary, "boundary_20k": boundary_20k, "uniform_3k": uniform}
     base = CollisionNets.load(weights)
     threshold = base.logit_threshold
     z32 = {k: largest_logits(base, s.q) for k, s in sets.items()}

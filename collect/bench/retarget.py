@@ -148,6 +148,15 @@ def best_projection(hand, projector, q_raw, starts=(), margin=0.0005) -> tuple[n
     return best, best_k
 
 
+def cpn_eval_sets(with_distance: bool = False):
+    """The CPN's evaluation sets: 3000 near-boundary hands (seed 777; ``with_distance``: with their
+    exact signed distances), 3000 uniform ones (778) and 20000 more near-boundary ones (779, labels
+    only: seconds to make). Also what ``collect bench cpn-precision`` compares on."""
+    return (generate(0, 3000, 0, seed=777, workers=1, with_distance=with_distance),
+            generate(3000, 0, 0, seed=778, workers=1),
+            generate(0, 20000, 0, seed=779, workers=1))
+
+
 class _Timed:
     """A callable timed into ``spent[name]`` (ns), its other attributes passed through: swapped in
     for one part of the pipeline during the anatomy pass (``frame_anatomy``), then swapped back."""
@@ -316,15 +325,13 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
                           "min_of_2": np.minimum(warm, times)}
 
     # CPN on fresh near-boundary and uniform samples; CCN before the fallback on colliding inputs.
-    fresh_b = generate(0, 3000, 0, seed=777, workers=1, with_distance=True)
-    fresh_u = generate(3000, 0, 0, seed=778, workers=1)
+    fresh_b, fresh_u, large_b = cpn_eval_sets(with_distance=True)
     nets = corrector.nets
     pred_b = np.array([nets.predicts_collision(q) for q in fresh_b.q])
     cpn_b = binary_metrics(pred_b, fresh_b.any)
     cpn_u = binary_metrics([nets.predicts_collision(q) for q in fresh_u.q], fresh_u.any)
-    # A larger near-boundary set (labels only, no distances: seconds to make): on 3000 hands the
-    # balanced accuracy's standard error is ~0.004, as large as the changes being compared.
-    large_b = generate(0, 20000, 0, seed=779, workers=1)
+    # The larger near-boundary set: on 3000 hands the balanced accuracy's standard error is ~0.004,
+    # as large as the changes being compared.
     cpn_large = binary_metrics([nets.predicts_collision(q) for q in large_b.q], large_b.any)
     # The same near-boundary set split by the exact distance to contact (|signed distance|): how
     # the CPN's accuracy depends on how close to the boundary a hand is.
@@ -442,12 +449,11 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
           f"{stream_dev[0]:.4f} rad against {stream_dev[1]:.4f} with each frame corrected on its own")
     pred = anatomy["predicted"]
     slowest = anatomy["total"] >= np.percentile(anatomy["total"], 99)
+    views = (("predicted frames, median", pred, np.median), ("the others, median", ~pred, np.median),
+             (f"the slowest 1% ({int(slowest.sum())}), mean", slowest, np.mean))
     print("ours, where a frame's time goes (a pass with each part timed; us): "
-          + "; ".join(f"{label} " + ", ".join(f"{p} {np.median(anatomy[p][m]) / 1e3 if med else np.mean(anatomy[p][m]) / 1e3:.0f}"
-                                              for p in (*PARTS, "rest", "total"))
-                      for label, m, med in (("predicted frames, median", pred, True),
-                                            ("the others, median", ~pred, True),
-                                            (f"the slowest 1% ({int(slowest.sum())}), mean", slowest, False)))
+          + "; ".join(f"{label} " + ", ".join(f"{p} {stat(anatomy[p][m]) / 1e3:.0f}" for p in (*PARTS, "rest", "total"))
+                      for label, m, stat in views)
           + f"; exact checks per predicted frame {np.mean(anatomy['exact_checks'][pred]):.2f}, "
           f"per slowest frame {np.mean(anatomy['exact_checks'][slowest]):.2f}")
     print(f"CPN 'any collision' near the boundary: {cpn_b}")
