@@ -1554,9 +1554,12 @@ def _half_space_corrector(**kw):
 
 def test_a_held_collision_goes_on_the_last_frames_correction_without_the_ccn():
     """A hand held in collision, trembling: the first frame asks the CCN, the next
-    ``temporal_frames`` go along the last frame's correction (one exact check for the carried offset,
-    then the usual bisection: no CCN step), then the CCN is asked again. Every answer is free by the
-    exact check and lies on the segment from the hand along the carried offset."""
+    ``temporal_frames`` go along the last frame's correction (exact checks from the carried offset
+    back toward the hand: no CCN step), then the CCN is asked again. Every answer is free by the
+    exact check, lies on the segment from the hand along the carried offset, and is within one
+    search step of the collision: the point a step nearer the hand collides."""
+    from collect.teleop.collision.runtime import TEMPORAL_REACH, TEMPORAL_STEP, TEMPORAL_WALK
+
     nets, checks, corrector = _half_space_corrector(refine_steps=3, temporal_frames=4)
     rng = np.random.default_rng(0)
     hands = np.zeros((10, 16))
@@ -1569,11 +1572,13 @@ def test_a_held_collision_goes_on_the_last_frames_correction_without_the_ccn():
         carried = k % 5 != 0  # frames 0 and 5: the CCN; 1-4 and 6-9: carried
         assert nets.steps - steps == (0 if carried else 1)
         if carried:
-            assert len(checks) - n_checks == 1 + 3  # the carried offset, then the bisection
+            assert 1 <= len(checks) - n_checks <= TEMPORAL_WALK + 2  # fewer than a bisection of the segment
             offset = previous[1] - previous[0]
             t = (out[:2] - q[:2]) / offset[:2]  # on the segment q -> q + reach * offset (joints 0, 1 move)
-            assert np.allclose(t, t[0]) and 0 < t[0] <= 1.25 + 1e-12
+            assert np.allclose(t, t[0]) and 0 < t[0] <= TEMPORAL_REACH + 1e-12
             assert np.allclose(out[2:], q[2:])
+            nearer = q + (t[0] - TEMPORAL_STEP * TEMPORAL_REACH) * offset
+            assert nearer[0] < nets.boundary
         previous = (q, out)
     assert corrector.temporal == 8 and nets.steps == 2 and corrector.temporal_misses == 0
     # ``correct`` is per frame: no memory read or written.
@@ -1614,6 +1619,35 @@ def test_the_last_frames_correction_is_dropped_on_a_jump_a_free_frame_or_a_miss(
     for _ in range(3):
         off(hand)
     assert nets.steps == 3 and off.temporal == 0
+
+
+def test_the_carried_search_follows_a_hand_that_goes_deeper_or_comes_out():
+    """The carried offset's search starts at the last frame's offset: a hand pressed a little
+    deeper is freed at the segment's far end (no CCN step), and a hand coming out of the collision
+    is walked back toward, with every point returned checked free and no more checks than the walk."""
+    from collect.teleop.collision.runtime import TEMPORAL_WALK
+
+    nets, checks, corrector = _half_space_corrector(refine_steps=3)
+    hand = np.zeros(16)
+    hand[0] = 0.1
+    first = corrector(hand)
+    offset0 = first[0] - hand[0]
+    deeper = hand.copy()
+    deeper[0] -= 0.15 * offset0  # the offset alone no longer frees it; 1.25 times it does
+    n_checks = len(checks)
+    out = corrector(deeper)
+    assert nets.steps == 1 and corrector.temporal == 1 and out[0] >= nets.boundary
+    assert len(checks) - n_checks <= 3 and out[0] - deeper[0] > offset0
+    corrector.forget()
+    corrector(hand)
+    out_of = hand.copy()
+    out_of[0] += 0.05  # closer to free: the way out is shorter than the last frame's
+    n_checks = len(checks)
+    out = corrector(out_of)
+    assert nets.steps == 2 and corrector.temporal == 2 and out[0] >= nets.boundary
+    assert len(checks) - n_checks <= TEMPORAL_WALK + 2
+    assert out[0] - out_of[0] < first[0] - hand[0]  # walked back toward the hand
+    assert all(c[0] >= nets.boundary for c in checks[n_checks:] if np.allclose(c, out))
 
 
 def test_a_correction_the_exact_check_rejects_is_not_carried():

@@ -35,6 +35,17 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "leap_right.pt"
 TEMPORAL_RADIUS = 0.1
 TEMPORAL_REACH = 1.25
 TEMPORAL_FRAMES = 8
+# The carried offset's search (``from_previous``): in a held collision the way out lies close to
+# where it was, so the search starts there (the last frame's offset itself, 1 / TEMPORAL_REACH of the
+# carried segment) and walks toward the hand in steps of TEMPORAL_STEP of that segment, at most
+# TEMPORAL_WALK of them, instead of bisecting the whole segment from its middle. Measured on the
+# retarget benchmark's stream, the shipped file (407 predicted frames): exact checks per carried frame
+# 4.00 -> 2.54 (per predicted frame 3.62 -> 3.13); 156 frames carried instead of 144 (29 misses
+# instead of 41: a hand gone deeper is found within the segment's far end); mean deviation on the
+# predicted frames against each frame corrected on its own 1.0002x -> 0.998x. Steps 0.05 / 0.15:
+# 3.01 / 2.38 checks, 0.989x / 1.006x; one walk step instead of two: 2.44 checks, 1.001x.
+TEMPORAL_STEP = 0.1
+TEMPORAL_WALK = 2
 # A hand the CPN calls this deep (its largest logit; ~6 mm with the distance term) skips the check of
 # the CCN step's midpoint: the free point nearest the hand is past it. On the benchmark's stream
 # that midpoint was free on 0 of 115 predicted frames this deep (7 of 156 at logits 8-12, 22 of 25
@@ -103,8 +114,8 @@ class CollisionCorrector:
     and still within the 1.3x the issue asks of the CCN itself.
 
     Called frame by frame (``__call__``) it remembers the last frame's correction while the hand
-    stays in collision and close (``from_previous``): a held collision costs one exact check instead
-    of a CCN step. ``correct`` is the same correction of one hand, with no memory."""
+    stays in collision and close (``from_previous``): a held collision costs two or three exact checks
+    instead of a CCN step and its bisection. ``correct`` is the same correction of one hand, with no memory."""
 
     def __init__(self, nets: CollisionNets, in_collision=None, refine_steps: int = 3,
                  temporal_radius: float = TEMPORAL_RADIUS, temporal_frames: int = TEMPORAL_FRAMES,
@@ -187,22 +198,36 @@ class CollisionCorrector:
         moved further than ``temporal_radius`` on some joint, or the carried offset collides here).
 
         In a sustained collision (a fist held, a pinch pressed on) the way out barely changes from
-        one frame to the next, so the last frame's offset, TEMPORAL_REACH times as long (room for a
-        hand that went deeper), is tried with one exact check instead of a CCN step, then the same
-        bisection back toward the hand as ``correct``'s. It is the CCN's answer carried on, not a
-        new one: a miss (the carried offset collides) goes to the CCN, whose answer is carried next."""
+        one frame to the next, so the last frame's offset is tried with exact checks instead of a
+        CCN step, on the segment from the hand along it, TEMPORAL_REACH times as long (room for a
+        hand that went deeper). The search starts at the last frame's offset itself: free there, it
+        walks back toward the hand (TEMPORAL_STEP of the segment a check, TEMPORAL_WALK checks at
+        most, then one bisection step on what is left) and keeps the last free point; colliding
+        there, it checks the segment's far end and, free, one point between. It is the CCN's answer
+        carried on, not a new one: a miss (the far end collides too) goes to the CCN, whose answer is
+        carried next. Every point returned was checked free."""
         if self._previous is None or self.in_collision is None:
             return None
         q = np.asarray(q, float)
         q_prev, offset = self._previous
         if np.max(np.abs(q - q_prev)) > self.temporal_radius:
             return None
-        q_far = np.clip(q + TEMPORAL_REACH * offset, self.lower, self.upper)
-        if self.in_collision(q_far):
-            self.temporal_misses += 1
-            return None
+        d = np.clip(q + TEMPORAL_REACH * offset, self.lower, self.upper) - q
+        start = 1.0 / TEMPORAL_REACH
+        if self.in_collision(q + start * d):
+            if self.in_collision(q + d):
+                self.temporal_misses += 1
+                return None
+            self.temporal += 1
+            return self._bisect(q, d, start, 1.0, 1)
         self.temporal += 1
-        return self._bisect(q, q_far - q, 0.0, 1.0, self.refine_steps)
+        free = start
+        for _ in range(TEMPORAL_WALK):
+            t = free - TEMPORAL_STEP
+            if t <= 0.0 or self.in_collision(q + t * d):
+                return q + free * d
+            free = t
+        return self._bisect(q, d, 0.0, free, 1)
 
     def correct(self, q: np.ndarray) -> np.ndarray:
         """The correction of a hand the CPN calls colliding (the CPN's gate is in ``__call__``), on
