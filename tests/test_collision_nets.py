@@ -726,6 +726,11 @@ def test_exact_check_memo_answers_only_for_the_same_configuration():
     # A colliding configuration right after the free one is checked for real.
     bad = next(q for q in qs if hand.in_collision_all_pairs(q))
     assert hand.in_collision(bad) is True
+    # checks_computed counts the checks made, not the ones the memo answered.
+    n = hand.checks_computed
+    for probe in (bad, free, free.copy(), bad):
+        hand.in_collision(probe)
+    assert hand.checks_computed == n + 2  # bad twice (a collision is not remembered), free from the memo
 
 
 def test_train_cli_refuses_old_data_and_a_bad_cpn_file_in_one_line(tmp_path):
@@ -1835,8 +1840,14 @@ def test_the_retarget_benchmarks_anatomy_pass_times_each_part_and_puts_the_pipel
     stream = glove_stream(n_random=40)[-240:]  # the calibration motion's end, then random hands
     parts = (corrector.nets.cpn, corrector.nets.ccn, corrector.in_collision, safety.joint_filter)
     counted[0] = 0
-    a = frame_anatomy(stream, adapter, corrector, safety, adapter.open_q)
+    computed = hand.checks_computed
+    a = frame_anatomy(stream, adapter, corrector, safety, adapter.open_q, hand)
     checks_in_pass = counted[0] - 1  # less the reset's check of the open hand
+    # The checks the hand model computed, frame by frame: all of them but the reset's (computed or
+    # remembered); some calls answered from its memory (the guard's check of the hand step's result).
+    assert a["exact_computed"].sum() in (hand.checks_computed - computed - 1, hand.checks_computed - computed)
+    assert 0 < a["exact_computed"].sum() < a["exact_checks"].sum()
+    assert np.all(a["exact_computed"] <= a["exact_checks"])
     assert (corrector.nets.cpn, corrector.nets.ccn, corrector.in_collision, safety.joint_filter) == parts
     assert safety.guards[0].is_unsafe is check
     assert a["exact_checks"].sum() == checks_in_pass > len(stream)

@@ -178,12 +178,14 @@ class _Timed:
 PARTS = ("map", "cpn", "ccn", "exact", "filter")
 
 
-def frame_anatomy(stream, adapter, corrector, safety, open_q) -> dict[str, np.ndarray]:
+def frame_anatomy(stream, adapter, corrector, safety, open_q, hand=None) -> dict[str, np.ndarray]:
     """One more pass of the stream with each part of the pipeline timed, frame by frame: the glove
     map, the CPN and CCN calls, the exact checks (the corrector's and the safety chain's), the
     joint filter, and the rest (the corrector's and the guard's own Python: gates, bisection
     arithmetic, copies), as ns per frame, with ``predicted`` (the CPN called the hand colliding)
-    and ``total``. Its timers add ~0.1 us a call: the headline figures come from untimed passes."""
+    and ``total``; with ``hand`` (the model whose exact check the parts call), ``exact_computed``:
+    the checks it computed, the others answered from its memory of the last free configuration.
+    Its timers add ~0.1 us a call: the headline figures come from untimed passes."""
     spent = dict.fromkeys([*PARTS, *(p + "_calls" for p in PARTS)], 0)
     nets, guard = corrector.nets, safety.guards[0]
     saved = (nets.cpn, nets.ccn, corrector.in_collision, guard.is_unsafe, safety.joint_filter)
@@ -199,16 +201,20 @@ def frame_anatomy(stream, adapter, corrector, safety, open_q) -> dict[str, np.nd
         for v in stream:
             for k in spent:
                 spent[k] = 0
-            predicted = corrector.predicted
+            predicted, computed = corrector.predicted, hand.checks_computed if hand is not None else 0
             t0 = time.perf_counter_ns()
             safety(corrector(timed_map(v)))
             total = time.perf_counter_ns() - t0
-            rows.append([total, corrector.predicted > predicted, *(spent[p] for p in PARTS), spent["exact_calls"]])
+            computed = hand.checks_computed - computed if hand is not None else -1
+            rows.append([total, corrector.predicted > predicted, *(spent[p] for p in PARTS), computed,
+                         spent["exact_calls"]])
     finally:
         nets.cpn, nets.ccn, corrector.in_collision, guard.is_unsafe, safety.joint_filter = saved
         corrector.forget()
     a = np.array(rows, float)
     out = {"total": a[:, 0], "predicted": a[:, 1].astype(bool), "exact_checks": a[:, -1]}
+    if hand is not None:
+        out["exact_computed"] = a[:, -2]
     out.update({p: a[:, 2 + i] for i, p in enumerate(PARTS)})
     out["rest"] = out["total"] - sum(out[p] for p in PARTS)
     return out
@@ -275,7 +281,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     # the per-frame minimum of the three separates what the work costs from this VM's stalls.
     passes = [np.array(ours_t), timed_pass(), timed_pass()]
     ours_min3 = np.min(passes, axis=0)
-    anatomy = frame_anatomy(stream, adapter, corrector, safety, adapter.open_q)
+    anatomy = frame_anatomy(stream, adapter, corrector, safety, adapter.open_q, hand)
     ours_col = np.mean([hand.in_collision(q) for q in ours_out])
     # What carrying the last frame's correction (CollisionCorrector.from_previous) costs in
     # deviation: the corrector's answers on the stream's predicted frames, frame to frame as the
@@ -414,6 +420,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         **{f"ours_predicted_{p}_us": round(float(np.median(anatomy[p][anatomy["predicted"]])) / 1e3, 1)
            for p in (*PARTS, "rest", "total")},
         "ours_predicted_exact_checks": round(float(np.mean(anatomy["exact_checks"][anatomy["predicted"]])), 2),
+        "ours_predicted_exact_computed": round(float(np.mean(anatomy["exact_computed"][anatomy["predicted"]])), 2),
         "ours_p99_cpu_ms": round(_pct(ours_cpu, 99), 4),
         "ours_p99_min_of_3_ms": round(_pct(ours_min3, 99), 4),
         "ours_p99_cold_ms": round(_pct(cold_t, 99), 4),
@@ -454,8 +461,10 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     print("ours, where a frame's time goes (a pass with each part timed; us): "
           + "; ".join(f"{label} " + ", ".join(f"{p} {stat(anatomy[p][m]) / 1e3:.0f}" for p in (*PARTS, "rest", "total"))
                       for label, m, stat in views)
-          + f"; exact checks per predicted frame {np.mean(anatomy['exact_checks'][pred]):.2f}, "
-          f"per slowest frame {np.mean(anatomy['exact_checks'][slowest]):.2f}")
+          + f"; exact checks per predicted frame {np.mean(anatomy['exact_checks'][pred]):.2f} "
+          f"({np.mean(anatomy['exact_computed'][pred]):.2f} computed, the others answered from the hand "
+          f"model's last free configuration), per slowest frame {np.mean(anatomy['exact_checks'][slowest]):.2f} "
+          f"({np.mean(anatomy['exact_computed'][slowest]):.2f})")
     print(f"CPN 'any collision' near the boundary: {cpn_b}")
     print(f"CPN 'any collision' uniform: {cpn_u}")
     print(f"CPN 'any collision' on {len(large_b.q)} more near-boundary hands: {cpn_large}")

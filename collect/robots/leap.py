@@ -101,6 +101,9 @@ class HandModel:
     # pinocchio's q from the named q by one gather, when the 16 named joints are all of its q (a
     # permutation; the exact check runs this several times a frame): None otherwise.
     _from_named: np.ndarray | None = field(default=None, repr=False, compare=False)
+    # Exact checks computed (not answered from ``_last_free``): what a frame's checks cost, counted
+    # where they are made (the retarget benchmark reports it beside the calls).
+    checks_computed: int = field(default=0, repr=False, compare=False)
 
     def __post_init__(self):
         if self.model.nq == len(self.index) and np.array_equal(np.sort(self.index), np.arange(self.model.nq)):
@@ -176,6 +179,7 @@ class HandModel:
         key = q.tobytes()  # compared as bytes: ~0.1 us, where np.array_equal takes ~3 us
         if key == self._last_free:
             return False
+        self.checks_computed += 1
         if self.broad_phase is not None:
             hit = bool(pin.computeCollisions(self.model, self.data, self.broad_phase, self.to_pin(q), True))
         else:
