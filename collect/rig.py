@@ -25,7 +25,7 @@ from collect.sim.operator import ScriptedBodySource, ScriptedHandSource, Scripte
 from collect.preview.render import RobotGeometry
 from collect.sim.scene import WorldProcesses, intrinsics_of, look_at
 from collect.teleop.calibrate import operator_map_path
-from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector
+from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector, correction_check
 from collect.teleop.hand import make_adapter
 from collect.teleop.pipeline import TeleopPipeline
 from collect.teleop.skeleton import Skeleton
@@ -165,7 +165,7 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
             path = DEFAULT_WEIGHTS if nets == "default" else Path(nets)
         if path is not None:
             try:
-                corrector = CollisionCorrector.load(path, hand_model.in_collision, hand=hand_model)
+                corrector = CollisionCorrector.load(path, correction_check(hand_model), hand=hand_model)
             except Exception as exc:  # missing or foreign file
                 raise ConfigError(src, "end_effector.collision_nets", nets,
                                   f"a weights file written by collect train-collision ({type(exc).__name__}: {exc})") from None

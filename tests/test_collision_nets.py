@@ -733,6 +733,63 @@ def test_exact_check_memo_answers_only_for_the_same_configuration():
     assert hand.checks_computed == n + 2  # bad twice (a collision is not remembered), free from the memo
 
 
+def test_the_grown_hand_calls_free_only_what_is_clear_of_contact_and_tells_the_exact_one():
+    """HandModel.with_clearance: every configuration it calls free is free by the exact check with
+    every checked pair >= 2 x the margin apart; exact-free ones closer than that it calls colliding;
+    its free answer is the exact model's memo; it checks the exact model's pairs; a geometry that is
+    not a box has no grown model."""
+    import coal
+
+    hand = HandModel.project_right()
+    grown = hand.with_clearance(1e-4)
+    assert len(grown.geom_model.collisionPairs) == len(hand.geom_model.collisionPairs)
+    assert np.allclose(hand.geom_model.geometryObjects[0].geometry.halfSide, BOXES_FIRST_HALF_SIDE)
+    qs = generate(0, 400, 0, seed=31, workers=1).q
+    grown_hit = np.array([grown.in_collision(q) for q in qs])
+    distance = np.array([hand.min_distance(q) for q in qs])
+    assert distance[~grown_hit].min() >= 2e-4 - 1e-9 and (~grown_hit).sum() > 50
+    near = (distance > 0) & (distance < 2e-4)
+    assert near.sum() > 5 and grown_hit[near].all()
+    free = qs[np.argmax(~grown_hit)]
+    n = hand.checks_computed
+    assert grown.in_collision(free) is False and hand.in_collision(free) is False and hand.checks_computed == n
+    other = HandModel.project_right()
+    other.geom_model.geometryObjects[3].geometry = coal.Sphere(0.01)
+    assert other.with_clearance(1e-4) is None
+
+
+BOXES_FIRST_HALF_SIDE = [0.011, 0.013, 0.017]  # leap_boxes.BOXES[0]'s size / 2: the grown copy leaves it
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped weights in this checkout")
+def test_under_the_rigs_acceleration_limit_a_held_contact_does_not_freeze_the_hand():
+    """The calibration motion presses fingers into contact and slides along it. With the corrector's
+    line search on the exact hand its targets lie on the contact surface, the acceleration-limited
+    joint filter's steps between them dip into it, and the safety chain rejects frame after frame:
+    the hand holds while the operator moves on. On the hand grown by CLEARANCE_M it follows, and
+    nothing sent collides either way."""
+    from collect.bench.retarget import glove_stream, hand_safety, tracking
+    from collect.config import load_rig
+    from collect.teleop.collision.runtime import correction_check
+    from collect.teleop.hand import LeapAdapter
+
+    rig = load_rig()
+    hand = HandModel.project_right()
+    adapter = LeapAdapter(rig.end_effector.glove_map, hand.lower, hand.upper)
+    stream = glove_stream(n_random=0)[1000:1300]  # the calibration motion
+    raw = np.array([adapter(v) for v in stream])
+    dt = 1.0 / rig.control_rate_hz
+    nets = CollisionCorrector.load(DEFAULT_WEIGHTS).nets
+    results = {}
+    for name, check in (("grown", correction_check(hand)), ("exact", hand.in_collision)):
+        sent, targets, rejected = tracking(CollisionCorrector(nets, check), hand_safety(hand, hand.in_collision, dt),
+                                           raw, adapter.open_q)
+        assert not any(hand.in_collision(q) for q in sent)
+        results[name] = (float(np.mean(np.linalg.norm(sent - targets, axis=1))), rejected)
+    assert results["exact"][1] > 3 * results["grown"][1]
+    assert results["grown"][0] < 0.5 * results["exact"][0]
+
+
 def test_train_cli_refuses_old_data_and_a_bad_cpn_file_in_one_line(tmp_path):
     from conftest import run_cli
 
@@ -1747,6 +1804,9 @@ def test_a_rig_pointing_at_another_hands_nets_fails_in_one_line_naming_the_key(t
     try:
         assert rig.new_pipeline().corrector is not None
         assert rig.hand_collision.startswith(f"CPN + CCN {tmp_path / 'mine.pt'} (manifest ")
+        # The corrector checks on the hand grown by CLEARANCE_M; its free answers reach the rig's model.
+        grown = rig.corrector.in_collision.__self__
+        assert grown is not rig.hand_model and grown.memo_into is rig.hand_model
     finally:
         rig.close()
     cfg = dataclasses.replace(base, cameras=(), end_effector=dataclasses.replace(base.end_effector, collision_nets="off"))
@@ -1841,7 +1901,7 @@ def test_the_retarget_benchmarks_anatomy_pass_times_each_part_and_puts_the_pipel
     parts = (corrector.nets.cpn, corrector.nets.ccn, corrector.in_collision, safety.joint_filter)
     counted[0] = 0
     computed = hand.checks_computed
-    a = frame_anatomy(stream, adapter, corrector, safety, adapter.open_q, hand)
+    a = frame_anatomy(stream, adapter, corrector, safety, adapter.open_q, (hand,))
     checks_in_pass = counted[0] - 1  # less the reset's check of the open hand
     # The checks the hand model computed, frame by frame: all of them but the reset's (computed or
     # remembered); some calls answered from its memory (the guard's check of the hand step's result).

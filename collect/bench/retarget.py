@@ -27,11 +27,12 @@ from collect.config import known_tasks, load_rig, load_task
 from collect.robots.leap import JOINT_NAMES, HandModel
 from collect.sim.operator import ScriptedOperator, calibration_glove_values
 from collect.train.collision_data import generate
-from collect.teleop.collision.runtime import CollisionCorrector
+from collect.robots.models import LEAP_VELOCITY
+from collect.teleop.collision.runtime import CLEARANCE_M, CollisionCorrector
 from collect.train.collision_train import DEFAULT_WEIGHTS, binary_metrics, ccn_metrics
 from collect.train.projection import ExactProjector
 from collect.teleop.hand import LeapAdapter
-from collect.teleop.safety import CommandSafety, HoldIfUnsafe, JointSafetyFilter
+from collect.teleop.safety import EE_ACCELERATION_PER_VELOCITY, CommandSafety, HoldIfUnsafe, JointSafetyFilter
 from collect.teleop.skeleton import Skeleton
 from collect.teleop.wrist import WristMapper
 
@@ -178,13 +179,13 @@ class _Timed:
 PARTS = ("map", "cpn", "ccn", "exact", "filter")
 
 
-def frame_anatomy(stream, adapter, corrector, safety, open_q, hand=None) -> dict[str, np.ndarray]:
+def frame_anatomy(stream, adapter, corrector, safety, open_q, models=()) -> dict[str, np.ndarray]:
     """One more pass of the stream with each part of the pipeline timed, frame by frame: the glove
     map, the CPN and CCN calls, the exact checks (the corrector's and the safety chain's), the
     joint filter, and the rest (the corrector's and the guard's own Python: gates, bisection
     arithmetic, copies), as ns per frame, with ``predicted`` (the CPN called the hand colliding)
-    and ``total``; with ``hand`` (the model whose exact check the parts call), ``exact_computed``:
-    the checks it computed, the others answered from its memory of the last free configuration.
+    and ``total``; with ``models`` (the hand models whose checks the parts call), ``exact_computed``:
+    the checks they computed, the others answered from a model's memory of its last free configuration.
     Its timers add ~0.1 us a call: the headline figures come from untimed passes."""
     spent = dict.fromkeys([*PARTS, *(p + "_calls" for p in PARTS)], 0)
     nets, guard = corrector.nets, safety.guards[0]
@@ -201,11 +202,11 @@ def frame_anatomy(stream, adapter, corrector, safety, open_q, hand=None) -> dict
         for v in stream:
             for k in spent:
                 spent[k] = 0
-            predicted, computed = corrector.predicted, hand.checks_computed if hand is not None else 0
+            predicted, computed = corrector.predicted, sum(m.checks_computed for m in models)
             t0 = time.perf_counter_ns()
             safety(corrector(timed_map(v)))
             total = time.perf_counter_ns() - t0
-            computed = hand.checks_computed - computed if hand is not None else -1
+            computed = sum(m.checks_computed for m in models) - computed if models else -1
             rows.append([total, corrector.predicted > predicted, *(spent[p] for p in PARTS), computed,
                          spent["exact_calls"]])
     finally:
@@ -213,11 +214,33 @@ def frame_anatomy(stream, adapter, corrector, safety, open_q, hand=None) -> dict
         corrector.forget()
     a = np.array(rows, float)
     out = {"total": a[:, 0], "predicted": a[:, 1].astype(bool), "exact_checks": a[:, -1]}
-    if hand is not None:
+    if models:
         out["exact_computed"] = a[:, -2]
     out.update({p: a[:, 2 + i] for i, p in enumerate(PARTS)})
     out["rest"] = out["total"] - sum(out[p] for p in PARTS)
     return out
+
+
+def hand_safety(hand, is_unsafe, dt: float) -> CommandSafety:
+    """The rig's safety chain for the LEAP hand (``EpisodeLoop``): its joint limits, velocity and
+    acceleration limits, then ``is_unsafe`` with 5 bisection steps on a rejection."""
+    return CommandSafety(JointSafetyFilter(hand.lower, hand.upper, LEAP_VELOCITY,
+                                           LEAP_VELOCITY * EE_ACCELERATION_PER_VELOCITY, dt),
+                         [HoldIfUnsafe(is_unsafe, "self-collision", bisect_steps=5)])
+
+
+def tracking(corrector, safety, raw: np.ndarray, open_q: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """One untimed pass of the glove map's outputs ``raw`` through the corrector and the safety
+    chain from ``open_q``: (what was sent, the corrector's targets, frames the safety chain rejected)."""
+    safety.reset(open_q)
+    corrector.forget()
+    guard = safety.guards[0]
+    rejected, sent, targets = guard.rejected, [], []
+    for q in raw:
+        targets.append(corrector(q))
+        sent.append(safety(targets[-1]))
+    corrector.forget()
+    return np.array(sent), np.array(targets), guard.rejected - rejected
 
 
 def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int = 240) -> dict:
@@ -229,20 +252,26 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     hand = HandModel.project_right()
     adapter = LeapAdapter(rig.end_effector.glove_map, hand.lower, hand.upper)
     checks = [0]
+    # The corrector checks on the hand grown by CLEARANCE_M (as the rig runs it: correction_check);
+    # the safety chain on the exact hand.
+    clear = hand.with_clearance(CLEARANCE_M)
 
     def in_collision(q):  # the exact check, counted (how many each frame costs)
         checks[0] += 1
         return hand.in_collision(q)
 
-    corrector = CollisionCorrector.load(weights, in_collision)
+    def clear_of_contact(q):  # the corrector's, counted too
+        checks[0] += 1
+        return clear.in_collision(q)
+
+    corrector = CollisionCorrector.load(weights, clear_of_contact)
     stream = glove_stream(n_random)
     n_moving = len(stream) - n_random  # glove_stream: the moving hand's frames, then the random hands
     dt = 1.0 / rig.control_rate_hz
 
     # Ours: map -> CPN -> CCN -> exact line search back toward the glove -> joint filter -> exact
-    # check with bisection fallback.
-    safety = CommandSafety(JointSafetyFilter(hand.lower, hand.upper, 8.48, 1e6, dt),
-                           [HoldIfUnsafe(in_collision, "self-collision", bisect_steps=5)])
+    # check with bisection fallback; the rig's velocity and acceleration limits (EpisodeLoop).
+    safety = hand_safety(hand, in_collision, dt)
     # A cold pass first, timed but not the headline: a control loop runs for minutes. In one run of
     # a separate script the first pass over the stream was ~20% slower than those after it (p99
     # 0.60 vs 0.45-0.47 ms); in this benchmark's runs the two came out level. Reported either way
@@ -281,7 +310,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     # the per-frame minimum of the three separates what the work costs from this VM's stalls.
     passes = [np.array(ours_t), timed_pass(), timed_pass()]
     ours_min3 = np.min(passes, axis=0)
-    anatomy = frame_anatomy(stream, adapter, corrector, safety, adapter.open_q, hand)
+    anatomy = frame_anatomy(stream, adapter, corrector, safety, adapter.open_q, (hand, clear))
     ours_col = np.mean([hand.in_collision(q) for q in ours_out])
     # What carrying the last frame's correction (CollisionCorrector.from_previous) costs in
     # deviation: the corrector's answers on the stream's predicted frames, frame to frame as the
@@ -296,6 +325,14 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     corrector.forget()
     stream_dev = [np.mean([np.linalg.norm(c[k] - c[2]) for c in carried]) if carried else float("nan") for k in (0, 1)]
     raw_col = np.mean([hand.in_collision(q) for q in raw])
+    # Tracking under the rig's limits: what was sent against the corrector's targets on the moving
+    # hand, the corrector on the grown hand (as the rig runs it) and, for comparison, on the exact
+    # one (its targets on the contact surface, where the filter's steps between them dip into it).
+    sent, targets, rejected = tracking(corrector, safety, raw, adapter.open_q)
+    on_contact = CollisionCorrector(corrector.nets, hand.in_collision)
+    sent0, targets0, rejected0 = tracking(on_contact, hand_safety(hand, hand.in_collision, dt), raw, adapter.open_q)
+    lag = [float(np.mean(np.linalg.norm(a - b, axis=1)[:n_moving])) for a, b in ((sent, targets), (sent0, targets0))]
+    lag_p95 = [float(np.percentile(np.linalg.norm(a - b, axis=1)[:n_moving], 95)) for a, b in ((sent, targets), (sent0, targets0))]
 
     # dex-retargeting, same stream as keypoints.
     kp_of = GloveKeypoints()
@@ -431,6 +468,10 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         "ours_p99_moving_hand_ms": round(_pct(ours_t[:n_moving], 99), 4),
         "ours_p99_moving_hand_min_of_3_ms": round(_pct(ours_min3[:n_moving], 99), 4),
         "ours_stream_deviation_vs_per_frame": round(stream_dev[0] / max(stream_dev[1], 1e-12), 3),
+        "ours_moving_hand_lag_rad": round(lag[0], 4),
+        "ours_moving_hand_lag_on_contact_rad": round(lag[1], 4),
+        "ours_rejected_frames": int(rejected),
+        "ours_rejected_frames_on_contact": int(rejected0),
         **{f"cpn_balanced_accuracy_beyond_{b}mm": round(v, 4) for b, v in beyond.items()},
     }
     print(f"retarget benchmark: {len(stream)} glove frames (tasks, calibration motion, random hands); "
@@ -454,6 +495,11 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     print(f"ours, frame to frame: {ours_temporal} frames corrected along the last frame's correction (no CCN "
           f"call), {ours_temporal_misses} tried and collided; mean deviation on the predicted frames "
           f"{stream_dev[0]:.4f} rad against {stream_dev[1]:.4f} with each frame corrected on its own")
+    print(f"ours, tracking under the rig's limits ({LEAP_VELOCITY} rad/s, {LEAP_VELOCITY * EE_ACCELERATION_PER_VELOCITY:.0f} "
+          f"rad/s^2): |sent - corrected target| on the moving hand mean {lag[0]:.4f} rad (p95 {lag_p95[0]:.4f}), "
+          f"{rejected} frames rejected by the safety chain's exact check; with the corrector's checks on the "
+          f"exact hand instead of {CLEARANCE_M * 1e3:.1f} mm grown (targets on the contact surface): "
+          f"{lag[1]:.4f} rad (p95 {lag_p95[1]:.4f}), {rejected0} rejected")
     pred = anatomy["predicted"]
     slowest = anatomy["total"] >= np.percentile(anatomy["total"], 99)
     views = (("predicted frames, median", pred, np.median), ("the others, median", ~pred, np.median),

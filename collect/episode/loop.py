@@ -18,7 +18,8 @@ from collect.devices.pedal import DISCARD, PREVIEW, STOP, Mark, OutcomeDecoder
 from collect.episode import log as L
 from collect.preview.align import JointInterpolationPlanner, PlanningError
 from collect.preview.modes import SEGMENT_KIND, Mode, ModeMachine, Transition
-from collect.teleop.safety import CommandSafety, HoldIfUnsafe, JointSafetyFilter, workspace_checker
+from collect.teleop.safety import (EE_ACCELERATION_PER_VELOCITY, CommandSafety, HoldIfUnsafe, JointSafetyFilter,
+                                   workspace_checker)
 
 ALIGN_TOL_RAD = 0.01
 
@@ -82,7 +83,7 @@ class EpisodeLoop:
                        acceleration_limit=cfg.arm.acceleration_limit_rad_s2, dt=self.dt)
         ad = rig.adapter
         ee_lim = dict(lower=ad.lower, upper=ad.upper, velocity_limit=rig.ee_velocity_limit,
-                      acceleration_limit=rig.ee_velocity_limit * 20, dt=self.dt)
+                      acceleration_limit=rig.ee_velocity_limit * EE_ACCELERATION_PER_VELOCITY, dt=self.dt)
         outside = workspace_checker(kin.fk, cfg.arm.workspace_min_m, cfg.arm.workspace_max_m)
         collides = rig.hand_model.in_collision if rig.hand_model is not None else None
 

@@ -104,6 +104,9 @@ class HandModel:
     # Exact checks computed (not answered from ``_last_free``): what a frame's checks cost, counted
     # where they are made (the retarget benchmark reports it beside the calls).
     checks_computed: int = field(default=0, repr=False, compare=False)
+    # The model whose memo this one's free answers also go to (``with_clearance``: free here with a
+    # clearance is free there).
+    memo_into: HandModel | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
         if self.model.nq == len(self.index) and np.array_equal(np.sort(self.index), np.arange(self.model.nq)):
@@ -186,7 +189,33 @@ class HandModel:
             hit = self.in_collision_all_pairs(q)
         if not hit:
             self._last_free = key
+            if self.memo_into is not None:
+                self.memo_into._last_free = key
         return hit
+
+    def with_clearance(self, margin_m: float) -> HandModel | None:
+        """This model with every collision box ``margin_m`` larger on each side, checking the same
+        link pairs (those of this model, not the ones a larger hand touches at rest). A configuration
+        it calls free has every checked pair at least 2 * ``margin_m`` apart (a box grown on each
+        side holds the original grown by a ball), so this model calls it free too, and is told so:
+        its memo of the last free configuration takes the answer. None when a collision geometry is
+        not a box (a user URDF's meshes): then there is no clearance check, only the exact one."""
+        import coal
+        import pinocchio as pin
+
+        if self.geom_model is None or margin_m < 0:
+            return None
+        geom = self.geom_model.copy()  # deep: this model's boxes are untouched
+        for obj in geom.geometryObjects:
+            if not isinstance(obj.geometry, coal.Box):
+                return None
+            box = coal.Box(*(2.0 * np.asarray(obj.geometry.halfSide) + 2.0 * margin_m))
+            box.computeLocalAABB()
+            obj.geometry = box
+        gdata = exact_geometry_data(geom)
+        broad = pin.BroadPhaseManager_NaiveCollisionManager(self.model, geom, gdata)
+        return HandModel(self.model, self.model.createData(), geom, gdata, self.index, self.lower, self.upper,
+                         broad, memo_into=self)
 
     def in_collision_all_pairs(self, q_named: np.ndarray) -> bool:
         """Every active pair through the narrow phase: the reference the broad phase must match."""

@@ -10,6 +10,11 @@ from __future__ import annotations
 import numpy as np
 
 
+# The end effector's acceleration limit as a multiple of its velocity limit (1/s: from rest to full
+# speed in 1/20 s), as the rig sets it.
+EE_ACCELERATION_PER_VELOCITY = 20.0
+
+
 class JointSafetyFilter:
     def __init__(self, lower, upper, velocity_limit, acceleration_limit, dt: float):
         self.lower, self.upper = np.asarray(lower, float), np.asarray(upper, float)

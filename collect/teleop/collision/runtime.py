@@ -46,6 +46,25 @@ TEMPORAL_FRAMES = 8
 # 3.01 / 2.38 checks, 0.989x / 1.006x; one walk step instead of two: 2.44 checks, 1.001x.
 TEMPORAL_STEP = 0.1
 TEMPORAL_WALK = 2
+# The corrector's exact checks run on the hand model grown by this much on every side
+# (``HandModel.with_clearance``, ``correction_check``): what it returns is >= 2x this from contact,
+# not on the contact surface; the safety chain's check stays the exact one. Why: under the rig's
+# acceleration limit the joint filter's steps toward a target on the contact surface, from a last
+# command also on it, are chords that dip into the contact; the exact check rejects them and the
+# safety chain holds, again and again. Measured on the retarget benchmark's stream (moving hand, the
+# rig's 8.48 rad/s and 170 rad/s^2), mean |sent - corrected target|: 0.166 rad (p95 1.36, 152 frames
+# rejected, the hand held for 54 and 56 frames in a row in the calibration motion) -> 0.042 (p95 0.30,
+# 33 rejected), what the joint filter alone gives with no collision guard at all (0.042); 0.05 mm:
+# 0.079; the clearance in the safety chain's fallback search only: 0.188. The targets move 6% more
+# (mean on predicted frames 0.1197 -> 0.1270 rad); with no acceleration limit the lag is unchanged.
+CLEARANCE_M = 1e-4
+
+
+def correction_check(hand, clearance_m: float = CLEARANCE_M):
+    """The exact check the corrector runs: ``hand``'s grown by ``clearance_m``, or ``hand``'s own where
+    its geometry cannot be grown (``HandModel.with_clearance``)."""
+    clear = hand.with_clearance(clearance_m) if clearance_m > 0 else None
+    return (clear if clear is not None else hand).in_collision
 # A hand the CPN calls this deep (its largest logit; ~6 mm with the distance term) skips the check of
 # the CCN step's midpoint: the free point nearest the hand is past it. On the benchmark's stream
 # that midpoint was free on 0 of 115 predicted frames this deep (7 of 156 at logits 8-12, 22 of 25
