@@ -1888,28 +1888,34 @@ def test_the_retarget_benchmarks_anatomy_pass_times_each_part_and_puts_the_pipel
     rig = load_rig()
     hand = HandModel.project_right()
     adapter = LeapAdapter(rig.end_effector.glove_map, hand.lower, hand.upper)
-    counted = [0]
+    counted, counted_guard = [0], [0]
 
     def check(q):
         counted[0] += 1
         return hand.in_collision(q)
 
+    def check_guard(q):  # the guard's own check (in the rig the corrector's runs on the grown hand)
+        counted_guard[0] += 1
+        return hand.in_collision(q)
+
     corrector = CollisionCorrector.load(DEFAULT_WEIGHTS, check)
     safety = CommandSafety(JointSafetyFilter(hand.lower, hand.upper, 8.48, 1e6, 1 / rig.control_rate_hz),
-                           [HoldIfUnsafe(check, "self-collision", bisect_steps=5)])
+                           [HoldIfUnsafe(check_guard, "self-collision", bisect_steps=5)])
     stream = glove_stream(n_random=40)[-240:]  # the calibration motion's end, then random hands
     parts = (corrector.nets.cpn, corrector.nets.ccn, corrector.in_collision, safety.joint_filter)
-    counted[0] = 0
+    counted[0] = counted_guard[0] = 0
     computed = hand.checks_computed
     a = frame_anatomy(stream, adapter, corrector, safety, adapter.open_q, (hand,))
-    checks_in_pass = counted[0] - 1  # less the reset's check of the open hand
+    # The guard checked every frame with its own check, the corrector with its own.
+    assert counted_guard[0] - 1 >= len(stream) and counted[0] > 0
+    checks_in_pass = counted[0] + counted_guard[0] - 1  # less the reset's check of the open hand
     # The checks the hand model computed, frame by frame: all of them but the reset's (computed or
     # remembered); some calls answered from its memory (the guard's check of the hand step's result).
     assert a["exact_computed"].sum() in (hand.checks_computed - computed - 1, hand.checks_computed - computed)
     assert 0 < a["exact_computed"].sum() < a["exact_checks"].sum()
     assert np.all(a["exact_computed"] <= a["exact_checks"])
     assert (corrector.nets.cpn, corrector.nets.ccn, corrector.in_collision, safety.joint_filter) == parts
-    assert safety.guards[0].is_unsafe is check
+    assert safety.guards[0].is_unsafe is check_guard
     assert a["exact_checks"].sum() == checks_in_pass > len(stream)
     assert a["predicted"].any() and not a["predicted"].all()
     assert np.all(a["cpn"] > 0) and np.all(a["map"] > 0) and np.all(a["filter"] > 0)

@@ -190,12 +190,14 @@ def frame_anatomy(stream, adapter, corrector, safety, open_q, models=()) -> dict
     spent = dict.fromkeys([*PARTS, *(p + "_calls" for p in PARTS)], 0)
     nets, guard = corrector.nets, safety.guards[0]
     saved = (nets.cpn, nets.ccn, corrector.in_collision, guard.is_unsafe, safety.joint_filter)
-    check = _Timed(corrector.in_collision, spent, "exact")
+    # The corrector's check and the guard's, each timed as itself (the corrector's runs on the grown
+    # hand, the guard's on the exact one), into the same total.
+    checks = (_Timed(corrector.in_collision, spent, "exact"), _Timed(guard.is_unsafe, spent, "exact"))
     timed_map = _Timed(adapter, spent, "map")
     safety.reset(open_q)
     corrector.forget()
     nets.cpn, nets.ccn = _Timed(nets.cpn, spent, "cpn"), _Timed(nets.ccn, spent, "ccn")
-    corrector.in_collision = guard.is_unsafe = check
+    corrector.in_collision, guard.is_unsafe = checks
     safety.joint_filter = _Timed(safety.joint_filter, spent, "filter")
     rows = []
     try:
