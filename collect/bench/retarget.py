@@ -32,7 +32,7 @@ from collect.teleop.collision.runtime import CLEARANCE_M, CollisionCorrector
 from collect.train.collision_train import DEFAULT_WEIGHTS, binary_metrics, ccn_metrics
 from collect.train.projection import ExactProjector
 from collect.teleop.hand import LeapAdapter
-from collect.teleop.safety import EE_ACCELERATION_PER_VELOCITY, CommandSafety, HoldIfUnsafe, JointSafetyFilter
+from collect.teleop.safety import EE_ACCELERATION_PER_VELOCITY, CommandSafety, guarded_chain
 from collect.teleop.skeleton import Skeleton
 from collect.teleop.wrist import WristMapper
 
@@ -224,11 +224,9 @@ def frame_anatomy(stream, adapter, corrector, safety, open_q, models=()) -> dict
 
 
 def hand_safety(hand, is_unsafe, dt: float) -> CommandSafety:
-    """The rig's safety chain for the LEAP hand (``EpisodeLoop``): its joint limits, velocity and
-    acceleration limits, then ``is_unsafe`` with 5 bisection steps on a rejection."""
-    return CommandSafety(JointSafetyFilter(hand.lower, hand.upper, LEAP_VELOCITY,
-                                           LEAP_VELOCITY * EE_ACCELERATION_PER_VELOCITY, dt),
-                         [HoldIfUnsafe(is_unsafe, "self-collision", bisect_steps=5)])
+    """The rig's safety chain for the LEAP hand, as ``EpisodeLoop`` builds it (``guarded_chain``)."""
+    return guarded_chain(is_unsafe, "self-collision", hand.lower, hand.upper, LEAP_VELOCITY,
+                         LEAP_VELOCITY * EE_ACCELERATION_PER_VELOCITY, dt)
 
 
 def tracking(corrector, safety, raw: np.ndarray, open_q: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -333,8 +331,9 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     sent, targets, rejected = tracking(corrector, safety, raw, adapter.open_q)
     on_contact = CollisionCorrector(corrector.nets, hand.in_collision)
     sent0, targets0, rejected0 = tracking(on_contact, hand_safety(hand, hand.in_collision, dt), raw, adapter.open_q)
-    lag = [float(np.mean(np.linalg.norm(a - b, axis=1)[:n_moving])) for a, b in ((sent, targets), (sent0, targets0))]
-    lag_p95 = [float(np.percentile(np.linalg.norm(a - b, axis=1)[:n_moving], 95)) for a, b in ((sent, targets), (sent0, targets0))]
+    gaps = [np.linalg.norm(a - b, axis=1)[:n_moving] for a, b in ((sent, targets), (sent0, targets0))]
+    lag = [float(np.mean(g)) for g in gaps]
+    lag_p95 = [float(np.percentile(g, 95)) for g in gaps]
 
     # dex-retargeting, same stream as keypoints.
     kp_of = GloveKeypoints()

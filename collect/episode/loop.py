@@ -18,8 +18,7 @@ from collect.devices.pedal import DISCARD, PREVIEW, STOP, Mark, OutcomeDecoder
 from collect.episode import log as L
 from collect.preview.align import JointInterpolationPlanner, PlanningError
 from collect.preview.modes import SEGMENT_KIND, Mode, ModeMachine, Transition
-from collect.teleop.safety import (EE_ACCELERATION_PER_VELOCITY, CommandSafety, HoldIfUnsafe, JointSafetyFilter,
-                                   workspace_checker)
+from collect.teleop.safety import EE_ACCELERATION_PER_VELOCITY, guarded_chain, workspace_checker
 
 ALIGN_TOL_RAD = 0.01
 
@@ -88,8 +87,7 @@ class EpisodeLoop:
         collides = rig.hand_model.in_collision if rig.hand_model is not None else None
 
         def safety(lim, unsafe, name):
-            # On a rejected command, 5 bisection steps toward it find the nearest safe point on the way.
-            return CommandSafety(JointSafetyFilter(**lim), [HoldIfUnsafe(unsafe, name, bisect_steps=5)] if unsafe else [])
+            return guarded_chain(unsafe, name, **lim)
 
         self.arm_safety = safety(arm_lim, outside, "workspace")
         self.ee_safety = safety(ee_lim, collides, "self-collision")

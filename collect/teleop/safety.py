@@ -132,6 +132,13 @@ def workspace_checker(fk, lo, hi):
     return outside
 
 
+def guarded_chain(is_unsafe, name: str, lower, upper, velocity_limit, acceleration_limit, dt: float) -> CommandSafety:
+    """The rig's safety chain for one limb: its joint filter, then ``is_unsafe`` (None: no guard)
+    with 5 bisection steps toward a rejected command to find the nearest safe point on the way."""
+    joint_filter = JointSafetyFilter(lower, upper, velocity_limit, acceleration_limit, dt)
+    return CommandSafety(joint_filter, [HoldIfUnsafe(is_unsafe, name, bisect_steps=5)] if is_unsafe else [])
+
+
 class CommandSafety:
     """Joint limits + velocity/acceleration limits, then the guards; the result is what is sent."""
 
