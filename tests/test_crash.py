@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
@@ -41,10 +42,20 @@ def test_kill_9_then_recover(tmp_path):
     assert (folder / "episode_001.mcap.crashed").exists()  # the original is kept
     ep = read_episode(target)
     assert ep.outcome["outcome"] == "incomplete"
-    assert ep.counts["/robot/state"] > 100
     with open(target, "rb") as fh:
-        last = max(m.log_time for _, _, m in make_reader(fh).iter_messages())
+        messages = [(ch.topic, m.log_time) for _, ch, m in make_reader(fh).iter_messages()]
+    last = max(t for _, t in messages)
     assert kill_wall_ns - last < 1.2e9, f"lost {(kill_wall_ns - last) / 1e9:.2f} s"
+    # The robot's state stream is kept up to the last flush: judged by its timestamps, not by a
+    # message count, since the recorder's rate is this VM's pace (100 Hz here, 20-60 Hz under
+    # steal, where a count of > 100 in 2.5 s failed with the file intact).
+    states = sorted(t for topic, t in messages if topic == "/robot/state")
+    assert ep.counts["/robot/state"] == len(states) >= 10
+    assert states[-1] - states[0] > 1.0e9, f"robot states span {(states[-1] - states[0]) / 1e9:.2f} s"
+    # No hole in what was recovered: a chunk lost in the middle would leave one as long as the
+    # log's flush interval (0.5 s).
+    gap = np.max(np.diff(states))
+    assert gap < 0.3e9, f"a {gap / 1e9:.2f} s hole in the recovered robot states"
     # Segments still cover the episode: the open one was closed at the last message.
     assert ep.segments and ep.segments[-1].get("truncated")
     for a, b in zip(ep.segments, ep.segments[1:]):

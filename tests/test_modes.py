@@ -242,3 +242,22 @@ def test_an_episode_starts_with_no_anchors_and_no_carried_hand_correction():
     pipe.corrector = Corrector()
     loop.begin(clock.now_ns())
     assert not pipe.mapper.anchored and forgotten == [True]
+
+
+def test_the_loops_safety_chains_are_the_ones_the_benchmarks_measure():
+    """The hand's self-collision guard falls back with SELF_COLLISION_BISECT_STEPS exact checks (the
+    latency tail the retarget benchmark measures through ``hand_safety``), the arm's workspace guard
+    with WORKSPACE_BISECT_STEPS; preview and robot alike."""
+    from collect.bench.retarget import hand_safety
+    from collect.teleop.safety import SELF_COLLISION_BISECT_STEPS, WORKSPACE_BISECT_STEPS
+
+    rig, loop, _, _ = make_loop(FakeClock())
+    assert SELF_COLLISION_BISECT_STEPS < WORKSPACE_BISECT_STEPS
+    for chain in (loop.ee_safety, loop.preview_ee_safety):
+        assert [g.bisect_steps for g in chain.guards] == [SELF_COLLISION_BISECT_STEPS]
+    for chain in (loop.arm_safety, loop.preview_arm_safety):
+        assert [g.bisect_steps for g in chain.guards] == [WORKSPACE_BISECT_STEPS]
+    bench = hand_safety(rig.hand_model, rig.hand_model.in_collision, loop.dt)
+    assert [g.bisect_steps for g in bench.guards] == [SELF_COLLISION_BISECT_STEPS]
+    assert np.array_equal(bench.joint_filter.vmax, loop.ee_safety.joint_filter.vmax)
+    assert np.array_equal(bench.joint_filter.amax, loop.ee_safety.joint_filter.amax)

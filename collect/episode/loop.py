@@ -18,7 +18,8 @@ from collect.devices.pedal import DISCARD, PREVIEW, STOP, Mark, OutcomeDecoder
 from collect.episode import log as L
 from collect.preview.align import JointInterpolationPlanner, PlanningError
 from collect.preview.modes import SEGMENT_KIND, Mode, ModeMachine, Transition
-from collect.teleop.safety import EE_ACCELERATION_PER_VELOCITY, guarded_chain, workspace_checker
+from collect.teleop.safety import (EE_ACCELERATION_PER_VELOCITY, SELF_COLLISION_BISECT_STEPS, WORKSPACE_BISECT_STEPS,
+                                   guarded_chain, workspace_checker)
 
 ALIGN_TOL_RAD = 0.01
 
@@ -86,14 +87,14 @@ class EpisodeLoop:
         outside = workspace_checker(kin.fk, cfg.arm.workspace_min_m, cfg.arm.workspace_max_m)
         collides = rig.hand_model.in_collision if rig.hand_model is not None else None
 
-        def safety(lim, unsafe, name):
-            return guarded_chain(unsafe, name, **lim)
+        def safety(lim, unsafe, name, steps):
+            return guarded_chain(unsafe, name, **lim, bisect_steps=steps)
 
-        self.arm_safety = safety(arm_lim, outside, "workspace")
-        self.ee_safety = safety(ee_lim, collides, "self-collision")
+        self.arm_safety = safety(arm_lim, outside, "workspace", WORKSPACE_BISECT_STEPS)
+        self.ee_safety = safety(ee_lim, collides, "self-collision", SELF_COLLISION_BISECT_STEPS)
         # The virtual robot obeys the same limits and checks, so the preview shows what the robot can do.
-        self.preview_arm_safety = safety(arm_lim, outside, "workspace")
-        self.preview_ee_safety = safety(ee_lim, collides, "self-collision")
+        self.preview_arm_safety = safety(arm_lim, outside, "workspace", WORKSPACE_BISECT_STEPS)
+        self.preview_ee_safety = safety(ee_lim, collides, "self-collision", SELF_COLLISION_BISECT_STEPS)
         self.planner = rig.planner or JointInterpolationPlanner(cfg.arm.velocity_limit_rad_s,
                                                                 cfg.arm.acceleration_limit_rad_s2,
                                                                 rig.ee_velocity_limit, kin.lower, kin.upper)

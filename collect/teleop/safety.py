@@ -132,11 +132,25 @@ def workspace_checker(fk, lo, hi):
     return outside
 
 
-def guarded_chain(is_unsafe, name: str, lower, upper, velocity_limit, acceleration_limit, dt: float) -> CommandSafety:
+# Bisection steps of a guard's fallback toward a rejected command (``guarded_chain``): the arm's
+# workspace check is FK (a few us a step), so it gets the finer hold point.
+WORKSPACE_BISECT_STEPS = 5
+# The hand's self-collision guard: each step is an exact check (~25 us), and the rejected frames
+# are the latency tail. Its targets are the corrector's, >= 0.2 mm clear of contact, so a coarser
+# hold point costs no tracking. Measured on the retarget benchmark's stream (the rig's limits, 4
+# alternating passes of each setting, two runs): 3 steps against 5, p99 of the per-frame minimum
+# 420 -> 381 and 452 -> 390 us, exact checks per pass 2831 -> 2780, rejected frames 27 -> 28, mean
+# |sent - target| on the moving hand 0.0425 rad either way.
+SELF_COLLISION_BISECT_STEPS = 3
+
+
+def guarded_chain(is_unsafe, name: str, lower, upper, velocity_limit, acceleration_limit, dt: float,
+                  bisect_steps: int = WORKSPACE_BISECT_STEPS) -> CommandSafety:
     """The rig's safety chain for one limb: its joint filter, then ``is_unsafe`` (None: no guard)
-    with 5 bisection steps toward a rejected command to find the nearest safe point on the way."""
+    with ``bisect_steps`` bisection steps toward a rejected command to find the nearest safe point
+    on the way."""
     joint_filter = JointSafetyFilter(lower, upper, velocity_limit, acceleration_limit, dt)
-    return CommandSafety(joint_filter, [HoldIfUnsafe(is_unsafe, name, bisect_steps=5)] if is_unsafe else [])
+    return CommandSafety(joint_filter, [HoldIfUnsafe(is_unsafe, name, bisect_steps)] if is_unsafe else [])
 
 
 class CommandSafety:
