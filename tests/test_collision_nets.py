@@ -1921,3 +1921,22 @@ def test_the_retarget_benchmarks_anatomy_pass_times_each_part_and_puts_the_pipel
     assert np.all(a["cpn"] > 0) and np.all(a["map"] > 0) and np.all(a["filter"] > 0)
     assert np.all(a["ccn"][~a["predicted"]] == 0) and np.any(a["ccn"][a["predicted"]] > 0)
     assert np.all(sum(a[p] for p in PARTS) <= a["total"]) and np.all(a["rest"] >= 0)
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped weights in this checkout")
+def test_the_trainers_runtime_deviation_is_what_the_rigs_corrector_sends():
+    """``ccn_metrics``' runtime figures come from the corrector as the rig runs it, its line search on
+    the hand grown by CLEARANCE_M: what it sends is >= 0.2 mm clear, so it moves further than one
+    whose line search stops on the contact surface."""
+    from collect.teleop.collision.runtime import correction_check
+    from collect.train.collision_train import ccn_metrics
+
+    nets = CollisionCorrector.load(DEFAULT_WEIGHTS).nets
+    data = generate(0, 200, 0, seed=98, workers=1)
+    colliding = data.q[data.any][:40]
+    metrics, _ = ccn_metrics(nets, HAND, colliding)
+    rig_like = CollisionCorrector(nets, correction_check(HAND))
+    on_contact = CollisionCorrector(nets, HAND.in_collision)
+    dev = [np.mean([np.linalg.norm(c.correct(q) - q) for q in colliding]) for c in (rig_like, on_contact)]
+    assert metrics["runtime_mean_deviation_rad"] == pytest.approx(dev[0], rel=1e-9)
+    assert dev[0] > dev[1]

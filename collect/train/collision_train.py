@@ -12,7 +12,7 @@ import numpy as np
 from collect.train.collision_data import KINDS, Dataset, cpu_workers, twin_groups, with_twins
 from collect.teleop.collision.nets import CollisionNets, Normaliser
 from collect.teleop.collision.structure import chain_angles, groups_to_meta, model_hash, pair_groups
-from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector, manifest_hash  # noqa: F401  (DEFAULT_WEIGHTS: re-exported for the CLI)
+from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector, correction_check, manifest_hash  # noqa: F401  (DEFAULT_WEIGHTS: re-exported for the CLI)
 
 
 
@@ -765,9 +765,10 @@ def ccn_metrics(nets: CollisionNets, hand, colliding: np.ndarray) -> tuple[dict,
     # net calls each, so how often the first step is already free sets the latency tail.
     first = np.array([not hand.in_collision(nets.correct(q, max_steps=1)) for q in colliding])
     dev = np.linalg.norm(fixed - colliding, axis=1)
-    # The runtime's corrector on the same inputs (CCN step, then the exact line search): how often
-    # it is done without more CCN steps, and how far what it sends moves.
-    corrector = CollisionCorrector(nets, hand.in_collision)
+    # The runtime's corrector on the same inputs (CCN step, then the exact line search on the hand
+    # grown by runtime.CLEARANCE_M, as the rig runs it): how often it is done without more CCN
+    # steps, and how far what it sends moves.
+    corrector = CollisionCorrector(nets, correction_check(hand))
     sent = np.array([corrector.correct(q) for q in colliding])
     n = max(1, len(colliding))
     metrics = {"n": int(len(colliding)), "collision_free_frac": float(free.mean()) if len(free) else 0.0,
