@@ -32,8 +32,7 @@ from collect.teleop.collision.runtime import CLEARANCE_M, CollisionCorrector
 from collect.train.collision_train import DEFAULT_WEIGHTS, binary_metrics, ccn_metrics
 from collect.train.projection import ExactProjector
 from collect.teleop.hand import LeapAdapter
-from collect.teleop.safety import (EE_ACCELERATION_PER_VELOCITY, SELF_COLLISION_BISECT_STEPS, CommandSafety,
-                                   guarded_chain)
+from collect.teleop.safety import EE_ACCELERATION_PER_VELOCITY, CommandSafety, end_effector_chain
 from collect.teleop.skeleton import Skeleton
 from collect.teleop.wrist import WristMapper
 
@@ -225,9 +224,8 @@ def frame_anatomy(stream, adapter, corrector, safety, open_q, models=()) -> dict
 
 
 def hand_safety(hand, is_unsafe, dt: float) -> CommandSafety:
-    """The rig's safety chain for the LEAP hand, as ``EpisodeLoop`` builds it (``guarded_chain``)."""
-    return guarded_chain(is_unsafe, "self-collision", hand.lower, hand.upper, LEAP_VELOCITY,
-                         LEAP_VELOCITY * EE_ACCELERATION_PER_VELOCITY, dt, SELF_COLLISION_BISECT_STEPS)
+    """The rig's safety chain for the LEAP hand, as ``EpisodeLoop`` builds it (``end_effector_chain``)."""
+    return end_effector_chain(is_unsafe, hand.lower, hand.upper, LEAP_VELOCITY, dt)
 
 
 def tracking(corrector, safety, raw: np.ndarray, open_q: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:

@@ -18,8 +18,7 @@ from collect.devices.pedal import DISCARD, PREVIEW, STOP, Mark, OutcomeDecoder
 from collect.episode import log as L
 from collect.preview.align import JointInterpolationPlanner, PlanningError
 from collect.preview.modes import SEGMENT_KIND, Mode, ModeMachine, Transition
-from collect.teleop.safety import (EE_ACCELERATION_PER_VELOCITY, SELF_COLLISION_BISECT_STEPS, WORKSPACE_BISECT_STEPS,
-                                   guarded_chain, workspace_checker)
+from collect.teleop.safety import end_effector_chain, guarded_chain, workspace_checker
 
 ALIGN_TOL_RAD = 0.01
 
@@ -82,19 +81,13 @@ class EpisodeLoop:
         arm_lim = dict(lower=kin.lower, upper=kin.upper, velocity_limit=cfg.arm.velocity_limit_rad_s,
                        acceleration_limit=cfg.arm.acceleration_limit_rad_s2, dt=self.dt)
         ad = rig.adapter
-        ee_lim = dict(lower=ad.lower, upper=ad.upper, velocity_limit=rig.ee_velocity_limit,
-                      acceleration_limit=rig.ee_velocity_limit * EE_ACCELERATION_PER_VELOCITY, dt=self.dt)
         outside = workspace_checker(kin.fk, cfg.arm.workspace_min_m, cfg.arm.workspace_max_m)
         collides = rig.hand_model.in_collision if rig.hand_model is not None else None
-
-        def safety(lim, unsafe, name, steps):
-            return guarded_chain(unsafe, name, **lim, bisect_steps=steps)
-
-        self.arm_safety = safety(arm_lim, outside, "workspace", WORKSPACE_BISECT_STEPS)
-        self.ee_safety = safety(ee_lim, collides, "self-collision", SELF_COLLISION_BISECT_STEPS)
+        self.arm_safety = guarded_chain(outside, "workspace", **arm_lim)
+        self.ee_safety = end_effector_chain(collides, ad.lower, ad.upper, rig.ee_velocity_limit, self.dt)
         # The virtual robot obeys the same limits and checks, so the preview shows what the robot can do.
-        self.preview_arm_safety = safety(arm_lim, outside, "workspace", WORKSPACE_BISECT_STEPS)
-        self.preview_ee_safety = safety(ee_lim, collides, "self-collision", SELF_COLLISION_BISECT_STEPS)
+        self.preview_arm_safety = guarded_chain(outside, "workspace", **arm_lim)
+        self.preview_ee_safety = end_effector_chain(collides, ad.lower, ad.upper, rig.ee_velocity_limit, self.dt)
         self.planner = rig.planner or JointInterpolationPlanner(cfg.arm.velocity_limit_rad_s,
                                                                 cfg.arm.acceleration_limit_rad_s2,
                                                                 rig.ee_velocity_limit, kin.lower, kin.upper)

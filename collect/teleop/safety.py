@@ -153,6 +153,14 @@ def guarded_chain(is_unsafe, name: str, lower, upper, velocity_limit, accelerati
     return CommandSafety(joint_filter, [HoldIfUnsafe(is_unsafe, name, bisect_steps)] if is_unsafe else [])
 
 
+def end_effector_chain(collides, lower, upper, velocity_limit, dt: float) -> CommandSafety:
+    """The rig's chain for the end effector (hand or gripper): its acceleration limit
+    EE_ACCELERATION_PER_VELOCITY times its velocity limit, and the self-collision guard ``collides``
+    (None: none) falling back in SELF_COLLISION_BISECT_STEPS exact checks."""
+    return guarded_chain(collides, "self-collision", lower, upper, velocity_limit,
+                         velocity_limit * EE_ACCELERATION_PER_VELOCITY, dt, SELF_COLLISION_BISECT_STEPS)
+
+
 class CommandSafety:
     """Joint limits + velocity/acceleration limits, then the guards; the result is what is sent."""
 

@@ -65,6 +65,8 @@ def correction_check(hand, clearance_m: float = CLEARANCE_M):
     its geometry cannot be grown (``HandModel.with_clearance``)."""
     clear = hand.with_clearance(clearance_m) if clearance_m > 0 else None
     return (clear if clear is not None else hand).in_collision
+
+
 # A hand the CPN calls this deep (its largest logit; ~6 mm with the distance term) skips the check of
 # the CCN step's midpoint: the free point nearest the hand is past it. On the benchmark's stream
 # that midpoint was free on 0 of 115 predicted frames this deep (7 of 156 at logits 8-12, 22 of 25
