@@ -32,7 +32,7 @@ from collect.teleop.collision.runtime import CLEARANCE_M, CollisionCorrector
 from collect.train.collision_train import DEFAULT_WEIGHTS, binary_metrics, ccn_metrics
 from collect.train.projection import ExactProjector
 from collect.teleop.hand import LeapAdapter
-from collect.teleop.safety import EE_ACCELERATION_PER_VELOCITY, CommandSafety, end_effector_chain
+from collect.teleop.safety import CommandSafety, end_effector_chain
 from collect.teleop.skeleton import Skeleton
 from collect.teleop.wrist import WristMapper
 
@@ -495,7 +495,8 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     print(f"ours, frame to frame: {ours_temporal} frames corrected along the last frame's correction (no CCN "
           f"call), {ours_temporal_misses} tried and collided; mean deviation on the predicted frames "
           f"{stream_dev[0]:.4f} rad against {stream_dev[1]:.4f} with each frame corrected on its own")
-    print(f"ours, tracking under the rig's limits ({LEAP_VELOCITY} rad/s, {LEAP_VELOCITY * EE_ACCELERATION_PER_VELOCITY:.0f} "
+    limits = safety.joint_filter  # the limits the tracking passes ran under, as the chain holds them
+    print(f"ours, tracking under the rig's limits ({limits.vmax.max():.2f} rad/s, {limits.amax.max():.0f} "
           f"rad/s^2): |sent - corrected target| on the moving hand mean {lag[0]:.4f} rad (p95 {lag_p95[0]:.4f}), "
           f"{rejected} frames rejected by the safety chain's exact check; with the corrector's checks on the "
           f"exact hand instead of {CLEARANCE_M * 1e3:.1f} mm grown (targets on the contact surface): "
