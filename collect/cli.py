@@ -122,7 +122,8 @@ def record(
     if the_rig.hand_collision:
         console.print(f"  hand self-collision: {the_rig.hand_collision}", highlight=False)
     if the_rig.viewer is not None:
-        console.print(f"  viewer: {the_rig.viewer.url}  (views, mode, timer; pedal buttons and keys)")
+        console.print(f"  viewer: {the_rig.viewer.url}  (views, mode, timer; pedal buttons and keys)",
+                      highlight=False, soft_wrap=True)
     mgr = EpisodeManager(sess, the_rig, task_cfg, condition, status)
     # The control loop shares the interpreter with cameras, the log writer and the planner: a 1 ms
     # switch interval (default 5 ms) lets it take the GIL back within a millisecond when it wakes.
@@ -456,7 +457,7 @@ def questionnaire(
 
             v = Viewer({}, None, None, host, port, extra_routes={"/questionnaire": submit},
                        pages={"/": QUESTIONNAIRE_PAGE, "/questionnaire": QUESTIONNAIRE_PAGE}).start()
-            console.print(f"open {v.url} to answer (Ctrl+C to cancel)")
+            console.print(f"open {v.url} to answer (Ctrl+C to cancel)", highlight=False)
             try:
                 while not done.wait(0.5):
                     pass

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 import types
 import typing
@@ -39,9 +40,12 @@ _MISSING = object()
 
 
 def spec(default: Any = dataclasses.MISSING, *, expected: str | None = None, choices=None,
-         min=None, max=None, length=None, default_factory=dataclasses.MISSING):
-    """A dataclass field with validation metadata."""
-    meta = {"expected": expected, "choices": choices, "min": min, "max": max, "length": length}
+         min=None, max=None, length=None, pattern: str | None = None, secret: bool = False,
+         default_factory=dataclasses.MISSING):
+    """A dataclass field with validation metadata. ``pattern``: a regex a string must match in full;
+    ``secret``: the value never leaves the process (``to_dict`` redacts it from logs and manifests)."""
+    meta = {"expected": expected, "choices": choices, "min": min, "max": max, "length": length,
+            "pattern": pattern, "secret": secret}
     if default_factory is not dataclasses.MISSING:
         return field(default_factory=default_factory, metadata=meta)
     return field(default=default, metadata=meta)
@@ -208,6 +212,9 @@ class PreviewConfig:
     # 127.0.0.1 keeps the page on this machine. A headset on the LAN needs the LAN address here.
     host: str = spec("127.0.0.1")
     port: int = spec(8765, min=0, max=65535, expected="a TCP port (0: any free one)")
+    # The page's access token; empty: a new random one each run. Fixed, a headset can bookmark the URL.
+    token: str = spec("", pattern=r"([A-Za-z0-9_-]{16,128})?", secret=True,
+                      expected="16 to 128 letters, digits, '-' or '_' (or empty: a random token each run)")
     jpeg_quality: int = spec(75, min=10, max=100)
 
 
@@ -330,6 +337,8 @@ def _convert(value: Any, tp, meta: dict, file, key: str):
     elif tp is str:
         if not isinstance(value, str):
             fail()
+        if meta.get("pattern") is not None and not re.fullmatch(meta["pattern"], value):
+            fail()
     if meta.get("choices") is not None and value not in meta["choices"]:
         fail("one of " + ", ".join(repr(c) for c in meta["choices"]))
     _check_range(value, meta, file, key, expected)
@@ -431,6 +440,18 @@ def load_task(name_or_path: str) -> TaskConfig:
     return dataclasses.replace(task, source_file=str(path))
 
 
+REDACTED = "<redacted>"
+
+
 def to_dict(cfg) -> dict:
-    """A plain dict of a config (for MCAP metadata and the session manifest)."""
-    return dataclasses.asdict(cfg)
+    """A plain dict of a config (for MCAP metadata and the session manifest), secrets redacted."""
+
+    def walk(obj):
+        if dataclasses.is_dataclass(obj):
+            return {f.name: (REDACTED if f.metadata.get("secret") and getattr(obj, f.name) else walk(getattr(obj, f.name)))
+                    for f in dataclasses.fields(obj)}
+        if isinstance(obj, (list, tuple)):
+            return type(obj)(walk(v) for v in obj)
+        return obj
+
+    return walk(cfg)

@@ -115,7 +115,8 @@ class Rig:
             from collect.preview.viewer import start_viewer
 
             self.viewer, web = start_viewer(status, self.preview, self.clock, pc.host,
-                                            pc.port if port is None else port, log, extra_routes, pages)
+                                            pc.port if port is None else port, log, extra_routes, pages,
+                                            pc.token or None)
             self.pedal.pedals.append(web)
             self.pedal.description += f"; {web.description}"
 

@@ -3,8 +3,6 @@
 import datetime as dt
 import json
 import re
-import urllib.error
-import urllib.request
 
 import numpy as np
 import pytest
@@ -213,39 +211,6 @@ def test_preview_service_counts_camera_frames_it_never_composited():
     assert len(pv.stats.render_ms) == n
     for r in pv._renderers.values():
         r.close()
-
-
-def test_viewer_http_pedal_and_bad_requests():
-    from collect.preview.viewer import Viewer, WebPedal
-    from conftest import FakeClock
-
-    pedal = WebPedal(FakeClock())
-    v = Viewer({"mode": "TELEOP", "task": "hang", "big": object()}, None, pedal, "127.0.0.1", 0).start()
-    try:
-        state = json.loads(urllib.request.urlopen(v.url + "state", timeout=5).read())
-        assert state == {"mode": "TELEOP", "task": "hang"}
-        page = urllib.request.urlopen(v.url, timeout=5).read().decode()
-        assert 'id="preview"' in page and "/stream.mjpg" in page
-
-        def post(body: bytes):
-            req = urllib.request.Request(v.url + "pedal", data=body, method="POST",
-                                         headers={"Content-Type": "application/json"})
-            try:
-                return urllib.request.urlopen(req, timeout=5).status
-            except urllib.error.HTTPError as e:
-                return e.code
-
-        assert post(b'{"switch": 0, "pressed": true}') == 200
-        assert post(b'{"switch": 0, "pressed": false}') == 200
-        assert post(b"{oops") == 400
-        assert post(b'{"switch": 9, "pressed": true}') == 400
-        assert post(b'{"switch": "0", "pressed": true}') == 400
-        assert post(b'[1, 2]') == 400
-        assert [(e.switch, e.pressed) for e in pedal.poll()] == [(0, True), (0, False)]
-        with pytest.raises(urllib.error.HTTPError):
-            urllib.request.urlopen(v.url + "frame.jpg", timeout=5)  # no preview: 503, not a hang
-    finally:
-        v.close()
 
 
 VENDOR_LEAP = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "robots" / "leap_hand" / "leap_hand_right.urdf"

@@ -4,19 +4,29 @@ outcome, and on-page pedal buttons and keys (a session without a pedal, or over 
 Plain HTML + JS served by the standard library's threaded HTTP server: no build step, and a VR
 headset's browser can open it. It binds to 127.0.0.1 unless the rig config names another address
 (the headset case: the LAN address, on purpose). Routes:
-  GET  /            the page
+  GET  /            the page (the one route open without the token)
   GET  /stream.mjpg the composited frames (multipart JPEG)
   GET  /frame.jpg   the newest composited frame
   GET  /state       JSON: mode, task, episode, elapsed, outcome, loop and preview figures
   POST /pedal       JSON {"switch": 0..4, "pressed": true|false}: the page's pedal
+
+The page moves a robot and shows a lab's cameras, so it is guarded the way Jupyter guards its
+server (``WebGuard``): a per-run token in the printed URL, sent by the page on every request; the
+Host header must name this server (DNS rebinding), an Origin header must be this server's own
+origin, POST bodies are small JSON only, and the pedal route is rate-limited per client.
 """
 
 from __future__ import annotations
 
+import hmac
 import json
+import secrets
+import socket
 import threading
+import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
 
 from collect.devices.pedal import DISCARD, FAILURE, PREVIEW, STOP, SUCCESS, QueuedPedal
 from collect.messages import PedalEvent
@@ -24,6 +34,101 @@ from collect.messages import PedalEvent
 PAGE = Path(__file__).resolve().parent / "static" / "viewer.html"
 QUESTIONNAIRE_PAGE = Path(__file__).resolve().parent / "static" / "questionnaire.html"
 SWITCHES = {PREVIEW, SUCCESS, FAILURE, DISCARD, STOP}
+TOKEN_HEADER = "X-Collect-Token"
+MAX_BODY_BYTES = 4096
+DRAIN_BYTES = 65536  # a larger body is not read at all: the connection is closed
+# A pedal press and release is 2 events; a triple tap 6 in about a second. 30 in a burst, 15/s after.
+PEDAL_BURST, PEDAL_PER_S = 30, 15.0
+SECURITY_HEADERS = {
+    "Cache-Control": "no-store",
+    "X-Content-Type-Options": "nosniff",
+    "X-Frame-Options": "DENY",
+    "Content-Security-Policy": "frame-ancestors 'none'",
+    "Referrer-Policy": "no-referrer",
+}
+
+
+def new_token() -> str:
+    return secrets.token_urlsafe(24)
+
+
+class RateLimiter:
+    """A token bucket per client address."""
+
+    def __init__(self, burst: int, per_s: float):
+        self.burst, self.per_s = burst, per_s
+        self._buckets: dict[str, tuple[float, float]] = {}
+        self._lock = threading.Lock()
+
+    def allow(self, client: str, now: float | None = None) -> bool:
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            level, last = self._buckets.get(client, (float(self.burst), now))
+            level = min(float(self.burst), level + (now - last) * self.per_s)
+            ok = level >= 1.0
+            self._buckets[client] = (level - 1.0 if ok else level, now)
+            return ok
+
+
+def _local_names(host: str) -> set[str]:
+    """The host names a browser may put in the Host header to reach a server bound to ``host``."""
+    names = {host.lower(), "localhost"}
+    if host in ("0.0.0.0", "::", ""):  # every interface: this machine's own names and addresses
+        names |= {"127.0.0.1", socket.gethostname().lower(), socket.getfqdn().lower()}
+        try:
+            names |= {info[4][0] for info in socket.getaddrinfo(socket.gethostname(), None)}
+        except OSError:
+            pass
+    return names
+
+
+class WebGuard:
+    """Decides whether a request may reach a route; ``None`` means yes, else (code, reason)."""
+
+    def __init__(self, token: str, host: str, port: int):
+        self.token, self.port = token, port
+        self.hosts = _local_names(host)
+        self.pedal_limit = RateLimiter(PEDAL_BURST, PEDAL_PER_S)
+        self.refused: dict[str, int] = {}
+
+    def _refuse(self, code: int, reason: str) -> tuple[int, str]:
+        key = reason.split(":")[0]
+        self.refused[key] = self.refused.get(key, 0) + 1
+        return code, reason
+
+    def host_ok(self, value: str | None) -> bool:
+        if not value:
+            return False
+        try:
+            parts = urlsplit("//" + value)
+            name, port = (parts.hostname or "").lower(), parts.port
+        except ValueError:
+            return False
+        return name in self.hosts and (port or 80) == self.port
+
+    def token_ok(self, headers, query: dict) -> bool:
+        given = headers.get(TOKEN_HEADER) or (query.get("token") or [""])[0]
+        return bool(given) and hmac.compare_digest(given.encode(), self.token.encode())
+
+    def check(self, method: str, path: str, query: dict, headers) -> tuple[int, str] | None:
+        host = headers.get("Host")
+        if not self.host_ok(host):
+            return self._refuse(403, f"host: {host!r} is not this server")
+        origin = headers.get("Origin")
+        if origin is not None and origin != f"http://{host}":
+            return self._refuse(403, f"origin: {origin!r} is not this server's own")
+        site = headers.get("Sec-Fetch-Site")
+        if site is not None and site not in ("same-origin", "none"):
+            return self._refuse(403, f"cross-site: a {site} request")
+        if method == "GET" and path == "/" and "token" not in query and TOKEN_HEADER not in headers:
+            return None  # the bare page: it holds no data and asks for the printed URL
+        if not self.token_ok(headers, query):
+            return self._refuse(403, "token: missing or wrong (open the URL printed at start-up)")
+        if method == "POST":
+            ctype = (headers.get("Content-Type") or "").split(";")[0].strip().lower()
+            if ctype != "application/json":
+                return self._refuse(415, f"content type: {ctype or 'none'} (expected application/json)")
+        return None
 
 
 class WebPedal(QueuedPedal):
@@ -43,15 +148,20 @@ class WebPedal(QueuedPedal):
 
 
 class Viewer:
+    """The viewer's HTTP server. ``token``: the page's access token (default: a new random one)."""
+
     def __init__(self, status: dict, preview=None, pedal: WebPedal | None = None, host: str = "127.0.0.1",
-                 port: int = 8765, extra_routes: dict | None = None, pages: dict | None = None):
+                 port: int = 8765, extra_routes: dict | None = None, pages: dict | None = None,
+                 token: str | None = None):
         self.status, self.preview, self.pedal = status, preview, pedal
         self.extra_routes = extra_routes or {}  # POST path -> fn(body) -> (code, reply)
-        self.pages = pages or {}  # GET path -> HTML file
+        self.pages = {"/": PAGE, **(pages or {})}  # GET path -> HTML file
+        self.token = token or new_token()
         viewer = self
 
         class Handler(BaseHTTPRequestHandler):
             protocol_version = "HTTP/1.1"
+            timeout = 15  # an idle or trickling connection gives its thread back
 
             def log_message(self, *args):  # the terminal belongs to the status line
                 pass
@@ -60,15 +170,31 @@ class Viewer:
                 self.send_response(code)
                 self.send_header("Content-Type", ctype)
                 self.send_header("Content-Length", str(len(body)))
-                self.send_header("Cache-Control", "no-store")
+                for k, v in SECURITY_HEADERS.items():
+                    self.send_header(k, v)
                 self.end_headers()
                 self.wfile.write(body)
 
+            def _error(self, code: int, message: str):
+                self._send(code, json.dumps({"error": message}).encode(), "application/json")
+
+            def _guarded(self, method: str) -> tuple[str, dict] | None:
+                parts = urlsplit(self.path)
+                query = parse_qs(parts.query)
+                refusal = viewer.guard.check(method, parts.path, query, self.headers)
+                if refusal is not None:
+                    if method == "POST":
+                        self.close_connection = True  # its body is not read
+                    self._error(*refusal)
+                    return None
+                return parts.path, query
+
             def do_GET(self):
-                path = self.path.split("?", 1)[0]
-                if path == "/":
-                    self._send(200, PAGE.read_bytes(), "text/html; charset=utf-8")
-                elif path == "/state":
+                got = self._guarded("GET")
+                if got is None:
+                    return
+                path = got[0]
+                if path == "/state":
                     self._send(200, json.dumps(viewer.state(), default=str).encode(), "application/json")
                 elif path == "/frame.jpg":
                     jpg = viewer.preview.latest_jpeg if viewer.preview is not None else None
@@ -90,7 +216,8 @@ class Viewer:
                     return
                 self.send_response(200)
                 self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
-                self.send_header("Cache-Control", "no-store")
+                for k, v in SECURITY_HEADERS.items():
+                    self.send_header(k, v)
                 self.end_headers()
                 seq = -1
                 try:
@@ -102,23 +229,49 @@ class Viewer:
                             continue
                         self.wfile.write(b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: "
                                          + str(len(jpg)).encode() + b"\r\n\r\n" + jpg + b"\r\n")
-                except (BrokenPipeError, ConnectionResetError):
+                except (BrokenPipeError, ConnectionResetError, TimeoutError):
                     pass
                 self.close_connection = True
 
-            def do_POST(self):
-                path = self.path.split("?", 1)[0]
-                n = int(self.headers.get("Content-Length", "0") or 0)
-                if n > 65536:
-                    self._send(413, b"too large", "text/plain")
-                    return
+            def _body(self) -> dict | None:
+                """The request's JSON object, or None after answering the error."""
+                length = self.headers.get("Content-Length")
+                if length is None or "Transfer-Encoding" in self.headers:
+                    self.close_connection = True
+                    self._error(411, "a Content-Length is required")
+                    return None
+                try:
+                    n = int(length)
+                except ValueError:
+                    n = -1
+                if not 0 <= n <= MAX_BODY_BYTES:
+                    if MAX_BODY_BYTES < n <= DRAIN_BYTES:  # read it, so that the client sees the answer
+                        self.rfile.read(n)
+                    self.close_connection = True
+                    self._error(413, f"body of {length} bytes: at most {MAX_BODY_BYTES}")
+                    return None
                 raw = self.rfile.read(n)
                 try:
                     body = json.loads(raw or b"{}")
                     if not isinstance(body, dict):
                         raise ValueError("expected a JSON object")
                 except ValueError as exc:
-                    self._send(400, json.dumps({"error": f"bad JSON: {exc}"}).encode(), "application/json")
+                    self._error(400, f"bad JSON: {exc}")
+                    return None
+                return body
+
+            def do_POST(self):
+                got = self._guarded("POST")
+                if got is None:
+                    return
+                path = got[0]
+                if path == "/pedal" and not viewer.guard.pedal_limit.allow(self.client_address[0]):
+                    self.close_connection = True
+                    self._error(429, "too many pedal events: at most "
+                                     f"{PEDAL_PER_S:g}/s after a burst of {PEDAL_BURST}")
+                    return
+                body = self._body()
+                if body is None:
                     return
                 if path == "/pedal":
                     try:
@@ -129,7 +282,7 @@ class Viewer:
                             raise ValueError("this session has no web pedal")
                         viewer.pedal.press(sw, pressed)
                     except (KeyError, ValueError) as exc:
-                        self._send(400, json.dumps({"error": str(exc)}).encode(), "application/json")
+                        self._error(400, str(exc))
                         return
                     self._send(200, b'{"ok": true}', "application/json")
                 elif path in viewer.extra_routes:
@@ -141,15 +294,26 @@ class Viewer:
                 else:
                     self._send(404, b"not found", "text/plain")
 
+            def do_PUT(self):
+                self._error(405, "method not allowed")
+
+            do_DELETE = do_PATCH = do_PUT
+
         self.closed = threading.Event()
         self.server = ThreadingHTTPServer((host, port), Handler)
         self.server.daemon_threads = True
         self.host, self.port = self.server.server_address[:2]
+        self.guard = WebGuard(self.token, self.host, self.port)
         self._thread = threading.Thread(target=self.server.serve_forever, name="viewer", daemon=True)
 
     @property
-    def url(self) -> str:
+    def base_url(self) -> str:
         return f"http://{self.host}:{self.port}/"
+
+    @property
+    def url(self) -> str:
+        """The URL to open: it carries the access token."""
+        return f"{self.base_url}?token={self.token}"
 
     def state(self) -> dict:
         s = {k: v for k, v in self.status.items() if isinstance(v, (str, int, float, bool, type(None)))}
@@ -170,15 +334,16 @@ class Viewer:
         self.server.server_close()
 
 
-def start_viewer(status: dict, preview, clock, host: str, port: int, log=print, extra_routes=None, pages=None):
+def start_viewer(status: dict, preview, clock, host: str, port: int, log=print, extra_routes=None, pages=None,
+                 token: str | None = None):
     """The viewer on host:port; a busy port falls back to a free one (and says so)."""
     pedal = WebPedal(clock)
     try:
-        viewer = Viewer(status, preview, pedal, host, port, extra_routes, pages)
+        viewer = Viewer(status, preview, pedal, host, port, extra_routes, pages, token)
     except OSError as exc:
         if port == 0:
             raise
-        viewer = Viewer(status, preview, pedal, host, 0, extra_routes, pages)
+        viewer = Viewer(status, preview, pedal, host, 0, extra_routes, pages, token)
         log(f"note: port {port} is busy ({exc.strerror}); the viewer took port {viewer.port}")
-    pedal.description = f"web page {viewer.url}"
+    pedal.description = f"web page {viewer.base_url}"
     return viewer.start(), pedal
