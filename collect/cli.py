@@ -77,7 +77,7 @@ def record(
 ):
     """Record episodes of a task on a rig (default: the simulated rig, no hardware)."""
     from collect.clock import make_clock
-    from collect.episode.manager import EpisodeManager, OutputError, Session
+    from collect.episode.manager import EpisodeManager, OutputError, Session, check_free_space
     from collect.rig import build_rig
 
     if condition not in ("preview", "no-preview"):
@@ -92,8 +92,9 @@ def record(
         if speed != 1.0 and rig_cfg.arm.kind != "sim":
             fail("--speed works on the simulated rig only")
         clock = make_clock(speed)
-        sess = Session.open(out if out is not None else Path(rig_cfg.output_root), session, operator,
-                            condition, rig_cfg)
+        out_root = out if out is not None else Path(rig_cfg.output_root)
+        check_free_space(out_root, rig_cfg, task_cfg)  # before anything is created
+        sess = Session.open(out_root, session, operator, condition, rig_cfg)
         the_rig = build_rig(rig_cfg, task_cfg, clock, operator=operator)
     except (ConfigError, OutputError) as exc:
         fail(str(exc))

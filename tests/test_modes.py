@@ -92,6 +92,7 @@ class ListPedal:
 
 class NullLog:
     dropped_images = 0
+    error = error_ns = None  # a log that never fails
 
     def __init__(self):
         self.records = []

@@ -26,6 +26,7 @@ class _NullLog:
     """Accepts everything and writes nothing: the no-disk baseline."""
 
     dropped_images = 0
+    error = error_ns = None  # never fails
 
     def log_time(self, t_ns):
         return t_ns

@@ -9,12 +9,19 @@ a readable file from them.
 Images are the one stream that may be dropped: when more than ``max_pending_images`` wait to be
 written, a new image is dropped and counted (``dropped_images``), never a control-loop message.
 
+A write that fails (a full disk, an I/O error, a removed drive) is reported, not raised: the
+writer keeps what the disk refused in memory, sets ``error`` (and ``error_ns``), and the control
+loop ends the episode on its next cycle. A reserve preallocated beside the file is given back on a
+full disk, so that what was kept, the outcome and the footer still fit and the file is complete;
+otherwise ``collect recover`` gets back every chunk written before the failure.
+
 Encodings: camera images, calibrations and log lines use foxglove's protobuf schemas; joint
 vectors, segments and events are JSON with a JSON Schema, which Foxglove plots and shows as trees.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import queue
@@ -101,11 +108,104 @@ def encode_json(obj) -> bytes:
     return json.dumps(obj, default=_json_default, separators=(",", ":")).encode()
 
 
+DEFAULT_RESERVE_BYTES = 4 * 1024 * 1024
+
+
+class EpisodeFile:
+    """The file under the MCAP writer: bytes the disk refuses are kept in memory and the error is
+    recorded instead of raised, so the writer's state stays whole while the loop stops."""
+
+    def __init__(self, path: Path, clock, reserve_bytes: int = DEFAULT_RESERVE_BYTES):
+        self.path, self.clock = path, clock
+        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)  # never overwrite an episode
+        self.offset = 0  # bytes the writer has written (on disk + pending)
+        self.on_disk = 0
+        self.pending = bytearray()
+        self.error: OSError | None = None
+        self.error_ns: int | None = None
+        self.reserve: Path | None = path.with_name(f".{path.name}.reserve")
+        try:
+            fd = os.open(self.reserve, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+            try:
+                os.posix_fallocate(fd, 0, reserve_bytes)
+            finally:
+                os.close(fd)
+        except OSError:
+            self._drop_reserve()  # no room or no fallocate here: no reserve, the episode may still fit
+
+    def _drop_reserve(self) -> bool:
+        if self.reserve is None:
+            return False
+        try:
+            self.reserve.unlink()
+        except FileNotFoundError:
+            pass
+        self.reserve = None
+        return True
+
+    def _fail(self, exc: OSError) -> None:
+        if self.error is None:
+            self.error_ns = self.clock.now_ns()
+            self.error = exc
+
+    def _write_out(self, data) -> int:
+        view, done = memoryview(data), 0
+        while done < len(view):
+            done += os.write(self.fd, view[done:])
+        return done
+
+    def write(self, data) -> int:
+        n = len(data)
+        self.offset += n
+        if self.error is not None:
+            self.pending += data
+            return n
+        done = 0
+        try:
+            view = memoryview(data)
+            while done < n:
+                done += os.write(self.fd, view[done:])
+        except OSError as exc:
+            self.pending += bytes(data[done:])
+            self._fail(exc)
+        self.on_disk += done
+        return n
+
+    def tell(self) -> int:
+        return self.offset
+
+    def flush(self) -> None:  # os.write is unbuffered; sync() is the durable step
+        pass
+
+    def sync(self) -> None:
+        if self.error is None:
+            try:
+                os.fsync(self.fd)
+            except OSError as exc:
+                self._fail(exc)
+
+    def close(self) -> bool:
+        """Write what was kept (into the reserve's room on a full disk); True if the file is whole."""
+        if self.error is not None and self.error.errno == errno.ENOSPC and self._drop_reserve():
+            try:
+                self.on_disk += self._write_out(self.pending)
+                self.pending.clear()
+                os.fsync(self.fd)
+            except OSError:
+                pass
+        else:
+            self.sync()
+        self._drop_reserve()
+        os.close(self.fd)
+        return not self.pending and self.on_disk == self.offset
+
+
 class EpisodeLog:
     """Writes one episode's MCAP file from a background thread."""
 
     def __init__(self, path: str | Path, clock, flush_interval_s: float = 0.5,
-                 max_pending_images: int = 64, compression: str = "zstd"):
+                 max_pending_images: int = 64, compression: str = "zstd",
+                 reserve_bytes: int = DEFAULT_RESERVE_BYTES):
         self.path = Path(path)
         self.clock = clock
         self.flush_interval_s = flush_interval_s
@@ -118,9 +218,12 @@ class EpisodeLog:
         self._pending_lock = threading.Lock()
         self.dropped_images = 0
         self.messages_written = 0
+        self.messages_flushed = 0  # messages in chunks that reached the disk whole
         self.bytes_written = 0
-        self.error: BaseException | None = None
-        self._fh = open(self.path, "xb")  # never overwrite a recorded episode
+        self.complete: bool | None = None  # after close: the file is whole (footer on disk)
+        self._error: BaseException | None = None
+        self._error_ns: int | None = None
+        self._fh = EpisodeFile(self.path, clock, reserve_bytes)
         self._writer = Writer(self._fh, chunk_size=4 * 1024 * 1024,
                               compression=CompressionType.ZSTD if compression == "zstd" else CompressionType.LZ4)
         self._writer.start(profile="", library="collect")
@@ -154,14 +257,31 @@ class EpisodeLog:
         flat = {k: v if isinstance(v, str) else json.dumps(v, default=_json_default) for k, v in data.items()}
         self._queue.put(("meta", name, 0, flat))
 
-    def close(self) -> None:
+    @property
+    def error(self) -> BaseException | None:
+        """Why writing failed (the disk's error, or the writer thread's), or None; read every cycle."""
+        return self._error if self._error is not None else self._fh.error
+
+    @property
+    def error_ns(self) -> int | None:
+        return self._error_ns if self._error is not None else self._fh.error_ns
+
+    def describe_error(self) -> str:
+        exc = self.error
+        if exc is None:
+            return ""
+        if isinstance(exc, OSError) and exc.errno is not None:
+            return f"{exc.strerror or os.strerror(exc.errno)} ({errno.errorcode.get(exc.errno, exc.errno)}) writing {self.path}"
+        return f"{type(exc).__name__}: {exc} writing {self.path}"
+
+    def close(self) -> bool:
+        """Finish the file; True if it is whole. Never raises: ``error`` says what went wrong."""
         if self._closed:
-            return
+            return bool(self.complete)
         self._closed = True
         self._queue.put(("stop", "", 0, None))
         self._thread.join()
-        if self.error is not None:
-            raise RuntimeError(f"writing {self.path} failed: {self.error}") from self.error
+        return bool(self.complete)
 
     # -- writer thread -----------------------------------------------------------------------
     def _channel(self, topic: str, kind: str, message=None) -> int:
@@ -183,8 +303,10 @@ class EpisodeLog:
 
     def _flush(self):
         self._writer.flush()
-        os.fsync(self._fh.fileno())
-        self.bytes_written = self._fh.tell()
+        self._fh.sync()
+        self.bytes_written = self._fh.on_disk
+        if self._fh.error is None:
+            self.messages_flushed = self.messages_written
 
     def _run(self):
         last_flush = time.monotonic()
@@ -212,10 +334,9 @@ class EpisodeLog:
                     self._flush()
                     last_flush = time.monotonic()
             self._writer.finish()
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
-            self.bytes_written = self._fh.tell()
-        except BaseException as exc:  # keep the loop alive; close() reports it
-            self.error = exc
+        except BaseException as exc:  # keep the loop alive; the loop reads `error` every cycle
+            self._error_ns = self.clock.now_ns()
+            self._error = exc
         finally:
-            self._fh.close()
+            self.complete = self._fh.close() and self._error is None
+            self.bytes_written = self._fh.on_disk

@@ -103,6 +103,7 @@ class EpisodeLoop:
         self.stalled = False
         self.stall_events = 0
         self.result: EpisodeResult | None = None
+        self.abort_reason = ""  # set from another thread (the disk watch): the next cycle ends the episode
         self._last_body_seq = self._last_glove_seq = None
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -194,8 +195,21 @@ class EpisodeLoop:
         return self.result
 
     # -- one cycle -----------------------------------------------------------------------------
+    def _abort(self, now_ns: int, event: dict, reason: str) -> EpisodeResult:
+        """End the episode as aborted, the robot holding where it is; nothing more is sent."""
+        self.rig.arm.hold()
+        self.rig.ee.hold()
+        self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, **event})
+        self.status["message"] = reason
+        return self.finish(now_ns, "aborted", reason)
+
     def step(self, now_ns: int) -> EpisodeResult | None:
         rig, log = self.rig, self.log
+        if log.error is not None:  # the episode can no longer be recorded: stop before anything is sent
+            return self._abort(now_ns, {"event": "log_failed", "error": log.describe_error(),
+                                        "error_ns": log.error_ns}, f"the episode log failed: {log.describe_error()}")
+        if self.abort_reason:
+            return self._abort(now_ns, {"event": "abort", "reason": self.abort_reason}, self.abort_reason)
         mark: Mark | None = None
         for ev in rig.pedal.poll():
             log.write(L.T_PEDAL, ev.t_ns, {"t_ns": ev.t_ns, "switch": ev.switch, "pressed": ev.pressed})

@@ -13,6 +13,7 @@ import datetime as _dt
 import json
 import os
 import re
+import shutil
 import socket
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,13 +32,59 @@ class OutputError(RuntimeError):
     pass
 
 
+class RecordingError(OutputError):
+    """An episode could not be recorded to the end (the disk filled, an I/O error): it was aborted."""
+
+
+# What an episode can take on disk before a session has measured its own rate: JPEG camera frames
+# at 0.3 bytes a pixel (the sim's rendered views measure ~0.02, a busy real view at quality 75
+# well under 0.3) and the control topics (state, targets, commands, inputs at 100 Hz).
+JPEG_BYTES_PER_PIXEL = 0.3
+CONTROL_BYTES_PER_S = 100_000
+MiB = 1024 * 1024
+
+
+def estimated_bytes_per_s(rig_cfg, manifest: dict | None = None) -> tuple[float, str]:
+    """The episode's write rate: measured on the session's recorded episodes, else a conservative default."""
+    rates = [e["bytes"] / e["wall_time_s"] for e in (manifest or {}).get("episodes", [])
+             if e.get("bytes") and (e.get("wall_time_s") or 0) > 1.0]
+    if rates:
+        return max(rates), "measured on this session's episodes"
+    pixels = sum(c.width * c.height * c.fps for c in rig_cfg.cameras)
+    return pixels * JPEG_BYTES_PER_PIXEL + CONTROL_BYTES_PER_S, "default estimate for this rig's cameras"
+
+
+def _existing_parent(folder: Path) -> Path:
+    folder = Path(folder).absolute()
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    return folder
+
+
+def check_free_space(folder: Path, rig_cfg, task, manifest: dict | None = None) -> int:
+    """Refuse to start an episode that the disk could not hold: its rate x the task's time limit x 2."""
+    rate, how = estimated_bytes_per_s(rig_cfg, manifest)
+    need = int(rate * task.time_limit_s * 2)
+    where = _existing_parent(folder)
+    free = shutil.disk_usage(where).free
+    if free < need:
+        raise OutputError(f"not enough free space in {where}: {free / MiB:.1f} MiB free, an episode of "
+                          f"{task.name} can take {need / MiB:.1f} MiB ({rate / MiB:.2f} MiB/s, {how}, x "
+                          f"{task.time_limit_s:g} s time limit x 2); free some space or use --out elsewhere")
+    return need
+
+
 def _atomic_write_json(path: Path, data: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as fh:
-        json.dump(data, fh, indent=2)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as fh:
+            json.dump(data, fh, indent=2)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError:
+        tmp.unlink(missing_ok=True)  # the previous manifest stays whole
+        raise
 
 
 def check_writable(folder: Path) -> None:
@@ -102,7 +149,10 @@ class Session:
         return self.manifest["session"]
 
     def save(self) -> None:
-        _atomic_write_json(self.root / MANIFEST, self.manifest)
+        try:
+            _atomic_write_json(self.root / MANIFEST, self.manifest)
+        except OSError as exc:
+            raise OutputError(f"cannot write {self.root / MANIFEST}: {exc.strerror or exc}") from None
 
     def next_index(self, task: str) -> int:
         folder = self.root / task
@@ -170,6 +220,7 @@ class EpisodeManager:
         clock = rig.clock
         index = session.next_index(task.name)
         folder = session.root / task.name
+        check_free_space(folder, rig.cfg, task, session.manifest)
         check_writable(folder)
         path = folder / f"episode_{index:03d}.mcap"
         entry = {"task": task.name, "index": index, "file": str(path.relative_to(session.root)),
@@ -180,7 +231,10 @@ class EpisodeManager:
         self.status.update(task=task.name, episode=index, mode="RESET", elapsed_s=0.0, outcome="")
         t0 = clock.now_ns()
         rig.reset_episode()
-        log = L.EpisodeLog(path, clock)
+        rate, _ = estimated_bytes_per_s(rig.cfg, session.manifest)
+        # Room for what the writer holds when the disk fills (a flush interval's data), the footer
+        # and the manifest: 2 s of data, at least 4 MiB.
+        log = L.EpisodeLog(path, clock, reserve_bytes=max(L.DEFAULT_RESERVE_BYTES, int(2 * rate)))
         log.metadata("session", {k: v for k, v in session.manifest.items() if k not in ("episodes", "rig")})
         log.metadata("task", to_dict(task))
         log.metadata("rig", to_dict(rig.cfg))
@@ -206,6 +260,13 @@ class EpisodeManager:
             s["dropped_frames"] = sum(c.dropped for c in rig.cameras) + log.dropped_images
             log.write(L.T_LOOP, now, s)
             self.status.update(rate_hz=s["rate_hz"], dropped=s["dropped_frames"])
+            try:  # the disk filling from elsewhere: stop cleanly before the writer runs out
+                free = shutil.disk_usage(folder).free
+            except OSError:
+                free = None
+            if free is not None and free < rate and not loop.abort_reason:
+                loop.abort_reason = (f"the disk is nearly full: {free / MiB:.1f} MiB free in {folder}, "
+                                     f"less than a second of this episode ({rate / MiB:.2f} MiB/s)")
 
         try:
             result = run_fixed_rate(loop, clock, rig.cfg.control_rate_hz, timer, per_second)
@@ -232,14 +293,35 @@ class EpisodeManager:
         if getattr(rig, "preview", None) is not None:
             summary["preview"] = rig.preview.stats.summary()
         log.metadata("loop", summary)
-        log.close()
+        complete = log.close()
         # From here the file is complete (summary written, fsynced): export can read it.
         entry.update(finished_wall_ns=finished_wall_ns, closed_wall_ns=wall_ns())
         entry.update(status="recorded", outcome=result.outcome, reason=result.reason,
                      wall_time_s=result.wall_s, included_time_s=result.included_s,
                      loop_rate_hz=summary["rate_hz"], missed_cycles=summary["missed_cycles"],
-                     dropped_frames=summary["dropped_frames"], bytes=path.stat().st_size)
+                     dropped_frames=summary["dropped_frames"], bytes=log.bytes_written)
+        if log.error is not None:
+            return self._write_failed(entry, path, log, complete, result)
         session.save()
+        if loop.abort_reason:  # the disk watch stopped it: the next episode would not fit either
+            raise RecordingError(f"episode {path.name} aborted: {loop.abort_reason}; the robot holds; "
+                                 "the file is complete; the session manifest says so")
         if result.outcome == "discarded":
             session.discard(task.name, index, result.reason)
         return result, path, summary
+
+    def _write_failed(self, entry: dict, path: Path, log: L.EpisodeLog, complete: bool, result: EpisodeResult):
+        """The log failed: say so in the manifest (if the disk lets us) and stop the run."""
+        entry.update(status="recorded" if complete else "needs_recovery", write_error=log.describe_error())
+        what = ("the file is complete" if complete else
+                f"`collect recover {path}` gets back what was written before the failure")
+        try:
+            self.session.save()
+            manifest = "the session manifest says so"
+        except OutputError as exc:
+            manifest = f"the session manifest could not be updated ({exc})"
+        if result.outcome == "aborted":
+            head = f"episode {path.name} aborted: {log.describe_error()}; the robot holds"
+        else:  # the episode had ended ({outcome}) when the file's last writes failed
+            head = f"episode {path.name} ({result.outcome}) could not be finished on disk: {log.describe_error()}"
+        raise RecordingError(f"{head}; {what}; {manifest}")

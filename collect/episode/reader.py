@@ -154,7 +154,18 @@ def recover(path: str | Path) -> Recovery:
     else:
         raise EpisodeFileError(f"{path}: file is complete; nothing to recover")
 
+    # A recorder that died left its disk reserve beside the file: give the space back first.
+    path.with_name(f".{path.name}.reserve").unlink(missing_ok=True)
     tmp = path.with_name(path.name + ".recovering")
+    try:
+        return _rewrite(path, tmp)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise EpisodeFileError(f"{path}: cannot write the recovered copy beside it ({exc.strerror or exc}); "
+                               "free some space and run collect recover again (the original is untouched)") from None
+
+
+def _rewrite(path: Path, tmp: Path) -> Recovery:
     crashed = path.with_name(path.name + ".crashed")
     schemas: dict[int, int] = {}
     channels: dict[int, int] = {}

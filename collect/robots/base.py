@@ -39,4 +39,7 @@ class EndEffector(Protocol):
 
     def send_q(self, q: np.ndarray) -> np.ndarray: ...
 
+    def hold(self) -> None:
+        """Keep the last command (stall, error, abort); a vacuum keeps its suction."""
+
     def close(self) -> None: ...

@@ -269,6 +269,9 @@ class XArmGripper:
         self._q = q
         return q
 
+    def hold(self) -> None:
+        pass  # the gripper stops at the last commanded opening; nothing new is sent
+
     def read_q(self) -> np.ndarray:
         code, pos = self.arm.api.get_gripper_position()
         if code == 0 and pos is not None:
@@ -298,6 +301,9 @@ class XArmVacuum:
             self.arm.api.set_vacuum_gripper(on)
             self._on = on
         return np.array([1.0 if self._on else 0.0])
+
+    def hold(self) -> None:
+        pass  # suction stays as it is: turning it off would drop what the cup holds
 
     def read_q(self) -> np.ndarray:
         return np.array([1.0 if self._on else 0.0])
