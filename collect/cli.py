@@ -57,6 +57,8 @@ class StatusLine:
             t.append(f"  dropped frames {s['dropped']}", style="yellow")
         if s.get("stalled"):
             t.append("  INPUT STALLED: robot holds", style="bold red")
+        if s.get("inputs"):
+            t.append(f"  {s['inputs']}", style="yellow")
         if s.get("message"):
             t.append(f"  {s['message']}", style="red")
         return t
@@ -197,6 +199,16 @@ def inspect(path: Path = typer.Argument(..., help="An episode .mcap file.")):
                       f"p50 {loop.get('period_err_p50_ms', 0):.3f} ms, p99 {loop.get('period_err_p99_ms', 0):.3f} ms; "
                       f"missed {loop.get('missed_cycles')}; dropped frames {loop.get('dropped_frames')}; "
                       f"stalls {loop.get('stall_events')}; IK failures {loop.get('ik_failures')}")
+    for name, d in (loop.get("inputs") or {}).items():  # each input stream's health over the episode
+        why = ", ".join(f"{k} {n}" for k, n in d.get("malformed_by_reason", {}).items())
+        line = Text(f"  input {name} ({d.get('source', '?')}): {d.get('packets', 0)} packets, {d.get('frames', 0)} frames "
+                    f"({d.get('frames_used', 0)} used), ")
+        line.append(f"{d.get('malformed', 0)} malformed" + (f" ({why})" if why else ""),
+                    style="yellow" if d.get("malformed") else "")
+        line.append(f", {d.get('stalls', 0)} stalls, {d.get('disconnects', 0)} disconnects")
+        if d.get("last_error"):
+            line.append(f"; last error: {d['last_error']}")
+        console.print(line, soft_wrap=True)
     problems = check_segments(ep)
     if problems:
         console.print(f"  [yellow]segment check:[/] {'; '.join(problems)}")

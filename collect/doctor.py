@@ -143,24 +143,42 @@ def check_pedal(cfg, evdev_module=None) -> Check:
     return Check("pedal", f"evdev {p.device}", OK, detail)
 
 
-def check_udp(item: str, expected: str, address: str, port: int, listen_s: float) -> Check:
+def check_udp(item: str, expected: str, address: str, port: int, listen_s: float, decode=None) -> Check:
+    """Listen on the stream's port; each packet goes through the source's own decoder (``decode``,
+    raising PacketError), so a sender of malformed packets is told apart from a healthy one."""
+    from collect.devices.streams import PacketError, StreamStats
+
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         s.bind((address, port))
     except OSError as exc:
         return Check(item, expected, WARN, f"cannot listen on {address}:{port} ({exc.strerror}): another program has it")
     s.settimeout(0.1)
-    n, t_end = 0, time.monotonic() + listen_s
+    stats, t_end = StreamStats(), time.monotonic() + listen_s
     while time.monotonic() < t_end:
         try:
-            s.recvfrom(65536)
-            n += 1
+            data, _ = s.recvfrom(65536)
         except socket.timeout:
-            pass
+            continue
+        stats.packets += 1
+        if decode is not None:
+            try:
+                decode(data)
+            except PacketError as exc:
+                stats.reject(str(exc))
+            except Exception as exc:  # a decoder bug counts as a bad packet here too
+                stats.reject(f"decoder error: {type(exc).__name__}")
     s.close()
+    n = stats.packets
     if n == 0:
         return Check(item, expected, WARN, f"no packets on {address}:{port} in {listen_s:g} s (is the sender on?)")
-    return Check(item, expected, OK, f"{n / listen_s:.0f} packets/s on {address}:{port}")
+    rate = f"{n / listen_s:.0f} packets/s on {address}:{port}"
+    if stats.malformed:
+        why = ", ".join(f"{k} {c}" for k, c in sorted(stats.errors.items(), key=lambda kv: -kv[1]))
+        verdict = FAIL if stats.malformed == n else WARN
+        return Check(item, expected, verdict, f"{rate}; {stats.malformed} of {n} malformed ({why}); "
+                     f"last: {stats.last_error}")
+    return Check(item, expected, OK, rate)
 
 
 def check_inputs(cfg, listen_s: float) -> list[Check]:
@@ -169,7 +187,9 @@ def check_inputs(cfg, listen_s: float) -> list[Check]:
     if b.source == "scripted":
         out.append(Check("body input", "scripted (sim operator)", OK, ""))
     elif b.source == "vmc":
-        out.append(check_udp("body input", "VMC (OSC/UDP)", b.address, b.port, listen_s))
+        from collect.devices.body import VmcDecoder
+
+        out.append(check_udp("body input", "VMC (OSC/UDP)", b.address, b.port, listen_s, VmcDecoder().feed))
     elif b.source == "rebocap":
         import importlib.util
 
@@ -182,7 +202,10 @@ def check_inputs(cfg, listen_s: float) -> list[Check]:
     if h.source == "scripted":
         out.append(Check("glove input", "scripted (sim operator)", OK, ""))
     elif h.source == "udcap":
-        out.append(check_udp("glove input", "UDCAP (UDP JSON)", h.address, h.port, listen_s))
+        from collect.devices import udcap
+
+        out.append(check_udp("glove input", "UDCAP (UDP JSON)", h.address, h.port, listen_s,
+                             lambda data: udcap.decode(data, h.side)))
     else:
         ok = bool(h.file) and Path(h.file).exists()
         out.append(Check("glove input", f"replay {h.file}", OK if ok else FAIL, "" if ok else "file missing"))

@@ -120,17 +120,28 @@ def test_vmc_bones_map_to_smplx_joints_with_mirrored_axes():
 
 
 class FakeRebocapSdk:
-    """The SDK wrapper's surface (facts/devices.md): object, pose callback, open(port) -> code."""
+    """The SDK wrapper's published surface (facts/devices.md): RebocapWsSdk(coordinate_type,
+    use_global_rotation), pose and exception-close callbacks, open(port) -> code, close()."""
 
-    def __init__(self, open_code=0):
-        self.open_code = open_code
+    class CoordinateType:
+        DefaultCoordinate = 0
+        UnityCoordinate = 1
 
-    def RebocapWsSdk(self):
+    def __init__(self, open_code=0, old=False):
+        self.open_code, self.old = open_code, old
+
+    def RebocapWsSdk(self, coordinate_type=0, use_global_rotation=None):
+        if self.old and use_global_rotation is not None:
+            raise TypeError("RebocapWsSdk() got an unexpected keyword argument 'use_global_rotation'")
         outer = self
+        outer.args = (coordinate_type, use_global_rotation)
 
         class Sdk:
             def set_pose_msg_callback(self, cb):
                 outer.cb = cb
+
+            def set_exception_close_callback(self, cb):
+                outer.close_cb = cb
 
             def open(self, port):
                 outer.port = port
@@ -158,6 +169,13 @@ def test_rebocap_decodes_pose24_and_rejects_bad_frames():
         fake.cb(fake.sdk, [0, 0, 0], bad, -1, 0)
     fake.cb(fake.sdk, [1e6, 0, 0], pose.tolist(), -1, 0)
     assert src.stats.malformed == 4 and src.latest() is f
+    assert fake.args == (0, False)  # the default coordinates, local rotations
+    assert src.stats.errors == {"not finite": 1, "out of range": 2, "bad shape": 1}
+    fake.close_cb(fake.sdk)  # the app quit: seen as a disconnect with its reason, not only a stall
+    assert src.stats.disconnects == 1 and "connection closed" in src.stats.last_error
+    old = FakeRebocapSdk(old=True)
+    RebocapSource(FakeClock(), 7690, sdk_module=old)
+    assert old.args == (0, None)  # an older wrapper: coordinate type only
     with pytest.raises(RuntimeError, match="cannot connect"):
         RebocapSource(FakeClock(), 7690, sdk_module=FakeRebocapSdk(open_code=2))
     with pytest.raises(RuntimeError, match="rebocap_ws_sdk"):

@@ -81,3 +81,42 @@ def test_doctor_probes_the_arm_address(monkeypatch):
 def test_a_rig_naming_absent_hardware_fails_at_start_with_one_line(tmp_path):
     r = run_cli("record", "--task", "hang", "--rig", LAB, "--out", tmp_path, "--no-viewer", timeout=120)
     assert r.returncode == 2 and "arm.ip" in r.stderr and "192.0.2.10" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_doctor_warns_about_a_glove_sending_malformed_packets():
+    import numpy as np
+
+    from collect.devices import udcap
+
+    cfg = load_rig(LAB)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    good = udcap.encode(np.full(28, 10.0).tolist()[:24] + [1.0, 0.0, 0.0, 0.0], cfg.hand_input.side)
+    nan = udcap.encode([float("nan")] * 28, cfg.hand_input.side)
+
+    def verdict(packets):
+        stop = threading.Event()
+
+        def send():
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                while not stop.is_set():
+                    for p in packets:
+                        s.sendto(p, ("127.0.0.1", port))
+                    time.sleep(0.01)
+
+        t = threading.Thread(target=send, daemon=True)
+        t.start()
+        try:
+            h = dataclasses.replace(cfg.hand_input, source="udcap", address="127.0.0.1", port=port)
+            return [c for c in doctor.check_inputs(dataclasses.replace(cfg, hand_input=h), 0.5)
+                    if c.item == "glove input"][0]
+        finally:
+            stop.set()
+            t.join()
+
+    assert verdict([good]).verdict == doctor.OK
+    c = verdict([good, nan, b"{not json"])
+    assert c.verdict == doctor.WARN and "malformed" in c.detail and "not JSON" in c.detail and "out of range" in c.detail
+    c = verdict([b"{not json"])
+    assert c.verdict == doctor.FAIL and "not JSON" in c.detail

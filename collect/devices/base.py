@@ -11,12 +11,14 @@ from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
 
+from collect.devices.streams import StreamStats
 from collect.messages import BodyFrame, GloveFrame
 
 
 @runtime_checkable
 class BodySource(Protocol):
     description: str
+    stats: StreamStats  # packets, frames, malformed by reason, disconnects: the episode's input health
 
     def latest(self) -> BodyFrame | None: ...
 
@@ -26,6 +28,7 @@ class BodySource(Protocol):
 @runtime_checkable
 class HandSource(Protocol):
     description: str
+    stats: StreamStats
 
     def latest(self) -> GloveFrame | None: ...
 

@@ -127,7 +127,7 @@ class RebocapSource:
     PRESET_FLIP_Z = {"default": True, "smplx": False}
 
     def __init__(self, clock, port: int = 7690, quat_order: str = "xyzw", preset: str = "default",
-                 sdk_module=None):
+                 sdk_module=None, use_global_rotation: bool = False):
         if sdk_module is None:
             try:
                 import rebocap_ws_sdk as sdk_module  # type: ignore[import-not-found]
@@ -140,10 +140,15 @@ class RebocapSource:
         self.stats = StreamStats()
         self._slot = LatestSlot()
         self._seq = 0
-        # The wrapper's surface as the facts describe it (object, pose callback, open(port) -> code);
-        # its exact names are to be checked against the vendor SDK on the first day with a suit.
-        self.sdk = sdk_module.RebocapWsSdk()
+        # The wrapper's published surface: RebocapWsSdk(coordinate_type, use_global_rotation), a pose
+        # callback, an exception-close callback (the app or the connection went away), open(port).
+        coord = getattr(getattr(sdk_module, "CoordinateType", None), "DefaultCoordinate", 0)
+        try:
+            self.sdk = sdk_module.RebocapWsSdk(coordinate_type=coord, use_global_rotation=use_global_rotation)
+        except TypeError:  # older copies of the wrapper take the coordinate type only
+            self.sdk = sdk_module.RebocapWsSdk(coord)
         self.sdk.set_pose_msg_callback(self._on_pose)
+        self.sdk.set_exception_close_callback(self._on_close)
         code = self.sdk.open(port)
         if code != 0:
             raise RuntimeError(f"rebocap: open({port}) returned {code} "
@@ -171,6 +176,10 @@ class RebocapSource:
         self._seq += 1
         return BodyFrame(self.clock.now_ns(), rv, t, self._seq)
 
+    def _on_close(self, _sdk) -> None:
+        """The wrapper's exception-close callback: the suit's connection dropped."""
+        self.stats.disconnected("disconnected: the Rebocap connection closed (app quit, suit off or network)")
+
     def _on_pose(self, _sdk, trans, pose24, _static_index, _timestamp):
         self.stats.packets += 1
         try:
@@ -197,6 +206,7 @@ class _Replay:
     def __init__(self, clock, times_s: np.ndarray, make_frame, loop: bool = False):
         if len(times_s) == 0:
             raise ValueError("replay: no frames")
+        self.stats = StreamStats()  # a file has no packets to refuse: the counters stay at zero
         self.clock, self.times, self.make_frame, self.loop = clock, np.asarray(times_s, float), make_frame, loop
         self.t0_ns = clock.now_ns()
         self.duration = float(self.times[-1])

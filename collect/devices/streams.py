@@ -12,19 +12,44 @@ class PacketError(ValueError):
     """A packet that cannot be used: it is counted, logged and dropped, never passed on."""
 
 
+COUNTERS = ("packets", "frames", "malformed", "disconnects")
+
+
 @dataclass
 class StreamStats:
+    """An input source's health: what arrived, what was refused and why, and connection drops.
+    Written by the source's receiver thread, read by the control loop (plain ints and dicts)."""
+
     packets: int = 0
     frames: int = 0
     malformed: int = 0
+    disconnects: int = 0
     last_error: str = ""
-    errors: dict = field(default_factory=dict)
+    errors: dict = field(default_factory=dict)  # malformed packets by reason
 
     def reject(self, why: str) -> None:
+        """A packet that cannot be used; ``why`` starts with its reason ("out of range: ...")."""
         self.malformed += 1
         self.last_error = why
         key = why.split(":")[0]
         self.errors[key] = self.errors.get(key, 0) + 1
+
+    def disconnected(self, why: str) -> None:
+        self.disconnects += 1
+        self.last_error = why
+
+    def snapshot(self) -> dict:
+        return {**{k: getattr(self, k) for k in COUNTERS}, "errors": dict(self.errors), "last_error": self.last_error}
+
+    def since(self, before: dict) -> dict:
+        """The counters since ``before`` (a snapshot), with the newest error."""
+        now = self.snapshot()
+        out = {k: now[k] - before.get(k, 0) for k in COUNTERS}
+        errors = {k: n - before.get("errors", {}).get(k, 0) for k, n in now["errors"].items()}
+        out["malformed_by_reason"] = {k: n for k, n in errors.items() if n > 0}
+        out["last_error"] = now["last_error"] if now["last_error"] != before.get("last_error", "") or (
+            out["malformed"] or out["disconnects"]) else ""
+        return out
 
 
 class LatestSlot:

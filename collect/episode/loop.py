@@ -102,6 +102,12 @@ class EpisodeLoop:
         self.commands_by_mode = {m: 0 for m in Mode}
         self.stalled = False
         self.stall_events = 0
+        # Per input source: stalls seen by the loop, frames it used, the source's counters at start.
+        self.source_stalled = {"body": False, "hand": False}
+        self.input_stalls = {"body": 0, "hand": 0}
+        self.frames_used = {"body": 0, "hand": 0}
+        self._input_base: dict[str, dict] = {}
+        self._reported_error = {"body": "", "hand": ""}
         self.result: EpisodeResult | None = None
         self.abort_reason = ""  # set from another thread (the disk watch): the next cycle ends the episode
         self._last_body_seq = self._last_glove_seq = None
@@ -120,6 +126,7 @@ class EpisodeLoop:
         self.pipeline.reset()  # the pipeline lives across episodes; its anchors and hand memory do not
         self.traj = None
         self.seg_start = now_ns
+        self._input_base = {"body": rig.body.stats.snapshot(), "hand": rig.hand.stats.snapshot()}
         self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "start"})
         self._log_mode(Transition(now_ns, Mode.TELEOP, Mode.TELEOP, "episode start"))
 
@@ -235,12 +242,17 @@ class EpisodeLoop:
 
         body, glove = rig.body.latest(), rig.hand.latest()
         self._log_inputs(body, glove)
-        stalled = (body is None or now_ns - body.t_ns > self.body_stall_ns
-                   or glove is None or now_ns - glove.t_ns > self.glove_stall_ns)
+        each = {"body": body is None or now_ns - body.t_ns > self.body_stall_ns,
+                "hand": glove is None or now_ns - glove.t_ns > self.glove_stall_ns}
+        for name, st in each.items():
+            self.input_stalls[name] += st and not self.source_stalled[name]
+            self.source_stalled[name] = st
+        stalled = each["body"] or each["hand"]
         if stalled != self.stalled:
             self.stalled = stalled
             self.stall_events += stalled
-            log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "stall" if stalled else "stall_end"})
+            log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "stall" if stalled else "stall_end",
+                                          "sources": [n for n, st in each.items() if st]})
             if stalled:
                 # Hold where the arm is, and command from there when the stream comes back.
                 rig.arm.hold()
@@ -315,13 +327,42 @@ class EpisodeLoop:
             "ee_quat_xyzw": Rotation.from_matrix(tg.ee_rot).as_quat(), "ik_ok": tg.ik_ok,
             "mode": mode.value})
 
+    def input_health(self) -> dict:
+        """Each input source's counters over this episode (packets, frames, malformed by reason,
+        disconnects, the newest error) with the loop's own view (stalls, frames used)."""
+        out = {}
+        for name, src in (("body", self.rig.body), ("hand", self.rig.hand)):
+            d = src.stats.since(self._input_base.get(name, {}))
+            d.update(source=src.description, stalls=self.input_stalls[name], frames_used=self.frames_used[name])
+            out[name] = d
+        return out
+
+    def report_inputs(self, now_ns: int) -> dict:
+        """Once a second: a new input error goes to the log, the troubles to the status line."""
+        health = self.input_health()
+        troubles = []
+        for name, d in health.items():
+            if d["last_error"] and d["last_error"] != self._reported_error[name]:
+                self._reported_error[name] = d["last_error"]
+                self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "input_error", "source": name,
+                                                   "error": d["last_error"], "malformed": d["malformed"],
+                                                   "disconnects": d["disconnects"]})
+            if d["malformed"] or d["disconnects"]:
+                why = ", ".join(f"{k} {n}" for k, n in d["malformed_by_reason"].items())
+                troubles.append(f"{name}: {d['malformed']} malformed" + (f" ({why})" if why else "")
+                                + (f", {d['disconnects']} disconnects" if d["disconnects"] else ""))
+        self.status["inputs"] = "; ".join(troubles)
+        return health
+
     def _log_inputs(self, body, glove):
         if body is not None and body.seq != self._last_body_seq:
+            self.frames_used["body"] += 1
             self._last_body_seq = body.seq
             self.log.write(L.T_BODY, body.t_ns, {"t_ns": body.t_ns, "seq": body.seq,
                                                  "local_rotvec": body.local_rotvec.ravel(),
                                                  "root_trans": body.root_trans})
         if glove is not None and glove.seq != self._last_glove_seq:
+            self.frames_used["hand"] += 1
             self._last_glove_seq = glove.seq
             self.log.write(L.T_GLOVE, glove.t_ns, {"t_ns": glove.t_ns, "seq": glove.seq,
                                                    "side": glove.side, "values_deg": glove.values_deg})

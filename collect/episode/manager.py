@@ -260,6 +260,7 @@ class EpisodeManager:
             s["dropped_frames"] = sum(c.dropped for c in rig.cameras) + log.dropped_images
             log.write(L.T_LOOP, now, s)
             self.status.update(rate_hz=s["rate_hz"], dropped=s["dropped_frames"])
+            loop.report_inputs(now)
             try:  # the disk filling from elsewhere: stop cleanly before the writer runs out
                 free = shutil.disk_usage(folder).free
             except OSError:
@@ -278,6 +279,7 @@ class EpisodeManager:
         summary["dropped_frames"] = sum(c.dropped for c in rig.cameras) + log.dropped_images
         summary["camera_frames"] = {c.name: c.delivered for c in rig.cameras}
         summary["stall_events"] = loop.stall_events
+        summary["inputs"] = loop.report_inputs(result.end_ns)
         summary["ik_failures"] = self.pipeline.ik_failures
         summary["self_collision_holds"] = loop.ee_safety.guards[0].rejected if loop.ee_safety.guards else 0
         summary["workspace_holds"] = loop.arm_safety.guards[0].rejected

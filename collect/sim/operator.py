@@ -16,6 +16,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation, Slerp
 
 from collect.config import Keyframe
+from collect.devices.streams import StreamStats
 from collect.messages import BodyFrame, GloveFrame
 from collect.teleop.skeleton import JOINT_INDEX, Skeleton
 from collect.teleop.wrist import WristMapper, rpy_deg_to_matrix
@@ -54,6 +55,7 @@ class CalibrationGloveSource:
     def __init__(self, clock, period_s: float = 0.01):
         self.clock, self.period_ns = clock, int(period_s * 1e9)
         self.t0 = clock.now_ns()
+        self.stats = StreamStats()
 
     def latest(self) -> GloveFrame:
         k = (self.clock.now_ns() - self.t0) // self.period_ns
@@ -158,6 +160,7 @@ class ScriptedBodySource:
 
     def __init__(self, operator: ScriptedOperator, clock):
         self.operator, self.clock = operator, clock
+        self.stats = StreamStats()
 
     def latest(self) -> BodyFrame:
         return self.operator.body_frame(self.clock.now_ns())
@@ -174,6 +177,7 @@ class ScriptedHandSource:
 
     def __init__(self, operator: ScriptedOperator, clock, side: str = "right"):
         self.operator, self.clock, self.side = operator, clock, side
+        self.stats = StreamStats()
         self._last: GloveFrame | None = None
 
     def latest(self) -> GloveFrame:
@@ -181,7 +185,9 @@ class ScriptedHandSource:
 
         frame = self.operator.glove_frame(self.clock.now_ns(), self.side)
         if self._last is None or frame.seq != self._last.seq:
+            self.stats.packets += 1
             frame.values_deg = udcap.decode(udcap.encode(frame.values_deg, self.side), self.side)
+            self.stats.frames += 1
             self._last = frame
         return self._last
 
