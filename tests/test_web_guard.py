@@ -160,3 +160,67 @@ def test_wildcard_bind_accepts_this_machines_names_only():
     assert not g.host_ok("evil.example:8765") and not g.host_ok("localhost:8766") and not g.host_ok(None)
     g = WebGuard("t" * 32, "192.168.1.20", 80)
     assert g.host_ok("192.168.1.20") and g.host_ok("192.168.1.20:80") and not g.host_ok("192.168.1.21")
+
+
+def test_questionnaire_web_page_is_guarded_too(tmp_path):
+    """`collect questionnaire --web` as a user runs it: the printed URL carries the token; without it,
+    or from another origin, nothing is stored."""
+    import re
+    import subprocess
+    import sys
+    import time
+
+    from collect.config import load_rig
+    from collect.episode.manager import Session
+    from conftest import ROOT
+
+    Session.open(tmp_path, "s1", "u01", "preview", load_rig())
+    env = {**__import__("os").environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "250"}
+    proc = subprocess.Popen([sys.executable, "-m", "collect", "questionnaire", "--session", str(tmp_path / "s1"),
+                             "--web", "--port", "0"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        line = ""
+        deadline = time.monotonic() + 60
+        while "token=" not in line and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+        m = re.search(r"http://127\.0\.0\.1:(\d+)/\?token=([A-Za-z0-9_-]+)", line)
+        assert m, line
+        port, token = int(m.group(1)), m.group(2)
+
+        class V:
+            host = "127.0.0.1"
+
+        V.port = port
+        answers = json.dumps({"answers": dict(zip(["mental_demand", "physical_demand", "frustration", "effort",
+                                                   "perceived_success"], [2, 2, 2, 2, 4]))})
+        assert request(V, "GET", "/")[0] == 200  # the page itself
+        assert request(V, "POST", "/questionnaire", answers, {"Content-Type": "application/json"})[0] == 403
+        assert request(V, "POST", "/questionnaire", answers, {"Content-Type": "text/plain", "X-Collect-Token": token})[0] == 415
+        assert request(V, "POST", "/questionnaire", answers,
+                       {"Content-Type": "application/json", "X-Collect-Token": token, "Origin": "http://evil.example"})[0] == 403
+        assert "questionnaires" not in json.loads((tmp_path / "s1" / "session.json").read_text())
+        assert request(V, "POST", "/questionnaire", answers, {"Content-Type": "application/json", "X-Collect-Token": token})[0] == 200
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, out
+    (q,) = json.loads((tmp_path / "s1" / "session.json").read_text())["questionnaires"]
+    assert q["answers"]["perceived_success"] == 4 and q["via"] == "web page"
+
+
+@pytest.mark.slow
+def test_a_fixed_token_reaches_the_printed_url_but_not_the_files(tmp_path):
+    from conftest import SHORT_TASK, SMALL_RIG, run_cli
+
+    token = "bookmark-token-for-the-headset-42"
+    rig = tmp_path / "rig.toml"
+    rig.write_text(SMALL_RIG.read_text() + f'\n[preview]\nport = 0\ntoken = "{token}"\n')
+    r = run_cli("record", "--task", SHORT_TASK, "--rig", rig, "--out", tmp_path / "out", "--speed", "5", timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"?token={token}" in r.stdout
+    files = [p for p in (tmp_path / "out").rglob("*") if p.is_file()]
+    assert any(p.suffix == ".mcap" for p in files) and any(p.name == "session.json" for p in files)
+    for p in files:
+        assert token.encode() not in p.read_bytes(), p
