@@ -17,7 +17,7 @@ from collect.devices.body import RebocapSource, VmcSource, amass_replay, mcap_re
 from collect.devices.camera import SimCamera
 from collect.devices.udcap import UdcapSource
 from collect.devices.pedal import MergedPedal, ScriptedPedal, TerminalKeys
-from collect.robots.leap import HandModel
+from collect.robots.leap import PROJECT_MODEL, HandModel
 from collect.preview.planner import OmplPlanner
 from collect.robots.models import ArmCollision, LEAP_LOWER, LEAP_UPPER, LEAP_VELOCITY, ArmKinematics
 from collect.robots.sim import SimArm, SimEndEffector
@@ -145,8 +145,7 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
     hand_model = None
     if cfg.end_effector.kind == "leap":
         try:
-            hand_model = (HandModel.project_right() if cfg.end_effector.model == "leap_right"
-                          else HandModel.from_urdf_file(cfg.end_effector.model, with_collision=True))
+            hand_model = HandModel.load(cfg.end_effector.model)
         except Exception as exc:  # pinocchio raises ValueError / RuntimeError for a bad URDF
             raise ConfigError(src, "end_effector.model", cfg.end_effector.model,
                               f"'leap_right' or a loadable hand URDF with joints '0'..'15' ({exc})") from None
@@ -157,7 +156,7 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
         path = None  # without nets the exact check still guards
         if nets == "off":
             hand_collision = "exact check only (end_effector.collision_nets = off)"
-        elif nets == "default" and cfg.end_effector.model != "leap_right":  # the shipped nets fit the project's model only
+        elif nets == "default" and cfg.end_effector.model != PROJECT_MODEL:  # the shipped nets fit the project's model only
             hand_collision = ("exact check only (the shipped nets are the project's model's: collect "
                               "train-collision generate/train --urdf trains this hand's)")
         elif nets == "default" and not DEFAULT_WEIGHTS.exists():
@@ -230,7 +229,7 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
               hand_model, glove_map, corrector, planner, hand_collision=hand_collision)
     rig.geometry = RobotGeometry(kin, hand_model if adapter.kind == "leap" else None,
                                  cfg.end_effector.collision_box_m,
-                                 hand_urdf_path=None if cfg.end_effector.model == "leap_right" else cfg.end_effector.model)
+                                 hand_urdf_path=None if cfg.end_effector.model == PROJECT_MODEL else cfg.end_effector.model)
     sim_cams = [c for c in cfg.cameras if c.kind == "sim"]
     if sim_cams:
         rig.world = WorldProcesses(cfg, task.scene, arm.read_q, ee.read_q)
@@ -324,11 +323,8 @@ def robot_geometry(cfg: RigConfig) -> RobotGeometry:
     kin = ArmKinematics.from_config(cfg.arm.model, cfg.arm.tool_offset_m)
     hand, hand_urdf = None, None
     if cfg.end_effector.kind == "leap":
-        if cfg.end_effector.model == "leap_right":
-            hand = HandModel.project_right()
-        else:
-            hand_urdf = cfg.end_effector.model
-            hand = HandModel.from_urdf_file(hand_urdf, with_collision=True)
+        hand = HandModel.load(cfg.end_effector.model)
+        hand_urdf = None if cfg.end_effector.model == PROJECT_MODEL else cfg.end_effector.model
     return RobotGeometry(kin, hand, cfg.end_effector.collision_box_m, hand_urdf_path=hand_urdf)
 
 

@@ -1731,12 +1731,12 @@ def _shipped_copy(tmp_path, name="mine.pt", **manifest_changes):
 
     import torch
 
-    from collect.train.collision_train import _write_weights
+    from collect.train.collision_train import write_weights
 
     payload = torch.load(DEFAULT_WEIGHTS, map_location="cpu", weights_only=True)
     manifest = {**json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text()), **manifest_changes}
     out = tmp_path / name
-    _write_weights(payload, manifest, out)
+    write_weights(payload, manifest, out)
     return out
 
 

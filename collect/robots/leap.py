@@ -9,6 +9,8 @@ are mapped through ``HandModel.index`` and never by position.
 
 from __future__ import annotations
 
+import os
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -82,6 +84,9 @@ def leap_right_urdf() -> str:
     return "\n".join(parts)
 
 
+PROJECT_MODEL = "leap_right"  # end_effector.model naming the project's own LEAP model
+
+
 @dataclass
 class HandModel:
     """Pinocchio + coal model of a hand: FK of named frames and an exact self-collision check."""
@@ -125,6 +130,13 @@ class HandModel:
     @classmethod
     def project_right(cls, with_collision: bool = True) -> "HandModel":
         return cls.from_urdf_string(leap_right_urdf(), with_collision)
+
+    @classmethod
+    def load(cls, model_or_urdf: str | os.PathLike | None = None, with_collision: bool = True) -> "HandModel":
+        """The hand a config or option names: ``"leap_right"`` or None (the project's model) or a URDF path."""
+        if model_or_urdf is None or str(model_or_urdf) == PROJECT_MODEL:
+            return cls.project_right(with_collision)
+        return cls.from_urdf_file(str(model_or_urdf), with_collision=with_collision)
 
     @classmethod
     def from_urdf_file(cls, path: str, with_collision: bool = False, package_dir: str | None = None) -> "HandModel":

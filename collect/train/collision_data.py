@@ -39,8 +39,7 @@ _WORKER = {}
 def _init_worker(urdf_path: str | None):
     from collect.robots.leap import HandModel
 
-    _WORKER["hand"] = (HandModel.project_right() if urdf_path is None
-                       else HandModel.from_urdf_file(urdf_path, with_collision=True))
+    _WORKER["hand"] = HandModel.load(urdf_path)
     _WORKER["groups"] = pair_groups(_WORKER["hand"], hand_links(_WORKER["hand"]))[0]
 
 
@@ -52,6 +51,13 @@ def hand_links(hand) -> list[str]:
         if n not in names:
             names.append(n)
     return names
+
+
+def n_pair_groups(hand) -> int:
+    """How many pair groups the hand's CPN has (the `--cpn-group` / `--boundary-group` numbers)."""
+    from collect.teleop.collision.structure import pair_groups
+
+    return len(pair_groups(hand, hand_links(hand))[0])
 
 
 # Signed distances are exact up to this far from contact; a pair (a link, a group, a sample) that
@@ -423,7 +429,7 @@ def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_
     from collect.robots.leap import HandModel
 
     workers = cpu_workers(workers or None)
-    hand = HandModel.project_right() if urdf_path is None else HandModel.from_urdf_file(urdf_path, with_collision=True)
+    hand = HandModel.load(urdf_path)
     links = hand_links(hand)
     if boundary_groups:
         n_groups = len(pair_groups(hand, links)[0])

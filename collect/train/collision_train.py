@@ -9,292 +9,121 @@ from pathlib import Path
 
 import numpy as np
 
-from collect.train.collision_data import KINDS, Dataset, cpu_workers, twin_groups, with_twins
+from collect.train.collision_data import KINDS, Dataset, cpu_workers, generate, twin_groups, with_twins
 from collect.teleop.collision.nets import CollisionNets, Normaliser
 from collect.teleop.collision.structure import chain_angles, groups_to_meta, model_hash, pair_groups
-from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector, correction_check, manifest_hash  # noqa: F401  (DEFAULT_WEIGHTS: re-exported for the CLI)
+from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector, correction_check, manifest_hash
 
+
+
+# The options of `collect train-collision train` that a TrainConfig field stands for (for messages).
+OPTION_OF = {"hidden": "--hidden", "layers": "--layers", "cpn_members": "--cpn-members", "cpn_epochs": "--cpn-epochs",
+             "cpn_pair_epochs": "--cpn-pair-epochs", "ccn_epochs": "--ccn-epochs", "ccn_lr": "--ccn-lr",
+             "cpn_lr": "--cpn-lr", "grid": "--beta", "ccn_penalty": "--ccn-penalty", "ccn_margin_logit": "--ccn-margin",
+             "ccn_cpn_inputs": "--ccn-cpn-inputs", "ccn_samples": "--ccn-samples",
+             "ccn_target_margin_mm": "--ccn-target-margin", "ccn_warm": "--ccn-warm", "distance_weight": "--distance-weight",
+             "cpn_far_keep": "--cpn-far-keep", "cpn_retrain": "--cpn-group", "cpn_warm": "--cpn-warm",
+             "threads": "--threads", "workers": "--workers", "cpn_group_hidden": "--cpn-group-hidden",
+             "ccn_hidden": "--ccn-hidden"}
+
+
+class TrainConfigError(ValueError):
+    """A training option that cannot work; the message names the command-line option."""
 
 
 @dataclass
 class TrainConfig:
-    # Per group. Thumb-index fitted afresh at 256 wide on 3M fresh boundary samples (seed 7, 60
-    # epochs; the others kept): errors on the benchmark's 20000 near-boundary hands 163 -> 139, on
-    # 20000 others 164 -> 152, on its 3000 27 -> 15, training loss 0.111 -> 0.082, for 4.5x the fit's
-    # time (35 min on 2 threads). 256 for every group would cost the runtime's CPN call ~2.7x
-    # (measured on a loaded VM: 167 -> 455 us); one group wider: cpn_group_hidden.
-    hidden: int = 128
-    # ((group, width), ...), groups 0-based (`train --cpn-group-hidden 5=256`, 1-based): these
-    # groups' MLPs (a twin's too: one MLP) at their own width instead of ``hidden``. The runtime
-    # runs one batch per width (nets.NumpyGroupedMLP), the file packs each MLP at its own width.
-    # Measured from the shipped file, with cpn_warm (the 128-wide MLP widened, grouped_mlp.widen,
-    # then fitted on 3M fresh whole-hand boundary samples, seed 14; lr 3e-3, seed 7, the other
-    # groups kept), a group's errors on the benchmark's 20000 near-boundary hands / 20000 others
-    # (seed 4242) / the benchmark's 3000, against the shipped 128-wide MLP's:
-    #   thumb-index (5)   shipped 129 / 140 / 16; 256, 20 epochs 118 / 139 / 12 (CLI: 119 / 139 / 13);
-    #                     256, 40 epochs 109 / 126 / 14; 192, 20 epochs 133 / 146 / 11;
-    #                     256 fresh (no warm start), 60 epochs: 139 / 152 / 15
-    #   middle-thumb (8)  shipped 79 / 99 / 14; 256, 20 epochs 67 / 81 / 9 and 70 / 80 / 9 (two
-    #                     draws of the widening's split); 40 epochs 72 / 80 / 11; 192: 82 / 90 / 10
-    # Both at 256, 40 epochs (`--cpn-group 5 --cpn-group 8 --cpn-group-hidden 5=256
-    # --cpn-group-hidden 8=256 --cpn-warm --cpn-lr 3e-3 --cpn-pair-epochs 40`, 12 min on 2
-    # processes): hand errors 413 -> 385 / 427 -> 402 / 66 -> 66, balanced accuracy 0.9793 ->
-    # 0.9807 / 0.9786 -> 0.9799 / 0.978 -> 0.978. At 128 wide a third warm round on 6M fresh
-    # samples of this kind gained nothing (cpn_warm): the wider MLP fits what more data did not.
-    # Then index-middle (6) and its twin middle-ring (10), one MLP, at 256, 40 epochs, from that
-    # file (`--cpn-group 6 --cpn-group-hidden 6=256`, the rest as above; 38 min on one process:
-    # the twin's samples double the group's): 119 + 101 -> 90 + 94 / 99 + 116 -> 83 + 95 /
-    # 22 + 11 -> 19 + 7; hand errors 385 -> 361 / 402 -> 379 / 66 -> 59, balanced accuracy 0.9807
-    # -> 0.9819 / 0.9799 -> 0.9810 / 0.978 -> 0.9803. Its price: the MLP is two runtime slots, so
-    # 0.8 MB more weights read per CPN call (p50 +15% per frame on the benchmark's stream). To pay
-    # for it the one-finger groups (1-4) retrained narrower, fresh on the same data, lost accuracy
-    # and the kept CCN's validation: at 96 hand errors 385 -> 397 / 402 -> 408 / 66 -> 67 (CCN
-    # 99.14% -> 95.59% free), at 64 385 -> 395 / 402 -> 415 / 66 -> 69 (97.58%). Not used. Nor is
-    # one weight set for twins at runtime (nets.NumpyGroupedMLP): a (1, 2, 256) matmul read the
-    # shared weights once, 17 against 35 us per layer with the caches flushed, but on the
-    # benchmark's stream the pipeline was slower with it (mean 0.285 -> 0.318 ms, 20 alternating
-    # passes; again with one BLAS thread).
-    cpn_group_hidden: tuple = ()
+    """How the CPN and CCN are trained. The defaults are the shipped recipe's; what was measured
+    for each choice is in docs/experiments/2026-12-hand-nets-training-options.md."""
+
+    hidden: int = 128  # each pair group's MLP width
+    cpn_group_hidden: tuple = ()  # ((group, width), ...), 0-based: these groups' MLPs at their own width
     layers: int = 3
-    # MLPs per two-finger group, independently initialised and shuffled, their logits averaged
-    # (grouped_mlp.ensemble_members, where the measurements are): two give ~15% fewer errors in
-    # those groups, about what twice the data gives, for twice their training time and, at 128
-    # wide, twice the runtime's CPN call (47 -> 95 us); at 96 wide two cost what one 128 does and
-    # gave ~10% fewer errors (thumb-index, 580000 samples), but on the whole recipe (3280000) only
-    # -5%, a CPN no better than one 128-wide MLP and a worse CCN. The shipped file has 1 (128 wide;
-    # thumb-index, index-middle with its twin and middle-thumb 256: cpn_group_hidden).
-    cpn_members: int = 1
+    cpn_members: int = 1  # MLPs per two-finger group, trained apart, logits averaged
     ccn_hidden: int | None = 64  # the CCN's width (None: hidden); it runs on every predicted frame
-    # Features: sin/cos of the chain angles (structure.chain_angles: a link's angle in its finger's
-    # plane, the sum of the parallel flexion joints above it) instead of each joint's own angle.
-    # Not the default: thumb-index fitted afresh on 3M fresh boundary samples (seed 7, 60 epochs,
-    # the other groups kept), each joint's own angle against chain angles, errors of that group on
-    # the benchmark's 20000 near-boundary hands 163 -> 157, on 20000 others 164 -> 160, on the
-    # benchmark's 3000 27 -> 19: ~3% on the large sets, the size of a seed's spread, and the shipped
-    # MLP (trained longer on more data) has 129 and 140. A per-MLP chain in the runtime for that
-    # is not worth it. Geometry features did worse on the same data and fit: beside the joints, per
-    # index-thumb link pair, each link's box centre in the other's frame and their distance (112,
-    # from pinocchio's FK): 179, 190 and 24 errors, training loss 0.125 against 0.111.
-    chain_angles: bool = False
+    chain_angles: bool = False  # features: sin/cos of the chain angles instead of each joint's own
     cpn_epochs: int = 20  # per group moved by one finger
-    # Per group moved by two fingers (None: cpn_epochs). 120 instead of 60, thumb-index on the
-    # shipped retrain's own 1648601 rows, same seed: 156 -> 151 errors on the 20000 near-boundary
-    # hands (training loss 0.129 -> 0.123), for twice the time: not the default.
-    cpn_pair_epochs: int | None = 60
-    # More CCN epochs move less but cost the latency tail. On 1900 colliding benchmark inputs, beta
-    # 0.01 at 8 epochs moved 3.7x the optimal projection's distance, at 150 (lr 3e-3) 1.9x, as
-    # often collision-free; but the runtime then needed its extra CCN steps more often (validation:
-    # 98.8% without them) and the benchmark's p99 went 0.42 -> 0.70 ms (before the runtime's
-    # cheaper second step). Beta 0.003 at 400 epochs, lr 3e-3 (`--beta 0.003 --ccn-epochs 400
-    # --ccn-lr 3e-3`, 41 min on one thread): 1.48x on the benchmark, 99.2% free there but 98.7%
-    # on validation, and a second CCN step on 43 of 2200 benchmark frames. Neither shipped: the
-    # validation rate misses 99%. A hinge penalty instead of softplus (margin 3 logits, beta 0.01,
-    # 150 epochs) gave 2.05x at 99.5% free: on that CPN, whose logits are not a distance, the
-    # penalty's form did not move the trade-off. (All of the above on the BCE-only CPN.) On the CPN with the distance term, beta 0.01, lr
-    # 3e-3 (softplus, q alone): 8 epochs 3.09x, first step free 98.8%; 60 epochs (6 min) 2.12x,
-    # 99.4%, 99.5% after the steps, a second CCN step on 0 of 2200 benchmark frames, p99 0.43 ms
-    # (min of 3 passes 0.326 ms, as at 8 epochs): shipped until the hinge (below). Validation: 97.6% after the first step, 99.5% after
-    # the steps, 0.288 rad (8 epochs: 96.3%, 0.346 rad). 150 epochs (15 min): 2.01x, 99.3%,
-    # validation 97.4%, 0.281 rad: 5% less deviation for 2.5x the time, not the default.
+    cpn_pair_epochs: int | None = 60  # per group moved by two fingers, where the errors are (None: cpn_epochs)
     ccn_epochs: int = 60
     batch: int = 1024
     ccn_lr: float = 3e-3  # the CCN's peak rate (one-cycle)
-    # The CPN's peak rate (one-cycle). On the index-middle group (60 epochs), errors on the
-    # benchmark's near-boundary set went 19.3 -> 15.3 -> 14.3 per 1000 hands at 2e-3, 5e-3, 1e-2.
-    cpn_lr: float = 1e-2
+    cpn_lr: float = 1e-2  # the CPN's peak rate (one-cycle)
     seed: int = 0
-    # (alpha, beta). At 150 epochs lower betas moved less but missed the rates: beta 0.001 moved
-    # 1.41x the optimal projection on 1900 colliding benchmark inputs, 98.5% collision-free, with
-    # extra CCN steps on 78 of the 407 from the glove stream; beta 0.002 and 0.003 were 98.3% and
-    # 98.9% free on validation. On the distance-trained CPN at 60 epochs, beta 0.003: 94.7% after
-    # the first step, 98.8% after the steps, 0.254 rad (validation); beta 0.001 at 8 epochs: 61%.
-    grid: tuple = ((1.0, 0.003), (1.0, 0.01))
-    # The CCN's penalty on the CPN's largest logit z at q_hat: "hinge", relu(z + margin), or
-    # "softplus", softplus(z + margin) (ccn_penalty()). Retarget benchmark's 1907 colliding inputs
-    # (238 for the ratio to the optimal projection), all on the distance-trained CPN, beta 0.01, 60
-    # epochs; ratio, free after the CCN's steps / after its first step; then validation's first step:
-    #   softplus, margin 1, q alone (shipped before):  2.12x, 99.48% / 99.37%; 97.64%
-    #   softplus, margin 1, with the CPN inputs:       2.01x, 99.69% / 99.32%; 97.77%
-    #   hinge, margin 2.4, q alone:                    2.08x, 99.21% / 98.11%; 97.90%
-    #   hinge, margin 2.4, with the CPN inputs:        1.89x, 99.74% / 99.53%; 97.94%
-    #     (CCN 128 wide: 1.83x; 150 epochs: 1.79x, 97.81%)
-    #   hinge, margin 1.6, with the CPN inputs:        1.72x, 99.69% / 99.48%; 97.66%  (the recipe)
-    #   hinge, margin 1.2, with the CPN inputs:        1.67x, 99.37% / 99.11%; 97.46%
-    #   hinge, margin 0.8, with the CPN inputs:        1.60x, 99.48% / 99.27%; 97.09%
-    #   as 1.6 without the gate (ccn_gate_offset None): 1.86x, 99.58% / 99.37%; 98.79%
-    #   margin 0.8 without the gate:                    1.71x, 99.16% / 98.85%; 98.25%
-    # (all with 150000 CCN samples; 300000, below, shipped)
-    # Lower betas under the hinge move less but miss the rates: margin 2.4, beta 0.002: 1.55x,
-    # 98.4% free; margin 3, beta 0.001: 1.52x, 98.1%, validation first step 83%. What is left is
-    # the CCN's spread: its outputs land between ~0.9 and ~3.7 mm from contact (10th-90th
-    # percentile; the CPN's own distance error at those outputs spans -0.2 to +0.3 mm), and the hinge's steep side makes it
-    # err deep rather than shallow. (A plain Newton step on the CPN's logit instead of the CCN:
-    # 1.4-2.1x at 77-96% free: the CPN's gradient is no better a direction than the CCN's.)
-    # The spread is most of the gap: the shipped CCN's outputs sit a median 1.5 mm from contact,
-    # and the optimal projection held to 1.5 mm instead of 0.5 mm moves 1.25x as far (2 mm:
-    # 1.47x). A secant on the CPN's logit along the CCN's own step (one more CPN call) tightens the
-    # landing but then trusts the CPN at 0.5-1 mm: 1.38x at 99.0% free, 1.26x at 97.2% (benchmark's
-    # 1907 inputs); the two targets together need a more accurate CPN, so it is not used.
-    # The same from the CPN's gradients: the CCN's output projected onto every group's linearised
-    # logit level set (Dykstra over the ten groups and the joint limits, 3 linearisations; torch
-    # autograd), on 300 colliding near-boundary hands where the CCN moved 1.68x the optimal
-    # projection at 99.67% free: level -1.5 logits 1.08x at 94.3% free, -2 1.21x at 95.3%; kept
-    # only where the CPN's logit there then agreed within 0.5, -2: 1.29x at 99.0%. Ten CPN
-    # gradients a linearisation at batch 1, and the exact rate rests on the CPN's 0.5-1 mm again.
+    grid: tuple = ((1.0, 0.003), (1.0, 0.01))  # (alpha, beta) of the CCN's loss alpha * MSE + beta * penalty
+    # The CCN's penalty on the CPN's largest logit z at q_hat: "hinge" relu(z + margin) or "softplus".
     ccn_penalty: str = "hinge"
     ccn_margin_logit: float = 1.2  # logits; with the distance term, 1.2 * distance_scale_mm = 0.6 mm
-    # The shipped CCN: margin 0.7 and 150 epochs (README recipe, last command; beta 0.01, 300000 rows
-    # of the default set and 3M fresh boundary samples, 52-61 min on one core). Trained beside the
-    # same at margin 0.6; retarget benchmark, the three files one after the other: margin 0.8 (the
-    # file before) 1.303x, 99.53% free, 98.43% after the first step; 0.7 1.278x, 99.53%, 98.48%;
-    # 0.6 1.289x, 99.37%, 98.32%; a second CCN step on 2, 2, 3 of 2200 frames; validation 0.2384,
-    # 0.2370, 0.2362 rad, first step 95.16, 94.96, 94.63%. The same per-frame cost: p99 0.460,
-    # 0.463, 0.460 ms (medians of 5 alternating passes over the benchmark's stream, one core).
-    # Margin 0.8 and 150 epochs, against the file before it (margin 1.2, 60 epochs), same hour of
-    # the retarget benchmark: 1.50x -> 1.30x the optimal projection, 99.84% -> 99.53% free before
-    # the fallback, 99.06% -> 98.43% after the first step,
-    # a second CCN step on 4 -> 2 of 2200 frames; validation 0.2526 -> 0.2384 rad, first step
-    # 97.15% -> 95.16%. At margin 1.2 and 150 epochs (same data): validation 0.2456 rad, 95.86%;
-    # benchmark (the hour after) 1.39x, 99.58% free, 97.33% after the first step, a second CCN step
-    # on 17 of 2200 frames (p99 0.705 ms, min of 3 passes 0.562). So the epochs took 1.50x to 1.39x
-    # and the lower margin the rest, with fewer second steps. Not the defaults: 2.5x the CCN's time.
-    # On the CPN trained on 2.38M samples (300000 CCN samples, beta 0.01): margin 1.6 1.63x, 99.69% /
-    # 99.53% free, validation first step 98.20%; 1.2 1.58x, 99.74% / 99.69%, validation 98.07%. On the
-    # CPN trained on 3.28M, margin 1.2: 1.53x, 99.63% / 99.32%, validation 97.77%. On the shipped 4.18M
-    # CPN (the README's recipe), margin 1.2: 1.64x where that one read 1.60x on the same (regenerated)
-    # inputs, 99.63% free both, 99.42% after the first step; validation 97.92%.
-    ccn_steps: int = 3  # runtime: CCN re-applied while the CPN calls the hand colliding or barely free (nets.RESTEP_LOGIT)
-    # Each group's correction is scaled by sigmoid(its CPN logit + offset): a group far inside free
-    # space moves nothing, one near its boundary (where the CPN is least sure) still moves. Measured
-    # on the retarget benchmark's near-boundary set (beta 0.003): offset 0 left 98.0% collision-free, 2 99.3%
-    # at the same deviation; no gate 98.7% at 1.2x the deviation.
+    ccn_steps: int = 3  # runtime: CCN re-applied while the CPN calls the hand colliding or barely free
+    # Each group's correction scaled by sigmoid(its CPN logit + offset): a group deep in free space stays put.
     ccn_gate_offset: float | None = 2.0  # None: no gate
-    # The CCN also reads its group's CPN logits at the input, clipped to +- this (None: q alone).
-    # Near the boundary those logits are the distance term's -d / distance_scale_mm, so the CCN is
-    # told how deep a hand is instead of having to learn it again at a quarter of the CPN's width.
-    ccn_cpn_inputs: float | None = 10.0
-    # The CCN's training subset of colliding and near-boundary samples. 150000 -> 300000 (hinge 1.6,
-    # CPN inputs, beta 0.01): retarget benchmark 1.72x -> 1.67x, first step free 99.48% both,
-    # validation first step 97.66% -> 98.09%, 0.263 -> 0.257 rad; twice the time (~13 min per beta).
-    # Benchmark with it: p99 0.453 ms (min of 3 passes 0.355 ms; 150000: 0.435 / 0.337 ms in an
-    # earlier run, dex-retargeting's p99 was 8% lower there too), a second CCN step on 1 of 2200 frames.
-    ccn_samples: int = 300000
-    # The CCN's MSE pulls its output toward the exact nearest configuration this far from contact
-    # (mm; ccn_targets, projection.py) instead of toward its input (None: the paper's loss). At 1 mm
-    # on 100000 rows of the default data (shipped CPN, beta 0.01) the retarget benchmark's CCN moved
-    # 1.94x the optimal projection, 99.63% free, where the paper's loss on the same rows gave 1.84x,
-    # 99.79% (README): off.
+    ccn_cpn_inputs: float | None = 10.0  # the CCN also reads its group's CPN logits, clipped to +- this (None: q alone)
+    ccn_samples: int = 300000  # colliding and near-boundary rows the CCN trains on
+    # The CCN's MSE pulls toward the exact nearest configuration this far from contact (mm) instead
+    # of toward its input (None: the paper's loss).
     ccn_target_margin_mm: float | None = None
-    # The CCN starts from a trained one (the --cpn-from file's, same layout) and goes on fitting
-    # under this run's loss and data instead of a fresh start (``train_all``'s ``ccn_init``).
-    # From the 150-epoch file (beta 0.01), on the default set + 3M boundary samples (seed 14), lr
-    # 1e-3; retarget benchmark's method on its 240 / 1907 colliding inputs, the re-step at logit
-    # -0.5 (nets.RESTEP_LOGIT) unless said:
-    #   the file itself:                               1.418x, 99.63% free (re-step at 0), 99.74%
-    #   beta 0.01, 100 epochs more:                     1.417x, 99.74% (re-step at 0): converged
-    #   beta 0.005, 100 epochs (46 min, one core):      1.339x, 99.00% (re-step at 0), 1.342x, 99.74%
-    #   from that, beta 0.003, 60 epochs (30 min):      1.290x, 99.63% (shipped, README)
-    #   from that, beta 0.002, 60 epochs:               1.263x, 99.69%
-    # The lower betas land shallower, so the step falls short more often on deep collisions: the
-    # runtime's second CCN step (its slow path) on 2, 21 and 38 of the benchmark's 2200 frames for
-    # the file, 0.003 and 0.002; p99 of the per-frame minimum over 6 alternating passes on one core
-    # 0.548, 0.648 and 0.836 ms. 0.002 was not shipped for that.
-    ccn_warm: bool = False
+    ccn_warm: bool = False  # the CCN goes on fitting from a trained one (train_all's ccn_init)
     min_free_frac: float = 0.99  # grid choice: least deviation among those whose first CCN step is this often free
-    # With the data's per-group signed distances (``generate --distance``): near the boundary
-    # (|d| < distance_clip_mm) each group's largest logit is also fitted to -d / distance_scale_mm
-    # (Huber), so the CPN learns how far a hand is from its boundary, not only on which side.
-    # Index-middle group alone, 20000 near-boundary hands, 60 epochs: errors 287 (mean of two seeds,
-    # BCE only) -> 245, 226, 245 at weights 0.1, 0.3, 1. The whole CPN at 0.3 (with standardised
-    # features): errors 977 -> 907 on those hands (balanced accuracy 0.951 -> 0.955; the two
-    # planar-finger groups gained, the thumb groups did not), and the CCN trained on it moves less,
-    # as its logits near the boundary are a distance: retarget benchmark, 8 CCN epochs, 3.57x ->
-    # 3.09x the optimal projection, first step free 97.5% -> 98.8%, what the runtime sends 1.29x
-    # -> 1.12x. Joint poses (pinocchio FK) as extra features did not help (thumb-index group: 294
-    # -> 291 errors; index-middle: worse); on the distance-trained recipe, each link's pose in the
-    # palm frame beside the sin/cos features: 324 -> 269 errors at 580000 samples, 256 -> 242 at
-    # 1480000 (the gain is mostly what more data also gives; not used). The relative poses of a
-    # group's 16 link pairs (each of one finger's links in each of the other's frames: 192 inputs
-    # beside the sin/cos ones), thumb-index on the shipped recipe's 4180000 samples (1197520 its
-    # own), 60 epochs: 186 -> 163 errors on the 20000 hands (-12%, less than the 1.4x data of the
-    # shipped retrain gave: 155; the same training loss, 0.130), for 9x the group's first-layer inputs and forward kinematics in
-    # the runtime's CPN call and in the CCN's loss: not used. Outputs per link pair instead of per
-    # link (16 for a two-finger group, each link of one finger against each of the other's; a
-    # link's logit the largest of its pairs'), thumb-index on the shipped retrain's own 1648601
-    # rows, 60 epochs, same seed: BCE on the pairs' labels and each pair's logit fitted to its own
-    # exact distance, 192 errors on the 20000 hands where the shipped loss gave 156 on the same
-    # rows; the shipped loss on the links' logits with the pairs' distances as an extra term (0.1
-    # and 0.3 of distance_weight), 157 and 163: per-pair supervision tells the MLP nothing that
-    # its group's distance does not, not used. What did help is data: the thumb-index group alone,
-    # same recipe, on 290000 / 580000 / 1480000 samples: 399 / 324 / 256 errors on those 20000
-    # hands (-16 to -19% per doubling). On 2380000: balanced accuracy 0.9546 -> 0.9651 on them,
-    # 0.952 -> 0.967 on the retarget benchmark's 3000, its CCN 1.67x -> 1.63x the optimal
-    # projection; on 3280000: 0.9681 on them; on 4180000 with far samples subsampled and twin
-    # groups pooled (the README's recipe): 0.9756, two-finger errors 730 -> 570; with thumb-index
-    # and middle-thumb then trained again on 5380000 (1200000 more near them, --cpn-group; shipped):
-    # 0.9763, their errors 186 -> 155 and 86 -> 79 (most of those hands collide in another group too). Samples
-    # jittered closer to contact are worth no more than others (thumb-index, 580000 + 900000 at
-    # --jitter 0.005/0.01/0.02: 265 errors). At that rate 0.98 would need ~25M samples.
-    # Whole-hand boundary samples (generate --boundary, the kind the near-boundary sets are made
-    # of) are worth more than group-boundary ones: 580000 + 300000 of either, 272 against 289
-    # errors (324 without). Weighting the samples within 1 or 2 mm of contact 4x: 341, 338 (worse).
-    # The errors are the fit's generalisation, not its capacity: a 128-wide MLP learns 50000
-    # samples to ~0 training error; at 580000 its errors by distance from contact (0-0.5, 0.5-1,
-    # 1-2, 2-5 mm) are 27/10/3.3/0.6% on its training data and 39/24/14/4% on the 20000 hands, at
-    # 3280000 31/13/4.6/0.7% and 36/15/7.6/1.6%. Hence ensembles (cpn_members).
+    # Near the boundary (|d| < distance_clip_mm) each group's logit is also fitted to -d / distance_scale_mm
+    # (Huber), so the CPN learns how far a hand is from contact, not only which side it is on.
     distance_weight: float = 0.3
     distance_scale_mm: float = 0.5
     distance_clip_mm: float = 5.0
-    # Each group's MLP trains on the samples within cpn_far_mm of its own boundary (by the data's
-    # per-group distance) and a random cpn_far_keep of the others, weighted 1 / cpn_far_keep, so a
-    # group's training costs what its near-boundary data holds, not what the whole set does (data
-    # made near one group's boundary is far from most others'). Index-middle group alone, 20000
-    # near-boundary hands, 60 epochs: 580000 samples, all 235 errors, subsampled (46% kept) 248;
-    # 1160000 samples, all 211, subsampled (534000 kept, the work of the 580000) 198. 1.0: every
-    # sample; without distances in the data every sample is used.
+    # A group trains on its samples within cpn_far_mm of its own boundary and a weighted cpn_far_keep
+    # share of the others: its cost is what its near-boundary data holds, not the whole set.
     cpn_far_keep: float = 0.1
     cpn_far_mm: float = 10.0
-    # Twin groups (collision_data.twin_groups: on the LEAP model middle-ring, a twin of index-middle)
-    # share one MLP, fitted on both groups' samples (the twin's joints standing for the group's):
-    # twice the data for each at no cost to the runtime. 580000 samples, 60 epochs, 20000
-    # near-boundary hands: index-middle 235 -> 220 errors, middle-ring 221 -> 188 (alone: 235 and
-    # 221; index-middle on 1160000 samples of its own: 211). A flag input telling the two apart
-    # did no better (212 and 200).
-    cpn_twins: bool = True
-    # With a trained CPN given (train --cpn-from F --cpn-group N ...): these groups (0-based) are
-    # trained again on the data, F's others kept as they are (train_cpn's ``retrain``).
-    cpn_retrain: tuple = ()
-    # With cpn_retrain: the retrained groups start from the kept CPN's MLPs (and their feature
-    # scaling) instead of a fresh initialisation, so fresh data continues their fit: the cost is
-    # the new data's epochs, not the whole recipe's again. Measured on fresh whole-hand boundary
-    # data (generate --uniform 0 --boundary N --glove 0 --group-boundary 0: 1.5M in 10 min on 2
-    # cores), errors on the retarget benchmark's 20000 near-boundary hands against the 5.38M-sample
-    # file's (thumb-index 155, index-middle 138 + middle-ring 130, middle-thumb 79):
-    #   thumb-index, warm on 1.5M, lr 2e-3, 10 epochs: 158; lr 1e-3, 30 epochs: 161
-    #   thumb-index, fresh on the same 1.5M, 60 epochs: 192 (256 wide: 180)
-    #   middle-thumb, warm on 4.5M, lr 3e-3, 30 epochs: 79; fresh, 60 epochs: 86
-    #   thumb-index and index-middle (with its twin), warm on 7.5M, lr 3e-3, 20 epochs (28 min on
-    #   2 processes): 139, 114 + 114; balanced accuracy 0.9763 -> 0.9786 (shipped, README)
-    #   the same again from that file, on 7.5M more (seeds 9-11; 25 min after 3 min of loading):
-    #   129, 119 + 101, balanced accuracy 0.9793; on 20000 other hands (seed 4242) 151 -> 140,
-    #   103 + 110 -> 99 + 116, 0.9780 -> 0.9786: 3% fewer errors where the first round took 10%
-    #   a third time from that file, on 6M more (seeds 12, 13; 18.5 min, 17.7 GB peak): 135, 110 +
-    #   103 on those hands (0.9793 -> 0.9791); on 2 x 20000 others (seeds 4242, 4243) 1068 -> 1075
-    #   errors in all groups: nothing gained, and not shipped. This lever is spent.
-    # Fresh data smaller than the fit's own only pulls it toward a fit of that data alone.
-    cpn_warm: bool = False
-    # torch's CPU threads. These matmuls are too small to split: on this 2-core VM a two-finger CPN
-    # group took ~9 min of 60 epochs with 2 threads and ~3 min with 1 (each beside other work).
-    threads: int = 1
-    # Processes that fit the CPN's groups, and the CCN grid's points, side by side (None: one per
-    # core). The jobs share nothing and seed themselves, so this changes only the wall time: on
-    # this 2-core VM the CPN on 2380000 samples took 40 min on 2 processes (each two-finger group
-    # ~10.5 min, so ~75 min on one); the 3280000-sample file 71 min on 2, CPN and CCN grid; the
-    # 4180000-sample one (far samples subsampled, twins) 62 min; two groups again on 5380000, 59 min.
-    workers: int | None = None
-    # Standardise each group's features (mean 0, std 1 over the training inputs) before its first
-    # layer (GroupedMLP.fit_feature_scale); free at runtime (folded into the first layer).
-    standardise_features: bool = True
+    cpn_twins: bool = True  # twin groups (the same geometry on other joints) share one MLP, fitted on both
+    cpn_retrain: tuple = ()  # with a trained CPN given: these groups (0-based) are trained again, the rest kept
+    cpn_warm: bool = False  # with cpn_retrain: those groups start from the kept MLPs instead of afresh
+    threads: int = 1  # torch's CPU threads (these matmuls are too small to split)
+    workers: int | None = None  # processes fitting groups and grid points side by side (None: one per core)
+    standardise_features: bool = True  # folded into the first layer: free at runtime
+
+    def validate(self, *, cpn_from: bool = False, keep_ccn: bool = False, n_groups: int | None = None) -> None:
+        """Refuse options that cannot work together, before any data is read. ``cpn_from``: a
+        trained CPN is given; ``keep_ccn``: its CCN is kept; ``n_groups``: the hand's pair groups."""
+
+        def bad(field: str, why: str):
+            raise TrainConfigError(f"{OPTION_OF.get(field, field)} {why}")
+
+        for field in ("ccn_lr", "cpn_lr"):
+            if not getattr(self, field) > 0:
+                bad(field, f"must be > 0, got {getattr(self, field)}")
+        if any(not (b > 0) for _, b in self.grid):
+            bad("grid", f"each beta must be > 0, got {[b for _, b in self.grid]}")
+        for field in ("threads", "cpn_members", "ccn_samples", "hidden", "layers"):
+            if getattr(self, field) < 1:
+                bad(field, f"must be >= 1, got {getattr(self, field)}")
+        if self.workers is not None and self.workers < 1:
+            bad("workers", f"must be >= 1, got {self.workers}")
+        if not 0 < self.cpn_far_keep <= 1:
+            bad("cpn_far_keep", f"must be in (0, 1], got {self.cpn_far_keep}")
+        for field in ("ccn_cpn_inputs", "ccn_margin_logit", "distance_weight", "ccn_target_margin_mm"):
+            v = getattr(self, field)
+            if v is not None and not v >= 0:
+                bad(field, f"must be >= 0, got {v}")
+        if self.ccn_penalty not in CCN_PENALTIES:
+            bad("ccn_penalty", f"must be {' or '.join(CCN_PENALTIES)}, got {self.ccn_penalty!r}")
+        if self.cpn_retrain and not cpn_from:
+            bad("cpn_retrain", "retrains groups of a trained CPN: name it with --cpn-from")
+        if self.cpn_warm and not self.cpn_retrain:
+            bad("cpn_warm", "goes on fitting the groups named by --cpn-group: name them")
+        if keep_ccn and not (cpn_from and (self.cpn_retrain or self.cpn_members > 1)):
+            raise TrainConfigError("--keep-ccn keeps --cpn-from's CCN beside CPN groups or members trained here: "
+                                   "give --cpn-from with --cpn-group (or --cpn-members)")
+        if self.ccn_warm and (not cpn_from or keep_ccn):
+            bad("ccn_warm", "goes on fitting --cpn-from's CCN: give --cpn-from, and not --keep-ccn (which trains no CCN)")
+        groups = [g for g, _ in self.cpn_group_hidden]
+        if len(set(groups)) != len(groups):
+            bad("cpn_group_hidden", "names a group twice")
+        if any(w < 1 for _, w in self.cpn_group_hidden):
+            bad("cpn_group_hidden", "needs widths >= 1")
+        if groups and cpn_from and not set(groups) <= set(self.cpn_retrain):
+            bad("cpn_group_hidden", "with --cpn-from: the groups made wider are trained again; name them with --cpn-group")
+        if n_groups is not None:
+            for field, gs in (("cpn_group_hidden", groups), ("cpn_retrain", self.cpn_retrain)):
+                if any(not 0 <= g < n_groups for g in gs):
+                    bad(field, f"must be 1..{n_groups} (this hand's pair groups), got {', '.join(str(g + 1) for g in gs)}")
 
 
 def binary_metrics(pred: np.ndarray, truth: np.ndarray) -> dict:
@@ -743,6 +572,17 @@ def ccn_targets(ds: Dataset, margin_m: float, urdf_path: str | None = None, work
 CCN_SETS = ("boundary", "glove")  # what a teleop stream collides with; uniform hands are rarer
 
 
+VALIDATION_SIZE = 4000
+
+
+def validation_sets(seed: int = 0, urdf_path: str | None = None) -> dict[str, Dataset]:
+    """Fresh near-boundary, uniform and glove-like hands, seeded apart from the training data's
+    seeds, on which ``evaluate`` reports the manifest's metrics."""
+    return {"boundary": generate(0, VALIDATION_SIZE, 0, seed=seed + 101, urdf_path=urdf_path),
+            "uniform": generate(VALIDATION_SIZE, 0, 0, seed=seed + 102, urdf_path=urdf_path),
+            "glove": generate(0, 0, VALIDATION_SIZE, seed=seed + 103, urdf_path=urdf_path)}
+
+
 def evaluate(nets: CollisionNets, hand, sets: dict[str, Dataset], cpn: bool = True) -> dict:
     """CPN metrics per held-out set; CCN exact collision-free rate and deviation on the colliding
     inputs of the near-boundary and glove-like sets."""
@@ -932,10 +772,10 @@ def _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept, t0) -
         "train_config": {k: config_value(cfg, k) for k in TRAIN_CONFIG_KEYS if k not in CCN_CONFIG_KEYS},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
     }
-    return _write_weights(payload, manifest, out)
+    return write_weights(payload, manifest, out)
 
 
-def _write_weights(payload: dict, manifest: dict, out: Path) -> dict:
+def write_weights(payload: dict, manifest: dict, out: Path) -> dict:
     """The weights file (its meta holding the manifest's hash) and the manifest beside it."""
     import torch
 
@@ -1054,4 +894,4 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         "train_config": {k: config_value(cfg, k) for k in TRAIN_CONFIG_KEYS},
         "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
     }
-    return _write_weights(payload, manifest, out)
+    return write_weights(payload, manifest, out)

@@ -209,7 +209,7 @@ _WORKER: dict = {}
 def _init_worker(urdf_path: str | None, margin: float) -> None:
     from collect.robots.leap import HandModel
 
-    hand = HandModel.project_right() if urdf_path is None else HandModel.from_urdf_file(urdf_path, with_collision=True)
+    hand = HandModel.load(urdf_path)
     _WORKER["projector"], _WORKER["margin"] = ExactProjector(hand), margin
 
 
