@@ -12,6 +12,7 @@ ranges and choices, and builds the dataclass.
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import math
 import re
 import tomllib
@@ -21,10 +22,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-PACKAGE_DIR = Path(__file__).resolve().parent
+PACKAGE_DIR = Path(str(importlib.resources.files("collect")))  # works for editable and plain installs
 DEFAULT_RIG = PACKAGE_DIR / "rigs" / "sim.toml"
-TASKS_DIR = REPO_ROOT / "tasks"
+TASKS_DIR = PACKAGE_DIR / "tasks"  # the shipped tasks; --task also takes a path to a task TOML
 
 
 class ConfigError(ValueError):

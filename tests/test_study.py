@@ -269,7 +269,8 @@ def test_export_never_lets_lerobots_encoder_drop_a_frame():
     import threading
     import time
 
-    from collect.export.lerobot_export import ExportError, _check_no_frames_dropped, _wait_for_encoders
+    from collect.export.lerobot_compat import wait_for_encoders
+    from collect.export.lerobot_export import ExportError, check_no_frames_dropped
 
     class Encoder:
         def __init__(self):
@@ -290,17 +291,17 @@ def test_export_never_lets_lerobots_encoder_drop_a_frame():
 
     ds = DS()
     t0 = time.perf_counter()
-    _wait_for_encoders(ds)
+    wait_for_encoders(ds)
     assert time.perf_counter() - t0 >= 0.25 and not ds._streaming_encoder._frame_queues["cam"].full()
     ds._streaming_encoder._threads["cam"].join()
-    _check_no_frames_dropped(ds, Path("x.mcap"))  # nothing dropped: no error
+    check_no_frames_dropped(ds, Path("x.mcap"))  # nothing dropped: no error
     ds._streaming_encoder._dropped_frames = {"observation.images.cam": 3}
     with pytest.raises(ExportError, match="x.mcap.*dropped frames"):
-        _check_no_frames_dropped(ds, Path("x.mcap"))
+        check_no_frames_dropped(ds, Path("x.mcap"))
     # A dead encoder thread with a full queue: no endless wait (lerobot's add_frame then says why).
     ds._streaming_encoder._frame_queues["cam"].put(3)  # full again (2 of 2)
     assert ds._streaming_encoder._frame_queues["cam"].full()
-    _wait_for_encoders(ds)
+    wait_for_encoders(ds)
 
 
 def test_fast_video_encoder_keeps_every_frame_and_reports_failures(tmp_path):
@@ -345,7 +346,7 @@ def test_skipping_lerobots_image_embedding_changes_nothing_for_a_video_dataset()
     import lerobot.datasets.lerobot_dataset as lds
     from lerobot.datasets.utils import embed_images, get_hf_features_from_features
 
-    from collect.export.lerobot_export import _no_image_embedding
+    from collect.export.lerobot_compat import no_image_embedding
 
     features = {
         "observation.state": {"dtype": "float32", "shape": (3,), "names": None},
@@ -368,10 +369,10 @@ def test_skipping_lerobots_image_embedding_changes_nothing_for_a_video_dataset()
     table = datasets.Dataset.from_dict({k: rows[k] for k in hf}, features=hf, split="train")
     assert embed_images(table).data.table.equals(table.data.table)
     original = lds.embed_images
-    with _no_image_embedding(features):
+    with no_image_embedding(features):
         assert lds.embed_images is not original and lds.embed_images(table) is table
     assert lds.embed_images is original
-    with _no_image_embedding({**features, "observation.images.png": {"dtype": "image", "shape": (4, 4, 3)}}):
+    with no_image_embedding({**features, "observation.images.png": {"dtype": "image", "shape": (4, 4, 3)}}):
         assert lds.embed_images is original
 
 

@@ -43,7 +43,7 @@ class StatusLine:
 
 @app.command()
 def record(
-    task: str = typer.Option(..., "--task", help="Task name (tasks/<name>.toml) or a task TOML file."),
+    task: str = typer.Option(..., "--task", help="A shipped task (hang, pick_place, pour, box_rotation, cup_stacking) or a task TOML file."),
     out: Optional[Path] = typer.Option(None, "--out", help="Output root (default: the rig's, datasets/)."),
     episodes: int = typer.Option(1, "--episodes", min=1, help="Episodes to keep in this run."),
     operator: str = typer.Option("op", "--operator", help="Operator id (no names: study privacy)."),

@@ -19,14 +19,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from collect.episode.reader import EpisodeFileError, read_episode
+from collect.export import lerobot_compat
 
 STATE_TOPIC, COMMAND_TOPIC = "/robot/state", "/robot/command"
 
@@ -245,18 +244,7 @@ def _rig_of(ep) -> dict:
     return ep.metadata.get("rig", {})
 
 
-def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo_id: str | None = None,
-                   only_success: bool = False, conditions: list[str] | None = None,
-                   operators: list[str] | None = None, tasks: list[str] | None = None,
-                   overwrite: bool = False, progress=None, streaming: bool = True,
-                   vcodec: str = DEFAULT_VCODEC, fast_encoder: bool = True,
-                   video_preset: str | None = None) -> ExportReport:
-    """``streaming``: frames go straight to video encoder threads (no PNG files on the way; the
-    benchmark compares both). ``fast_encoder``: those threads are ``video.FastVideoEncoder``
-    rather than lerobot's own ``StreamingVideoEncoder`` (same interface and output; see there).
-    ``vcodec``: one of lerobot's codecs (``VCODECS``); see ``DEFAULT_VCODEC`` for why h264 is the
-    default. ``video_preset``: the encoder's speed preset (x264's names for h264/hevc, 0-13 for
-    libsvtav1; default ``video.H264_PRESET`` / 12), with ``fast_encoder`` only."""
+def _check_encoding_options(vcodec: str, video_preset: str | None, fast_encoder: bool) -> None:
     if vcodec not in VCODECS:
         raise ExportError(f"unknown video codec {vcodec!r}; choose one of {', '.join(VCODECS)}")
     if video_preset is not None:
@@ -266,6 +254,12 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
             raise ExportError(f"--video-preset {video_preset!r}: {vcodec} takes one of {', '.join(X264_PRESETS)}")
         if not fast_encoder:
             raise ExportError("--video-preset needs our encoder (lerobot's own sets its preset itself)")
+
+
+def _quiet_libraries() -> None:
+    """Local only, and only our progress bars: no Hub access, no encoder banners."""
+    import warnings
+
     os.environ.setdefault("HF_HUB_OFFLINE", "1")  # local only: never reach for the Hub
     os.environ.setdefault("SVT_LOG", "1")  # the AV1 encoder's banner: errors only
     try:
@@ -276,19 +270,15 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
         datasets.disable_progress_bars()  # ours are the rich bars
     except (ImportError, AttributeError):
         pass
-    import warnings
-
     # lerobot's stats of our bool features (next.success / next.done) convert them to uint8, and say so.
     warnings.filterwarnings("ignore", message="Converting input from bool", category=RuntimeWarning)
-    out = Path(out)
-    if out.exists():
-        if not overwrite:
-            raise ExportError(f"{out} exists; choose another --out or pass --overwrite")
-        shutil.rmtree(out)
-    candidates, manifests = discover([Path(s) for s in sessions])
 
-    # Decide per episode, with a reason either way.
-    read = {}  # path -> its Episode (metadata, segments): read once
+
+def choose_episodes(candidates: list[Candidate], only_success: bool = False, conditions: list[str] | None = None,
+                    operators: list[str] | None = None, tasks: list[str] | None = None) -> dict[Path, object]:
+    """Decide for each candidate whether it goes in, with a reason either way; returns the
+    episodes read on the way (path -> Episode), so that each file's summary is read once."""
+    read = {}
     for c in candidates:
         e = c.manifest_entry
         if e is not None and e.get("status") == "discarded":
@@ -321,18 +311,36 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
             continue
         c.included = True
         c.reason = "included"
-    chosen = [c for c in candidates if c.included]
-    if not chosen:
-        raise ExportError("nothing to export:\n" + "\n".join(f"  {c.path}: {c.reason}" for c in candidates))
+    return read
 
-    # The dataset's shape from the first episode; every other must match it.
-    first = read[chosen[0].path]
+
+@dataclass
+class DatasetLayout:
+    """What every episode of the dataset must share: fps, cameras and their image shapes, the
+    joint names, and the LeRobot features built from them."""
+
+    fps: int
+    cameras: list[str]
+    shapes: dict[str, tuple[int, int, int]]
+    names: list[str]
+    robot_type: str
+    features: dict
+
+    @property
+    def dim(self) -> int:
+        return len(self.names)
+
+
+def dataset_layout(probe: EpisodeData, fps: int | None = None) -> DatasetLayout:
+    """The dataset's shape from its first episode."""
+    import cv2
+
+    first = probe.ep
     rig = _rig_of(first)
-    cameras = sorted(t.split("/")[2] for t in first.counts if t.startswith("/camera/") and t.endswith("/image"))
+    cameras = list(probe.images)
     cam_fps = [float(c.get("fps", 30)) for c in rig.get("cameras", [])] or [30.0]
     fps = int(fps or round(min(cam_fps)))
     arm_names, ee_names = _names(rig)
-    probe = EpisodeData(chosen[0].path, cameras, read[chosen[0].path])
     dim = probe.state.shape[1]
     if dim != len(arm_names) + len(ee_names):
         arm_names, ee_names = arm_names[:6], [f"ee_joint{i}" for i in range(dim - 6)]
@@ -341,9 +349,7 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
     for cam in cameras:
         _, data = probe.images[cam]
         if not data:
-            raise ExportError(f"{chosen[0].path}: camera {cam} has no frames")
-        import cv2
-
+            raise ExportError(f"{first.path}: camera {cam} has no frames")
         h, w = cv2.imdecode(np.frombuffer(data[0], np.uint8), cv2.IMREAD_COLOR).shape[:2]
         shapes[cam] = (h, w, 3)
     features = {
@@ -358,25 +364,116 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
     for cam in cameras:
         features[f"observation.images.{cam}"] = {"dtype": "video", "shape": shapes[cam],
                                                  "names": ["height", "width", "channels"]}
+    robot_type = f"{rig.get('arm', {}).get('model', 'xarm6')}_{rig.get('end_effector', {}).get('kind', 'leap')}"
+    return DatasetLayout(fps, cameras, shapes, names, robot_type, features)
+
+
+def check_no_frames_dropped(ds, path: Path) -> None:
+    """Refuse to save an episode whose video lost frames (its frames would no longer match the
+    table's rows)."""
+    dropped = lerobot_compat.dropped_frames(ds)
+    if dropped:
+        raise ExportError(f"{path}: lerobot's video encoder dropped frames {dropped}; nothing of this "
+                          "episode was saved (the recording is untouched)")
+
+
+def write_episode(ds, c: Candidate, data: EpisodeData, layout: DatasetLayout, fast, progress=None) -> dict:
+    """One recorded episode's included frames into the dataset, saved as one LeRobot episode;
+    returns its row of episode-level columns."""
+    fps, cameras = layout.fps, layout.cameras
+    task = data.ep.metadata.get("task", {}).get("instruction") or c.task
+    n = sum(len(t) for t in data.sample_times(fps))
+    success = data.ep.outcome.get("outcome") == "success"
+    bar = progress.add_task(f"{c.session}/{c.path.name}", total=n) if progress else None
+    if fast is not None:
+        fast.episode_length = n  # image statistics on lerobot's sample of the episode's frames
+    t0 = data.ep.outcome.get("start_ns", data.ep.segments[0]["start_ns"]) + data.offset
+    for k, (t, state, action, imgs) in enumerate(data.frames(fps, cameras)):
+        last = k == n - 1
+        frame = {"observation.state": state, "action": action,
+                 "next.success": np.array([success and last]), "next.done": np.array([last]),
+                 "source_time_s": np.array([(t - t0) / 1e9], np.float32), "task": task}
+        for cam in cameras:
+            if imgs[cam].shape != layout.shapes[cam]:
+                raise ExportError(f"{c.path}: camera {cam} changed size to {imgs[cam].shape}")
+            frame[f"observation.images.{cam}"] = imgs[cam]
+        if fast is None:  # lerobot's encoder drops frames on a full queue; ours blocks
+            lerobot_compat.wait_for_encoders(ds)
+        try:
+            ds.add_frame(frame)
+        except RuntimeError as exc:  # an encoder thread failed: say which episode, stop cleanly
+            raise ExportError(f"{c.path}: video encoding failed ({exc}); the recording is untouched") from None
+        if bar is not None and k % 10 == 0:
+            progress.update(bar, completed=k + 1)
+    check_no_frames_dropped(ds, c.path)
+    try:
+        with lerobot_compat.no_image_embedding(layout.features):
+            ds.save_episode()
+    except RuntimeError as exc:
+        raise ExportError(f"{c.path}: video encoding failed ({exc}); the recording is untouched") from None
+    if bar is not None:
+        progress.update(bar, completed=n)
+    o = data.ep.outcome
+    c.frames = n
+    return {"success": success, "outcome": o.get("outcome"),
+            "wall_time_s": float(o.get("wall_time_s", 0.0)),
+            "included_time_s": float(o.get("included_time_s", 0.0)),
+            "operator": c.operator, "condition": c.condition, "session": c.session,
+            "collect_task": c.task, "source_mcap": str(c.path)}
+
+
+def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo_id: str | None = None,
+                   only_success: bool = False, conditions: list[str] | None = None,
+                   operators: list[str] | None = None, tasks: list[str] | None = None,
+                   overwrite: bool = False, progress=None, streaming: bool = True,
+                   vcodec: str = DEFAULT_VCODEC, fast_encoder: bool = True,
+                   video_preset: str | None = None) -> ExportReport:
+    """``streaming``: frames go straight to video encoder threads (no PNG files on the way; the
+    benchmark compares both). ``fast_encoder``: those threads are ``video.FastVideoEncoder``
+    rather than lerobot's own ``StreamingVideoEncoder`` (same interface and output; see there).
+    ``vcodec``: one of lerobot's codecs (``VCODECS``); see ``DEFAULT_VCODEC`` for why h264 is the
+    default. ``video_preset``: the encoder's speed preset (x264's names for h264/hevc, 0-13 for
+    libsvtav1; default ``video.H264_PRESET`` / 12), with ``fast_encoder`` only."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    _check_encoding_options(vcodec, video_preset, fast_encoder)
+    try:
+        lerobot_compat.check_lerobot()
+    except lerobot_compat.LerobotVersionError as exc:
+        raise ExportError(str(exc)) from None
+    _quiet_libraries()
+    out = Path(out)
+    if out.exists():
+        if not overwrite:
+            raise ExportError(f"{out} exists; choose another --out or pass --overwrite")
+        shutil.rmtree(out)
+    candidates, manifests = discover([Path(s) for s in sessions])
+    read = choose_episodes(candidates, only_success, conditions, operators, tasks)
+    chosen = [c for c in candidates if c.included]
+    if not chosen:
+        raise ExportError("nothing to export:\n" + "\n".join(f"  {c.path}: {c.reason}" for c in candidates))
+
+    first = read[chosen[0].path]
+    cameras = sorted(t.split("/")[2] for t in first.counts if t.startswith("/camera/") and t.endswith("/image"))
+    probe = EpisodeData(chosen[0].path, cameras, first)
+    layout = dataset_layout(probe, fps)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    robot_type = f"{rig.get('arm', {}).get('model', 'xarm6')}_{rig.get('end_effector', {}).get('kind', 'leap')}"
-    ds = LeRobotDataset.create(repo_id or f"local/{out.name}", fps, features, root=out, robot_type=robot_type,
-                               use_videos=bool(cameras), streaming_encoding=streaming and bool(cameras),
+    ds = LeRobotDataset.create(repo_id or f"local/{out.name}", layout.fps, layout.features, root=out,
+                               robot_type=layout.robot_type, use_videos=bool(cameras),
+                               streaming_encoding=streaming and bool(cameras),
                                image_writer_threads=0 if streaming else 4, vcodec=vcodec)
     fast = None
     if streaming and cameras and fast_encoder:
         from collect.export.video import FastVideoEncoder
 
-        fast = FastVideoEncoder(fps, vcodec, preset=video_preset,
+        fast = FastVideoEncoder(layout.fps, vcodec, preset=video_preset,
                                 threads=max(1, (os.cpu_count() or 1) // len(cameras)))
-        ds._streaming_encoder = fast  # lerobot's writer calls it exactly as its own
-    report = ExportReport(out, fps, candidates)
+        lerobot_compat.install_encoder(ds, fast)
+    report = ExportReport(out, layout.fps, candidates)
     episode_rows = []
     # The next episode's MCAP is parsed on a thread while this one encodes (the parse is Python and
     # holds the GIL, but the main thread mostly waits for the encoders then).
-    from concurrent.futures import ThreadPoolExecutor
-
     reader = ThreadPoolExecutor(1, thread_name_prefix="mcap-read")
     pending = ({chosen[1].path: reader.submit(EpisodeData, chosen[1].path, cameras, read[chosen[1].path])}
                if len(chosen) > 1 else {})
@@ -390,51 +487,15 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
             except EpisodeFileError as exc:
                 c.included, c.reason = False, f"unreadable: {exc}"
                 continue
-            if data.state.shape[1] != dim or any(not data.images[cam][0] for cam in cameras):
+            if data.state.shape[1] != layout.dim or any(not data.images[cam][0] for cam in cameras):
                 c.included, c.reason = False, "features differ from the dataset's (robot or cameras changed)"
                 continue
-            task = data.ep.metadata.get("task", {}).get("instruction") or c.task
-            n = sum(len(t) for t in data.sample_times(fps))
-            success = data.ep.outcome.get("outcome") == "success"
-            bar = progress.add_task(f"{c.session}/{c.path.name}", total=n) if progress else None
-            if fast is not None:
-                fast.episode_length = n  # image statistics on lerobot's sample of the episode's frames
-            t0 = data.ep.outcome.get("start_ns", data.ep.segments[0]["start_ns"]) + data.offset
-            for k, (t, state, action, imgs) in enumerate(data.frames(fps, cameras)):
-                last = k == n - 1
-                frame = {"observation.state": state, "action": action,
-                         "next.success": np.array([success and last]), "next.done": np.array([last]),
-                         "source_time_s": np.array([(t - t0) / 1e9], np.float32), "task": task}
-                for cam in cameras:
-                    if imgs[cam].shape != shapes[cam]:
-                        raise ExportError(f"{c.path}: camera {cam} changed size to {imgs[cam].shape}")
-                    frame[f"observation.images.{cam}"] = imgs[cam]
-                if fast is None:  # lerobot's encoder drops frames on a full queue; ours blocks
-                    _wait_for_encoders(ds)
-                try:
-                    ds.add_frame(frame)
-                except RuntimeError as exc:  # an encoder thread failed: say which episode, stop cleanly
-                    raise ExportError(f"{c.path}: video encoding failed ({exc}); the recording is untouched") from None
-                if bar is not None and k % 10 == 0:
-                    progress.update(bar, completed=k + 1)
-            _check_no_frames_dropped(ds, c.path)
-            try:
-                with _no_image_embedding(features):
-                    ds.save_episode()
-            except RuntimeError as exc:
-                raise ExportError(f"{c.path}: video encoding failed ({exc}); the recording is untouched") from None
-            if bar is not None:
-                progress.update(bar, completed=n)
-            c.frames, c.episode_index = n, len(episode_rows)
-            o = data.ep.outcome
-            episode_rows.append({"episode_index": c.episode_index, "success": success, "outcome": o.get("outcome"),
-                                 "wall_time_s": float(o.get("wall_time_s", 0.0)),
-                                 "included_time_s": float(o.get("included_time_s", 0.0)),
-                                 "operator": c.operator, "condition": c.condition, "session": c.session,
-                                 "collect_task": c.task, "source_mcap": str(c.path)})
-            report.frames += n
-            report.recorded_s += float(o.get("wall_time_s", 0.0))
-            report.included_s += float(o.get("included_time_s", 0.0))
+            row = write_episode(ds, c, data, layout, fast, progress)
+            c.episode_index = len(episode_rows)
+            episode_rows.append({"episode_index": c.episode_index, **row})
+            report.frames += c.frames
+            report.recorded_s += row["wall_time_s"]
+            report.included_s += row["included_time_s"]
     finally:
         for f in pending.values():
             f.cancel()
@@ -444,49 +505,6 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
     _write_study_tables(out, manifests)
     (out / "meta" / "collect_export.json").write_text(json.dumps(report.to_dict(), indent=1))
     return report
-
-
-@contextmanager
-def _no_image_embedding(features: dict):
-    """lerobot's ``save_episode`` runs ``embed_images`` (a row-by-row ``datasets.map`` that embeds
-    the bytes of image features) on every episode's table, ~2 ms per frame in the main thread while
-    the encoders wait: 1.4 s of a 6 s export here. A dataset with no ``image`` features (ours
-    hold videos) has nothing to embed, so the call is skipped while it saves; with image features
-    lerobot's own function runs. (tests: the call leaves such a table unchanged.)"""
-    import lerobot.datasets.lerobot_dataset as lds
-
-    if any(ft.get("dtype") == "image" for ft in features.values()) or not hasattr(lds, "embed_images"):
-        yield
-        return
-    original = lds.embed_images
-    lds.embed_images = lambda dataset: dataset
-    try:
-        yield
-    finally:
-        lds.embed_images = original
-
-
-def _wait_for_encoders(ds) -> None:
-    """lerobot's streaming encoder drops a frame when its queue stays full for 0.1 s (right for a
-    live recording, which must not stall; wrong for an export, which must not lose a frame). So
-    the export waits until every camera's queue has room before handing over the next frame."""
-    enc = getattr(ds, "_streaming_encoder", None)
-    if enc is None:
-        return
-    for key, q in getattr(enc, "_frame_queues", {}).items():
-        thread = enc._threads.get(key)
-        while q.full() and thread is not None and thread.is_alive():
-            time.sleep(0.001)
-
-
-def _check_no_frames_dropped(ds, path: Path) -> None:
-    """Refuse to save an episode whose video lost frames (its frames would no longer match the
-    table's rows)."""
-    enc = getattr(ds, "_streaming_encoder", None)
-    dropped = {k: v for k, v in (getattr(enc, "_dropped_frames", None) or {}).items() if v}
-    if dropped:
-        raise ExportError(f"{path}: lerobot's video encoder dropped frames {dropped}; nothing of this "
-                          "episode was saved (the recording is untouched)")
 
 
 def _add_episode_columns(root: Path, rows: list[dict]) -> None:

@@ -46,7 +46,9 @@ class _CameraThread(threading.Thread):
     def run(self) -> None:
         import av
         import cv2
-        from lerobot.datasets.compute_stats import RunningQuantileStats, auto_downsample_height_width
+        from collect.export.lerobot_compat import stats_helpers
+
+        RunningQuantileStats, auto_downsample_height_width, _ = stats_helpers()
 
         container = stream = None
         stats = RunningQuantileStats()
@@ -115,7 +117,9 @@ class FastVideoEncoder:
         self._dirs: list[Path] = []
 
     def start_episode(self, video_keys: list[str], temp_dir: Path) -> None:
-        from lerobot.datasets.compute_stats import sample_indices
+        from collect.export.lerobot_compat import stats_helpers
+
+        sample_indices = stats_helpers()[2]
 
         self.cancel_episode()
         stats_at = set(sample_indices(self.episode_length)) if self.episode_length else None
