@@ -10,6 +10,15 @@ the log says so.
 from __future__ import annotations
 
 import time
+from typing import Protocol
+
+
+class Clock(Protocol):
+    speed: float  # rig seconds per wall second (1 but in sim tests)
+
+    def now_ns(self) -> int: ...
+
+    def sleep_until(self, t_ns: int) -> None: ...
 
 
 class RealClock:
@@ -40,7 +49,7 @@ class ScaledClock:
             time.sleep(dt)
 
 
-def make_clock(speed: float):
+def make_clock(speed: float) -> Clock:
     return RealClock() if speed == 1.0 else ScaledClock(speed)
 
 

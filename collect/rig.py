@@ -1,64 +1,76 @@
 """Build a rig's objects from its config: arm, end effector, input sources, pedal, cameras.
 
-The CLI wires; nothing here runs a loop. Drivers for real hardware (xArm, Dynamixel, RealSense,
-evdev, Rebocap / VMC, UDCAP) plug in behind the same interfaces; a config naming one that this
-build does not provide yet fails at start with a clear message, never half-way through a session.
+The CLI wires; nothing here runs a loop. Each device kind has its builder below; a config naming
+hardware that is absent or a driver that cannot start fails at start with one line naming the key,
+never half-way through a session. ``Rig`` holds them typed by the interfaces the loop relies on
+(collect/robots/base.py, collect/devices/base.py, camera.py, pedal.py, preview/align.py).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from collect.config import ConfigError, RigConfig, TaskConfig
+from collect.devices.base import BodySource, HandSource
 from collect.devices.body import RebocapSource, VmcSource, amass_replay, mcap_replay
-from collect.devices.camera import SimCamera
-from collect.devices.udcap import UdcapSource
+from collect.devices.camera import Camera, SimCamera
 from collect.devices.pedal import MergedPedal, ScriptedPedal, TerminalKeys
-from collect.robots.leap import PROJECT_MODEL, HandModel
+from collect.devices.udcap import UdcapSource
+from collect.episode.log import T_BODY, T_GLOVE
+from collect.preview.align import Planner
 from collect.preview.planner import OmplPlanner
-from collect.robots.models import ArmCollision, LEAP_LOWER, LEAP_UPPER, LEAP_VELOCITY, ArmKinematics
+from collect.preview.render import RobotGeometry, robot_geometry
+from collect.robots.base import Arm, EndEffector
+from collect.robots.leap import PROJECT_MODEL, HandModel
+from collect.robots.models import LEAP_LOWER, LEAP_UPPER, LEAP_VELOCITY, ArmCollision, ArmKinematics
 from collect.robots.sim import SimArm, SimEndEffector
 from collect.sim.operator import ScriptedBodySource, ScriptedHandSource, ScriptedOperator
-from collect.preview.render import RobotGeometry
 from collect.sim.scene import WorldProcesses, intrinsics_of, look_at
 from collect.teleop.calibrate import operator_map_path
 from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector, correction_check
-from collect.teleop.hand import make_adapter
+from collect.teleop.hand import EndEffectorAdapter, make_adapter
 from collect.teleop.pipeline import TeleopPipeline
 from collect.teleop.skeleton import Skeleton
 from collect.teleop.wrist import WristMapper
 
+if TYPE_CHECKING:
+    from collect.clock import Clock
+    from collect.preview.service import PreviewService
+    from collect.preview.viewer import Viewer
+
+__all__ = ["Rig", "body_source", "build_rig", "hand_source", "load_intrinsics", "robot_geometry"]
 
 
 @dataclass
 class Rig:
     cfg: RigConfig
-    clock: object
+    clock: Clock
     kin: ArmKinematics
-    adapter: object
-    arm: object
-    ee: object
-    body: object
-    hand: object
-    pedal: object
-    cameras: list = field(default_factory=list)
+    adapter: EndEffectorAdapter
+    arm: Arm
+    ee: EndEffector
+    body: BodySource
+    hand: HandSource
+    pedal: MergedPedal
+    cameras: list[Camera] = field(default_factory=list)
     operator: ScriptedOperator | None = None
     scripted_pedal: ScriptedPedal | None = None
     ee_velocity_limit: float = LEAP_VELOCITY
     hand_model: HandModel | None = None
     glove_map: str = ""
-    corrector: object | None = None
-    planner: object | None = None
+    corrector: CollisionCorrector | None = None
+    planner: Planner | None = None  # None: the loop's joint interpolation
     # What guards the hand against self-collision, for the start-up lines and each episode's
     # metadata: the nets' file and its manifest's hash, or why there are none ("" without a hand model).
     hand_collision: str = ""
     world: WorldProcesses | None = None  # the sim rig's rendered world (None on a real rig)
     geometry: RobotGeometry | None = None  # the robot's meshes, for the preview
-    preview: object | None = None  # collect.preview.service.PreviewService, when the preview runs
-    viewer: object | None = None
+    preview: PreviewService | None = None  # when the preview runs
+    viewer: Viewer | None = None
 
     def new_pipeline(self) -> TeleopPipeline:
         return TeleopPipeline(Skeleton(), WristMapper(self.cfg.mapping), self.kin, self.adapter,
@@ -76,8 +88,7 @@ class Rig:
         if self.operator is not None:
             self.operator.restart(t0_ns)
         for src in (self.body, self.hand):
-            if hasattr(src, "restart"):
-                src.restart(t0_ns)
+            src.restart(t0_ns)
         if self.scripted_pedal is not None:
             self.scripted_pedal.restart(t0_ns)
 
@@ -95,7 +106,7 @@ class Rig:
         if pc.enabled and self.cameras:
             poses = camera_poses(self, log)
             # The virtual robot renders in child processes: no GL in the control loop's process
-            # (see the closing note on the heap corruption seen with in-process GL + toppra).
+            # (OSMesa beside toppra in one process corrupted its heap).
             procs = {}
             try:
                 for name, vp in poses.items():
@@ -137,40 +148,64 @@ class Rig:
 
 
 def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, operator: str | None = None) -> Rig:
+    """Every device of the rig, started; ``operator`` picks their own glove calibration if there is one."""
     src = cfg.source_file or "<rig>"
     try:
         kin = ArmKinematics.from_config(cfg.arm.model, cfg.arm.tool_offset_m)
     except (FileNotFoundError, ValueError) as exc:
         raise ConfigError(src, "arm.model", cfg.arm.model, f"a loadable arm model ({exc})") from None
-    hand_model = None
-    if cfg.end_effector.kind == "leap":
-        try:
-            hand_model = HandModel.load(cfg.end_effector.model)
-        except Exception as exc:  # pinocchio raises ValueError / RuntimeError for a bad URDF
-            raise ConfigError(src, "end_effector.model", cfg.end_effector.model,
-                              f"'leap_right' or a loadable hand URDF with joints '0'..'15' ({exc})") from None
-    corrector = None
+    hand_model, corrector, hand_collision = hand_guard(cfg)
+    adapter, glove_map = end_effector_adapter(cfg, hand_model, operator)
+    ee_vmax = LEAP_VELOCITY if adapter.kind == "leap" else 2.0
+    arm, ee = arm_and_end_effector(cfg, kin, adapter, ee_vmax, clock)
+    try:
+        script, body, hand = input_sources(cfg, task, clock)
+        pedal, scripted_pedal = build_pedal(cfg, task, clock, keyboard)
+    except ConfigError:
+        arm.close()
+        ee.close()
+        raise
+    rig = Rig(cfg, clock, kin, adapter, arm, ee, body, hand, pedal, [], script, scripted_pedal, ee_vmax,
+              hand_model, glove_map, corrector, align_planner(cfg, kin, ee_vmax), hand_collision=hand_collision)
+    rig.geometry = RobotGeometry(kin, hand_model if adapter.kind == "leap" else None,
+                                 cfg.end_effector.collision_box_m,
+                                 hand_urdf_path=None if cfg.end_effector.model == PROJECT_MODEL else cfg.end_effector.model)
+    add_cameras(rig, task)
+    return rig
+
+
+def hand_guard(cfg: RigConfig) -> tuple[HandModel | None, CollisionCorrector | None, str]:
+    """The hand's model, its collision nets (None: the exact check alone guards) and a line that
+    says which guards it (for the start-up lines and each episode's metadata)."""
+    src = cfg.source_file or "<rig>"
+    if cfg.end_effector.kind != "leap":
+        return None, None, ""
+    try:
+        hand_model = HandModel.load(cfg.end_effector.model)
+    except Exception as exc:  # pinocchio raises ValueError / RuntimeError for a bad URDF
+        raise ConfigError(src, "end_effector.model", cfg.end_effector.model,
+                          f"'leap_right' or a loadable hand URDF with joints '0'..'15' ({exc})") from None
     nets = cfg.end_effector.collision_nets
-    hand_collision = ""
-    if hand_model is not None:
-        path = None  # without nets the exact check still guards
-        if nets == "off":
-            hand_collision = "exact check only (end_effector.collision_nets = off)"
-        elif nets == "default" and cfg.end_effector.model != PROJECT_MODEL:  # the shipped nets fit the project's model only
-            hand_collision = ("exact check only (the shipped nets are the project's model's: collect "
-                              "train-collision generate/train --urdf trains this hand's)")
-        elif nets == "default" and not DEFAULT_WEIGHTS.exists():
-            hand_collision = f"exact check only (no shipped nets at {DEFAULT_WEIGHTS})"
-        else:
-            path = DEFAULT_WEIGHTS if nets == "default" else Path(nets)
-        if path is not None:
-            try:
-                corrector = CollisionCorrector.load(path, correction_check(hand_model), hand=hand_model)
-            except Exception as exc:  # missing or foreign file
-                raise ConfigError(src, "end_effector.collision_nets", nets,
-                                  f"a weights file written by collect train-collision ({type(exc).__name__}: {exc})") from None
-            hand_collision = (f"CPN + CCN {path} (manifest {corrector.nets.meta.get('manifest_hash')}), "
-                              "then the exact check")
+    if nets == "off":
+        return hand_model, None, "exact check only (end_effector.collision_nets = off)"
+    if nets == "default" and cfg.end_effector.model != PROJECT_MODEL:  # the shipped nets fit the project's model only
+        return hand_model, None, ("exact check only (the shipped nets are the project's model's: collect "
+                                  "train-collision generate/train --urdf trains this hand's)")
+    if nets == "default" and not DEFAULT_WEIGHTS.exists():
+        return hand_model, None, f"exact check only (no shipped nets at {DEFAULT_WEIGHTS})"
+    path = DEFAULT_WEIGHTS if nets == "default" else Path(nets)
+    try:
+        corrector = CollisionCorrector.load(path, correction_check(hand_model), hand=hand_model)
+    except Exception as exc:  # missing or foreign file
+        raise ConfigError(src, "end_effector.collision_nets", nets,
+                          f"a weights file written by collect train-collision ({type(exc).__name__}: {exc})") from None
+    return hand_model, corrector, (f"CPN + CCN {path} (manifest {corrector.nets.meta.get('manifest_hash')}), "
+                                   "then the exact check")
+
+
+def end_effector_adapter(cfg: RigConfig, hand_model: HandModel | None,
+                         operator: str | None) -> tuple[EndEffectorAdapter, str]:
+    """The glove-to-end-effector map (the operator's own calibration when there is one) and its file."""
     lower = hand_model.lower if hand_model is not None else LEAP_LOWER
     upper = hand_model.upper if hand_model is not None else LEAP_UPPER
     glove_map = cfg.end_effector.glove_map
@@ -179,27 +214,33 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
         if own.exists():
             glove_map = str(own)
     try:
-        adapter = make_adapter(cfg.end_effector.kind, glove_map, lower, upper)
+        return make_adapter(cfg.end_effector.kind, glove_map, lower, upper), glove_map
     except ValueError as exc:
-        raise ConfigError(src, "end_effector.glove_map", cfg.end_effector.glove_map, str(exc)) from None
-    ee_vmax = LEAP_VELOCITY if adapter.kind == "leap" else 2.0
+        raise ConfigError(cfg.source_file or "<rig>", "end_effector.glove_map", cfg.end_effector.glove_map,
+                          str(exc)) from None
 
-    arm, ee = _arm_and_end_effector(cfg, kin, adapter, ee_vmax, clock)
 
-    operator = None
+def input_sources(cfg: RigConfig, task: TaskConfig, clock) -> tuple[ScriptedOperator | None, BodySource, HandSource]:
+    """The body and glove streams (the task's scripted operator behind the sim ones)."""
+    src = cfg.source_file or "<rig>"
+    script = None
     if cfg.body.source == "scripted" or cfg.hand_input.source == "scripted":
-        operator = ScriptedOperator(task.operator.keyframes, Skeleton(), WristMapper(cfg.mapping),
-                                    cfg.body.rate_hz, cfg.hand_input.rate_hz)
+        script = ScriptedOperator(task.operator.keyframes, Skeleton(), WristMapper(cfg.mapping),
+                                  cfg.body.rate_hz, cfg.hand_input.rate_hz)
     try:
-        body = _body_source(cfg, clock, operator)
+        body = body_source(cfg, clock, script)
     except (OSError, RuntimeError, ValueError) as exc:
         raise ConfigError(src, "body.source", cfg.body.source, f"a body source that starts ({exc})") from None
     try:
-        hand = _hand_source(cfg, clock, operator)
+        hand = hand_source(cfg, clock, script)
     except (OSError, RuntimeError, ValueError) as exc:
         body.close()
         raise ConfigError(src, "hand_input.source", cfg.hand_input.source, f"a glove source that starts ({exc})") from None
+    return script, body, hand
 
+
+def build_pedal(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool) -> tuple[MergedPedal, ScriptedPedal | None]:
+    """The configured pedal merged with the terminal keys (the viewer page joins when it starts)."""
     scripted_pedal = None
     if cfg.pedal.kind == "scripted":
         scripted_pedal = ScriptedPedal(task.operator.pedal, cfg.pedal.layout, clock)
@@ -212,27 +253,31 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
         try:
             main_pedal = EvdevPedal(find_evdev_device(cfg.pedal.device), cfg.pedal.keys, clock, cfg.pedal.grab)
         except (PedalDeviceError, ImportError) as exc:
-            for dev in (body, hand, arm, ee):
-                dev.close()
-            raise ConfigError(src, "pedal.device", cfg.pedal.device, f"a readable pedal ({exc})") from None
+            raise ConfigError(cfg.source_file or "<rig>", "pedal.device", cfg.pedal.device,
+                              f"a readable pedal ({exc})") from None
     keys = TerminalKeys(clock) if (keyboard and (cfg.pedal.keyboard_fallback or main_pedal is None)) else None
-    pedal = MergedPedal(main_pedal, keys)
+    return MergedPedal(main_pedal, keys), scripted_pedal
 
-    planner = None
-    if cfg.arm.planner == "ompl":
-        collision = ArmCollision(kin, cfg.end_effector.collision_box_m, cfg.table_top_m, cfg.table_xy_m)
-        planner = OmplPlanner(lambda q: not collision.in_collision(q), collision.reason, kin.lower, kin.upper,
-                              cfg.arm.velocity_limit_rad_s, cfg.arm.acceleration_limit_rad_s2, ee_vmax,
-                              timeout_s=cfg.arm.planning_timeout_s, check_dt=1.0 / cfg.control_rate_hz)
-        planner.warm_up()
-    rig = Rig(cfg, clock, kin, adapter, arm, ee, body, hand, pedal, [], operator, scripted_pedal, ee_vmax,
-              hand_model, glove_map, corrector, planner, hand_collision=hand_collision)
-    rig.geometry = RobotGeometry(kin, hand_model if adapter.kind == "leap" else None,
-                                 cfg.end_effector.collision_box_m,
-                                 hand_urdf_path=None if cfg.end_effector.model == PROJECT_MODEL else cfg.end_effector.model)
+
+def align_planner(cfg: RigConfig, kin: ArmKinematics, ee_vmax: float) -> Planner | None:
+    """OMPL over the exact collision check (warmed up here, not in the first align), or None for the
+    loop's joint interpolation (``[arm] planner = "joint"``)."""
+    if cfg.arm.planner != "ompl":
+        return None
+    collision = ArmCollision(kin, cfg.end_effector.collision_box_m, cfg.table_top_m, cfg.table_xy_m)
+    planner = OmplPlanner(lambda q: not collision.in_collision(q), collision.reason, kin.lower, kin.upper,
+                          cfg.arm.velocity_limit_rad_s, cfg.arm.acceleration_limit_rad_s2, ee_vmax,
+                          timeout_s=cfg.arm.planning_timeout_s, check_dt=1.0 / cfg.control_rate_hz)
+    planner.warm_up()
+    return planner
+
+
+def add_cameras(rig: Rig, task: TaskConfig) -> None:
+    """The rig's cameras, each with its first frame taken; the sim ones render the task's world."""
+    cfg, src = rig.cfg, rig.cfg.source_file or "<rig>"
     sim_cams = [c for c in cfg.cameras if c.kind == "sim"]
     if sim_cams:
-        rig.world = WorldProcesses(cfg, task.scene, arm.read_q, ee.read_q)
+        rig.world = WorldProcesses(cfg, task.scene, rig.arm.read_q, rig.ee.read_q)
         try:
             for cam_cfg in sim_cams:
                 rig.world.add_camera(cam_cfg.name, cam_cfg.width, cam_cfg.height)
@@ -242,16 +287,15 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
             raise ConfigError(src, "cameras", cam_cfg.name, f"sim cameras that start ({exc})") from None
     for cam_cfg in cfg.cameras:
         try:
-            cam = _camera(cfg, cam_cfg, rig, clock)
+            cam = _camera(cfg, cam_cfg, rig, rig.clock)
         except (OSError, RuntimeError, ValueError, ImportError) as exc:
             rig.close()
             raise ConfigError(src, f"cameras.{cam_cfg.name}", cam_cfg.kind, f"a camera that starts ({exc})") from None
         rig.cameras.append(cam)
         cam.grab()  # the first frame (a sim camera builds its GL scene, about a second): not in an episode
-    return rig
 
 
-def _arm_and_end_effector(cfg: RigConfig, kin, adapter, ee_vmax: float, clock):
+def arm_and_end_effector(cfg: RigConfig, kin, adapter, ee_vmax: float, clock) -> tuple[Arm, EndEffector]:
     src = cfg.source_file or "<rig>"
     if cfg.arm.kind == "sim":
         arm = SimArm(kin.joint_names, cfg.arm.home_q, kin.lower, kin.upper, cfg.arm.velocity_limit_rad_s, clock)
@@ -318,17 +362,8 @@ def load_intrinsics(path: str, width: int, height: int):
         raise ValueError(f"intrinsics file {path}: {type(exc).__name__}: {exc} (expected JSON with fx, fy, cx, cy)") from None
 
 
-def robot_geometry(cfg: RigConfig) -> RobotGeometry:
-    """The robot's meshes (arm + hand or tool box), as the preview and the sim cameras draw it."""
-    kin = ArmKinematics.from_config(cfg.arm.model, cfg.arm.tool_offset_m)
-    hand, hand_urdf = None, None
-    if cfg.end_effector.kind == "leap":
-        hand = HandModel.load(cfg.end_effector.model)
-        hand_urdf = None if cfg.end_effector.model == PROJECT_MODEL else cfg.end_effector.model
-    return RobotGeometry(kin, hand, cfg.end_effector.collision_box_m, hand_urdf_path=hand_urdf)
-
-
-def _body_source(cfg: RigConfig, clock, operator):
+def body_source(cfg: RigConfig, clock, operator: ScriptedOperator | None) -> BodySource:
+    """The configured mocap suit stream (or the scripted operator's, or a replay)."""
     b = cfg.body
     if b.source == "scripted":
         return ScriptedBodySource(operator, clock)
@@ -340,10 +375,11 @@ def _body_source(cfg: RigConfig, clock, operator):
         raise ValueError("body.source = 'replay' needs body.file")
     if b.file.endswith(".npz"):
         return amass_replay(b.file, clock)
-    return mcap_replay(b.file, clock, "/input/body")
+    return mcap_replay(b.file, clock, T_BODY)
 
 
-def _hand_source(cfg: RigConfig, clock, operator):
+def hand_source(cfg: RigConfig, clock, operator: ScriptedOperator | None) -> HandSource:
+    """The configured glove stream (or the scripted operator's, or a replay)."""
     h = cfg.hand_input
     if h.source == "scripted":
         return ScriptedHandSource(operator, clock, h.side)
@@ -351,4 +387,4 @@ def _hand_source(cfg: RigConfig, clock, operator):
         return UdcapSource(clock, h.address, h.port, h.side)
     if not h.file:
         raise ValueError("hand_input.source = 'replay' needs hand_input.file")
-    return mcap_replay(h.file, clock, "/input/glove")
+    return mcap_replay(h.file, clock, T_GLOVE)

@@ -11,7 +11,8 @@ from collect.train.collision_data import KINDS, Dataset, generate, hand_links, l
 from collect.teleop.collision.nets import CollisionNets, Normaliser
 from collect.teleop.collision.structure import groups_to_meta, link_labels_from_groups, pair_groups
 from collect.teleop.collision.runtime import CollisionCorrector
-from collect.train.collision_train import DEFAULT_WEIGHTS, TrainConfig, binary_metrics, kept_ccn_record, train_all
+from collect.teleop.collision.runtime import DEFAULT_WEIGHTS
+from collect.train.collision_train import TrainConfig, binary_metrics, kept_ccn_record, train_all
 from collect.teleop.safety import CommandSafety, HoldIfUnsafe, JointSafetyFilter
 
 HAND = HandModel.project_right()
@@ -144,7 +145,7 @@ def test_numpy_runtime_matches_the_torch_nets(with_chain, standardised, cpn_inpu
 
     from collect.teleop.collision.structure import chain_angles
     from collect.train.grouped_mlp import apply_correction, build_ccn, build_cpn, cpn_input_features
-    from collect.train.collision_train import _payload
+    from collect.train.collision_train import weights_payload
 
     links = hand_links(HAND)
     groups, _ = pair_groups(HAND, links)
@@ -164,7 +165,7 @@ def test_numpy_runtime_matches_the_torch_nets(with_chain, standardised, cpn_inpu
         ccn.fit_feature_scale(fit[:16] * 0.3, extra=extra)
         assert not torch.allclose(cpn.feature_std, torch.ones_like(cpn.feature_std))
     meta = _runtime_meta(links, groups, ccn_cpn_inputs=clip if cpn_inputs else None)
-    nets = CollisionNets(_payload(cpn, ccn, meta))
+    nets = CollisionNets(weights_payload(cpn, ccn, meta))
     q = np.random.default_rng(1).uniform(HAND.lower, HAND.upper, (20, 16))
     u = torch.tensor(norm.to_unit(q.astype(np.float32)))
     with torch.no_grad():
@@ -204,7 +205,7 @@ def test_numpy_silu_saturates_like_torchs_without_overflow_warnings():
     import torch
 
     from collect.train.grouped_mlp import build_cpn, build_ccn
-    from collect.train.collision_train import _payload
+    from collect.train.collision_train import weights_payload
 
     links = hand_links(HAND)
     groups, _ = pair_groups(HAND, links)
@@ -215,7 +216,7 @@ def test_numpy_silu_saturates_like_torchs_without_overflow_warnings():
             W.mul_(200.0)  # pre-activations far beyond exp's float32 range (|a| > 88)
     ccn = build_ccn(groups, 8, 2, HAND.lower, HAND.upper)
     meta = _runtime_meta(links, groups, ccn_cpn_inputs=None)
-    nets = CollisionNets(_payload(cpn, ccn, meta))
+    nets = CollisionNets(weights_payload(cpn, ccn, meta))
     norm = Normaliser(HAND.lower, HAND.upper)
     q = np.random.default_rng(2).uniform(HAND.lower, HAND.upper, (10, 16))
     u = torch.tensor(norm.to_unit(q.astype(np.float32)))
@@ -238,7 +239,7 @@ def test_an_ensemble_cpn_averages_its_members_in_torch_and_numpy():
     written before ensembles (no ``member_of``) still loads as one MLP per group."""
     import torch
 
-    from collect.train.collision_train import _payload
+    from collect.train.collision_train import weights_payload
     from collect.train.grouped_mlp import build_ccn, build_cpn, cpn_from_payload, ensemble_members
 
     links = hand_links(HAND)
@@ -265,14 +266,14 @@ def test_an_ensemble_cpn_averages_its_members_in_torch_and_numpy():
             assert not torch.allclose(alone[members[0]], alone[members[1]])
     ccn = build_ccn(groups, 16, 2, HAND.lower, HAND.upper)
     meta = _runtime_meta(links, groups, hidden=16, layers=2)
-    payload = _payload(cpn, ccn, meta)
+    payload = weights_payload(cpn, ccn, meta)
     nets = CollisionNets(payload)
     for i in range(len(q)):
         assert np.allclose(nets.group_logits(q[i]), z[i].numpy(), atol=1e-4)
     with torch.no_grad():
         assert torch.allclose(cpn_from_payload(payload)(u), z, atol=1e-6)
     single = build_cpn(groups, 16, 2, HAND.lower, HAND.upper)
-    old = _payload(single, ccn, meta)
+    old = weights_payload(single, ccn, meta)
     del old["cpn"]["member_of"], old["ccn"]["member_of"]  # as written before ensembles
     with torch.no_grad():
         assert torch.allclose(cpn_from_payload(old)(u), single(u))
@@ -336,7 +337,7 @@ def test_a_ccn_reading_cpn_logits_refuses_to_run_without_them():
     import torch
 
     from collect.train.grouped_mlp import build_ccn, build_cpn
-    from collect.train.collision_train import _payload
+    from collect.train.collision_train import weights_payload
 
     links = hand_links(HAND)
     groups, _ = pair_groups(HAND, links)
@@ -347,10 +348,10 @@ def test_a_ccn_reading_cpn_logits_refuses_to_run_without_them():
         ccn(u)
     meta = _runtime_meta(links, groups)
     with pytest.raises(ValueError, match="ccn_cpn_inputs"):  # a file whose meta does not say so
-        CollisionNets(_payload(cpn, ccn, {**meta, "ccn_cpn_inputs": None}))
+        CollisionNets(weights_payload(cpn, ccn, {**meta, "ccn_cpn_inputs": None}))
     with pytest.raises(ValueError, match="ccn_cpn_inputs"):  # nor the other way round
-        CollisionNets(_payload(cpn, build_ccn(groups, 16, 2, HAND.lower, HAND.upper), {**meta, "ccn_cpn_inputs": 10.0}))
-    nets = CollisionNets(_payload(cpn, ccn, {**meta, "ccn_cpn_inputs": 10.0}))
+        CollisionNets(weights_payload(cpn, build_ccn(groups, 16, 2, HAND.lower, HAND.upper), {**meta, "ccn_cpn_inputs": 10.0}))
+    nets = CollisionNets(weights_payload(cpn, ccn, {**meta, "ccn_cpn_inputs": 10.0}))
     with pytest.raises(ValueError, match="extra inputs"):
         nets.ccn(np.zeros(16, np.float32))
 
@@ -390,7 +391,7 @@ def test_mlps_of_several_widths_agree_in_torch_numpy_and_files_and_train_apart()
     import torch
 
     from collect.teleop.collision.nets import NumpyGroupedMLP
-    from collect.train.collision_train import _payload
+    from collect.train.collision_train import weights_payload
     from collect.train.grouped_mlp import build_ccn, build_cpn, cpn_from_payload
 
     links = hand_links(HAND)
@@ -411,7 +412,7 @@ def test_mlps_of_several_widths_agree_in_torch_numpy_and_files_and_train_apart()
             assert torch.allclose(sub(u)[:, 0], z[:, k], atol=1e-6)
     state = cpn.file_state()
     assert state["weights.1"].numel() == sum(h * h for h in widths)  # packed: 48 * 48 for one MLP, not ten
-    payload = _payload(cpn, build_ccn(groups, 16, 2, HAND.lower, HAND.upper), _runtime_meta(links, groups, hidden=16, layers=2))
+    payload = weights_payload(cpn, build_ccn(groups, 16, 2, HAND.lower, HAND.upper), _runtime_meta(links, groups, hidden=16, layers=2))
     nets = CollisionNets(payload)
     assert [len(c[1][0]) for c in nets.cpn._classes] == [8, 1, 1]  # one batch per width: 16, 24, 48
     for i in range(len(q)):
@@ -829,12 +830,12 @@ def test_train_cli_refuses_old_data_and_a_bad_cpn_file_in_one_line(tmp_path):
 def test_training_leaves_the_processor_able_to_represent_subnormal_floats():
     """Training flushes denormals to zero for speed; the flag is process-wide, and left set it
     breaks any later float code that needs IEEE subnormals (it did: hypothesis refused to run)."""
-    from collect.train.collision_train import _fit
+    from collect.train.collision_train import fit
     import torch
 
     net = torch.nn.Linear(2, 1)
     x = torch.randn(64, 2)
-    _fit(net, 64, lambda idx: (net(x[idx]) ** 2).mean(), 1, 1e-3, 32, "t", False)
+    fit(net, 64, lambda idx: (net(x[idx]) ** 2).mean(), 1, 1e-3, 32, "t", False)
     tiny = np.array([np.finfo(np.float64).tiny], np.float64)
     assert (tiny / 2)[0] > 0.0  # a subnormal, not flushed to zero
     assert float(torch.tensor([1e-40], dtype=torch.float32)[0]) > 0.0
@@ -1082,7 +1083,7 @@ def _fresh_all_pairs(q):
 
 
 def test_broad_phase_labeller_matches_a_fresh_all_pairs_narrow_phase():
-    from collect.train.collision_data import DISTANCE_RANGE_M, _bisect
+    from collect.train.collision_data import DISTANCE_RANGE_M, bisect_to_boundary
 
     links = hand_links(HAND)
     groups, slots = pair_groups(HAND, links)
@@ -1094,7 +1095,7 @@ def test_broad_phase_labeller_matches_a_fresh_all_pairs_narrow_phase():
         q_col = rng.uniform(HAND.lower, HAND.upper)
         q_free = np.clip(q_col * rng.uniform(0.0, 0.3), HAND.lower, HAND.upper)
         if HAND.in_collision(q_col) and not HAND.in_collision(q_free):
-            qs.append(np.clip(_bisect(HAND, q_free, q_col) + rng.normal(0, 0.01, 16), HAND.lower, HAND.upper))
+            qs.append(np.clip(bisect_to_boundary(HAND, q_free, q_col) + rng.normal(0, 0.01, 16), HAND.lower, HAND.upper))
     qs = np.concatenate([np.array(qs), rng.uniform(HAND.lower, HAND.upper, (50, 16))])
     labels, dist, link_dist, glabels, gdist = label_batch(HAND, qs, with_distance=True)
     link_of_pair = np.array([[links.index(HAND.model.frames[HAND.geom_model.geometryObjects[i].parentFrame].name)
@@ -1164,25 +1165,25 @@ def test_group_boundary_samples_can_be_drawn_near_chosen_groups(tmp_path):
 
 
 def test_each_cpn_group_trains_on_its_near_boundary_samples_and_a_weighted_share_of_the_rest():
-    from collect.train.collision_train import _cpn_rows
+    from collect.train.collision_train import cpn_rows
 
     ds = generate(300, 300, 300, seed=21, workers=1, with_distance=True, n_group_boundary=300)
     cfg = TrainConfig(cpn_far_keep=0.25, cpn_far_mm=10.0)
-    rows, weight = _cpn_rows(ds, 4, cfg, 4)
+    rows, weight = cpn_rows(ds, 4, cfg, 4)
     far = np.abs(ds.group_distance[:, 4]) >= 0.010
     assert set(np.flatnonzero(~far)) <= set(rows)  # every sample near its boundary
     kept_far = far[rows]
     assert 0.15 < kept_far.sum() / far.sum() < 0.35  # about a quarter of the others
     assert np.all(weight[kept_far] == 4.0) and np.all(weight[~kept_far] == 1.0)
     # Another MLP (an ensemble member) draws its own share; the same MLP the same one again.
-    assert not np.array_equal(_cpn_rows(ds, 4, cfg, 14)[0], rows) and np.array_equal(_cpn_rows(ds, 4, cfg, 4)[0], rows)
+    assert not np.array_equal(cpn_rows(ds, 4, cfg, 14)[0], rows) and np.array_equal(cpn_rows(ds, 4, cfg, 4)[0], rows)
     # Every sample: when asked, and when the data has no distances to tell near from far.
-    assert len(_cpn_rows(ds, 4, TrainConfig(cpn_far_keep=1.0), 4)[0]) == len(ds.q)
+    assert len(cpn_rows(ds, 4, TrainConfig(cpn_far_keep=1.0), 4)[0]) == len(ds.q)
     no_d = generate(50, 0, 0, seed=22, workers=1)
-    r, w = _cpn_rows(no_d, 4, cfg, 4)
+    r, w = cpn_rows(no_d, 4, cfg, 4)
     assert len(r) == 50 and w is None
     with pytest.raises(ValueError, match="exact only to 10 mm"):
-        _cpn_rows(ds, 4, TrainConfig(cpn_far_mm=20.0), 4)
+        cpn_rows(ds, 4, TrainConfig(cpn_far_mm=20.0), 4)
 
 
 def test_twin_groups_share_one_mlp_fitted_on_both_groups_samples(tmp_path):

@@ -37,6 +37,10 @@ def arm(request):
 
 
 def test_arm_contract(arm):
+    from collect.robots.base import Arm
+
+    assert isinstance(arm, Arm)  # every member the loop relies on (fault and error_code included)
+    assert arm.fault == "" and arm.error_code in (None, 0)
     q0 = arm.read_q()
     assert q0.shape == (6,) and np.allclose(q0, HOME, atol=1e-6)
     assert tuple(arm.joint_names) == tuple(f"joint{i}" for i in range(1, 7))
@@ -91,7 +95,11 @@ def end_effector(request):
 
 
 def test_end_effector_contract(end_effector):
+    from collect.robots.base import EndEffector
+
     ee = end_effector
+    assert isinstance(ee, EndEffector) and ee.fault == ""
+    ee.hold()  # holding before any command is allowed
     assert ee.kind in ("leap", "gripper", "vacuum") and ee.dof == (16 if ee.kind == "leap" else 1)
     q = ee.read_q()
     assert q.shape == (ee.dof,)
@@ -133,7 +141,10 @@ def _opencv(tmp_path):
 
 @pytest.mark.parametrize("make", ["sim", "realsense", "opencv"])
 def test_camera_contract(make, tmp_path):
+    from collect.devices.camera import Camera
+
     cam = {"sim": _sim_camera, "realsense": _realsense, "opencv": lambda: _opencv(tmp_path)}[make]()
+    assert isinstance(cam, Camera)
     try:
         K = cam.intrinsics
         f = cam.grab()
@@ -179,3 +190,46 @@ def test_pedal_contract(make):
         assert isinstance(p.description, str) and p.description
     finally:
         p.close()
+
+
+@pytest.mark.parametrize("make", ["scripted-body", "scripted-glove", "vmc", "udcap", "rebocap", "replay"])
+def test_input_source_contract(make, tmp_path):
+    """Every input source has the members the loop relies on: latest, restart, close, description
+    and its stream counters."""
+    import dataclasses
+
+    from collect.config import load_rig, load_task
+    from collect.devices.base import BodySource, HandSource
+    from collect.devices.streams import StreamStats
+    from collect.rig import body_source, hand_source, input_sources
+    from test_devices import FakeRebocapSdk
+
+    clock = FakeClock()
+    cfg, task = load_rig(), load_task("hang")
+    if make.startswith("scripted"):
+        script, body, hand = input_sources(cfg, task, clock)
+        src, proto = (body, BodySource) if make == "scripted-body" else (hand, HandSource)
+        (hand if src is body else body).close()
+    elif make == "vmc":
+        src, proto = body_source(dataclasses.replace(cfg, body=dataclasses.replace(cfg.body, source="vmc", port=0)),
+                                 clock, None), BodySource
+    elif make == "udcap":
+        src, proto = hand_source(dataclasses.replace(cfg, hand_input=dataclasses.replace(
+            cfg.hand_input, source="udcap", port=0)), clock, None), HandSource
+    elif make == "rebocap":
+        from collect.devices.body import RebocapSource
+
+        src, proto = RebocapSource(clock, 7690, sdk_module=FakeRebocapSdk()), BodySource
+    else:
+        from collect.devices.body import amass_replay
+
+        path = tmp_path / "m.npz"
+        np.savez(path, poses=np.zeros((5, 165)), trans=np.zeros((5, 3)), mocap_frame_rate=30.0)
+        src, proto = amass_replay(path, clock), BodySource
+    try:
+        assert isinstance(src, proto) and isinstance(src.stats, StreamStats) and src.description
+        src.restart(clock.now_ns())
+        assert set(src.stats.since(src.stats.snapshot())) >= {"packets", "frames", "malformed", "disconnects",
+                                                              "malformed_by_reason", "last_error"}
+    finally:
+        src.close()

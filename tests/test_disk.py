@@ -18,7 +18,7 @@ from collect.episode import log as L
 from collect.episode.manager import (EpisodeManager, OutputError, RecordingError, Session, check_free_space,
                                      estimated_bytes_per_s)
 from collect.episode.reader import read_episode, recover
-from conftest import FakeClock, ROOT, SHORT_TASK, SMALL_RIG, wait_until
+from conftest import FakeClock, ROOT, SHORT_TASK, SMALL_RIG
 
 
 class FailingDisk:

@@ -2,8 +2,6 @@
 by `collect record`, and `collect inspect` shows the counts by reason."""
 
 import socket
-import subprocess
-import sys
 import threading
 import time
 
@@ -12,7 +10,7 @@ import pytest
 
 from collect.devices import udcap
 from collect.episode.reader import read_episode
-from conftest import ROOT, SHORT_TASK, SMALL_RIG, run_cli
+from conftest import SHORT_TASK, SMALL_RIG, run_cli
 
 pytestmark = pytest.mark.slow
 

@@ -15,7 +15,7 @@ from collect.preview.calibration import (CalibrationError, RigCalibration, calib
 from collect.preview.composite import composite, iou, layout, visible_mask
 from collect.preview.render import RobotRenderer
 from collect.preview.tags import TagDetector, tag_image, tag_svg
-from collect.rig import robot_geometry
+from collect.preview.render import robot_geometry
 from collect.sim.scene import SimWorld, intrinsics_of, look_at
 from conftest import ROOT, in_own_process
 

@@ -35,7 +35,8 @@ import numpy as np
 
 from collect.bench.retarget import cpn_eval_sets
 from collect.teleop.collision.nets import CollisionNets
-from collect.train.collision_train import DEFAULT_WEIGHTS, binary_metrics
+from collect.teleop.collision.runtime import DEFAULT_WEIGHTS
+from collect.train.collision_train import binary_metrics
 
 
 def round_fp16(w: np.ndarray) -> np.ndarray:

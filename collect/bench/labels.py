@@ -37,10 +37,10 @@ def main(n: int = 600, n_generate: int = 20000) -> dict:
     except (AttributeError, OSError):
         cores = 1
     hand = HandModel.project_right()
-    cd._init_worker(None)  # the generator's samplers, in this process
+    cd.init_worker(None)  # the generator's samplers, in this process
     rng = np.random.default_rng(0)
     k = n // 4
-    qs = np.concatenate([cd._boundary_chunk((1, k, 0.05)), cd._group_boundary_chunk((2, k, 0.05)),
+    qs = np.concatenate([cd.boundary_chunk((1, k, 0.05)), cd.group_boundary_chunk((2, k, 0.05)),
                          rng.uniform(hand.lower, hand.upper, (k, 16)), cd.glove_like(rng, n - 3 * k, hand.lower, hand.upper)])
     rows = {}
     for with_distance in (True, False):

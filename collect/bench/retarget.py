@@ -29,7 +29,8 @@ from collect.sim.operator import ScriptedOperator, calibration_glove_values
 from collect.train.collision_data import generate
 from collect.robots.models import LEAP_VELOCITY
 from collect.teleop.collision.runtime import CLEARANCE_M, CollisionCorrector
-from collect.train.collision_train import DEFAULT_WEIGHTS, binary_metrics, ccn_metrics
+from collect.teleop.collision.runtime import DEFAULT_WEIGHTS
+from collect.train.collision_train import binary_metrics, ccn_metrics
 from collect.train.projection import ExactProjector
 from collect.teleop.hand import LeapAdapter
 from collect.teleop.safety import CommandSafety, end_effector_chain

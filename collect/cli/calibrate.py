@@ -24,7 +24,7 @@ def calibrate_glove(
     from rich.progress import Progress
 
     from collect.clock import make_clock
-    from collect.rig import _hand_source
+    from collect.rig import hand_source
     from collect.robots.leap import HandModel
     from collect.sim.operator import CalibrationGloveSource
     from collect.teleop.calibrate import calibrate_and_save, collect_range, operator_map_path
@@ -44,7 +44,7 @@ def calibrate_glove(
     try:
         base = JointMap.load(rig_cfg.end_effector.glove_map, hand.lower, hand.upper)
         source = (CalibrationGloveSource(clock) if rig_cfg.hand_input.source == "scripted"
-                  else _hand_source(rig_cfg, clock, None))
+                  else hand_source(rig_cfg, clock, None))
     except (ValueError, OSError, RuntimeError) as exc:
         fail(str(exc))
     path = operator_map_path(rig_cfg.calibration_root, operator, rig_cfg.end_effector.glove_map)

@@ -215,7 +215,7 @@ def recover(path: Path = typer.Argument(..., help="An episode .mcap file cut off
     if manifest.exists():
         import json
 
-        from collect.episode.manager import _atomic_write_json
+        from collect.episode.manager import atomic_write_json
 
         data = json.loads(manifest.read_text())
         rel = str(path.resolve().relative_to(manifest.parent))
@@ -223,7 +223,7 @@ def recover(path: Path = typer.Argument(..., help="An episode .mcap file cut off
             if e.get("file") == rel:
                 e.update(status="recovered", outcome=e.get("outcome", "incomplete"),
                          recovered_messages=rec.messages)
-        _atomic_write_json(manifest, data)
+        atomic_write_json(manifest, data)
 
 
 @app.command()

@@ -187,7 +187,8 @@ def train_train(data: list[Path] = typer.Option(
     weights and their manifest (model hash, data seed, metrics)."""
     from collect.robots.leap import HandModel
     from collect.train.collision_data import Dataset, n_pair_groups
-    from collect.train.collision_train import DEFAULT_WEIGHTS, TrainConfig, TrainConfigError, train_all, validation_sets
+    from collect.teleop.collision.runtime import DEFAULT_WEIGHTS
+    from collect.train.collision_train import TrainConfig, TrainConfigError, train_all, validation_sets
 
     group_hidden = []
     for item in cpn_group_hidden or ():

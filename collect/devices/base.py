@@ -22,6 +22,9 @@ class BodySource(Protocol):
 
     def latest(self) -> BodyFrame | None: ...
 
+    def restart(self, t0_ns: int) -> None:
+        """The episode starts at t0_ns (a replay plays from its beginning; a live stream ignores it)."""
+
     def close(self) -> None: ...
 
 
@@ -31,5 +34,7 @@ class HandSource(Protocol):
     stats: StreamStats
 
     def latest(self) -> GloveFrame | None: ...
+
+    def restart(self, t0_ns: int) -> None: ...
 
     def close(self) -> None: ...

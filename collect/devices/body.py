@@ -193,6 +193,9 @@ class RebocapSource:
     def latest(self) -> BodyFrame | None:
         return self._slot.get()
 
+    def restart(self, t0_ns: int) -> None:
+        pass  # a live stream has no start of its own
+
     def close(self) -> None:
         try:
             self.sdk.close()
@@ -203,7 +206,8 @@ class RebocapSource:
 class _Replay:
     """Plays timestamped frames on the rig clock, from ``restart(t0)`` on; holds the last one."""
 
-    def __init__(self, clock, times_s: np.ndarray, make_frame, loop: bool = False):
+    def __init__(self, clock, times_s: np.ndarray, make_frame, loop: bool = False, description: str = "replay"):
+        self.description = description
         if len(times_s) == 0:
             raise ValueError("replay: no frames")
         self.stats = StreamStats()  # a file has no packets to refuse: the counters stay at zero
@@ -246,7 +250,8 @@ def amass_replay(path, clock, loop: bool = False) -> _Replay:
         rv[:, 25:55] = poses[:, 75:165].reshape(n, 30, 3)
     else:  # SMPL+H: hands at 66:111 / 111:156
         rv[:, 25:55] = poses[:, 66:156].reshape(n, 30, 3)
-    return _Replay(clock, np.arange(n) / fps, lambda i, t: BodyFrame(t, rv[i], trans[i], i), loop)
+    return _Replay(clock, np.arange(n) / fps, lambda i, t: BodyFrame(t, rv[i], trans[i], i), loop,
+                   f"replay of {path} (AMASS, {n} frames at {fps:g} fps)")
 
 
 def mcap_replay(path, clock, topic: str, loop: bool = False) -> _Replay:
@@ -254,6 +259,8 @@ def mcap_replay(path, clock, topic: str, loop: bool = False) -> _Replay:
     import json
 
     from mcap.reader import make_reader
+
+    from collect.episode.log import T_BODY  # the recorded episode's own topic names
 
     frames = []
     with open(path, "rb") as fh:
@@ -263,7 +270,7 @@ def mcap_replay(path, clock, topic: str, loop: bool = False) -> _Replay:
         raise ValueError(f"{path}: no {topic} messages to replay")
     t0 = frames[0]["t_ns"]
     times = np.array([(f["t_ns"] - t0) / 1e9 for f in frames])
-    if topic == "/input/body":
+    if topic == T_BODY:
         def make(i, t):
             f = frames[i]
             return BodyFrame(t, np.asarray(f["local_rotvec"], float).reshape(SMPLX_NUM_JOINTS, 3),
@@ -272,5 +279,5 @@ def mcap_replay(path, clock, topic: str, loop: bool = False) -> _Replay:
         def make(i, t):
             f = frames[i]
             return GloveFrame(t, np.asarray(f["values_deg"], float), f.get("side", "right"), i)
-    return _Replay(clock, times, make, loop)
+    return _Replay(clock, times, make, loop, f"replay of {topic} from {path}")
 

@@ -9,7 +9,7 @@ drivers arrive with the hardware issue behind the same interface.
 from __future__ import annotations
 
 import threading
-from typing import Callable, Protocol
+from typing import Callable, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
@@ -17,18 +17,27 @@ import numpy as np
 from collect.messages import CameraFrame, CameraIntrinsics
 
 
+@runtime_checkable
 class Camera(Protocol):
+    """What the loop, the log and the preview rely on of a camera, real or simulated."""
+
     name: str
     intrinsics: CameraIntrinsics
     T_base_camera: np.ndarray | None  # known only for the sim camera (ground truth)
-    dropped: int
-    delivered: int
+    frames: int  # frames produced
+    dropped: int  # frames the sink refused or capture missed
+    delivered: int  # frames the sink took
     latest: CameraFrame | None  # the newest frame, color (+ aligned depth where the camera has it)
 
     def grab(self) -> CameraFrame:
         """One frame now (calibration); the streaming path is ``start``."""
 
-    def start(self, sink: Callable[[CameraFrame], bool]) -> None: ...
+    def start(self, sink: Callable[[CameraFrame], bool] | None = None) -> None: ...
+
+    def set_sink(self, sink: Callable[[CameraFrame], bool] | None) -> None:
+        """Where each frame goes (the episode log); None: nowhere (between episodes)."""
+
+    def reset_counters(self) -> None: ...
 
     def stop(self) -> None: ...
 

@@ -141,5 +141,8 @@ class UdpFrameSource:
     def latest(self):
         return self._slot.get()
 
+    def restart(self, t0_ns: int) -> None:
+        pass  # a live stream has no start of its own
+
     def close(self) -> None:
         self._listener.close()

@@ -58,6 +58,12 @@ def calibration_topic(camera: str) -> str:
     return f"/camera/{camera}/calibration"
 
 
+def camera_of(topic: str) -> str | None:
+    """The camera an image topic belongs to, or None for any other topic."""
+    parts = topic.split("/")
+    return parts[2] if len(parts) == 4 and parts[1] == "camera" and parts[3] == "image" else None
+
+
 _NUM_ARRAY = {"type": "array", "items": {"type": "number"}}
 JSON_SCHEMAS: dict[str, dict] = {
     T_BODY: {"title": "collect.BodyFrame", "type": "object", "properties": {

@@ -183,13 +183,13 @@ class EpisodeLoop:
         # The robot has been holding still through the preview: restart the filter at rest.
         self.arm_safety.reset(self.cmd_arm)
         self.ee_safety.reset(self.cmd_ee)
-        preview = getattr(self.rig, "preview", None)
+        preview = self.rig.preview
         if preview is not None:  # the viewer draws the planned tool path over the views
             n = 40
             preview.set_path(np.array([self.rig.kin.fk(traj.sample(traj.duration_s * k / (n - 1))[0])[0]
                                        for k in range(n)]))
-        self.log.write(L.T_ALIGN, now_ns, {"duration_s": traj.duration_s, "planner": getattr(traj, "planner", "joint-interpolation"),
-                                           "waypoints": traj.waypoints(), "timings_ms": getattr(traj, "timings", {})})
+        self.log.write(L.T_ALIGN, now_ns, {"duration_s": traj.duration_s, "planner": traj.planner,
+                                           "waypoints": traj.waypoints(), "timings_ms": traj.timings})
 
     def finish(self, now_ns: int, outcome: str, reason: str, mark_ns: int | None = None) -> EpisodeResult:
         self._close_segment(now_ns, self.modes.mode)
@@ -229,10 +229,10 @@ class EpisodeLoop:
                 self._transition(self.modes.pedal(ev.pressed, ev.t_ns))
         mark = mark or self.decoder.tick(now_ns)
         for dev in (rig.arm, rig.ee):  # a driver that gave up (robot error, e-stop, bus failure)
-            fault = getattr(dev, "fault", "")
+            fault = dev.fault
             if fault:
                 self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "device_fault", "device": type(dev).__name__,
-                                                   "fault": fault, "code": getattr(dev, "error_code", None)})
+                                                   "fault": fault, "code": dev.error_code})
                 rig.arm.hold()
                 return self.finish(now_ns, "aborted", fault)
         if mark is not None:
@@ -293,7 +293,7 @@ class EpisodeLoop:
         log.write(L.T_STATE, now_ns, {"arm_q": arm_q, "ee_q": ee_q, "ee_pos": pos})
         self.status.update(mode=self.modes.mode.value, elapsed_s=(now_ns - self.start_ns) / 1e9,
                            stalled=stalled)
-        preview = getattr(rig, "preview", None)
+        preview = rig.preview
         if preview is not None:  # a tuple swap: the preview thread renders it when it can
             m = self.modes.mode
             if m is Mode.PREVIEW or m is Mode.ALIGN:  # the goal the robot is (about to be) aligned to

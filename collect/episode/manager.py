@@ -74,7 +74,7 @@ def check_free_space(folder: Path, rig_cfg, task, manifest: dict | None = None) 
     return need
 
 
-def _atomic_write_json(path: Path, data: dict) -> None:
+def atomic_write_json(path: Path, data: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
     try:
         with open(tmp, "w") as fh:
@@ -150,7 +150,7 @@ class Session:
 
     def save(self) -> None:
         try:
-            _atomic_write_json(self.root / MANIFEST, self.manifest)
+            atomic_write_json(self.root / MANIFEST, self.manifest)
         except OSError as exc:
             raise OutputError(f"cannot write {self.root / MANIFEST}: {exc.strerror or exc}") from None
 
@@ -292,7 +292,7 @@ class EpisodeManager:
                    "excluded_segments": sum(s["excluded"] for s in result.segments)}
         log.metadata("outcome", outcome)
         self.status["outcome"] = result.outcome
-        if getattr(rig, "preview", None) is not None:
+        if rig.preview is not None:
             summary["preview"] = rig.preview.stats.summary()
         log.metadata("loop", summary)
         complete = log.close()

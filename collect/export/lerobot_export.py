@@ -24,10 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
+from collect.episode.log import T_COMMAND, T_SEGMENT, T_STATE, camera_of, image_topic
 from collect.episode.reader import EpisodeFileError, read_episode
 from collect.export import lerobot_compat
 
-STATE_TOPIC, COMMAND_TOPIC = "/robot/state", "/robot/command"
 
 # lerobot's software codecs. The default is h264 rather than lerobot's libsvtav1: with lerobot's
 # GOP of 2 (a keyframe every second frame, for fast random access in training), kept here, AV1 at
@@ -119,25 +119,25 @@ class EpisodeData:
         offset = None
         state_t, state, cmd_t, cmd_arm, cmd_ee = [], [], [], [], []
         self.images: dict[str, tuple[list, list]] = {c: ([], []) for c in cameras}
-        topics = [STATE_TOPIC, COMMAND_TOPIC, "/episode/segments"] + [f"/camera/{c}/image" for c in cameras]
+        topics = [T_STATE, T_COMMAND, T_SEGMENT] + [image_topic(c) for c in cameras]
         with open(path, "rb") as fh:
             reader = make_reader(fh)
             for topic, m in _stream(reader, topics):
-                if topic == "/episode/segments":
+                if topic == T_SEGMENT:
                     rec = json.loads(m.data)
                     offset = m.log_time - rec["end_ns"]  # log time = clock time + offset
                     continue
-                if topic == STATE_TOPIC:
+                if topic == T_STATE:
                     rec = json.loads(m.data)
                     state_t.append(m.log_time)
                     state.append(np.concatenate([rec["arm_q"], rec["ee_q"]]))
-                elif topic == COMMAND_TOPIC:
+                elif topic == T_COMMAND:
                     rec = json.loads(m.data)
                     cmd_t.append(m.log_time)
                     cmd_arm.append(rec.get("arm_q"))
                     cmd_ee.append(rec.get("ee_q"))
                 else:
-                    cam = topic.split("/")[2]
+                    cam = camera_of(topic)
                     img = CompressedImage.FromString(m.data)
                     ts, data = self.images[cam]
                     ts.append(m.log_time)
@@ -145,7 +145,7 @@ class EpisodeData:
         if offset is None:
             raise EpisodeFileError(f"{path}: no segment records")
         if not state:
-            raise EpisodeFileError(f"{path}: no {STATE_TOPIC} messages")
+            raise EpisodeFileError(f"{path}: no {T_STATE} messages")
         self.offset = offset
         self.state_t, self.state = np.array(state_t), np.array(state, np.float32)
         self.n_arm = len(_rig_of(self.ep).get("arm", {}).get("home_q", [])) or 6
@@ -454,7 +454,7 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
         raise ExportError("nothing to export:\n" + "\n".join(f"  {c.path}: {c.reason}" for c in candidates))
 
     first = read[chosen[0].path]
-    cameras = sorted(t.split("/")[2] for t in first.counts if t.startswith("/camera/") and t.endswith("/image"))
+    cameras = sorted(c for c in map(camera_of, first.counts) if c is not None)
     probe = EpisodeData(chosen[0].path, cameras, first)
     layout = dataset_layout(probe, fps)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

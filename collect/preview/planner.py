@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from collect.preview.align import _PEAK_VEL, PlanningError, _min_jerk, checked_request
+from collect.preview.align import PEAK_VEL, PlanningError, checked_request, min_jerk
 
 
 @dataclass
@@ -33,7 +33,7 @@ class TimedTrajectory:
     def sample(self, t_s: float):
         ta = min(max(t_s, 0.0), self.arm_duration_s)
         qa = np.asarray(self.arm(ta), float) if ta < self.arm_duration_s else self.arm_to.copy()
-        s = _min_jerk(t_s / self.duration_s) if self.duration_s > 0 else 1.0
+        s = min_jerk(t_s / self.duration_s) if self.duration_s > 0 else 1.0
         return qa, self.ee_from + s * (self.ee_to - self.ee_from)
 
     def waypoints(self, n: int = 30) -> list[list[float]]:
@@ -46,14 +46,14 @@ class _PiecewiseMinJerk:
     def __init__(self, path, vmax, amax):
         self.path = np.asarray(path, float)
         d = np.abs(np.diff(self.path, axis=0)).max(axis=1)
-        self.durs = np.maximum(_PEAK_VEL * d / vmax, np.sqrt(5.7735 * d / amax)) * 1.05
+        self.durs = np.maximum(PEAK_VEL * d / vmax, np.sqrt(5.7735 * d / amax)) * 1.05
         self.starts = np.concatenate([[0.0], np.cumsum(self.durs)])
         self.duration = float(self.starts[-1])
 
     def __call__(self, t):
         i = int(np.clip(np.searchsorted(self.starts, t, side="right") - 1, 0, len(self.durs) - 1))
         u = (t - self.starts[i]) / self.durs[i] if self.durs[i] > 0 else 1.0
-        return self.path[i] + _min_jerk(u) * (self.path[i + 1] - self.path[i])
+        return self.path[i] + min_jerk(u) * (self.path[i + 1] - self.path[i])
 
 
 class OmplPlanner:
@@ -163,7 +163,7 @@ class OmplPlanner:
             arm, arm_duration = pw, pw.duration
             planner = planner.replace("toppra", "piecewise-min-jerk")
         t2 = time.perf_counter()
-        ee_duration = _PEAK_VEL * float(np.abs(ee_to - ee_from).max(initial=0.0)) / self.ee_vmax * 1.05
+        ee_duration = PEAK_VEL * float(np.abs(ee_to - ee_from).max(initial=0.0)) / self.ee_vmax * 1.05
         duration = max(arm_duration, ee_duration)
         return TimedTrajectory(arm, ee_from, ee_to, arm_duration, duration, path, b,
                                {"search_ms": (t1 - t0) * 1e3, "timing_ms": (t2 - t1) * 1e3}, planner)

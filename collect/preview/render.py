@@ -302,3 +302,16 @@ class RobotRenderer:
 
     def close(self) -> None:
         self.view.close()
+
+
+def robot_geometry(cfg) -> RobotGeometry:
+    """The robot's meshes (arm + hand or tool box) for a rig config, as the preview and the sim cameras draw it."""
+    from collect.robots.leap import PROJECT_MODEL, HandModel
+    from collect.robots.models import ArmKinematics
+
+    kin = ArmKinematics.from_config(cfg.arm.model, cfg.arm.tool_offset_m)
+    hand, hand_urdf = None, None
+    if cfg.end_effector.kind == "leap":
+        hand = HandModel.load(cfg.end_effector.model)
+        hand_urdf = None if cfg.end_effector.model == PROJECT_MODEL else cfg.end_effector.model
+    return RobotGeometry(kin, hand, cfg.end_effector.collision_box_m, hand_urdf_path=hand_urdf)

@@ -65,7 +65,7 @@ def camera_poses(rig, log=print) -> dict[str, ViewPose]:
         c = cal.cameras.get(cam.name) if cal is not None else None
         if c is not None and (c.width, c.height) == (cam.intrinsics.width, cam.intrinsics.height):
             out[cam.name] = ViewPose(c.pose, cam.intrinsics, "calibration")
-        elif getattr(cam, "T_base_camera", None) is not None:
+        elif cam.T_base_camera is not None:
             out[cam.name] = ViewPose(np.asarray(cam.T_base_camera), cam.intrinsics, "sim truth")
             if cal is None:
                 log(f"note: camera {cam.name!r} has no calibration ({path}); the sim rig uses its true pose. "
@@ -165,14 +165,11 @@ class PreviewService:
     def step(self) -> bytes | None:
         frames = {}
         for cam in self.cameras:
-            f = getattr(cam, "latest", None)
-            frames[cam.name] = f
-            count = getattr(cam, "frames", None)
-            if count is not None:
-                last = self._last_frame_count.get(cam.name)
-                if last is not None and count - last > 1:
-                    self.stats.dropped_frames += count - last - 1
-                self._last_frame_count[cam.name] = count
+            frames[cam.name] = cam.latest
+            count, last = cam.frames, self._last_frame_count.get(cam.name)
+            if last is not None and count - last > 1:
+                self.stats.dropped_frames += count - last - 1
+            self._last_frame_count[cam.name] = count
         img = self.compose(frames, self._state)
         ok, jpg = cv2.imencode(".jpg", img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality])
         if not ok:

@@ -15,6 +15,8 @@ import numpy as np
 @runtime_checkable
 class Arm(Protocol):
     joint_names: tuple[str, ...]
+    fault: str  # non-empty once the driver gave up (controller error, e-stop, lost link): the loop aborts
+    error_code: int | None  # the controller's code for the fault, where it has one
 
     def connect(self) -> None: ...
 
@@ -32,6 +34,8 @@ class Arm(Protocol):
 class EndEffector(Protocol):
     kind: str
     dof: int
+    fault: str  # as the arm's: non-empty once the driver gave up (a bus that stopped answering)
+    error_code: int | None
 
     def connect(self) -> None: ...
 

@@ -59,6 +59,7 @@ class LeapDynamixel:
         self.lower, self.upper = np.asarray(lower, float), np.asarray(upper, float)
         self.ids = list(range(16))
         self.fault = ""  # non-empty: the driver gave up; the episode is marked and the hand holds
+        self.error_code: int | None = None  # Dynamixel reports no controller code: the fault's text says why
         self.comm_errors = 0
         self.current_ma = np.zeros(16)
         self.velocity = np.zeros(16)

@@ -20,6 +20,7 @@ class SimJoints:
         self._t = clock.now_ns()
         self._lock = threading.Lock()  # cameras read q from their own threads
         self.commands_received = 0
+        self.fault, self.error_code = "", None  # a simulated joint never faults
 
     def _advance(self):
         now = self._clock.now_ns()

@@ -249,6 +249,7 @@ class XArmGripper:
     """The xArm gripper (0 closed .. 850 open) as a 1-DoF end effector q in [0, 1] (1 = closed)."""
 
     kind, dof = "gripper", 1
+    fault, error_code = "", None  # its faults are the arm controller's, reported by the arm
 
     def __init__(self, arm: XArmDriver, speed: int = 5000):
         self.arm, self.speed = arm, speed
@@ -286,6 +287,7 @@ class XArmVacuum:
     """The xArm vacuum gripper: q >= 0.5 turns suction on."""
 
     kind, dof = "vacuum", 1
+    fault, error_code = "", None  # its faults are the arm controller's, reported by the arm
 
     def __init__(self, arm: XArmDriver):
         self.arm = arm

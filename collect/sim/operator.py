@@ -62,6 +62,9 @@ class CalibrationGloveSource:
         return GloveFrame(self.t0 + k * self.period_ns, calibration_glove_values(k * self.period_ns / 1e9),
                           "right", int(k))
 
+    def restart(self, t0_ns: int) -> None:
+        self.t0 = t0_ns  # the calibration motion from its beginning
+
     def close(self) -> None:
         pass
 
@@ -165,6 +168,9 @@ class ScriptedBodySource:
     def latest(self) -> BodyFrame:
         return self.operator.body_frame(self.clock.now_ns())
 
+    def restart(self, t0_ns: int) -> None:
+        pass  # the scripted operator restarts itself (Rig.start_script)
+
     def close(self) -> None:
         pass
 
@@ -190,6 +196,9 @@ class ScriptedHandSource:
             self.stats.frames += 1
             self._last = frame
         return self._last
+
+    def restart(self, t0_ns: int) -> None:
+        pass  # the scripted operator restarts itself (Rig.start_script)
 
     def close(self) -> None:
         pass

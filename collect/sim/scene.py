@@ -163,7 +163,7 @@ def _attach(name: str):
 def _serve_world(conn, rig_cfg, objects, width: int, height: int, color_name: str, depth_name: str,
                  robot_only_color=None):
     """Child process: build the world, then render on request into the shared buffers."""
-    from collect.rig import robot_geometry
+    from collect.preview.render import robot_geometry
 
     color_shm, depth_shm = _attach(color_name), _attach(depth_name)
     color = np.ndarray((height, width, 3), np.uint8, buffer=color_shm.buf)

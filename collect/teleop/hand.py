@@ -7,6 +7,8 @@ value mapped linearly to the opening. Vacuum: the same value with a threshold an
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import json
 import tomllib
 from dataclasses import dataclass
@@ -84,6 +86,18 @@ class JointMap:
         return "\n".join(lines)
 
 
+class EndEffectorAdapter(Protocol):
+    """Glove values (degrees) -> the end effector's joint targets, within its limits."""
+
+    kind: str  # leap | gripper | vacuum
+    dof: int
+    lower: np.ndarray
+    upper: np.ndarray
+    open_q: np.ndarray  # the end effector open (episode start, reset)
+
+    def __call__(self, glove_deg: np.ndarray) -> np.ndarray: ...
+
+
 class LeapAdapter:
     kind = "leap"
     dof = 16
@@ -136,7 +150,7 @@ class VacuumAdapter:
         return np.array([1.0 if self.state else 0.0])
 
 
-def make_adapter(kind: str, glove_map: str, hand_lower=None, hand_upper=None):
+def make_adapter(kind: str, glove_map: str, hand_lower=None, hand_upper=None) -> EndEffectorAdapter:
     """The end-effector adapter for a rig; the hand's joint limits come from its robot model."""
     if kind == "leap":
         return LeapAdapter(glove_map, hand_lower, hand_upper)

@@ -36,7 +36,7 @@ from collect.teleop.safety import bisect_segment
 _WORKER = {}
 
 
-def _init_worker(urdf_path: str | None):
+def init_worker(urdf_path: str | None):
     from collect.robots.leap import HandModel
 
     _WORKER["hand"] = HandModel.load(urdf_path)
@@ -230,14 +230,14 @@ def _label_chunk(args):
     return label_batch(_WORKER["hand"], qs, with_distance)
 
 
-def _bisect(hand, q_free: np.ndarray, q_col: np.ndarray, steps: int = 10) -> np.ndarray:
+def bisect_to_boundary(hand, q_free: np.ndarray, q_col: np.ndarray, steps: int = 10) -> np.ndarray:
     """The collision boundary on the segment from a free to a colliding configuration."""
     d = q_col - q_free
     a, b = bisect_segment(hand.in_collision, q_free, d, 0.0, 1.0, steps)
     return q_free + (a + b) / 2 * d
 
 
-def _boundary_chunk(args):
+def boundary_chunk(args):
     """Bisect free -> colliding segments to the boundary, then jitter."""
     seed, n, sigma = args
     hand = _WORKER["hand"]
@@ -251,12 +251,12 @@ def _boundary_chunk(args):
         q_free = np.clip(q_free, hand.lower, hand.upper)
         if hand.in_collision(q_free):
             continue
-        q_b = _bisect(hand, q_free, q_col)
+        q_b = bisect_to_boundary(hand, q_free, q_col)
         out.append(np.clip(q_b + rng.normal(0.0, sigma, 16), hand.lower, hand.upper))
     return np.array(out)
 
 
-def _group_boundary_chunk(args):
+def group_boundary_chunk(args):
     """Near one pair group's boundary: that group's joints bisected between a colliding and a free
     setting (the other joints open), then jittered; the other joints then set as a glove would.
     A group's label depends on its own joints only, so each group gets near-boundary samples in
@@ -278,7 +278,7 @@ def _group_boundary_chunk(args):
         if hand.in_collision(q_free):
             continue
         q = glove_like(rng, 1, hand.lower, hand.upper)[0]
-        q[J] = _bisect(hand, q_free, q_col)[J] + rng.normal(0.0, sigma, len(J))
+        q[J] = bisect_to_boundary(hand, q_free, q_col)[J] + rng.normal(0.0, sigma, len(J))
         out.append(np.clip(q, hand.lower, hand.upper))
     return np.array(out)
 
@@ -438,10 +438,10 @@ def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_
             raise ValueError(f"boundary groups {bad}: this hand has groups 0..{n_groups - 1}")
     rng = np.random.default_rng(seed)
     chunk = 2000
-    with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(urdf_path,)) as pool:
+    with ProcessPoolExecutor(workers, initializer=init_worker, initargs=(urdf_path,)) as pool:
         sigmas = tuple(boundary_sigma) if isinstance(boundary_sigma, (tuple, list)) else (boundary_sigma,)
-        q_b = _sample_chunks(pool, _boundary_chunk, n_boundary, seed * 1000, sigmas, chunk, progress)
-        q_gb = _sample_chunks(pool, _group_boundary_chunk, n_group_boundary, seed * 1000 + 500, sigmas, chunk, progress,
+        q_b = _sample_chunks(pool, boundary_chunk, n_boundary, seed * 1000, sigmas, chunk, progress)
+        q_gb = _sample_chunks(pool, group_boundary_chunk, n_group_boundary, seed * 1000 + 500, sigmas, chunk, progress,
                               (tuple(int(g) for g in boundary_groups),) if boundary_groups else ())
         q_u = rng.uniform(hand.lower, hand.upper, (n_uniform, 16))
         q_g = glove_like(rng, n_glove, hand.lower, hand.upper)

@@ -12,7 +12,7 @@ import numpy as np
 from collect.train.collision_data import KINDS, Dataset, cpu_workers, generate, twin_groups, with_twins
 from collect.teleop.collision.nets import CollisionNets, Normaliser
 from collect.teleop.collision.structure import chain_angles, groups_to_meta, model_hash, pair_groups
-from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector, correction_check, manifest_hash
+from collect.teleop.collision.runtime import CollisionCorrector, correction_check, manifest_hash
 
 
 
@@ -149,7 +149,7 @@ def _progress(desc: str, total: int, enabled: bool):
     return p
 
 
-def _fit(net, n: int, batch_loss, epochs: int, lr: float, batch: int, desc: str, show: bool) -> list[float]:
+def fit(net, n: int, batch_loss, epochs: int, lr: float, batch: int, desc: str, show: bool) -> list[float]:
     """AdamW + one-cycle schedule over shuffled mini-batches; ``batch_loss(indices)`` gives the loss."""
     import torch
 
@@ -268,7 +268,7 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         return f"CPN group {g + 1}/{len(groups)}" + (f" member {member}" if member > 1 else "")
 
     def job_data(g, k, n_slots):  # one group's samples for MLP k: rows, labels, distance targets, weights
-        rows, weight = _cpn_rows(train, g, cfg, k)
+        rows, weight = cpn_rows(train, g, cfg, k)
         labels = train.group_labels[rows, g:g + 1, :n_slots].astype(np.float32)
         target = near = None
         if use_distance:
@@ -337,7 +337,7 @@ def cpn_widths(cfg: TrainConfig, member_of: list[int], twin_of: dict[int, int], 
     return widths
 
 
-def _cpn_rows(train: Dataset, g: int, cfg: TrainConfig, k: int):
+def cpn_rows(train: Dataset, g: int, cfg: TrainConfig, k: int):
     """The samples group ``g``'s MLP ``k`` trains on, and their loss weights (``cpn_far_keep``):
     (rows, weights), or (all rows, None) when every sample is used."""
     n = len(train.q)
@@ -434,7 +434,7 @@ def _train_cpn_group(job: dict):
         return loss
 
     torch.manual_seed(cfg.seed * 1000 + g)  # the group's own shuffling, whatever process runs it
-    losses = _fit(sub, len(xs), batch_loss, job["epochs"], cfg.cpn_lr, cfg.batch, job["desc"], job["show"])
+    losses = fit(sub, len(xs), batch_loss, job["epochs"], cfg.cpn_lr, cfg.batch, job["desc"], job["show"])
     return g, sub.state_dict(), losses
 
 
@@ -514,7 +514,7 @@ def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, a
         pen = ccn_penalty(cpn(u_hat).amax(dim=(1, 2)), cfg).mean()
         return alpha * mse + beta * pen
 
-    losses = _fit(net, len(x), batch_loss, cfg.ccn_epochs, cfg.ccn_lr, cfg.batch, f"CCN a={alpha} b={beta}", show)
+    losses = fit(net, len(x), batch_loss, cfg.ccn_epochs, cfg.ccn_lr, cfg.batch, f"CCN a={alpha} b={beta}", show)
     return net, losses
 
 
@@ -789,7 +789,7 @@ def write_weights(payload: dict, manifest: dict, out: Path) -> dict:
     return manifest
 
 
-def _payload(cpn, ccn, meta):
+def weights_payload(cpn, ccn, meta):
     return {"cpn": cpn.file_state(), "ccn": ccn.file_state(), "meta": meta}
 
 
@@ -874,7 +874,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
     grid, trained = [], []
     for i, (alpha, beta) in enumerate(cfg.grid):
         ccn, losses = done[i]
-        nets = CollisionNets(_payload(cpn, ccn, meta))
+        nets = CollisionNets(weights_payload(cpn, ccn, meta))
         ev = evaluate(nets, hand, val, cpn=False)["ccn"]
         grid.append({"alpha": alpha, "beta": beta, **ev, "final_loss": losses[-1]})
         log(f"CCN alpha={alpha} beta={beta}: collision-free {ev['collision_free_frac']:.4f} "
@@ -883,7 +883,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         trained.append((ccn, alpha, beta))
     ccn, alpha, beta = trained[choose_grid_point(grid, cfg)]
     meta.update(alpha=alpha, beta=beta)
-    payload = _payload(cpn, ccn, meta)
+    payload = weights_payload(cpn, ccn, meta)
     nets = CollisionNets(payload)
     metrics = evaluate(nets, hand, val)
     manifest = {
