@@ -243,56 +243,58 @@ def tracking(corrector, safety, raw: np.ndarray, open_q: np.ndarray) -> tuple[np
     return np.array(sent), np.array(targets), guard.rejected - rejected
 
 
-def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int = 240) -> dict:
-    try:
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
-    except (AttributeError, OSError):
-        pass
-    rig = load_rig()
-    hand = HandModel.project_right()
-    adapter = LeapAdapter(rig.end_effector.glove_map, hand.lower, hand.upper)
-    checks = [0]
-    # The corrector checks on the hand grown by CLEARANCE_M (as the rig runs it: correction_check);
-    # the safety chain on the exact hand.
-    clear = hand.with_clearance(CLEARANCE_M)
+class Setup:
+    """What every pass shares: the hand (exact and grown), the glove map, the corrector as the rig
+    runs it (checks on the grown hand, counted) and the stream."""
 
-    def in_collision(q):  # the exact check, counted (how many each frame costs)
-        checks[0] += 1
-        return hand.in_collision(q)
+    def __init__(self, weights: Path, n_random: int):
+        rig = load_rig()
+        self.hand = hand = HandModel.project_right()
+        self.adapter = LeapAdapter(rig.end_effector.glove_map, hand.lower, hand.upper)
+        self.checks = [0]
+        # The corrector checks on the hand grown by CLEARANCE_M (as the rig runs it: correction_check);
+        # the safety chain on the exact hand.
+        self.clear = clear = hand.with_clearance(CLEARANCE_M)
 
-    def clear_of_contact(q):  # the corrector's, counted too
-        checks[0] += 1
-        return clear.in_collision(q)
+        def in_collision(q):  # the exact check, counted (how many each frame costs)
+            self.checks[0] += 1
+            return hand.in_collision(q)
 
-    corrector = CollisionCorrector.load(weights, clear_of_contact)
-    stream = glove_stream(n_random)
-    n_moving = len(stream) - n_random  # glove_stream: the moving hand's frames, then the random hands
-    dt = 1.0 / rig.control_rate_hz
+        def clear_of_contact(q):  # the corrector's, counted too
+            self.checks[0] += 1
+            return clear.in_collision(q)
 
-    # Ours: map -> CPN -> CCN -> exact line search back toward the glove -> joint filter -> exact
-    # check with bisection fallback; the rig's velocity and acceleration limits (EpisodeLoop).
-    safety = hand_safety(hand, in_collision, dt)
-    # A cold pass first, timed but not the headline: a control loop runs for minutes. In one run of
-    # a separate script the first pass over the stream was ~20% slower than those after it (p99
-    # 0.60 vs 0.45-0.47 ms); in this benchmark's runs the two came out level. Reported either way
-    # (ours_p99_cold_ms). dex-retargeting gets the same warm-up below.
-    def timed_pass() -> np.ndarray:
+        self.corrector = CollisionCorrector.load(weights, clear_of_contact)
+        self.stream = glove_stream(n_random)
+        self.n_moving = len(self.stream) - n_random  # glove_stream: the moving hand's frames, then the random hands
+        self.dt = 1.0 / rig.control_rate_hz
+        # Ours: map -> CPN -> CCN -> exact line search back toward the glove -> joint filter -> exact
+        # check with bisection fallback; the rig's velocity and acceleration limits (EpisodeLoop).
+        self.safety = hand_safety(hand, in_collision, self.dt)
+
+    def timed_pass(self) -> np.ndarray:
+        safety, corrector, adapter = self.safety, self.corrector, self.adapter
         safety.reset(adapter.open_q)
         corrector.forget()
         t_pass = []
-        for v in stream:
+        for v in self.stream:
             t0 = time.perf_counter()
             safety(corrector(adapter(v)))
             t_pass.append(time.perf_counter() - t0)
         return np.array(t_pass)
 
-    cold_t = timed_pass()
+
+def ours_passes(s: Setup) -> dict:
+    """A cold pass (reported, not the headline: a control loop runs for minutes), the measured pass
+    with its counters, two more passes for the per-frame minimum, and the anatomy pass."""
+    corrector, safety, adapter = s.corrector, s.safety, s.adapter
+    cold_t = s.timed_pass()
     corrector.predicted = corrector.slow = corrector.temporal = corrector.temporal_misses = 0
     corrector.forget()
     safety.reset(adapter.open_q)
     ours_t, ours_cpu, ours_out, raw, ours_checks, ours_pred = [], [], [], [], [], []
-    for v in stream:
-        checks[0], predicted = 0, corrector.predicted
+    for v in s.stream:
+        s.checks[0], predicted = 0, corrector.predicted
         c0 = time.thread_time()
         t0 = time.perf_counter()
         q_raw = adapter(v)
@@ -301,20 +303,27 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         ours_cpu.append(time.thread_time() - c0)  # CPU time: what the work costs, without the VM's stalls
         ours_out.append(q)
         raw.append(q_raw)
-        ours_checks.append(checks[0])
+        ours_checks.append(s.checks[0])
         ours_pred.append(corrector.predicted > predicted)
-    ours_out, raw = np.array(ours_out), np.array(raw)
-    ours_slow = corrector.slow  # frames whose first CCN step fell short: the latency tail
-    ours_temporal, ours_temporal_misses = corrector.temporal, corrector.temporal_misses
-    # Two more passes over the same stream (the pipeline is deterministic: the same work per frame);
-    # the per-frame minimum of the three separates what the work costs from this VM's stalls.
-    passes = [np.array(ours_t), timed_pass(), timed_pass()]
-    ours_min3 = np.min(passes, axis=0)
-    anatomy = frame_anatomy(stream, adapter, corrector, safety, adapter.open_q, (hand, clear))
-    ours_col = np.mean([hand.in_collision(q) for q in ours_out])
-    # What carrying the last frame's correction (CollisionCorrector.from_previous) costs in
-    # deviation: the corrector's answers on the stream's predicted frames, frame to frame as the
-    # pipeline runs it, against each frame corrected on its own (``correct``), before the joint filter.
+    r = {"cold_t": cold_t, "ours_t": ours_t, "ours_cpu": ours_cpu, "ours_out": np.array(ours_out), "raw": np.array(raw),
+         "ours_checks": np.array(ours_checks), "ours_pred": np.array(ours_pred),
+         "ours_slow": corrector.slow,  # frames whose first CCN step fell short: the latency tail
+         "ours_temporal": corrector.temporal, "ours_temporal_misses": corrector.temporal_misses}
+    # The pipeline is deterministic (the same work per frame): the per-frame minimum of three passes
+    # separates what the work costs from this VM's stalls.
+    r["passes"] = [np.array(ours_t), s.timed_pass(), s.timed_pass()]
+    r["ours_min3"] = np.min(r["passes"], axis=0)
+    r["anatomy"] = frame_anatomy(s.stream, adapter, corrector, safety, adapter.open_q, (s.hand, s.clear))
+    r["n_moving"] = s.n_moving
+    r["ours_col"] = np.mean([s.hand.in_collision(q) for q in r["ours_out"]])
+    r["raw_col"] = np.mean([s.hand.in_collision(q) for q in r["raw"]])
+    return r
+
+
+def carried_deviation(s: Setup, raw: np.ndarray) -> list[float]:
+    """What carrying the last frame's correction (CollisionCorrector.from_previous) costs: mean
+    deviation on the predicted frames, frame to frame as the pipeline runs, and each frame alone."""
+    corrector = s.corrector
     corrector.forget()
     carried = []
     for q in raw:
@@ -323,21 +332,28 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         if corrector.predicted > predicted:
             carried.append((q_sent, corrector.correct(q), q))
     corrector.forget()
-    stream_dev = [np.mean([np.linalg.norm(c[k] - c[2]) for c in carried]) if carried else float("nan") for k in (0, 1)]
-    raw_col = np.mean([hand.in_collision(q) for q in raw])
-    # Tracking under the rig's limits: what was sent against the corrector's targets on the moving
-    # hand, the corrector on the grown hand (as the rig runs it) and, for comparison, on the exact
-    # one (its targets on the contact surface, where the filter's steps between them dip into it).
-    sent, targets, rejected = tracking(corrector, safety, raw, adapter.open_q)
-    on_contact = CollisionCorrector(corrector.nets, hand.in_collision)
-    sent0, targets0, rejected0 = tracking(on_contact, hand_safety(hand, hand.in_collision, dt), raw, adapter.open_q)
-    gaps = [np.linalg.norm(a - b, axis=1)[:n_moving] for a, b in ((sent, targets), (sent0, targets0))]
-    lag = [float(np.mean(g)) for g in gaps]
-    lag_p95 = [float(np.percentile(g, 95)) for g in gaps]
+    return [np.mean([np.linalg.norm(c[k] - c[2]) for c in carried]) if carried else float("nan") for k in (0, 1)]
 
-    # dex-retargeting, same stream as keypoints.
+
+def tracking_pass(s: Setup, raw: np.ndarray) -> dict:
+    """What was sent against the corrector's targets on the moving hand under the rig's limits; the
+    corrector on the grown hand (as the rig runs it) and on the exact one (targets on the contact
+    surface, where the filter's steps between them dip into it)."""
+    sent, targets, rejected = tracking(s.corrector, s.safety, raw, s.adapter.open_q)
+    on_contact = CollisionCorrector(s.corrector.nets, s.hand.in_collision)
+    sent0, targets0, rejected0 = tracking(on_contact, hand_safety(s.hand, s.hand.in_collision, s.dt), raw,
+                                          s.adapter.open_q)
+    gaps = [np.linalg.norm(a - b, axis=1)[:s.n_moving] for a, b in ((sent, targets), (sent0, targets0))]
+    return {"lag": [float(np.mean(g)) for g in gaps], "lag_p95": [float(np.percentile(g, 95)) for g in gaps],
+            "rejected": rejected, "rejected0": rejected0}
+
+
+def dex_passes(s: Setup) -> dict:
+    """dex-retargeting (vector, DexPilot) on the same stream as keypoints: a warm-up pass (timed too,
+    for the per-frame minimum), then the timed pass from the same solver state."""
+    hand = s.hand
     kp_of = GloveKeypoints()
-    kps = np.array([kp_of(v) for v in stream])
+    kps = np.array([kp_of(v) for v in s.stream])
     robot_tips = hand.frame_positions(np.zeros(16), [f for f in ("thumb_tip_head", "index_tip_head",
                                                                  "middle_tip_head", "ring_tip_head")])
     base = hand.frame_positions(np.zeros(16), ["base"])[0]
@@ -351,12 +367,12 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         names = list(r.joint_names)
         order = [names.index(n) for n in JOINT_NAMES]
         warm = []
-        for kp in kps:  # warm-up: the same pass (timed too, for the per-frame minimum below)
+        for kp in kps:
             ref = _ref(r, kp)
             t0 = time.perf_counter()
             r.retarget(ref)
             warm.append(time.perf_counter() - t0)
-        r.reset()  # the timed pass starts from the same solver state as an untouched one
+        r.reset()
         times, outs = [], []
         for kp in kps:
             ref = _ref(r, kp)
@@ -367,34 +383,40 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         outs = np.array(outs)
         results[label] = {"times": times, "collision_frac": float(np.mean([hand.in_collision(q) for q in outs])),
                           "min_of_2": np.minimum(warm, times)}
+    return results
 
-    # CPN on fresh near-boundary and uniform samples; CCN before the fallback on colliding inputs.
+
+def cpn_figures(s: Setup) -> dict:
+    """The CPN on fresh near-boundary (3000 and 20000) and uniform hands, and by distance to contact."""
     fresh_b, fresh_u, large_b = cpn_eval_sets(with_distance=True)
-    nets = corrector.nets
+    nets = s.corrector.nets
     pred_b = np.array([nets.predicts_collision(q) for q in fresh_b.q])
-    cpn_b = binary_metrics(pred_b, fresh_b.any)
-    cpn_u = binary_metrics([nets.predicts_collision(q) for q in fresh_u.q], fresh_u.any)
-    # The larger near-boundary set: on 3000 hands the balanced accuracy's standard error is ~0.004,
-    # as large as the changes being compared.
-    cpn_large = binary_metrics([nets.predicts_collision(q) for q in large_b.q], large_b.any)
-    # The same near-boundary set split by the exact distance to contact (|signed distance|): how
-    # the CPN's accuracy depends on how close to the boundary a hand is.
+    r = {"fresh_b": fresh_b, "large_b": large_b, "cpn_b": binary_metrics(pred_b, fresh_b.any),
+         "cpn_u": binary_metrics([nets.predicts_collision(q) for q in fresh_u.q], fresh_u.any),
+         # on 3000 hands the balanced accuracy's standard error is ~0.004: the larger set too
+         "cpn_large": binary_metrics([nets.predicts_collision(q) for q in large_b.q], large_b.any)}
     depth_mm = np.abs(fresh_b.distance) * 1e3
     bands = {}
     for lo, hi in BANDS_MM:
         m = (depth_mm >= lo) & (depth_mm < hi)
         bands[(lo, hi)] = (int(m.sum()), binary_metrics(pred_b[m], fresh_b.any[m])["balanced_accuracy"] if m.any() else float("nan"))
-    beyond = {b: binary_metrics(pred_b[depth_mm >= b], fresh_b.any[depth_mm >= b])["balanced_accuracy"] for b in (1, 2, 5)}
+    r.update(depth_mm=depth_mm, bands=bands, beyond={
+        b: binary_metrics(pred_b[depth_mm >= b], fresh_b.any[depth_mm >= b])["balanced_accuracy"] for b in (1, 2, 5)})
+    return r
+
+
+def ccn_figures(s: Setup, raw: np.ndarray, fresh_b, n_projection: int) -> dict:
+    """The CCN before the fallback on colliding inputs, and its deviation (and the runtime's)
+    against the optimal projection on ``n_projection`` of them."""
+    hand, corrector = s.hand, s.corrector
+    nets = corrector.nets
     colliding = np.concatenate([raw[[hand.in_collision(q) for q in raw]], fresh_b.q[fresh_b.any]])
     ccn_eval, ccn_out = ccn_metrics(nets, hand, colliding)  # the trainer's validation, on these inputs
-    ccn_free, ccn_first = ccn_eval["collision_free_frac"], ccn_eval["first_step_free_frac"]
-    # 240 inputs: with 60, the ratio swung with the draw (the same weights: 2.31x on the 60 drawn
-    # with seed 1, 3.67x on 237 others; the runtime's 0.76x and 1.40x).
     rng = np.random.default_rng(1)
     pick = rng.choice(len(colliding), min(n_projection, len(colliding)), replace=False)
     dev_ccn, dev_opt, dev_run, solved = [], [], [], []
     projector = ExactProjector(hand)
-    opt_from = np.zeros(4, int)  # which of best_projection's 4 solves gave each optimum (printed below)
+    opt_from = np.zeros(4, int)  # which of best_projection's 4 solves gave each optimum
     for i in pick:
         q_raw, q_run = colliding[i], corrector.correct(colliding[i])
         q_opt, k = best_projection(hand, projector, q_raw, (ccn_out[i], q_run))
@@ -405,22 +427,27 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         dev_opt.append(np.linalg.norm(q_opt - q_raw))
         dev_ccn.append(np.linalg.norm(ccn_out[i] - q_raw))
         dev_run.append(np.linalg.norm(q_run - q_raw))
-    dev_ratio = float(np.mean(dev_ccn) / max(np.mean(dev_opt), 1e-9)) if dev_opt else float("nan")
-    run_ratio = float(np.mean(dev_run) / max(np.mean(dev_opt), 1e-9)) if dev_opt else float("nan")
+
+    def ratio(devs):
+        return float(np.mean(devs) / max(np.mean(dev_opt), 1e-9)) if dev_opt and devs else float("nan")
+
     # The same line search held to the optimizer's margin (min distance >= 0.5 mm), for a fair
     # comparison (the runtime's stops at the collision surface itself).
-    fair = CollisionCorrector(corrector.nets, lambda q: hand.min_distance(q) < 0.0005, corrector.refine_steps)
+    fair = CollisionCorrector(nets, lambda q: hand.min_distance(q) < 0.0005, corrector.refine_steps)
     dev_fair = [np.linalg.norm(fair.correct(colliding[i]) - colliding[i]) for i in solved]
-    fair_ratio = float(np.mean(dev_fair) / max(np.mean(dev_opt), 1e-9)) if dev_fair else float("nan")
+    return {"colliding": colliding, "ccn_free": ccn_eval["collision_free_frac"],
+            "ccn_first": ccn_eval["first_step_free_frac"], "dev_ccn": dev_ccn, "dev_opt": dev_opt, "dev_run": dev_run,
+            "opt_from": opt_from, "dev_ratio": ratio(dev_ccn), "run_ratio": ratio(dev_run), "fair_ratio": ratio(dev_fair)}
 
-    # numpy vs torch at batch 1 (why the runtime uses numpy).
+
+def batch1_kernels(weights: Path, nets, fresh_b) -> tuple[float, float]:
+    """The CPN at batch 1 in numpy and in torch, us per call (why the runtime uses numpy)."""
     import torch
 
-    torch.set_num_threads(1)
-    payload = torch.load(weights, map_location="cpu", weights_only=True)
     from collect.train.grouped_mlp import cpn_from_payload
 
-    tnet = cpn_from_payload(payload)
+    torch.set_num_threads(1)
+    tnet = cpn_from_payload(torch.load(weights, map_location="cpu", weights_only=True))
     # Distinct configurations (the numpy nets remember their last input), one at a time.
     us = nets.norm.to_unit(fresh_b.q[:500].astype(np.float32))
     xs = torch.tensor(us)[:, None, :]
@@ -432,29 +459,53 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
     t0 = time.perf_counter()
     for u in us:
         nets.cpn(u)
-    numpy_us = (time.perf_counter() - t0) / len(us) * 1e6
+    return (time.perf_counter() - t0) / len(us) * 1e6, torch_us
 
-    figures = {
+
+def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int = 240) -> dict:
+    try:
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    except (AttributeError, OSError):
+        pass
+    s = Setup(weights, n_random)
+    o = ours_passes(s)
+    stream_dev = carried_deviation(s, o["raw"])
+    tr = tracking_pass(s, o["raw"])
+    results = dex_passes(s)
+    c = cpn_figures(s)
+    cc = ccn_figures(s, o["raw"], c["fresh_b"], n_projection)
+    numpy_us, torch_us = batch1_kernels(weights, s.corrector.nets, c["fresh_b"])
+    figures = headline_figures(o, stream_dev, tr, results, c, cc)
+    print_report(s, o, stream_dev, tr, results, c, cc, numpy_us, torch_us)
+    print(json.dumps(figures))
+    return figures
+
+
+def headline_figures(o: dict, stream_dev, tr: dict, results: dict, c: dict, cc: dict) -> dict:
+    """The JSON line's keys."""
+    ours_t, ours_cpu, ours_min3, cold_t, passes, anatomy = (o["ours_t"], o["ours_cpu"], o["ours_min3"], o["cold_t"],
+                                                            o["passes"], o["anatomy"])
+    n_moving, lag = o["n_moving"], tr["lag"]
+    return {
         "ours_p50_ms": round(_pct(ours_t, 50), 4), "ours_p99_ms": round(_pct(ours_t, 99), 4),
         "dex_vector_p99_ms": round(_pct(results["vector"]["times"], 99), 3),
         "dex_dexpilot_p99_ms": round(_pct(results["dexpilot"]["times"], 99), 3),
         "speedup_vs_dex_vector": round(_pct(results["vector"]["times"], 99) / max(_pct(ours_t, 99), 1e-9), 1),
-        # The same ratio with each side's p99 of the per-frame minimum of 2 passes (ours: the timed
-        # pass and the next; dex-retargeting: its warm-up and timed pass, the same computation from
-        # the same solver state): the passes run minutes apart, and a slow stretch of this VM that
-        # falls on one side's single pass moves the ratio above (this session: 23.3x to 40.5x).
+        # Each side's p99 of the per-frame minimum of 2 passes (ours: the timed pass and the next;
+        # dex-retargeting: its warm-up and timed pass): a slow stretch of a shared VM that falls on
+        # one side's single pass moves the ratio above.
         "speedup_vs_dex_vector_min_of_2": round(_pct(results["vector"]["min_of_2"], 99)
                                                 / max(_pct(np.minimum(passes[0], passes[1]), 99), 1e-9), 1),
-        "ours_collision_frac": float(ours_col),
+        "ours_collision_frac": float(o["ours_col"]),
         "dex_vector_collision_frac": round(results["vector"]["collision_frac"], 4),
         "dex_dexpilot_collision_frac": round(results["dexpilot"]["collision_frac"], 4),
-        "cpn_balanced_accuracy": round(cpn_b["balanced_accuracy"], 4),
-        "cpn_balanced_accuracy_20k": round(cpn_large["balanced_accuracy"], 4),
-        "ccn_collision_free_frac": round(ccn_free, 4),
-        "ccn_first_step_free_frac": round(ccn_first, 4),
-        "ccn_deviation_ratio_vs_optimal": round(dev_ratio, 3),
-        "runtime_deviation_ratio_vs_optimal": round(run_ratio, 3),
-        "runtime_deviation_ratio_same_margin": round(fair_ratio, 3),
+        "cpn_balanced_accuracy": round(c["cpn_b"]["balanced_accuracy"], 4),
+        "cpn_balanced_accuracy_20k": round(c["cpn_large"]["balanced_accuracy"], 4),
+        "ccn_collision_free_frac": round(cc["ccn_free"], 4),
+        "ccn_first_step_free_frac": round(cc["ccn_first"], 4),
+        "ccn_deviation_ratio_vs_optimal": round(cc["dev_ratio"], 3),
+        "runtime_deviation_ratio_vs_optimal": round(cc["run_ratio"], 3),
+        "runtime_deviation_ratio_same_margin": round(cc["fair_ratio"], 3),
         **{f"ours_predicted_{p}_us": round(float(np.median(anatomy[p][anatomy["predicted"]])) / 1e3, 1)
            for p in (*PARTS, "rest", "total")},
         "ours_predicted_exact_checks": round(float(np.mean(anatomy["exact_checks"][anatomy["predicted"]])), 2),
@@ -462,8 +513,8 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         "ours_p99_cpu_ms": round(_pct(ours_cpu, 99), 4),
         "ours_p99_min_of_3_ms": round(_pct(ours_min3, 99), 4),
         "ours_p99_cold_ms": round(_pct(cold_t, 99), 4),
-        "ours_second_step_frames": int(ours_slow),
-        "ours_carried_frames": int(ours_temporal),
+        "ours_second_step_frames": int(o["ours_slow"]),
+        "ours_carried_frames": int(o["ours_temporal"]),
         # The stream's first part only (the tasks' scripted operator and the calibration motion):
         # a moving hand, as a glove streams it; the random hands after it are independent frames.
         "ours_p99_moving_hand_ms": round(_pct(ours_t[:n_moving], 99), 4),
@@ -471,10 +522,25 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
         "ours_stream_deviation_vs_per_frame": round(stream_dev[0] / max(stream_dev[1], 1e-12), 3),
         "ours_moving_hand_lag_rad": round(lag[0], 4),
         "ours_moving_hand_lag_on_contact_rad": round(lag[1], 4),
-        "ours_rejected_frames": int(rejected),
-        "ours_rejected_frames_on_contact": int(rejected0),
-        **{f"cpn_balanced_accuracy_beyond_{b}mm": round(v, 4) for b, v in beyond.items()},
+        "ours_rejected_frames": int(tr["rejected"]),
+        "ours_rejected_frames_on_contact": int(tr["rejected0"]),
+        **{f"cpn_balanced_accuracy_beyond_{b}mm": round(v, 4) for b, v in c["beyond"].items()},
     }
+
+
+def print_report(s: Setup, o: dict, stream_dev, tr: dict, results: dict, c: dict, cc: dict,
+                 numpy_us: float, torch_us: float) -> None:
+    """The human-readable tables and lines before the JSON line."""
+    stream, n_moving, safety = s.stream, s.n_moving, s.safety
+    ours_t, ours_cpu, ours_min3, cold_t, anatomy = o["ours_t"], o["ours_cpu"], o["ours_min3"], o["cold_t"], o["anatomy"]
+    ours_col, raw_col, ours_slow = o["ours_col"], o["raw_col"], o["ours_slow"]
+    ours_temporal, ours_temporal_misses = o["ours_temporal"], o["ours_temporal_misses"]
+    lag, lag_p95, rejected, rejected0 = tr["lag"], tr["lag_p95"], tr["rejected"], tr["rejected0"]
+    cpn_b, cpn_u, cpn_large, large_b, depth_mm, bands, beyond = (c["cpn_b"], c["cpn_u"], c["cpn_large"], c["large_b"],
+                                                                c["depth_mm"], c["bands"], c["beyond"])
+    colliding, ccn_free, ccn_first = cc["colliding"], cc["ccn_free"], cc["ccn_first"]
+    dev_ccn, dev_opt, dev_run, opt_from = cc["dev_ccn"], cc["dev_opt"], cc["dev_run"], cc["opt_from"]
+    dev_ratio, run_ratio, fair_ratio = cc["dev_ratio"], cc["run_ratio"], cc["fair_ratio"]
     print(f"retarget benchmark: {len(stream)} glove frames (tasks, calibration motion, random hands); "
           f"raw glove map output in collision: {raw_col:.3f}")
     print(f"{'method':<34}{'p50 ms':>9}{'p99 ms':>9}{'collision frac':>16}{'p99 / ours':>12}")
@@ -486,7 +552,7 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
           f"p50 {_pct(ours_cpu, 50):.3f} ms, p99 {_pct(ours_cpu, 99):.3f} ms; per-frame minimum of 3 passes: "
           f"p50 {_pct(ours_min3, 50):.3f} ms, p99 {_pct(ours_min3, 99):.3f} ms; the cold first pass (not in the table): "
           f"p50 {_pct(cold_t, 50):.3f} ms, p99 {_pct(cold_t, 99):.3f} ms")
-    ours_checks, ours_pred, t_ms = np.array(ours_checks), np.array(ours_pred), np.array(ours_t) * 1e3
+    ours_checks, ours_pred, t_ms = o["ours_checks"], o["ours_pred"], np.array(ours_t) * 1e3
     print(f"ours, frames the CPN calls colliding: {ours_pred.mean():.3f} of the stream, p50 "
           f"{np.percentile(t_ms[ours_pred], 50) if ours_pred.any() else float('nan'):.3f} ms; the others p50 "
           f"{np.percentile(t_ms[~ours_pred], 50):.3f} ms; exact checks a frame: mean {ours_checks.mean():.2f}, "
@@ -532,8 +598,6 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
           f"per-pair projector from the hand / from the CCN's answer / from the runtime's): "
           f"{' / '.join(str(int(n)) for n in opt_from)} inputs")
     print(f"CPN at batch 1: numpy {numpy_us:.1f} us, torch {torch_us:.1f} us (ratio {torch_us / numpy_us:.1f})")
-    print(json.dumps(figures))
-    return figures
 
 
 if __name__ == "__main__":

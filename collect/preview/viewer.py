@@ -147,6 +147,153 @@ class WebPedal(QueuedPedal):
         self._q.put(PedalEvent(self.clock.now_ns(), int(switch), bool(pressed)))
 
 
+class ViewerRequestHandler(BaseHTTPRequestHandler):
+    """One request to the viewer; ``server.viewer`` is the Viewer it serves."""
+
+    @property
+    def viewer(self) -> "Viewer":
+        return self.server.viewer
+
+    protocol_version = "HTTP/1.1"
+    timeout = 15  # an idle or trickling connection gives its thread back
+
+    def log_message(self, *args):  # the terminal belongs to the status line
+        pass
+
+    def _send(self, code: int, body: bytes, ctype: str):
+        self.send_response(code)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        for k, v in SECURITY_HEADERS.items():
+            self.send_header(k, v)
+        self.end_headers()
+        self.wfile.write(body)
+
+    def _error(self, code: int, message: str):
+        self._send(code, json.dumps({"error": message}).encode(), "application/json")
+
+    def _guarded(self, method: str) -> tuple[str, dict] | None:
+        parts = urlsplit(self.path)
+        query = parse_qs(parts.query)
+        refusal = self.viewer.guard.check(method, parts.path, query, self.headers)
+        if refusal is not None:
+            if method == "POST":
+                self.close_connection = True  # its body is not read
+            self._error(*refusal)
+            return None
+        return parts.path, query
+
+    def do_GET(self):
+        got = self._guarded("GET")
+        if got is None:
+            return
+        path = got[0]
+        if path == "/state":
+            self._send(200, json.dumps(self.viewer.state(), default=str).encode(), "application/json")
+        elif path == "/frame.jpg":
+            jpg = self.viewer.preview.latest_jpeg if self.viewer.preview is not None else None
+            if jpg is None:
+                self._send(503, b"no frame yet", "text/plain")
+            else:
+                self._send(200, jpg, "image/jpeg")
+        elif path == "/stream.mjpg":
+            self._stream()
+        elif path in self.viewer.pages:
+            self._send(200, Path(self.viewer.pages[path]).read_bytes(), "text/html; charset=utf-8")
+        else:
+            self._send(404, b"not found", "text/plain")
+
+    def _stream(self):
+        pv = self.viewer.preview
+        if pv is None:
+            self._send(503, b"no preview", "text/plain")
+            return
+        self.send_response(200)
+        self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
+        for k, v in SECURITY_HEADERS.items():
+            self.send_header(k, v)
+        self.end_headers()
+        seq = -1
+        try:
+            while not self.viewer.closed.is_set():
+                with pv.new_frame:
+                    pv.new_frame.wait_for(lambda: pv.latest_seq != seq or self.viewer.closed.is_set(), timeout=1.0)
+                    jpg, seq = pv.latest_jpeg, pv.latest_seq
+                if jpg is None:
+                    continue
+                self.wfile.write(b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: "
+                                 + str(len(jpg)).encode() + b"\r\n\r\n" + jpg + b"\r\n")
+        except (BrokenPipeError, ConnectionResetError, TimeoutError):
+            pass
+        self.close_connection = True
+
+    def _body(self) -> dict | None:
+        """The request's JSON object, or None after answering the error."""
+        length = self.headers.get("Content-Length")
+        if length is None or "Transfer-Encoding" in self.headers:
+            self.close_connection = True
+            self._error(411, "a Content-Length is required")
+            return None
+        try:
+            n = int(length)
+        except ValueError:
+            n = -1
+        if not 0 <= n <= MAX_BODY_BYTES:
+            if MAX_BODY_BYTES < n <= DRAIN_BYTES:  # read it, so that the client sees the answer
+                self.rfile.read(n)
+            self.close_connection = True
+            self._error(413, f"body of {length} bytes: at most {MAX_BODY_BYTES}")
+            return None
+        raw = self.rfile.read(n)
+        try:
+            body = json.loads(raw or b"{}")
+            if not isinstance(body, dict):
+                raise ValueError("expected a JSON object")
+        except ValueError as exc:
+            self._error(400, f"bad JSON: {exc}")
+            return None
+        return body
+
+    def do_POST(self):
+        got = self._guarded("POST")
+        if got is None:
+            return
+        path = got[0]
+        if path == "/pedal" and not self.viewer.guard.pedal_limit.allow(self.client_address[0]):
+            self.close_connection = True
+            self._error(429, "too many pedal events: at most "
+                             f"{PEDAL_PER_S:g}/s after a burst of {PEDAL_BURST}")
+            return
+        body = self._body()
+        if body is None:
+            return
+        if path == "/pedal":
+            try:
+                sw, pressed = body["switch"], body["pressed"]
+                if not isinstance(sw, int) or isinstance(sw, bool) or not isinstance(pressed, bool):
+                    raise ValueError("expected {\"switch\": int, \"pressed\": bool}")
+                if self.viewer.pedal is None:
+                    raise ValueError("this session has no web pedal")
+                self.viewer.pedal.press(sw, pressed)
+            except (KeyError, ValueError) as exc:
+                self._error(400, str(exc))
+                return
+            self._send(200, b'{"ok": true}', "application/json")
+        elif path in self.viewer.extra_routes:
+            try:
+                code, reply = self.viewer.extra_routes[path](body)
+            except ValueError as exc:
+                code, reply = 400, {"error": str(exc)}
+            self._send(code, json.dumps(reply).encode(), "application/json")
+        else:
+            self._send(404, b"not found", "text/plain")
+
+    def do_PUT(self):
+        self._error(405, "method not allowed")
+
+    do_DELETE = do_PATCH = do_PUT
+
+
 class Viewer:
     """The viewer's HTTP server. ``token``: the page's access token (default: a new random one)."""
 
@@ -157,151 +304,10 @@ class Viewer:
         self.extra_routes = extra_routes or {}  # POST path -> fn(body) -> (code, reply)
         self.pages = {"/": PAGE, **(pages or {})}  # GET path -> HTML file
         self.token = token or new_token()
-        viewer = self
-
-        class Handler(BaseHTTPRequestHandler):
-            protocol_version = "HTTP/1.1"
-            timeout = 15  # an idle or trickling connection gives its thread back
-
-            def log_message(self, *args):  # the terminal belongs to the status line
-                pass
-
-            def _send(self, code: int, body: bytes, ctype: str):
-                self.send_response(code)
-                self.send_header("Content-Type", ctype)
-                self.send_header("Content-Length", str(len(body)))
-                for k, v in SECURITY_HEADERS.items():
-                    self.send_header(k, v)
-                self.end_headers()
-                self.wfile.write(body)
-
-            def _error(self, code: int, message: str):
-                self._send(code, json.dumps({"error": message}).encode(), "application/json")
-
-            def _guarded(self, method: str) -> tuple[str, dict] | None:
-                parts = urlsplit(self.path)
-                query = parse_qs(parts.query)
-                refusal = viewer.guard.check(method, parts.path, query, self.headers)
-                if refusal is not None:
-                    if method == "POST":
-                        self.close_connection = True  # its body is not read
-                    self._error(*refusal)
-                    return None
-                return parts.path, query
-
-            def do_GET(self):
-                got = self._guarded("GET")
-                if got is None:
-                    return
-                path = got[0]
-                if path == "/state":
-                    self._send(200, json.dumps(viewer.state(), default=str).encode(), "application/json")
-                elif path == "/frame.jpg":
-                    jpg = viewer.preview.latest_jpeg if viewer.preview is not None else None
-                    if jpg is None:
-                        self._send(503, b"no frame yet", "text/plain")
-                    else:
-                        self._send(200, jpg, "image/jpeg")
-                elif path == "/stream.mjpg":
-                    self._stream()
-                elif path in viewer.pages:
-                    self._send(200, Path(viewer.pages[path]).read_bytes(), "text/html; charset=utf-8")
-                else:
-                    self._send(404, b"not found", "text/plain")
-
-            def _stream(self):
-                pv = viewer.preview
-                if pv is None:
-                    self._send(503, b"no preview", "text/plain")
-                    return
-                self.send_response(200)
-                self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
-                for k, v in SECURITY_HEADERS.items():
-                    self.send_header(k, v)
-                self.end_headers()
-                seq = -1
-                try:
-                    while not viewer.closed.is_set():
-                        with pv.new_frame:
-                            pv.new_frame.wait_for(lambda: pv.latest_seq != seq or viewer.closed.is_set(), timeout=1.0)
-                            jpg, seq = pv.latest_jpeg, pv.latest_seq
-                        if jpg is None:
-                            continue
-                        self.wfile.write(b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: "
-                                         + str(len(jpg)).encode() + b"\r\n\r\n" + jpg + b"\r\n")
-                except (BrokenPipeError, ConnectionResetError, TimeoutError):
-                    pass
-                self.close_connection = True
-
-            def _body(self) -> dict | None:
-                """The request's JSON object, or None after answering the error."""
-                length = self.headers.get("Content-Length")
-                if length is None or "Transfer-Encoding" in self.headers:
-                    self.close_connection = True
-                    self._error(411, "a Content-Length is required")
-                    return None
-                try:
-                    n = int(length)
-                except ValueError:
-                    n = -1
-                if not 0 <= n <= MAX_BODY_BYTES:
-                    if MAX_BODY_BYTES < n <= DRAIN_BYTES:  # read it, so that the client sees the answer
-                        self.rfile.read(n)
-                    self.close_connection = True
-                    self._error(413, f"body of {length} bytes: at most {MAX_BODY_BYTES}")
-                    return None
-                raw = self.rfile.read(n)
-                try:
-                    body = json.loads(raw or b"{}")
-                    if not isinstance(body, dict):
-                        raise ValueError("expected a JSON object")
-                except ValueError as exc:
-                    self._error(400, f"bad JSON: {exc}")
-                    return None
-                return body
-
-            def do_POST(self):
-                got = self._guarded("POST")
-                if got is None:
-                    return
-                path = got[0]
-                if path == "/pedal" and not viewer.guard.pedal_limit.allow(self.client_address[0]):
-                    self.close_connection = True
-                    self._error(429, "too many pedal events: at most "
-                                     f"{PEDAL_PER_S:g}/s after a burst of {PEDAL_BURST}")
-                    return
-                body = self._body()
-                if body is None:
-                    return
-                if path == "/pedal":
-                    try:
-                        sw, pressed = body["switch"], body["pressed"]
-                        if not isinstance(sw, int) or isinstance(sw, bool) or not isinstance(pressed, bool):
-                            raise ValueError("expected {\"switch\": int, \"pressed\": bool}")
-                        if viewer.pedal is None:
-                            raise ValueError("this session has no web pedal")
-                        viewer.pedal.press(sw, pressed)
-                    except (KeyError, ValueError) as exc:
-                        self._error(400, str(exc))
-                        return
-                    self._send(200, b'{"ok": true}', "application/json")
-                elif path in viewer.extra_routes:
-                    try:
-                        code, reply = viewer.extra_routes[path](body)
-                    except ValueError as exc:
-                        code, reply = 400, {"error": str(exc)}
-                    self._send(code, json.dumps(reply).encode(), "application/json")
-                else:
-                    self._send(404, b"not found", "text/plain")
-
-            def do_PUT(self):
-                self._error(405, "method not allowed")
-
-            do_DELETE = do_PATCH = do_PUT
-
         self.closed = threading.Event()
-        self.server = ThreadingHTTPServer((host, port), Handler)
+        self.server = ThreadingHTTPServer((host, port), ViewerRequestHandler)
         self.server.daemon_threads = True
+        self.server.viewer = self
         self.host, self.port = self.server.server_address[:2]
         self.guard = WebGuard(self.token, self.host, self.port)
         self._thread = threading.Thread(target=self.server.serve_forever, name="viewer", daemon=True)
