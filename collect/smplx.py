@@ -1,4 +1,4 @@
-"""The SMPL-X joint standard (../shared/facts/smplx.md): joint names, order and parents.
+"""The SMPL-X joint standard (the model's published kinematic tree): joint names, order and parents.
 
 Shared by the input devices (which fill frames in this order) and teleop (which runs the FK).
 """

@@ -34,7 +34,7 @@ def in_own_process(test):
     """Run a test that renders with GL in this process in a fresh pytest process instead.
 
     In-process OSMesa together with toppra (which other tests run) corrupted the heap of a shared
-    test process (see the closing note); alone in its own process the test is safe. The test
+    test process; alone in its own process the test is safe. The test
     takes no fixtures (they would be set up in the parent)."""
     import functools
 

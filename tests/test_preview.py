@@ -132,8 +132,8 @@ def test_sim_world_depth_hides_the_virtual_robot_behind_a_real_box():
 
 @pytest.mark.slow
 def test_calibration_on_rendered_images_recovers_camera_poses_and_the_overlay_fits(tmp_path):
-    # As a user runs it (its own process: see the closing note on the heap corruption seen when
-    # several GL-rendering rigs shared one test process).
+    # As a user runs it, in its own process: several GL-rendering rigs in one test process once
+    # corrupted its heap.
     from conftest import run_cli
 
     out, rep = tmp_path / "sim" / "cameras.json", tmp_path / "report.json"

@@ -72,6 +72,9 @@ def main(n: int = 200, seed: int = 0) -> dict:
                "plan_p99_ms": round(float(np.percentile(times, 99) * 1e3), 3),
                "success_frac": round(ok / n, 4), "path_ratio": round(float(np.mean(ratios)), 4)}
     bp50 = float(np.percentile(base_times, 50) * 1e3)
+    # The baseline of the same run: straight joint interpolation, which checks nothing.
+    figures["baseline_collision_frac"] = round(base_collide / max(len(base_times), 1), 4)
+    figures["plan_p50_vs_baseline"] = round(figures["plan_p50_ms"] / max(bp50, 1e-9), 1)
     print(f"align benchmark: {n} random collision-free start/goal pairs on the xArm6 + end-effector box + table")
     print(f"{'planner':<40}{'p50 ms':>9}{'p99 ms':>9}{'solved':>8}{'collides':>10}{'path ratio':>12}")
     print(f"{'OMPL RRT-Connect + simplify + toppra':<40}{figures['plan_p50_ms']:>9.2f}{figures['plan_p99_ms']:>9.2f}"

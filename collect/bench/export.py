@@ -86,6 +86,8 @@ def main(episodes: int = 2, task: str = "hang", session: Path | None = None) -> 
     print(f"ratio baseline / ours: {base_dt / ours_dt:.2f}; one-time imports (once per command): {import_s:.1f} s")
     print(f"episode end -> file complete: {', '.join(f'{r * 1000:.0f} ms' for r in ready)}")
     figures = {"realtime_factor": round(rep.recorded_s / ours_dt, 3),
+               "speedup_vs_lerobot_default": round(base_dt / ours_dt, 2),
+               "lerobot_default_realtime_factor": round(rep.recorded_s / base_dt, 3),
                "ready_after_episode_s": round(max(ready), 4) if ready else None}
     print(json.dumps(figures))
     return figures

@@ -118,6 +118,11 @@ def main(seconds: float = 60.0, out: Path | None = None, task: str = "hang") -> 
           f"p99 {floor['period_err_p99_ms']:.3f} ms; recording p99 / floor p99 = "
           f"{figures['period_err_p99_ms'] / max(floor['period_err_p99_ms'], 1e-9):.2f}")
     figures["machine_sleep_err_p99_ms"] = round(floor["period_err_p99_ms"], 4)
+    # Ratios against the baselines of this run: absolute figures on a shared VM move 2x within an hour.
+    figures["period_err_p99_vs_bare_sleep"] = round(figures["period_err_p99_ms"] / max(floor["period_err_p99_ms"], 1e-9), 3)
+    figures["period_err_p99_vs_no_camera_loop"] = round(figures["period_err_p99_ms"]
+                                                        / max(base["period_err_p99_ms"], 1e-9), 3)
+    figures["rate_vs_nominal"] = round(figures["rate_hz"] / nominal, 4)
     print(json.dumps(figures))
     return figures
 

@@ -101,7 +101,10 @@ def main(frames: int = 60, seed: int = 0) -> dict:
     worst_r = max(e[1] for e in errs.values())
     figures = {"fps_2views_640x480": round(fps, 2), "render_ms_per_view": round(render_ms, 2),
                "composite_ms": round(comp_ms, 3), "calib_trans_err_mm": round(worst_t, 3),
-               "calib_rot_err_deg": round(worst_r, 4), "overlay_iou_min": round(min(ious.values()), 4)}
+               "calib_rot_err_deg": round(worst_r, 4), "overlay_iou_min": round(min(ious.values()), 4),
+               # against the same run's baselines (a node per mesh part; float compositing of the full frame)
+               "render_speedup_vs_node_per_part": round(base_render / render_ms, 2),
+               "composite_speedup_vs_float": round(base_comp / ours_comp_same, 2)}
     print(f"preview benchmark: sim rig, {len(rig.cameras)} views at {K.width}x{K.height}, {frames} frames, CPU (OSMesa)")
     print(f"calibration on rendered images ({calib_s:.1f} s, 12 poses per camera):")
     for name, (et, er) in errs.items():

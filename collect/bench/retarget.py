@@ -8,8 +8,9 @@ by one fixed rotation fitted on the open hand. Every output frame of every metho
 the exact self-collision check of the project's model. Each method runs the stream once untimed
 before the timed pass (ours: that cold pass is reported too, as ``ours_p99_cold_ms``). Also: the CCN's deviation against an optimal
 projection (SLSQP minimising ||q - q_raw|| subject to the exact signed distance >= margin) on the
-same colliding inputs. Needs `pip install dex-retargeting==0.5.0` and ../shared/robots for the
-vendor URDF that dex-retargeting loads. Last line: one JSON object (keys in the issue).
+same colliding inputs. Needs `pip install dex-retargeting==0.5.0` and the vendor's LEAP URDF, which
+dex-retargeting loads (``COLLECT_VENDOR_ROBOTS``: a folder with leap_hand/leap_hand_right.urdf).
+Last line: one JSON object (keys in docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ from collect.teleop.safety import CommandSafety, end_effector_chain
 from collect.teleop.skeleton import Skeleton
 from collect.teleop.wrist import WristMapper
 
-ROBOTS = Path(__file__).resolve().parents[3] / "shared" / "robots"
+# The vendor model folder (leap_hand/leap_hand_right.urdf): the lab's copy, by default beside the checkout.
+ROBOTS = Path(os.environ.get("COLLECT_VENDOR_ROBOTS", Path(__file__).resolve().parents[3] / "shared" / "robots"))
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
 GLOVE_PITCH = {"thumb": (2, 1, 0), "index": (6, 5, 4), "middle": (10, 9, 8), "ring": (14, 13, 12), "pinky": (18, 17, 16)}
 GLOVE_YAW = {"thumb": 3, "index": 7, "middle": 11, "ring": 15, "pinky": 19}

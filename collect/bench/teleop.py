@@ -69,7 +69,10 @@ def main(frames_per_task: int = 1500) -> dict:
     budget = dt * 1e3
     figures = {"arm_p50_ms": round(float(np.percentile(a, 50)), 4), "arm_p99_ms": round(float(np.percentile(a, 99)), 4),
                "hand_p50_ms": round(float(np.percentile(h, 50)), 4), "hand_p99_ms": round(float(np.percentile(h, 99)), 4),
-               "ik_fail_frac": round(fails / n, 5)}
+               "ik_fail_frac": round(fails / n, 5),
+               # against the control period, the budget every cycle has
+               "arm_p99_vs_budget": round(float(np.percentile(a, 99)) / budget, 4),
+               "hand_p99_vs_budget": round(float(np.percentile(h, 99)) / budget, 4)}
     print(f"teleop benchmark: {n} frames from {len(known_tasks())} tasks' scripted operators, "
           f"{'one core' if pinned else 'unpinned'}; budget {budget:.1f} ms per cycle at {rig.control_rate_hz:g} Hz")
     print(f"{'stage':<44}{'p50 ms':>9}{'p99 ms':>9}{'p99/budget':>12}")

@@ -21,7 +21,8 @@ def bench_retarget():
         # PyOpenGL 3.1.0 pin, which breaks offscreen rendering (scripts/setup.sh installs 3.1.10).
         fail('the baseline is not installed: .venv/bin/pip install -c requirements/constraints.txt "dex-retargeting==0.5.0"')
     if not (ROBOTS / "leap_hand" / "leap_hand_right.urdf").exists():
-        fail(f"{ROBOTS}/leap_hand/leap_hand_right.urdf: dex-retargeting loads the vendor URDF from ../shared/robots")
+        fail(f"{ROBOTS}/leap_hand/leap_hand_right.urdf: dex-retargeting loads the vendor's LEAP URDF; set "
+             "COLLECT_VENDOR_ROBOTS to a folder with leap_hand/leap_hand_right.urdf")
     bench_main()
 
 

@@ -110,7 +110,7 @@ def export_cmd(
     vcodec: str = typer.Option("h264", "--vcodec",
                                help="lerobot's video codec: h264 (fast), libsvtav1 (lerobot's default, smaller files), hevc."),
     video_preset: Optional[str] = typer.Option(None, "--video-preset",
-                                               help="Encoder speed preset: x264 names (default ultrafast; superfast: 17% smaller files, slower) or 0-13 for libsvtav1 (default 12)."),
+                                               help="Encoder speed preset: x264 names (default ultrafast; slower presets give smaller files) or 0-13 for libsvtav1 (default 12)."),
 ):
     """Sessions -> a LeRobot v3.0 dataset of the included segments, with success labels and timings."""
     import time

@@ -52,8 +52,7 @@ def train_generate(out: Path = typer.Option(Path("datasets/collision/train.npz")
                    urdf: Optional[Path] = typer.Option(None, "--urdf", help="Another hand URDF (default: the project's LEAP)."),
                    distance: bool = typer.Option(
                        True, "--distance/--no-distance",
-                       help="Also the signed distances, exact within 10 mm of contact, for the CPN's distance term "
-                            "(the default 580k samples took 3.3 min on 2 cores with them).")):
+                       help="Also the signed distances, exact within 10 mm of contact, for the CPN's distance term.")):
     """Exact self-collision labels (pinocchio + coal) for uniform, near-boundary, glove-like and
     per-group near-boundary hands."""
     from collect.train.collision_data import RECIPE_JITTERS
@@ -121,9 +120,8 @@ def train_train(data: list[Path] = typer.Option(
                 layers: int = typer.Option(3, "--layers"),
                 cpn_members: int = typer.Option(
                     1, "--cpn-members",
-                    help="MLPs per two-finger CPN group, trained apart, logits averaged (2: ~15% fewer errors in "
-                         "the two groups measured, twice those groups' training time; at 128 wide, twice the "
-                         "runtime's CPN call; the whole recipe at --hidden 96: ~5% fewer, no better than one 128-wide MLP)."),
+                    help="MLPs per two-finger CPN group, trained apart, logits averaged (each one more costs those "
+                         "groups' training time and their share of the runtime's CPN call again)."),
                 distance_weight: float = typer.Option(
                     0.3, "--distance-weight",
                     help="Also fit each group's logit to its signed distance near the boundary (needs generate "
@@ -137,9 +135,8 @@ def train_train(data: list[Path] = typer.Option(
                 ccn_target_margin: float = typer.Option(
                     0.0, "--ccn-target-margin",
                     help="mm: the CCN's MSE pulls toward the exact nearest configuration this far from contact "
-                         "(SLSQP on coal's distances, ~20-40 ms a training row on one core) instead of "
-                         "toward its input (0: the paper's loss; 1 mm measured 1.94x the optimal projection "
-                         "against its 1.84x, see README)."),
+                         "(an SLSQP solve on coal's distances per training row, slow) instead of toward its "
+                         "input (0: the paper's loss)."),
                 ccn_samples: int = typer.Option(
                     300000, "--ccn-samples", help="Colliding and near-boundary training rows the CCN learns from."),
                 ccn_targets_file: Optional[Path] = typer.Option(
@@ -155,7 +152,7 @@ def train_train(data: list[Path] = typer.Option(
                     help="Twin pair groups (the same geometry on other joints: LEAP's middle-ring and index-middle) "
                          "share one CPN MLP, fitted on both groups' samples."),
                 seed: int = typer.Option(0, "--seed"),
-                threads: int = typer.Option(1, "--threads", help="torch's CPU threads (these small matmuls run slower on 2)."),
+                threads: int = typer.Option(1, "--threads", help="torch's CPU threads (these small matmuls gain nothing from more)."),
                 workers: Optional[int] = typer.Option(
                     None, "--workers", help="Processes that train the CPN's groups and the CCN grid's points side "
                                             "by side (default: one per core; the weights are the same)."),
@@ -182,7 +179,7 @@ def train_train(data: list[Path] = typer.Option(
                     False, "--keep-ccn",
                     help="With --cpn-group or --cpn-members: train no CCN; save the new CPN with --cpn-from's CCN "
                          "(a stage: then train its CCN with --cpn-from the stage's file), so that a CPN step "
-                         "skips the CCN grid (~20 min) that the next step would replace.")):
+                         "skips the CCN grid that the next step would replace.")):
     """Train the CPN (BCE) and the CCN (alpha * MSE + beta * CPN, grid over alpha/beta); write the
     weights and their manifest (model hash, data seed, metrics)."""
     from collect.robots.leap import HandModel

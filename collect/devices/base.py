@@ -4,7 +4,7 @@ A source delivers its newest frame through ``latest()`` (None before the first o
 blocks: real drivers receive on their own thread, the sim twins compute the frame for the rig
 clock. The loop treats a frame older than the configured stall timeout as a stalled stream and
 holds the robot. Rebocap (24 SMPL joints + root, 60 fps), VMC over OSC, UDCAP UDP JSON (28 values
-per hand) and replay sources fit these as they are: see ../shared/facts/devices.md.
+per hand) and replay sources fit these as they are (docs/architecture.md, the input streams).
 """
 
 from __future__ import annotations

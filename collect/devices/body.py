@@ -1,7 +1,7 @@
 """Mocap suit sources: VMC over OSC/UDP, the Rebocap SDK, and replay of recorded motion.
 
 All of them produce SMPL-X ``BodyFrame``s (local axis-angle rotations of the 55 joints, root
-translation, model space: x left, y up, z forward). Facts: ../shared/facts/devices.md, smplx.md.
+translation, model space: x left, y up, z forward), in the order of collect/smplx.py.
 
 - VMC (Rebocap, and many other suits, can send it): OSC messages ``/VMC/Ext/Root/Pos`` and
   ``/VMC/Ext/Bone/Pos`` (name, px, py, pz, qx, qy, qz, qw) with Unity humanoid bone names, local

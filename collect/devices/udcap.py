@@ -1,4 +1,4 @@
-"""UDCAP mocap glove: UDP JSON on port 5555 (../shared/facts/devices.md).
+"""UDCAP mocap glove (Udexreal): UDP JSON on port 5555, as its SDK streams it.
 
 Packet: ``{Role: {"Parameter": [{"Name": "r0", "Value": 12.5}, ...]}}`` with names ``l0..l27`` and
 ``r0..r27`` (degrees; 24-27 the wrist IMU quaternion w, y, x, z) plus joystick and button fields.

@@ -29,13 +29,9 @@ from collect.episode.reader import EpisodeFileError, read_episode
 from collect.export import lerobot_compat
 
 
-# lerobot's software codecs. The default is h264 rather than lerobot's libsvtav1: with lerobot's
-# GOP of 2 (a keyframe every second frame, for fast random access in training), kept here, AV1 at
-# its fastest preset costs ~12 ms per 640x480 frame on a 2-core machine and an export ran at 2x
-# real time. h264 at x264's "ultrafast" preset (video.FastVideoEncoder) costs ~2.4 ms, decodes in
-# every LeRobot reader (torchcodec, pyav), and on the sim cameras gave 42.3 dB PSNR with files ~20%
-# larger than lerobot's AV1 (43.6 dB). --vcodec libsvtav1 gives lerobot's codec (2.5x slower);
-# --video-preset superfast files 17% smaller, ~1.25x slower. Figures: `collect bench export`.
+# lerobot's software codecs. The default is h264 at x264's ultrafast preset rather than lerobot's
+# libsvtav1: with lerobot's GOP of 2 AV1 is several times slower to encode on a CPU, and h264 decodes in
+# every LeRobot reader; `collect bench export` compares them (docs/benchmarks.md).
 VCODECS = ("h264", "libsvtav1", "hevc")
 X264_PRESETS = ("ultrafast", "superfast", "veryfast", "faster", "fast", "medium", "slow", "slower", "veryslow")
 DEFAULT_VCODEC = "h264"

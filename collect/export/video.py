@@ -1,19 +1,15 @@
 """A faster stand-in for lerobot's streaming video encoder, with the same interface and results.
 
-lerobot's ``StreamingVideoEncoder`` (one thread per camera, PyAV) spends, per 640x480 frame on
-this class of machine, ~3.6 ms converting through PIL, ~3.5 ms on image statistics of every frame
-and ~6 ms in libx264 at its default preset (or ~10 ms in AV1 at preset 12): an export ran at
-2-3x real time. This one keeps lerobot's container, codec, GOP (2) and quality (crf 30), and
-changes three things, each measured by `collect bench export`:
-- RGB -> YUV 4:2:0 with OpenCV (0.4 ms) instead of PIL + swscale;
+lerobot's ``StreamingVideoEncoder`` (one thread per camera, PyAV) converts each frame through PIL,
+computes image statistics on every frame and encodes at libx264's default preset. This one keeps
+lerobot's container, codec, GOP (2) and quality (crf 30), and changes three things:
+- RGB -> YUV 4:2:0 with OpenCV instead of PIL + swscale;
 - the image statistics on lerobot's own sample of frames (``compute_stats.sample_indices``, the
-  sample its non-streaming path uses) instead of every frame, when the episode length is known,
-  and in batches of frames (one histogram pass per batch instead of one per frame);
-- libx264's ``ultrafast`` preset (``H264_PRESET``): 2.4 ms per frame against 6.4 ms for the
-  default ``medium``; files ~20% larger than lerobot's AV1, no lower PSNR on this content.
+  sample its non-streaming path uses) when the episode length is known, in batches of frames;
+- libx264's ``ultrafast`` preset (``H264_PRESET``): files a little larger than lerobot's AV1.
 It never drops a frame: a full queue blocks the producer (an export must not lose frames; a live
-recorder would rather drop, which is why lerobot's does). lerobot's writer does everything else
-(the MP4 files' concatenation into its chunk files, the parquet data, metadata and stats).
+recorder would rather drop, which is why lerobot's does). lerobot's writer does everything else.
+`collect bench export` measures each against lerobot's own encoder (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -27,10 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-# On the sim cameras (640x480, GOP 2, crf 30), one encoder alone: ultrafast 2.4 ms per frame,
-# 42.3 dB PSNR; superfast 3.3 ms, 41.9 dB, 17% smaller files; veryfast 6.6 ms; lerobot's default
-# (medium) 6.4 ms, 40.0 dB, half the size; lerobot's AV1 (preset 12) 12.5 ms, 43.6 dB, 17% smaller
-# than ultrafast. In whole exports ultrafast ran 1.2-1.3x faster than superfast.
+# The fastest x264 preset: the export is CPU-bound, and the files stay within ~20% of lerobot's AV1.
 H264_PRESET = "ultrafast"
 
 

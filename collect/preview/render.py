@@ -1,7 +1,6 @@
 """Offscreen rendering of the robot (and, for the sim rig, its world) with pyrender.
 
-Headless GL: OSMesa by default (about 2x faster than EGL/llvmpipe on these CPU machines, see
-../shared/facts/stack.md); ``PYOPENGL_PLATFORM=egl`` selects EGL where a GPU driver exists. Two
+Headless GL: OSMesa by default (faster than EGL/llvmpipe on CPU-only machines); ``PYOPENGL_PLATFORM=egl`` selects EGL where a GPU driver exists. Two
 traps of pyrender 0.1.45 are handled once in :func:`gl_setup`: numpy 2 removed ``np.infty``, and
 on OSMesa pyrender believes there is no framebuffer support and silently drops the RGBA flag.
 
@@ -33,9 +32,7 @@ def gl_setup() -> None:
         if _GL_READY:
             return
         os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
-        # llvmpipe rasterises in the calling thread (no worker threads of its own): each view
-        # already renders in its own thread, and on 2 cores extra rasteriser threads only add
-        # contention (measured: 13 ms per view against 16-23 ms with 1-2 worker threads).
+        # llvmpipe rasterises in the calling thread: each view already has its own, and more threads contend.
         os.environ.setdefault("LP_NUM_THREADS", "0")
         if not hasattr(np, "infty"):
             np.infty = np.inf  # pyrender 0.1.45 still uses it (shadows, scene bounds)

@@ -1,5 +1,5 @@
-"""Robot models written by the project from the published facts (../shared/facts/xarm6.md,
-leap_hand.md), and loaded through pinocchio. Any user URDF can replace them by config.
+"""Robot models written by the project from the vendors' published kinematics (UFactory's xArm6
+user manual and URDF joint origins, the LEAP hand's), and loaded through pinocchio. Any user URDF can replace them by config.
 
 The xArm6 URDF here is generated from UFactory's joint origins and limits; links carry simple
 capsule-like collision cylinders sized from the link lengths (enough for self-collision and

@@ -37,9 +37,7 @@ class JointSafetyFilter:
         self.v = np.zeros_like(self.q)
 
     def __call__(self, target) -> np.ndarray:
-        # Runs every control cycle for every limb: written in few numpy calls, np.minimum/np.maximum
-        # instead of np.clip and a direct tolerance test instead of np.allclose (measured: the
-        # filter took 31 us a cycle for the 16 hand joints, 8 us of it in np.allclose).
+        # Runs every cycle for every limb: few numpy calls (np.minimum/np.maximum, not np.clip or np.allclose).
         if self.q is None:
             raise RuntimeError("safety filter used before reset()")
         target = np.asarray(target, float)
@@ -135,12 +133,8 @@ def workspace_checker(fk, lo, hi):
 # Bisection steps of a guard's fallback toward a rejected command (``guarded_chain``): the arm's
 # workspace check is FK (a few us a step), so it gets the finer hold point.
 WORKSPACE_BISECT_STEPS = 5
-# The hand's self-collision guard: each step is an exact check (~25 us), and the rejected frames
-# are the latency tail. Its targets are the corrector's, >= 0.2 mm clear of contact, so a coarser
-# hold point costs no tracking. Measured on the retarget benchmark's stream (the rig's limits, 4
-# alternating passes of each setting, two runs): 3 steps against 5, p99 of the per-frame minimum
-# 420 -> 381 and 452 -> 390 us, exact checks per pass 2831 -> 2780, rejected frames 27 -> 28, mean
-# |sent - target| on the moving hand 0.0425 rad either way.
+# The hand's self-collision guard: each step is an exact check, and its targets are the corrector's,
+# >= 0.2 mm clear of contact, so a coarser hold point costs no tracking.
 SELF_COLLISION_BISECT_STEPS = 3
 
 

@@ -1,6 +1,6 @@
 """SMPL-X skeleton: the 55-joint tree, rest offsets and forward kinematics.
 
-Joint order and parents are SMPL-X's (../shared/facts/smplx.md). Rest positions are approximate
+Joint order and parents are SMPL-X's (collect/smplx.py). Rest positions are approximate
 neutral-body values in SMPL-X model space (y up, facing +z, x to the body's left); the arm and hand
 offsets are the published ones, the right side mirrors the left. A per-operator JSON/TOML file
 can override any joint's rest offset. The model weights are not needed and never loaded.

@@ -153,9 +153,8 @@ def fit(net, n: int, batch_loss, epochs: int, lr: float, batch: int, desc: str, 
     """AdamW + one-cycle schedule over shuffled mini-batches; ``batch_loss(indices)`` gives the loss."""
     import torch
 
-    # Saturated SiLU units give denormal floats, which the CPU computes slowly: flushing them to
-    # zero made an epoch of the trained CPN 1.4x faster (10.5 -> 7.4 s per 60k samples). The flag
-    # is the processor's, for the whole process, so it is cleared again when training ends.
+    # Saturated SiLU units give denormal floats, which the CPU computes slowly: flush them to zero
+    # (a flag of the whole process, so it is cleared again when training ends).
     torch.set_flush_denormal(True)
     try:
         return _fit_loop(net, n, batch_loss, epochs, lr, batch, desc, show)
@@ -844,14 +843,7 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
                                         **{k: config_value(cfg, k) for k in CPN_FIT_KEYS}}}
     if kept_ccn is not None:
         return _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept_ccn, t0)
-    # The CPN's decision threshold stays at p = 0.5 (logit 0). Measured on the shipped CPN (second
-    # round), balanced accuracy of 'any collision' on fresh near-boundary hands: logit 0 is the
-    # best single threshold (+-0.25 loses 0.005-0.012 on 2 x 20000 hands). Per-group offsets
-    # fitted on two 20000-hand sets and tested on a third gained -0.0004, +0.0009 and +0.0004
-    # (three splits; the benchmark's 20000: 0.9793 -> 0.9796), within the sets' noise. Averaging a
-    # group's logits with the same group of earlier shipped files (git history: the round before,
-    # the 5.38M and 4.18M ones), one group at a time or all of them, gave 498-530 errors against 504
-    # on the benchmark's 20000 hands (and 521-569 against 524 on 20000 others): not used.
+    # The CPN's decision threshold stays at p = 0.5 (logit 0): no other single or per-group threshold did better.
     meta = {"links": train.links, "lower": [float(v) for v in hand.lower], "upper": [float(v) for v in hand.upper],
             "threshold": 0.5, "hidden": cfg.hidden, "ccn_hidden": cfg.ccn_hidden or cfg.hidden,
             "layers": cfg.layers, "ccn_steps": cfg.ccn_steps,

@@ -62,11 +62,8 @@ class GroupedMLP(nn.Module):
                 raise ValueError(f"MLP {k} is a member of group {m} but reads other joints or gives other outputs")
         self.register_buffer("member_of", torch.tensor(member_of))
         self._set_average()
-        # Each group's features are standardised (fit_feature_scale) before its first layer: the
-        # sines and cosines of joints with small ranges barely vary, and at their raw scale the
-        # boundary was fitted less finely (index-middle group, 20000 near-boundary hands, 60 epochs:
-        # 281 and 293 errors over two seeds, raw features 306). The runtime folds the scaling into
-        # the first layer's weights (nets.NumpyGroupedMLP): it costs nothing there.
+        # Each group's features are standardised (fit_feature_scale): the sin/cos of joints with small
+        # ranges barely vary at their raw scale. The runtime folds the scaling into the first layer.
         self.n_extra = int(n_extra)
         self.register_buffer("feature_mean", torch.zeros(len(gather), 3 * n_in + self.n_extra))
         self.register_buffer("feature_std", torch.ones(len(gather), 3 * n_in + self.n_extra))

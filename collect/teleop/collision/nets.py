@@ -33,8 +33,7 @@ class Normaliser:
         return u * self.half + self.mid
 
 
-# The in-place SiLU's constants as float32 scalars: a Python float is converted on every call,
-# ~0.8 us each, four per layer (measured on 1792 float32 units: 9.4 -> 7.0 us a layer).
+# The in-place SiLU's constants as float32 scalars: a Python float would be converted on every call.
 _EXP_CLIP = np.float32(80.0)
 _ONE = np.float32(1.0)
 
@@ -107,12 +106,8 @@ class NumpyGroupedMLP:
     overhead is most of the cost: one gather builds every group's features, each layer works in
     place in preallocated buffers, and the last input's answer is kept and returned read only (the
     runtime asks for the same configuration more than once per frame: the gate, then the
-    corrector). Measured per CPN call (10 groups, 128 wide): ~26 us of matmuls, ~17 us of bias and SiLU; SiLU in its tanh form
-    (4 calls, not 5) saved ~4 us, a bias folded into the matmul cost more than it saved. SiLU by
-    exp instead of tanh (the signs folded into the weights, so no negation): the shipped CPN's
-    call 98 -> 85 us, CPN + one CCN step 185 -> 162 us (medians of 60 alternating blocks, one
-    core of a slow VM). ONNX Runtime (the CPN exported from torch, one intra-op thread) took 75 us a
-    call at batch 1 against this class's 76 us in the same run: no gain for another dependency."""
+    corrector). SiLU is computed through exp with the signs folded into the weights (no negation);
+    ONNX Runtime was no faster at batch 1, so no other dependency is used."""
 
     def __init__(self, state_dict: dict, pad_value: float):
         # MLPs of one width are evaluated as one batched matmul per layer. A net whose MLPs have
@@ -283,9 +278,8 @@ class NumpyGroupedMLP:
             np.matmul(h, W[k], out=out)
             out += b[k]
             if k < last:  # out = -a (signs in the weights): -silu(a) = out / (1 + exp(out)), in place
-                # numpy's float32 exp is vectorised and its tanh is not: 3.9 against 9.2 us for the
-                # 1280 units of a layer. Clipped at 80 first: exp(80) is finite in float32, and
-                # 80 / (1 + exp(80)) is 0 as silu(-80) is to float32.
+                # float32 exp is vectorised (tanh is not); clipped at 80, where exp is still finite and
+                # 80 / (1 + exp(80)) is 0, as silu(-80) is in float32.
                 np.minimum(out, _EXP_CLIP, out=t)
                 np.exp(t, out=t)
                 t += _ONE
@@ -294,13 +288,8 @@ class NumpyGroupedMLP:
         return h[:, 0, :]
 
 
-# The CCN is applied again while the CPN's largest logit is above this (logits; with the distance
-# term, -0.5 is 0.25 mm inside free space): a hand the CPN barely calls free gets one more step.
-# Measured with the 0.005-beta CCN on the retarget benchmark's 1907 colliding inputs (up to 3 steps):
-# stopping at the decision threshold (logit 0) left 99.00% collision-free, at -0.5 99.74%, for
-# 1.339x -> 1.342x the optimal projection (-1: 99.74%, 1.389x). The shipped 0.01-beta CCN, which
-# lands deeper: 99.63% -> 99.74%, 1.418x -> 1.428x. Only the CCN's own steps read it: the runtime's
-# fast path is one step and the exact line search (``CollisionCorrector``).
+# The CCN is applied again while the CPN's largest logit is above this (-0.5: 0.25 mm inside free
+# space): a hand the CPN barely calls free gets one more step. The runtime's fast path is one step.
 RESTEP_LOGIT = -0.5
 
 

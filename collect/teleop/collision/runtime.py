@@ -20,43 +20,19 @@ from collect.teleop.safety import bisect_segment
 # The shipped weights for the project's LEAP model, written by `collect train-collision train`.
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "leap_right.pt"
 
-# Frame to frame (CollisionCorrector.from_previous): the last frame's correction is tried on a hand
-# that moved at most this far on every joint (rad) since, its offset this many times as long, for
-# this many consecutive frames; then the CCN is asked again (its answer is carried next).
-# Measured on the retarget benchmark's stream (407 of 2200 frames predicted colliding; its random
-# hands are independent, >= 0.2 rad apart, and are never carried; the calibration motion moves
-# <= 0.041 rad a frame), the shipped file:
-#   the CCN's second step (the latency tail) on 21 frames -> 6; p99 of the per-frame minimum of
-#   8 alternating passes on one core 0.675 -> 0.562 ms (no limit on the frames: 0.569);
-#   mean deviation on the predicted frames against each frame corrected on its own: 1.000x
-#   (144 frames carried). With no limit 1.025x (163 carried; 1.065x on the carried frames, 1.10x
-#   with 6 bisection checks: the carried direction goes stale, it is not the bisection's grain);
-#   every 4th frame 1.002x, every 2nd 0.998x. Reach 1.1 / 1.5 (no limit): 1.033x / 1.050x.
+# Frame to frame (CollisionCorrector.from_previous): the last frame's correction is tried again on a
+# hand that moved at most TEMPORAL_RADIUS (rad) on every joint, its offset TEMPORAL_REACH times as long,
+# for up to TEMPORAL_FRAMES frames; then the CCN is asked again. It spares the CCN's slow second step.
 TEMPORAL_RADIUS = 0.1
 TEMPORAL_REACH = 1.25
 TEMPORAL_FRAMES = 8
-# The carried offset's search (``from_previous``): in a held collision the way out lies close to
-# where it was, so the search starts there (the last frame's offset itself, 1 / TEMPORAL_REACH of the
-# carried segment) and walks toward the hand in steps of TEMPORAL_STEP of that segment, at most
-# TEMPORAL_WALK of them, instead of bisecting the whole segment from its middle. Measured on the
-# retarget benchmark's stream, the shipped file (407 predicted frames): exact checks per carried frame
-# 4.00 -> 2.54 (per predicted frame 3.62 -> 3.13); 156 frames carried instead of 144 (29 misses
-# instead of 41: a hand gone deeper is found within the segment's far end); mean deviation on the
-# predicted frames against each frame corrected on its own 1.0002x -> 0.998x. Steps 0.05 / 0.15:
-# 3.01 / 2.38 checks, 0.989x / 1.006x; one walk step instead of two: 2.44 checks, 1.001x.
+# In a held collision the way out lies near last frame's: the carried search starts at the last offset
+# and walks toward the hand in steps of TEMPORAL_STEP of the segment, at most TEMPORAL_WALK of them.
 TEMPORAL_STEP = 0.1
 TEMPORAL_WALK = 2
-# The corrector's exact checks run on the hand model grown by this much on every side
-# (``HandModel.with_clearance``, ``correction_check``): what it returns is >= 2x this from contact,
-# not on the contact surface; the safety chain's check stays the exact one. Why: under the rig's
-# acceleration limit the joint filter's steps toward a target on the contact surface, from a last
-# command also on it, are chords that dip into the contact; the exact check rejects them and the
-# safety chain holds, again and again. Measured on the retarget benchmark's stream (moving hand, the
-# rig's 8.48 rad/s and 170 rad/s^2), mean |sent - corrected target|: 0.166 rad (p95 1.36, 152 frames
-# rejected, the hand held for 54 and 56 frames in a row in the calibration motion) -> 0.042 (p95 0.30,
-# 33 rejected), what the joint filter alone gives with no collision guard at all (0.042); 0.05 mm:
-# 0.079; the clearance in the safety chain's fallback search only: 0.188. The targets move 6% more
-# (mean on predicted frames 0.1197 -> 0.1270 rad); with no acceleration limit the lag is unchanged.
+# The corrector checks on the hand grown by this much a side (correction_check), so its targets sit
+# >= 2x this clear of contact: under the acceleration limit, the joint filter's steps between targets
+# on the contact surface dip into it and the safety chain's exact check would hold frame after frame.
 CLEARANCE_M = 1e-4
 
 
@@ -67,12 +43,8 @@ def correction_check(hand, clearance_m: float = CLEARANCE_M):
     return (clear if clear is not None else hand).in_collision
 
 
-# A hand the CPN calls this deep (its largest logit; ~6 mm with the distance term) skips the check of
-# the CCN step's midpoint: the free point nearest the hand is past it. On the benchmark's stream
-# that midpoint was free on 0 of 115 predicted frames this deep (7 of 156 at logits 8-12, 22 of 25
-# below 2). Exact checks per predicted frame (each frame on its own) 3.58 -> 3.30, mean deviation
-# unchanged (0.11998 rad); on 1907 colliding near-boundary inputs 3.20 -> 3.11 checks, 0.05532 ->
-# 0.05534 rad. At 8: 2.92 checks, +0.2% deviation. The bisection then covers the step's second half.
+# A hand the CPN calls this deep (its largest logit, ~6 mm) skips the check of the CCN step's midpoint:
+# its nearest free point lies beyond it, so the bisection covers the step's second half.
 DEEP_LOGIT = 12.0
 
 
@@ -260,12 +232,8 @@ class CollisionCorrector:
         every way tried still collides). ``gated``: the gate's (u, z, z.max()) for this q, when it ran."""
         if self.in_collision is None:
             return self.nets.correct(q), False
-        # One CCN step, then a bisection on the exact check between the operator's hand and it,
-        # starting at the midpoint: ``refine_steps`` checks in the usual case. The step's own output
-        # is checked only when every bisection point collided (the free point is within the last
-        # 1 / 2^steps of the step, or beyond it): on the retarget benchmark's stream the free point
-        # nearest the hand is past the midpoint in 80% of predicted frames (median 0.70 of the
-        # step), and checking the step's output first cost one exact check more on each of them.
+        # One CCN step, then a bisection on the exact check between the operator's hand and it from the
+        # midpoint (``refine_steps`` checks); the step's own output is checked only if every point collided.
         q = np.asarray(q, float)
         if gated is None:
             u, z = self.nets.gate(q)
@@ -282,10 +250,8 @@ class CollisionCorrector:
                 return q + hi * d, True
             if not self.in_collision(q_c):
                 return q_c, True
-            # The step fell short: the same direction, twice as far (one exact check instead of
-            # more CCN steps; measured on the retarget benchmark's stream: of the 26 predicted frames
-            # whose first step still collided, this freed 25 and three CCN steps 24). The first half
-            # of that segment is the step itself, checked colliding: the bisection covers the second.
+            # The step fell short: the same direction twice as far (one exact check, not more CCN steps);
+            # its first half is the step itself, checked colliding, so the bisection covers the second.
             q_far = np.clip(q + 2.0 * d, self.lower, self.upper)
             if not self.in_collision(q_far):
                 self.extended += 1
@@ -293,14 +259,8 @@ class CollisionCorrector:
         elif not self.in_collision(q_c):
             return q_c, True
         self.slow += 1
-        # A second CCN step from the first one's output (one more CPN and CCN call: the CPN's gate
-        # at the new point, where the first step may have pushed another finger into contact), then
-        # a bisection two checks shorter: this path has spent refine_steps + 2 checks already
-        # (the midpoint, the bisection, the step, its double).
-        # Measured on 1907 colliding inputs with a 150-epoch CCN: 36 needed this path; two steps
-        # freed 32, three steps no more. With a 400-epoch CCN on the benchmark stream (43 frames
-        # here), 2 bisection checks instead of 3: p99 CPU time 0.478 -> 0.460 ms (min of 3), mean
-        # correction 0.0222 -> 0.0223 rad.
+        # A second CCN step from the first one's output (the CPN's gate at the new point, where the first
+        # step may have pushed another finger into contact), then a bisection two checks shorter.
         q_c = self.nets.correct(q, max_steps=2)
         if not self.in_collision(q_c):
             return self._bisect(q, q_c - q, 0.0, 1.0, max(self.refine_steps - 2, 0)), True
