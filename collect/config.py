@@ -39,13 +39,29 @@ class ConfigError(ValueError):
 _MISSING = object()
 
 
-def spec(default: Any = dataclasses.MISSING, *, expected: str | None = None, choices=None,
-         min=None, max=None, length=None, pattern: str | None = None, secret: bool = False,
-         default_factory=dataclasses.MISSING):
+def spec(
+    default: Any = dataclasses.MISSING,
+    *,
+    expected: str | None = None,
+    choices=None,
+    min=None,
+    max=None,
+    length=None,
+    pattern: str | None = None,
+    secret: bool = False,
+    default_factory=dataclasses.MISSING,
+) -> Any:
     """A dataclass field with validation metadata. ``pattern``: a regex a string must match in full;
     ``secret``: the value never leaves the process (``to_dict`` redacts it from logs and manifests)."""
-    meta = {"expected": expected, "choices": choices, "min": min, "max": max, "length": length,
-            "pattern": pattern, "secret": secret}
+    meta = {
+        "expected": expected,
+        "choices": choices,
+        "min": min,
+        "max": max,
+        "length": length,
+        "pattern": pattern,
+        "secret": secret,
+    }
     if default_factory is not dataclasses.MISSING:
         return field(default_factory=default_factory, metadata=meta)
     return field(default=default, metadata=meta)
@@ -60,12 +76,14 @@ class ArmConfig:
     kind: str = spec("sim", choices=("sim", "xarm"))
     model: str = spec("xarm6", expected="'xarm6' or a path to a URDF file")
     ip: str = spec("", expected="the arm controller's IP address (xarm only)")
-    home_q: tuple[float, ...] = spec(default_factory=lambda: (0.0, -0.6, -0.9, 0.0, 1.5, 0.0),
-                                     length=6, expected="6 joint angles in rad")
+    home_q: tuple[float, ...] = spec(
+        default_factory=lambda: (0.0, -0.6, -0.9, 0.0, 1.5, 0.0), length=6, expected="6 joint angles in rad"
+    )
     # Flange-to-tool transform: the end effector's grasp point, in the flange frame (m).
     tool_offset_m: tuple[float, ...] = spec(default_factory=lambda: (0.0, 0.0, 0.0), length=3)
-    velocity_limit_rad_s: float = spec(3.14, min=0.01, max=3.14,
-                                       expected="a joint speed in rad/s within the xArm6's 3.14")
+    velocity_limit_rad_s: float = spec(
+        3.14, min=0.01, max=3.14, expected="a joint speed in rad/s within the xArm6's 3.14"
+    )
     acceleration_limit_rad_s2: float = spec(20.0, min=0.1, max=20.0)
     # The tool point must stay inside this box (robot base frame, m); outside, the arm holds.
     workspace_min_m: tuple[float, ...] = spec(default_factory=lambda: (-0.2, -0.7, 0.02), length=3)
@@ -129,12 +147,13 @@ class PedalConfig:
     # single: hold = preview; a quick double tap = success, a triple tap = failure.
     layout: str = spec("three_switch", choices=("three_switch", "single"))
     tap_max_s: float = spec(0.25, min=0.05, max=2.0, expected="the longest press (s) read as a tap")
-    gesture_window_s: float = spec(0.6, min=0.1, max=5.0,
-                                   expected="the longest gap (s) between taps of one gesture")
+    gesture_window_s: float = spec(0.6, min=0.1, max=5.0, expected="the longest gap (s) between taps of one gesture")
     device: str = spec("", expected="an evdev device path or vendor:product")
     # evdev: the key of each switch (a 3-switch pedal often sends a, b, c; a single one sends b).
-    keys: tuple[str, ...] = spec(default_factory=lambda: ("KEY_A", "KEY_B", "KEY_C"),
-                                 expected="evdev key names, one per switch: preview, success, failure")
+    keys: tuple[str, ...] = spec(
+        default_factory=lambda: ("KEY_A", "KEY_B", "KEY_C"),
+        expected="evdev key names, one per switch: preview, success, failure",
+    )
     grab: bool = spec(True)  # keep the pedal's keystrokes from other applications
     keyboard_fallback: bool = spec(True)
 
@@ -168,11 +187,9 @@ class MappingConfig:
     # Orientation of the human world frame (feet midpoint, SMPL-X axes: x left, y up, z forward)
     # in the robot base frame, as roll/pitch/yaw in degrees (extrinsic xyz). The default says the
     # operator faces the robot's +x with y up: human z -> robot x, human x -> robot y.
-    human_to_robot_rpy_deg: tuple[float, ...] = spec(default_factory=lambda: (90.0, 0.0, 90.0),
-                                                     length=3)
+    human_to_robot_rpy_deg: tuple[float, ...] = spec(default_factory=lambda: (90.0, 0.0, 90.0), length=3)
     # Fixed rotation from the human wrist frame to the robot tool frame (deg).
-    wrist_to_tool_rpy_deg: tuple[float, ...] = spec(default_factory=lambda: (0.0, 90.0, 0.0),
-                                                    length=3)
+    wrist_to_tool_rpy_deg: tuple[float, ...] = spec(default_factory=lambda: (0.0, 90.0, 0.0), length=3)
     lowpass_hz: float = spec(0.0, min=0.0, max=100.0, expected="a cutoff in Hz (0 = off)")
 
 
@@ -213,16 +230,21 @@ class PreviewConfig:
     host: str = spec("127.0.0.1")
     port: int = spec(8765, min=0, max=65535, expected="a TCP port (0: any free one)")
     # The page's access token; empty: a new random one each run. Fixed, a headset can bookmark the URL.
-    token: str = spec("", pattern=r"([A-Za-z0-9_-]{16,128})?", secret=True,
-                      expected="16 to 128 letters, digits, '-' or '_' (or empty: a random token each run)")
+    token: str = spec(
+        "",
+        pattern=r"([A-Za-z0-9_-]{16,128})?",
+        secret=True,
+        expected="16 to 128 letters, digits, '-' or '_' (or empty: a random token each run)",
+    )
     jpeg_quality: int = spec(75, min=10, max=100)
 
 
 @dataclass(frozen=True)
 class RigConfig:
     name: str = spec("sim")
-    control_rate_hz: float = spec(100.0, min=10.0, max=250.0,
-                                  expected="a control rate in Hz within 10..250 (xArm servo max)")
+    control_rate_hz: float = spec(
+        100.0, min=10.0, max=250.0, expected="a control rate in Hz within 10..250 (xArm servo max)"
+    )
     output_root: str = spec("datasets")
     calibration_root: str = spec("calibration", expected="the folder of per-operator and camera calibrations")
     # The table the arm stands on: its top height and extent (x0, y0, x1, y1) in the base frame (m).
@@ -250,8 +272,9 @@ class Keyframe:
 
     t: float = spec(min=0.0, expected="a time in s from the episode start")
     pos: tuple[float, ...] = spec(length=3, expected="a displacement [dx, dy, dz] in m")
-    rpy: tuple[float, ...] = spec(default_factory=lambda: (180.0, 0.0, 0.0), length=3,
-                                  expected="the tool orientation [roll, pitch, yaw] in deg")
+    rpy: tuple[float, ...] = spec(
+        default_factory=lambda: (180.0, 0.0, 0.0), length=3, expected="the tool orientation [roll, pitch, yaw] in deg"
+    )
     grip: float = spec(0.0, min=0.0, max=1.0, expected="hand closure 0 (open) .. 1 (closed)")
 
 
@@ -296,8 +319,7 @@ def _describe(tp) -> str:
         return "a list"
     if dataclasses.is_dataclass(tp):
         return "a table"
-    return {float: "a number", int: "an integer", str: "a string", bool: "true or false"}.get(
-        tp, str(tp))
+    return {float: "a number", int: "an integer", str: "a string", bool: "true or false"}.get(tp, str(tp))
 
 
 def _convert(value: Any, tp, meta: dict, file, key: str):
@@ -359,8 +381,12 @@ def _build(cls, table: dict, file, prefix: str = ""):
     for name in table:
         if name not in fields or name == "source_file":
             where = f"{prefix}.{name}" if prefix else name
-            raise ConfigError(file, where, table[name],
-                              f"no such key; known keys: {', '.join(k for k in fields if k != 'source_file')}")
+            raise ConfigError(
+                file,
+                where,
+                table[name],
+                f"no such key; known keys: {', '.join(k for k in fields if k != 'source_file')}",
+            )
     kwargs = {}
     for name, f in fields.items():
         key = f"{prefix}.{name}" if prefix else name
@@ -420,8 +446,9 @@ def known_tasks() -> list[str]:
 def load_task(name_or_path: str) -> TaskConfig:
     path = task_path(name_or_path)
     if not path.exists():
-        raise ConfigError(path, "--task", name_or_path,
-                          "a known task (" + ", ".join(known_tasks()) + ") or a task TOML file")
+        raise ConfigError(
+            path, "--task", name_or_path, "a known task (" + ", ".join(known_tasks()) + ") or a task TOML file"
+        )
     table = _read_toml(path)
     if "task" in table:
         table = {**table.pop("task"), **table}
@@ -431,12 +458,14 @@ def load_task(name_or_path: str) -> TaskConfig:
         raise ConfigError(path, "operator.keyframes", len(kfs), "at least 2 keyframes")
     for i in range(1, len(kfs)):
         if kfs[i].t <= kfs[i - 1].t:
-            raise ConfigError(path, f"operator.keyframes[{i}].t", kfs[i].t,
-                              f"a time after the previous keyframe's {kfs[i - 1].t}")
+            raise ConfigError(
+                path, f"operator.keyframes[{i}].t", kfs[i].t, f"a time after the previous keyframe's {kfs[i - 1].t}"
+            )
     for i, p in enumerate(task.operator.pedal):
         if p.t > task.time_limit_s:
-            raise ConfigError(path, f"operator.pedal[{i}].t", p.t,
-                              f"a time within the task's time limit {task.time_limit_s} s")
+            raise ConfigError(
+                path, f"operator.pedal[{i}].t", p.t, f"a time within the task's time limit {task.time_limit_s} s"
+            )
     return dataclasses.replace(task, source_file=str(path))
 
 
@@ -448,8 +477,10 @@ def to_dict(cfg) -> dict:
 
     def walk(obj):
         if dataclasses.is_dataclass(obj):
-            return {f.name: (REDACTED if f.metadata.get("secret") and getattr(obj, f.name) else walk(getattr(obj, f.name)))
-                    for f in dataclasses.fields(obj)}
+            return {
+                f.name: (REDACTED if f.metadata.get("secret") and getattr(obj, f.name) else walk(getattr(obj, f.name)))
+                for f in dataclasses.fields(obj)
+            }
         if isinstance(obj, (list, tuple)):
             return type(obj)(walk(v) for v in obj)
         return obj

@@ -42,10 +42,18 @@ def check_arm(cfg, timeout_s: float) -> Check:
         with socket.create_connection((a.ip, XARM_PORT), timeout=timeout_s):
             pass
     except OSError as exc:
-        return Check("arm", f"xArm at {a.ip}", FAIL, f"no answer on {a.ip}:{XARM_PORT} ({exc.strerror or exc}); "
-                     "power, cable, same subnet?")
-    return Check("arm", f"xArm at {a.ip}", OK, f"controller answers on port {XARM_PORT} "
-                 f"({(time.perf_counter() - t) * 1000:.0f} ms)")
+        return Check(
+            "arm",
+            f"xArm at {a.ip}",
+            FAIL,
+            f"no answer on {a.ip}:{XARM_PORT} ({exc.strerror or exc}); power, cable, same subnet?",
+        )
+    return Check(
+        "arm",
+        f"xArm at {a.ip}",
+        OK,
+        f"controller answers on port {XARM_PORT} ({(time.perf_counter() - t) * 1000:.0f} ms)",
+    )
 
 
 def check_end_effector(cfg, sdk=None) -> Check:
@@ -54,12 +62,18 @@ def check_end_effector(cfg, sdk=None) -> Check:
         return Check("end effector", f"simulated {d.kind}", OK, "no hardware needed")
     if d.driver == "xarm":
         ok = cfg.arm.kind == "xarm"
-        return Check("end effector", f"xArm {d.kind}", OK if ok else FAIL,
-                     "through the arm's controller" if ok else "needs arm.kind = 'xarm'")
+        return Check(
+            "end effector",
+            f"xArm {d.kind}",
+            OK if ok else FAIL,
+            "through the arm's controller" if ok else "needs arm.kind = 'xarm'",
+        )
     expected = f"LEAP hand on {d.port} at {d.baudrate} baud"
     if not os.path.exists(d.port):
         ports = _serial_ports()
-        return Check("end effector", expected, FAIL, f"{d.port} does not exist; serial ports here: {', '.join(ports) or 'none'}")
+        return Check(
+            "end effector", expected, FAIL, f"{d.port} does not exist; serial ports here: {', '.join(ports) or 'none'}"
+        )
     if not os.access(d.port, os.R_OK | os.W_OK):
         return Check("end effector", expected, FAIL, f"no permission on {d.port} (add yourself to the dialout group)")
     if sdk is None:
@@ -103,8 +117,14 @@ def check_cameras(cfg, rs=None) -> list[Check]:
             if (c.serial and c.serial in serials) or (not c.serial and len(serials) == 1):
                 out.append(Check(f"camera {c.name}", f"RealSense {want}", OK, "connected"))
             else:
-                out.append(Check(f"camera {c.name}", f"RealSense {want}", FAIL,
-                                 f"connected RealSense serials: {', '.join(serials) or 'none'}"))
+                out.append(
+                    Check(
+                        f"camera {c.name}",
+                        f"RealSense {want}",
+                        FAIL,
+                        f"connected RealSense serials: {', '.join(serials) or 'none'}",
+                    )
+                )
         else:
             import cv2
 
@@ -112,11 +132,21 @@ def check_cameras(cfg, rs=None) -> list[Check]:
             ok = cap.isOpened() and cap.read()[0]
             cap.release()
             intr = "" if c.intrinsics_file else "; no intrinsics_file: fx/fy from the config"
-            out.append(Check(f"camera {c.name}", f"OpenCV camera {c.device}", OK if ok else FAIL,
-                             ("delivers frames" if ok else f"cannot read frames from {c.device!r}") + intr))
+            out.append(
+                Check(
+                    f"camera {c.name}",
+                    f"OpenCV camera {c.device}",
+                    OK if ok else FAIL,
+                    ("delivers frames" if ok else f"cannot read frames from {c.device!r}") + intr,
+                )
+            )
             if ok and c.intrinsics_file and not Path(c.intrinsics_file).exists():
-                out[-1] = Check(f"camera {c.name}", f"OpenCV camera {c.device}", FAIL,
-                                f"intrinsics_file {c.intrinsics_file} does not exist")
+                out[-1] = Check(
+                    f"camera {c.name}",
+                    f"OpenCV camera {c.device}",
+                    FAIL,
+                    f"intrinsics_file {c.intrinsics_file} does not exist",
+                )
     if not cfg.cameras:
         out.append(Check("cameras", "none configured", WARN, "no preview and no images in the dataset"))
     return out
@@ -130,8 +160,12 @@ def check_pedal(cfg, evdev_module=None) -> Check:
         import sys
 
         tty = sys.stdin.isatty()
-        return Check("pedal", "keyboard / web page", OK if tty else WARN,
-                     "terminal keys live" if tty else "stdin is not a terminal: the web page's buttons are the pedal")
+        return Check(
+            "pedal",
+            "keyboard / web page",
+            OK if tty else WARN,
+            "terminal keys live" if tty else "stdin is not a terminal: the web page's buttons are the pedal",
+        )
     from collect.devices.pedal import PedalDeviceError, find_evdev_device
 
     try:
@@ -152,13 +186,15 @@ def check_udp(item: str, expected: str, address: str, port: int, listen_s: float
     try:
         s.bind((address, port))
     except OSError as exc:
-        return Check(item, expected, WARN, f"cannot listen on {address}:{port} ({exc.strerror}): another program has it")
+        return Check(
+            item, expected, WARN, f"cannot listen on {address}:{port} ({exc.strerror}): another program has it"
+        )
     s.settimeout(0.1)
     stats, t_end = StreamStats(), time.monotonic() + listen_s
     while time.monotonic() < t_end:
         try:
             data, _ = s.recvfrom(65536)
-        except socket.timeout:
+        except TimeoutError:
             continue
         stats.packets += 1
         if decode is not None:
@@ -176,8 +212,9 @@ def check_udp(item: str, expected: str, address: str, port: int, listen_s: float
     if stats.malformed:
         why = ", ".join(f"{k} {c}" for k, c in sorted(stats.errors.items(), key=lambda kv: -kv[1]))
         verdict = FAIL if stats.malformed == n else WARN
-        return Check(item, expected, verdict, f"{rate}; {stats.malformed} of {n} malformed ({why}); "
-                     f"last: {stats.last_error}")
+        return Check(
+            item, expected, verdict, f"{rate}; {stats.malformed} of {n} malformed ({why}); last: {stats.last_error}"
+        )
     return Check(item, expected, OK, rate)
 
 
@@ -194,8 +231,14 @@ def check_inputs(cfg, listen_s: float) -> list[Check]:
         import importlib.util
 
         ok = importlib.util.find_spec("rebocap_ws_sdk") is not None
-        out.append(Check("body input", f"Rebocap SDK (port {b.port})", OK if ok else FAIL,
-                         "rebocap_ws_sdk importable" if ok else "rebocap_ws_sdk is not installed (the vendor's wrapper)"))
+        out.append(
+            Check(
+                "body input",
+                f"Rebocap SDK (port {b.port})",
+                OK if ok else FAIL,
+                "rebocap_ws_sdk importable" if ok else "rebocap_ws_sdk is not installed (the vendor's wrapper)",
+            )
+        )
     else:
         ok = bool(b.file) and Path(b.file).exists()
         out.append(Check("body input", f"replay {b.file}", OK if ok else FAIL, "" if ok else "file missing"))
@@ -204,8 +247,11 @@ def check_inputs(cfg, listen_s: float) -> list[Check]:
     elif h.source == "udcap":
         from collect.devices import udcap
 
-        out.append(check_udp("glove input", "UDCAP (UDP JSON)", h.address, h.port, listen_s,
-                             lambda data: udcap.decode(data, h.side)))
+        out.append(
+            check_udp(
+                "glove input", "UDCAP (UDP JSON)", h.address, h.port, listen_s, lambda data: udcap.decode(data, h.side)
+            )
+        )
     else:
         ok = bool(h.file) and Path(h.file).exists()
         out.append(Check("glove input", f"replay {h.file}", OK if ok else FAIL, "" if ok else "file missing"))
@@ -219,7 +265,9 @@ def check_preview(cfg) -> list[Check]:
 
         v = ViewRenderer(64, 48)
         v.close()
-        out.append(Check("renderer", f"pyrender ({os.environ.get('PYOPENGL_PLATFORM', 'osmesa')})", OK, "offscreen GL works"))
+        out.append(
+            Check("renderer", f"pyrender ({os.environ.get('PYOPENGL_PLATFORM', 'osmesa')})", OK, "offscreen GL works")
+        )
     except Exception as exc:
         out.append(Check("renderer", "pyrender offscreen", FAIL, f"{type(exc).__name__}: {exc} (libosmesa6?)"))
     from collect.preview.calibration import CalibrationError, RigCalibration, calibration_path
@@ -229,9 +277,16 @@ def check_preview(cfg) -> list[Check]:
         return out
     if not path.exists():
         sim = all(c.kind == "sim" for c in cfg.cameras)
-        out.append(Check("camera calibration", str(path), OK if sim else WARN,
-                         "none: the sim rig uses its true camera poses" if sim else
-                         "none: run `collect calibrate cameras` (no virtual robot until then)"))
+        out.append(
+            Check(
+                "camera calibration",
+                str(path),
+                OK if sim else WARN,
+                "none: the sim rig uses its true camera poses"
+                if sim
+                else "none: run `collect calibrate cameras` (no virtual robot until then)",
+            )
+        )
         return out
     try:
         cal = RigCalibration.load(path)
@@ -240,8 +295,9 @@ def check_preview(cfg) -> list[Check]:
     from collect.sim.scene import intrinsics_of
 
     warnings = cal.warnings(cfg.name, {c.name: intrinsics_of(c) for c in cfg.cameras}, cfg.calibration.max_age_days)
-    out.append(Check("camera calibration", str(path), WARN if warnings else OK,
-                     "; ".join(warnings) or f"made {cal.created}"))
+    out.append(
+        Check("camera calibration", str(path), WARN if warnings else OK, "; ".join(warnings) or f"made {cal.created}")
+    )
     return out
 
 
@@ -256,5 +312,11 @@ def check_output(cfg) -> Check:
 
 
 def run_checks(cfg, listen_s: float = 1.0, timeout_s: float = 1.0) -> list[Check]:
-    return ([check_arm(cfg, timeout_s), check_end_effector(cfg)] + check_cameras(cfg) + [check_pedal(cfg)]
-            + check_inputs(cfg, listen_s) + check_preview(cfg) + [check_output(cfg)])
+    return (
+        [check_arm(cfg, timeout_s), check_end_effector(cfg)]
+        + check_cameras(cfg)
+        + [check_pedal(cfg)]
+        + check_inputs(cfg, listen_s)
+        + check_preview(cfg)
+        + [check_output(cfg)]
+    )

@@ -21,6 +21,7 @@ from collect.devices.camera import Camera, SimCamera
 from collect.devices.pedal import MergedPedal, ScriptedPedal, TerminalKeys
 from collect.devices.udcap import UdcapSource
 from collect.episode.log import T_BODY, T_GLOVE
+from collect.messages import CameraIntrinsics
 from collect.preview.align import Planner
 from collect.preview.planner import OmplPlanner
 from collect.preview.render import RobotGeometry, robot_geometry
@@ -73,8 +74,9 @@ class Rig:
     viewer: Viewer | None = None
 
     def new_pipeline(self) -> TeleopPipeline:
-        return TeleopPipeline(Skeleton(), WristMapper(self.cfg.mapping), self.kin, self.adapter,
-                              self.cfg.hand_input.side, self.corrector)
+        return TeleopPipeline(
+            Skeleton(), WristMapper(self.cfg.mapping), self.kin, self.adapter, self.cfg.hand_input.side, self.corrector
+        )
 
     def reset_episode(self) -> None:
         """Reset to home before a new episode (the sim rig places its joints there)."""
@@ -96,8 +98,15 @@ class Rig:
         for cam in self.cameras:
             cam.start()
 
-    def start_preview(self, status: dict, log=print, viewer: bool | None = None, port: int | None = None,
-                      extra_routes: dict | None = None, pages: dict | None = None):
+    def start_preview(
+        self,
+        status: dict,
+        log=print,
+        viewer: bool | None = None,
+        port: int | None = None,
+        extra_routes: dict | None = None,
+        pages: dict | None = None,
+    ) -> None:
         """The preview thread over the cameras, and the viewer page with its pedal buttons."""
         from collect.preview.service import PreviewService, camera_poses
         from collect.sim.scene import RobotRenderProcess
@@ -110,8 +119,9 @@ class Rig:
             procs = {}
             try:
                 for name, vp in poses.items():
-                    procs[name] = RobotRenderProcess(self.cfg, vp.K.width, vp.K.height,
-                                                     tuple(c / 255 for c in pc.tint_rgb))
+                    procs[name] = RobotRenderProcess(
+                        self.cfg, vp.K.width, vp.K.height, tuple(c / 255 for c in pc.tint_rgb)
+                    )
                 for p in procs.values():
                     p.wait_ready()
             except RuntimeError as exc:
@@ -125,9 +135,17 @@ class Rig:
         if pc.viewer if viewer is None else viewer:
             from collect.preview.viewer import start_viewer
 
-            self.viewer, web = start_viewer(status, self.preview, self.clock, pc.host,
-                                            pc.port if port is None else port, log, extra_routes, pages,
-                                            pc.token or None)
+            self.viewer, web = start_viewer(
+                status,
+                self.preview,
+                self.clock,
+                pc.host,
+                pc.port if port is None else port,
+                log,
+                extra_routes,
+                pages,
+                pc.token or None,
+            )
             self.pedal.pedals.append(web)
             self.pedal.description += f"; {web.description}"
 
@@ -165,11 +183,32 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
         arm.close()
         ee.close()
         raise
-    rig = Rig(cfg, clock, kin, adapter, arm, ee, body, hand, pedal, [], script, scripted_pedal, ee_vmax,
-              hand_model, glove_map, corrector, align_planner(cfg, kin, ee_vmax), hand_collision=hand_collision)
-    rig.geometry = RobotGeometry(kin, hand_model if adapter.kind == "leap" else None,
-                                 cfg.end_effector.collision_box_m,
-                                 hand_urdf_path=None if cfg.end_effector.model == PROJECT_MODEL else cfg.end_effector.model)
+    rig = Rig(
+        cfg,
+        clock,
+        kin,
+        adapter,
+        arm,
+        ee,
+        body,
+        hand,
+        pedal,
+        [],
+        script,
+        scripted_pedal,
+        ee_vmax,
+        hand_model,
+        glove_map,
+        corrector,
+        align_planner(cfg, kin, ee_vmax),
+        hand_collision=hand_collision,
+    )
+    rig.geometry = RobotGeometry(
+        kin,
+        hand_model if adapter.kind == "leap" else None,
+        cfg.end_effector.collision_box_m,
+        hand_urdf_path=None if cfg.end_effector.model == PROJECT_MODEL else cfg.end_effector.model,
+    )
     add_cameras(rig, task)
     return rig
 
@@ -183,28 +222,46 @@ def hand_guard(cfg: RigConfig) -> tuple[HandModel | None, CollisionCorrector | N
     try:
         hand_model = HandModel.load(cfg.end_effector.model)
     except Exception as exc:  # pinocchio raises ValueError / RuntimeError for a bad URDF
-        raise ConfigError(src, "end_effector.model", cfg.end_effector.model,
-                          f"'leap_right' or a loadable hand URDF with joints '0'..'15' ({exc})") from None
+        raise ConfigError(
+            src,
+            "end_effector.model",
+            cfg.end_effector.model,
+            f"'leap_right' or a loadable hand URDF with joints '0'..'15' ({exc})",
+        ) from None
     nets = cfg.end_effector.collision_nets
     if nets == "off":
         return hand_model, None, "exact check only (end_effector.collision_nets = off)"
     if nets == "default" and cfg.end_effector.model != PROJECT_MODEL:  # the shipped nets fit the project's model only
-        return hand_model, None, ("exact check only (the shipped nets are the project's model's: collect "
-                                  "train-collision generate/train --urdf trains this hand's)")
+        return (
+            hand_model,
+            None,
+            (
+                "exact check only (the shipped nets are the project's model's: collect "
+                "train-collision generate/train --urdf trains this hand's)"
+            ),
+        )
     if nets == "default" and not DEFAULT_WEIGHTS.exists():
         return hand_model, None, f"exact check only (no shipped nets at {DEFAULT_WEIGHTS})"
     path = DEFAULT_WEIGHTS if nets == "default" else Path(nets)
     try:
         corrector = CollisionCorrector.load(path, correction_check(hand_model), hand=hand_model)
     except Exception as exc:  # missing or foreign file
-        raise ConfigError(src, "end_effector.collision_nets", nets,
-                          f"a weights file written by collect train-collision ({type(exc).__name__}: {exc})") from None
-    return hand_model, corrector, (f"CPN + CCN {path} (manifest {corrector.nets.meta.get('manifest_hash')}), "
-                                   "then the exact check")
+        raise ConfigError(
+            src,
+            "end_effector.collision_nets",
+            nets,
+            f"a weights file written by collect train-collision ({type(exc).__name__}: {exc})",
+        ) from None
+    return (
+        hand_model,
+        corrector,
+        (f"CPN + CCN {path} (manifest {corrector.nets.meta.get('manifest_hash')}), then the exact check"),
+    )
 
 
-def end_effector_adapter(cfg: RigConfig, hand_model: HandModel | None,
-                         operator: str | None) -> tuple[EndEffectorAdapter, str]:
+def end_effector_adapter(
+    cfg: RigConfig, hand_model: HandModel | None, operator: str | None
+) -> tuple[EndEffectorAdapter, str]:
     """The glove-to-end-effector map (the operator's own calibration when there is one) and its file."""
     lower = hand_model.lower if hand_model is not None else LEAP_LOWER
     upper = hand_model.upper if hand_model is not None else LEAP_UPPER
@@ -216,8 +273,9 @@ def end_effector_adapter(cfg: RigConfig, hand_model: HandModel | None,
     try:
         return make_adapter(cfg.end_effector.kind, glove_map, lower, upper), glove_map
     except ValueError as exc:
-        raise ConfigError(cfg.source_file or "<rig>", "end_effector.glove_map", cfg.end_effector.glove_map,
-                          str(exc)) from None
+        raise ConfigError(
+            cfg.source_file or "<rig>", "end_effector.glove_map", cfg.end_effector.glove_map, str(exc)
+        ) from None
 
 
 def input_sources(cfg: RigConfig, task: TaskConfig, clock) -> tuple[ScriptedOperator | None, BodySource, HandSource]:
@@ -225,8 +283,9 @@ def input_sources(cfg: RigConfig, task: TaskConfig, clock) -> tuple[ScriptedOper
     src = cfg.source_file or "<rig>"
     script = None
     if cfg.body.source == "scripted" or cfg.hand_input.source == "scripted":
-        script = ScriptedOperator(task.operator.keyframes, Skeleton(), WristMapper(cfg.mapping),
-                                  cfg.body.rate_hz, cfg.hand_input.rate_hz)
+        script = ScriptedOperator(
+            task.operator.keyframes, Skeleton(), WristMapper(cfg.mapping), cfg.body.rate_hz, cfg.hand_input.rate_hz
+        )
     try:
         body = body_source(cfg, clock, script)
     except (OSError, RuntimeError, ValueError) as exc:
@@ -235,7 +294,9 @@ def input_sources(cfg: RigConfig, task: TaskConfig, clock) -> tuple[ScriptedOper
         hand = hand_source(cfg, clock, script)
     except (OSError, RuntimeError, ValueError) as exc:
         body.close()
-        raise ConfigError(src, "hand_input.source", cfg.hand_input.source, f"a glove source that starts ({exc})") from None
+        raise ConfigError(
+            src, "hand_input.source", cfg.hand_input.source, f"a glove source that starts ({exc})"
+        ) from None
     return script, body, hand
 
 
@@ -253,8 +314,9 @@ def build_pedal(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool) -> tupl
         try:
             main_pedal = EvdevPedal(find_evdev_device(cfg.pedal.device), cfg.pedal.keys, clock, cfg.pedal.grab)
         except (PedalDeviceError, ImportError) as exc:
-            raise ConfigError(cfg.source_file or "<rig>", "pedal.device", cfg.pedal.device,
-                              f"a readable pedal ({exc})") from None
+            raise ConfigError(
+                cfg.source_file or "<rig>", "pedal.device", cfg.pedal.device, f"a readable pedal ({exc})"
+            ) from None
     keys = TerminalKeys(clock) if (keyboard and (cfg.pedal.keyboard_fallback or main_pedal is None)) else None
     return MergedPedal(main_pedal, keys), scripted_pedal
 
@@ -265,9 +327,17 @@ def align_planner(cfg: RigConfig, kin: ArmKinematics, ee_vmax: float) -> Planner
     if cfg.arm.planner != "ompl":
         return None
     collision = ArmCollision(kin, cfg.end_effector.collision_box_m, cfg.table_top_m, cfg.table_xy_m)
-    planner = OmplPlanner(lambda q: not collision.in_collision(q), collision.reason, kin.lower, kin.upper,
-                          cfg.arm.velocity_limit_rad_s, cfg.arm.acceleration_limit_rad_s2, ee_vmax,
-                          timeout_s=cfg.arm.planning_timeout_s, check_dt=1.0 / cfg.control_rate_hz)
+    planner = OmplPlanner(
+        lambda q: not collision.in_collision(q),
+        collision.reason,
+        kin.lower,
+        kin.upper,
+        cfg.arm.velocity_limit_rad_s,
+        cfg.arm.acceleration_limit_rad_s2,
+        ee_vmax,
+        timeout_s=cfg.arm.planning_timeout_s,
+        check_dt=1.0 / cfg.control_rate_hz,
+    )
     planner.warm_up()
     return planner
 
@@ -316,14 +386,27 @@ def arm_and_end_effector(cfg: RigConfig, kin, adapter, ee_vmax: float, clock) ->
                 raise ValueError("the dynamixel driver drives the LEAP hand (end_effector.kind = 'leap')")
             from collect.robots.leap_dynamixel import LeapDynamixel
 
-            ee = LeapDynamixel(d.port, d.baudrate, d.kp, d.kp_side, d.kd, d.kd_side, d.ki, d.current_limit_ma,
-                               d.comm_retries, adapter.lower, adapter.upper)
+            ee = LeapDynamixel(
+                d.port,
+                d.baudrate,
+                d.kp,
+                d.kp_side,
+                d.kd,
+                d.kd_side,
+                d.ki,
+                d.current_limit_ma,
+                d.comm_retries,
+                adapter.lower,
+                adapter.upper,
+            )
             ee.connect()
         else:  # the xArm's own gripper or vacuum
             from collect.robots.xarm import XArmDriver, XArmGripper, XArmVacuum
 
             if not isinstance(arm, XArmDriver) or d.kind == "leap":
-                raise ValueError("end_effector.driver = 'xarm' is the xArm gripper or vacuum on an xArm (arm.kind = 'xarm')")
+                raise ValueError(
+                    "end_effector.driver = 'xarm' is the xArm gripper or vacuum on an xArm (arm.kind = 'xarm')"
+                )
             ee = XArmGripper(arm) if d.kind == "gripper" else XArmVacuum(arm)
             ee.connect()
     except Exception as exc:  # DynamixelError, XArmError, ValueError
@@ -336,30 +419,46 @@ def _camera(cfg: RigConfig, cam_cfg, rig, clock):
     from collect.devices.camera import OpenCVCamera, RealSenseCamera
 
     if cam_cfg.kind == "sim":
-        return SimCamera(cam_cfg.name, intrinsics_of(cam_cfg), look_at(cam_cfg.position_m, cam_cfg.look_at_m),
-                         cam_cfg.fps, rig.world.camera_renderer(cam_cfg.name), clock, cam_cfg.jpeg_quality)
+        return SimCamera(
+            cam_cfg.name,
+            intrinsics_of(cam_cfg),
+            look_at(cam_cfg.position_m, cam_cfg.look_at_m),
+            cam_cfg.fps,
+            rig.world.camera_renderer(cam_cfg.name),
+            clock,
+            cam_cfg.jpeg_quality,
+        )
     if cam_cfg.kind == "realsense":
-        return RealSenseCamera(cam_cfg.name, cam_cfg.serial, cam_cfg.width, cam_cfg.height, cam_cfg.fps, clock,
-                               cam_cfg.jpeg_quality)
+        return RealSenseCamera(
+            cam_cfg.name, cam_cfg.serial, cam_cfg.width, cam_cfg.height, cam_cfg.fps, clock, cam_cfg.jpeg_quality
+        )
     K = intrinsics_of(cam_cfg)
     if cam_cfg.intrinsics_file:
         K = load_intrinsics(cam_cfg.intrinsics_file, cam_cfg.width, cam_cfg.height)
-    return OpenCVCamera(cam_cfg.name, cam_cfg.device, cam_cfg.width, cam_cfg.height, cam_cfg.fps, K, clock,
-                        cam_cfg.jpeg_quality)
+    return OpenCVCamera(
+        cam_cfg.name, cam_cfg.device, cam_cfg.width, cam_cfg.height, cam_cfg.fps, K, clock, cam_cfg.jpeg_quality
+    )
 
 
-def load_intrinsics(path: str, width: int, height: int):
+def load_intrinsics(path: str, width: int, height: int) -> CameraIntrinsics:
     """fx, fy, cx, cy (+ distortion) from a JSON file (e.g. from OpenCV's checkerboard calibration)."""
     import json
 
-    from collect.messages import CameraIntrinsics
-
     try:
         d = json.loads(Path(path).read_text())
-        return CameraIntrinsics(width, height, float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
-                                tuple(float(x) for x in d.get("distortion", (0, 0, 0, 0, 0))))
+        return CameraIntrinsics(
+            width,
+            height,
+            float(d["fx"]),
+            float(d["fy"]),
+            float(d["cx"]),
+            float(d["cy"]),
+            tuple(float(x) for x in d.get("distortion", (0, 0, 0, 0, 0))),
+        )
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"intrinsics file {path}: {type(exc).__name__}: {exc} (expected JSON with fx, fy, cx, cy)") from None
+        raise ValueError(
+            f"intrinsics file {path}: {type(exc).__name__}: {exc} (expected JSON with fx, fy, cx, cy)"
+        ) from None
 
 
 def body_source(cfg: RigConfig, clock, operator: ScriptedOperator | None) -> BodySource:

@@ -40,10 +40,21 @@ class Browser:
             os.dup2(hi_w, 4)
 
         self.proc = subprocess.Popen(
-            [path, "--headless", "--no-sandbox", "--disable-gpu", "--remote-debugging-pipe",
-             "--no-first-run", "--user-data-dir=" + os.environ.get("TMPDIR", "/tmp") + f"/cdp-{os.getpid()}",
-             "about:blank"],
-            pass_fds=(3, 4, hi_r, hi_w), preexec_fn=wire, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            [
+                path,
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--remote-debugging-pipe",
+                "--no-first-run",
+                "--user-data-dir=" + os.environ.get("TMPDIR", "/tmp") + f"/cdp-{os.getpid()}",
+                "about:blank",
+            ],
+            pass_fds=(3, 4, hi_r, hi_w),
+            preexec_fn=wire,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         os.close(hi_r)
         os.close(hi_w)
         self.w, self.r = to_child_w, from_child_r
@@ -86,8 +97,9 @@ class Browser:
 
     def open(self, url: str) -> None:
         target = self.send("Target.createTarget", {"url": "about:blank"}, session=False)["targetId"]
-        self.session = self.send("Target.attachToTarget", {"targetId": target, "flatten": True},
-                                 session=False)["sessionId"]
+        self.session = self.send("Target.attachToTarget", {"targetId": target, "flatten": True}, session=False)[
+            "sessionId"
+        ]
         self.send("Page.enable")
         self.send("Runtime.enable")
         self.send("Page.navigate", {"url": url})

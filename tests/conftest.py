@@ -14,8 +14,15 @@ SMALL_RIG = DATA / "small_cameras.toml"
 def run_cli(*args, timeout=300, **kw):
     """Run `collect ...` as a user would, in a subprocess."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "200"}
-    return subprocess.run([sys.executable, "-m", "collect", *map(str, args)], capture_output=True,
-                          text=True, timeout=timeout, cwd=ROOT, env=env, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "collect", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+        env=env,
+        **kw,
+    )
 
 
 def wait_until(pred, timeout=3.0) -> bool:
@@ -44,9 +51,16 @@ def in_own_process(test):
             return test()
         path = sys.modules[test.__module__].__file__
         env = {**os.environ, "COLLECT_TEST_CHILD": test.__name__}
-        r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", f"{path}::{test.__name__}"],
-                           capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
+        r = subprocess.run(
+            [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", f"{path}::{test.__name__}"],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            cwd=ROOT,
+            env=env,
+        )
         assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
+
     return run
 
 

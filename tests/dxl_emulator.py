@@ -69,10 +69,10 @@ class DxlBus:
         self._thread.start()
 
     def value(self, dxl_id: int, addr: int, size: int, signed: bool = False) -> int:
-        return int.from_bytes(self.tables[dxl_id][addr:addr + size], "little", signed=signed)
+        return int.from_bytes(self.tables[dxl_id][addr : addr + size], "little", signed=signed)
 
     def set_value(self, dxl_id: int, addr: int, size: int, value: int) -> None:
-        self.tables[dxl_id][addr:addr + size] = int(value).to_bytes(size, "little", signed=value < 0)
+        self.tables[dxl_id][addr : addr + size] = int(value).to_bytes(size, "little", signed=value < 0)
 
     def _reply(self, dxl_id: int, params: bytes = b"") -> None:
         if self.drop_next:
@@ -92,15 +92,15 @@ class DxlBus:
             for k in range(0, len(data), size + 1):
                 i = data[k]
                 if i in self.tables:
-                    self.tables[i][addr:addr + size] = data[k + 1:k + 1 + size]
+                    self.tables[i][addr : addr + size] = data[k + 1 : k + 1 + size]
                     if addr == 116 and size == 4:
-                        self.tables[i][132:136] = data[k + 1:k + 1 + size]
+                        self.tables[i][132:136] = data[k + 1 : k + 1 + size]
             return  # no status for sync write
         if inst == SYNC_READ:
             addr, size = int.from_bytes(params[0:2], "little"), int.from_bytes(params[2:4], "little")
             for i in params[4:]:
                 if i in self.tables:
-                    self._reply(i, bytes(self.tables[i][addr:addr + size]))
+                    self._reply(i, bytes(self.tables[i][addr : addr + size]))
             return
         if dxl_id not in self.tables:
             return  # nobody with that id: no reply (the SDK times out)
@@ -109,11 +109,11 @@ class DxlBus:
             self._reply(dxl_id, bytes(t[0:2]) + b"\x2d")
         elif inst == READ:
             addr, size = int.from_bytes(params[0:2], "little"), int.from_bytes(params[2:4], "little")
-            self._reply(dxl_id, bytes(t[addr:addr + size]))
+            self._reply(dxl_id, bytes(t[addr : addr + size]))
         elif inst == WRITE:
             addr = int.from_bytes(params[0:2], "little")
             data = params[2:]
-            t[addr:addr + len(data)] = data
+            t[addr : addr + len(data)] = data
             if addr == 116 and len(data) == 4:
                 t[132:136] = data
             self._reply(dxl_id)
@@ -130,7 +130,7 @@ class DxlBus:
             n = int.from_bytes(self._buf[5:7], "little")
             if len(self._buf) < 7 + n:
                 return
-            raw, self._buf = self._buf[:7 + n], self._buf[7 + n:]
+            raw, self._buf = self._buf[: 7 + n], self._buf[7 + n :]
             if crc16(raw[:-2]) != int.from_bytes(raw[-2:], "little"):
                 self.bad_packets += 1
                 continue

@@ -1,9 +1,9 @@
 """Align: plans reach the goal inside the limits, refuse goals in the table, failures keep PREVIEW,
 and several preview-align cycles record end to end."""
 
-
 import numpy as np
 import pytest
+from conftest import SMALL_RIG, FakeClock, run_cli
 
 from collect.devices.pedal import PREVIEW
 from collect.messages import PedalEvent
@@ -12,7 +12,6 @@ from collect.preview.modes import Mode
 from collect.preview.planner import OmplPlanner
 from collect.robots.models import ArmCollision, ArmKinematics
 from collect.teleop.ik import DlsIk
-from conftest import SMALL_RIG, FakeClock, run_cli
 
 KIN = ArmKinematics.xarm6()
 COL = ArmCollision(KIN)
@@ -21,8 +20,16 @@ HOME = np.array([0.0, -0.3255, -0.5602, 0.0, 0.8857, 0.0])
 
 
 def planner(valid=None, why=None):
-    return OmplPlanner(valid or (lambda q: not COL.in_collision(q)), why or COL.reason, KIN.lower, KIN.upper,
-                       VMAX, AMAX, 8.48, timeout_s=2.0)
+    return OmplPlanner(
+        valid or (lambda q: not COL.in_collision(q)),
+        why or COL.reason,
+        KIN.lower,
+        KIN.upper,
+        VMAX,
+        AMAX,
+        8.48,
+        timeout_s=2.0,
+    )
 
 
 def _check(traj, a, b, valid):
@@ -66,7 +73,9 @@ def test_search_goes_around_what_the_straight_line_hits():
 def test_a_goal_inside_the_table_is_refused_with_a_reason():
     from scipy.spatial.transform import Rotation
 
-    q, ok, _ = DlsIk(KIN).solve([0.45, 0.0, -0.02], Rotation.from_euler("xyz", [180, 0, 0], degrees=True).as_matrix(), HOME)
+    q, ok, _ = DlsIk(KIN).solve(
+        [0.45, 0.0, -0.02], Rotation.from_euler("xyz", [180, 0, 0], degrees=True).as_matrix(), HOME
+    )
     assert ok
     with pytest.raises(PlanningError, match="inside the table"):
         planner().plan(HOME, q, np.zeros(16), np.zeros(16))

@@ -7,21 +7,26 @@ import numpy as np
 import pytest
 
 from collect.robots.leap import HandModel
-from collect.train.collision_data import KINDS, Dataset, generate, hand_links, label_batch
 from collect.teleop.collision.nets import CollisionNets, Normaliser
+from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector
 from collect.teleop.collision.structure import groups_to_meta, link_labels_from_groups, pair_groups
-from collect.teleop.collision.runtime import CollisionCorrector
-from collect.teleop.collision.runtime import DEFAULT_WEIGHTS
-from collect.train.collision_train import TrainConfig, binary_metrics, kept_ccn_record, train_all
 from collect.teleop.safety import CommandSafety, HoldIfUnsafe, JointSafetyFilter
+from collect.train.collision_data import KINDS, Dataset, generate, hand_links, label_batch
+from collect.train.collision_train import TrainConfig, binary_metrics, kept_ccn_record, train_all
 
 HAND = HandModel.project_right()
 
 
 def _runtime_meta(links, groups, **extra) -> dict:
     """The weights file's meta that ``CollisionNets`` reads, for nets built in a test (one CCN step)."""
-    return {"links": links, "lower": list(map(float, HAND.lower)), "upper": list(map(float, HAND.upper)),
-            "ccn_steps": 1, "groups": groups_to_meta(groups), **extra}
+    return {
+        "links": links,
+        "lower": list(map(float, HAND.lower)),
+        "upper": list(map(float, HAND.upper)),
+        "ccn_steps": 1,
+        "groups": groups_to_meta(groups),
+        **extra,
+    }
 
 
 def test_labels_agree_with_the_exact_check_and_the_mix_is_balanced(tmp_path):
@@ -60,8 +65,25 @@ def test_a_smaller_jitter_puts_boundary_samples_closer_to_contact(tmp_path):
     assert near_close < 0.5 * near_wide  # metres; the same bisected points, jittered less
     assert 0.2 < close.any.mean() < 0.8  # still on both sides of the boundary
     out = tmp_path / "j.npz"
-    r = run_cli("train-collision", "generate", "--out", out, "--uniform", 0, "--boundary", 60, "--glove", 0,
-                "--group-boundary", 0, "--seed", 41, "--jitter", 0.005, "--no-distance")
+    r = run_cli(
+        "train-collision",
+        "generate",
+        "--out",
+        out,
+        "--uniform",
+        0,
+        "--boundary",
+        60,
+        "--glove",
+        0,
+        "--group-boundary",
+        0,
+        "--seed",
+        41,
+        "--jitter",
+        0.005,
+        "--no-distance",
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     assert np.array_equal(Dataset.load(out).q, close.q[:60])  # the same chunk seeds and jitter
     for bad in ("0", "-0.01"):
@@ -74,9 +96,12 @@ def test_datasets_join_into_one_training_set_and_refuse_another_hand():
     a = generate(60, 60, 0, seed=31, workers=1, with_distance=True)
     b = generate(40, 0, 40, seed=32, workers=1, with_distance=True)
     ab = Dataset.join([a, b])
-    assert len(ab.q) == 200 and np.array_equal(ab.q[60 + 60:], b.q) and np.array_equal(ab.labels[:120], a.labels)
+    assert len(ab.q) == 200 and np.array_equal(ab.q[60 + 60 :], b.q) and np.array_equal(ab.labels[:120], a.labels)
     assert np.array_equal(ab.kind, np.concatenate([a.kind, b.kind]))
-    assert ab.group_labels.shape == (200, *a.group_labels.shape[1:]) and ab.group_distance.shape == (200, a.group_distance.shape[1])
+    assert ab.group_labels.shape == (200, *a.group_labels.shape[1:]) and ab.group_distance.shape == (
+        200,
+        a.group_distance.shape[1],
+    )
     assert [s["seed"] for s in ab.sources] == [31, 32] and [s["samples"] for s in ab.sources] == [120, 80]
     assert ab.sources[1]["digest"] == b.digest() and ab.digest() not in (a.digest(), b.digest())
     assert Dataset.join([a]) is a
@@ -85,8 +110,18 @@ def test_datasets_join_into_one_training_set_and_refuse_another_hand():
 
     assert a.distance_range == DISTANCE_RANGE_M and np.all(a.group_distance <= DISTANCE_RANGE_M)
     assert ab.distance_range == DISTANCE_RANGE_M
-    older = Dataset(a.q, a.labels, a.kind, a.distance, a.links, a.seed, a.link_distance, a.group_labels,
-                    a.group_distance, distance_range=0.02)  # say, a file exact to 20 mm
+    older = Dataset(
+        a.q,
+        a.labels,
+        a.kind,
+        a.distance,
+        a.links,
+        a.seed,
+        a.link_distance,
+        a.group_labels,
+        a.group_distance,
+        distance_range=0.02,
+    )  # say, a file exact to 20 mm
     assert Dataset.join([older, b]).distance_range == DISTANCE_RANGE_M  # the narrower of the two
     # A part without distances: the joined set has none (the CPN's distance term then refuses it).
     no_dist = generate(30, 0, 0, seed=33, workers=1)
@@ -99,9 +134,25 @@ def test_datasets_join_into_one_training_set_and_refuse_another_hand():
         Dataset.join([])
     # consume=True (the CLI's, for data near the memory's size): the same set; the parts let go of
     # their arrays as they are joined.
-    a2, b2 = (Dataset(**{k: getattr(d, k) for k in ("q", "labels", "kind", "distance", "links", "seed",
-                                                     "link_distance", "group_labels", "group_distance")})
-              for d in (a, b))
+    a2, b2 = (
+        Dataset(
+            **{
+                k: getattr(d, k)
+                for k in (
+                    "q",
+                    "labels",
+                    "kind",
+                    "distance",
+                    "links",
+                    "seed",
+                    "link_distance",
+                    "group_labels",
+                    "group_distance",
+                )
+            }
+        )
+        for d in (a, b)
+    )
     consumed = Dataset.join([a2, b2], consume=True)
     for name in ("q", "labels", "kind", "distance", "link_distance", "group_labels", "group_distance"):
         assert np.array_equal(getattr(consumed, name), getattr(ab, name)), name
@@ -138,14 +189,16 @@ def test_pair_groups_cover_every_pair_and_depend_only_on_their_joints():
     assert np.all(gb[single] > 2 * whole[single] + 0.02), (gb, whole)
 
 
-@pytest.mark.parametrize("with_chain,standardised,cpn_inputs",
-                         [(False, False, False), (True, False, False), (True, True, False), (True, True, True)])
+@pytest.mark.parametrize(
+    "with_chain,standardised,cpn_inputs",
+    [(False, False, False), (True, False, False), (True, True, False), (True, True, True)],
+)
 def test_numpy_runtime_matches_the_torch_nets(with_chain, standardised, cpn_inputs):
     import torch
 
     from collect.teleop.collision.structure import chain_angles
-    from collect.train.grouped_mlp import apply_correction, build_ccn, build_cpn, cpn_input_features
     from collect.train.collision_train import weights_payload
+    from collect.train.grouped_mlp import apply_correction, build_ccn, build_cpn, cpn_input_features
 
     links = hand_links(HAND)
     groups, _ = pair_groups(HAND, links)
@@ -158,7 +211,9 @@ def test_numpy_runtime_matches_the_torch_nets(with_chain, standardised, cpn_inpu
     clip = 0.05  # small enough that the clip is exercised by these untrained logits
     norm = Normaliser(HAND.lower, HAND.upper)
     if standardised:  # the numpy side folds the scaling into its first layer
-        fit = torch.tensor(norm.to_unit(np.random.default_rng(7).uniform(HAND.lower, HAND.upper, (64, 16)).astype(np.float32)))
+        fit = torch.tensor(
+            norm.to_unit(np.random.default_rng(7).uniform(HAND.lower, HAND.upper, (64, 16)).astype(np.float32))
+        )
         cpn.fit_feature_scale(fit)
         with torch.no_grad():
             extra = cpn_input_features(cpn(fit[:16] * 0.3), clip) if cpn_inputs else None
@@ -179,7 +234,9 @@ def test_numpy_runtime_matches_the_torch_nets(with_chain, standardised, cpn_inpu
         assert np.allclose(nets.group_logits(q[i]), z[i].numpy(), atol=1e-4)
         assert np.allclose(nets.correct(q[i]), norm.from_unit(u_hat[i].numpy()), atol=1e-4)
         # Per link: its largest logit over the groups it is in.
-        zl = [max(float(z[i, g, grp.links.index(lk)]) for g, grp in enumerate(groups) if lk in grp.links) for lk in links]
+        zl = [
+            max(float(z[i, g, grp.links.index(lk)]) for g, grp in enumerate(groups) if lk in grp.links) for lk in links
+        ]
         assert np.allclose(nets.link_probabilities(q[i]), 1 / (1 + np.exp(-np.array(zl))), atol=1e-5)
     assert not np.allclose(u_hat.numpy(), u.numpy())
     # The CCN reads the CPN's features (same joints, same angles); asked about a configuration the
@@ -204,8 +261,8 @@ def test_numpy_silu_saturates_like_torchs_without_overflow_warnings():
     to +-hundreds (a far-out input, large weights) must give torch's answer and raise no overflow."""
     import torch
 
-    from collect.train.grouped_mlp import build_cpn, build_ccn
     from collect.train.collision_train import weights_payload
+    from collect.train.grouped_mlp import build_ccn, build_cpn
 
     links = hand_links(HAND)
     groups, _ = pair_groups(HAND, links)
@@ -286,8 +343,16 @@ def test_an_ensemble_cpn_averages_its_members_in_torch_and_numpy():
     with pytest.raises(ValueError, match="member_of"):  # group 1 has no MLP
         GroupedMLP(gather[:3], n_out[:3], 16, 2, HAND.lower, HAND.upper, -30.0, member_of=[0, 2, 2])
     with pytest.raises(ValueError, match="other joints"):  # a "member" of group 5 that reads group 0's joints
-        GroupedMLP(gather + [gather[0]], n_out + [n_out[0]], 16, 2, HAND.lower, HAND.upper, -30.0,
-                   member_of=list(range(10)) + [5])
+        GroupedMLP(
+            gather + [gather[0]],
+            n_out + [n_out[0]],
+            16,
+            2,
+            HAND.lower,
+            HAND.upper,
+            -30.0,
+            member_of=list(range(10)) + [5],
+        )
 
 
 def test_ensemble_members_are_trained_apart_and_the_file_runs(tmp_path):
@@ -309,10 +374,25 @@ def test_ensemble_members_are_trained_apart_and_the_file_runs(tmp_path):
     assert np.all(np.isfinite(nets.correct(HAND.upper)))
     # A trained one-member CPN extended (train --cpn-from F --cpn-members 2): its MLPs are kept bit
     # for bit as the first members, and only the new ones are trained.
-    single, _ = train_cpn(train, TrainConfig(hidden=16, layers=2, cpn_epochs=2, cpn_pair_epochs=3, batch=256, workers=1),
-                          norm, groups, show=False, log=lambda *a: None)
-    manifest = train_all(train, val, HAND, cfg, tmp_path / "x.pt", show=False, log=lambda *a: None, cpn=single,
-                         cpn_record={"hidden": 16, "layers": 2, "from": "single"})
+    single, _ = train_cpn(
+        train,
+        TrainConfig(hidden=16, layers=2, cpn_epochs=2, cpn_pair_epochs=3, batch=256, workers=1),
+        norm,
+        groups,
+        show=False,
+        log=lambda *a: None,
+    )
+    manifest = train_all(
+        train,
+        val,
+        HAND,
+        cfg,
+        tmp_path / "x.pt",
+        show=False,
+        log=lambda *a: None,
+        cpn=single,
+        cpn_record={"hidden": 16, "layers": 2, "from": "single"},
+    )
     assert manifest["cpn"]["from"] == "single" and manifest["cpn"]["cpn_members"] == 2
     first, last = manifest["cpn"]["members_added"]["loss_first_last"]
     assert last < first
@@ -336,8 +416,8 @@ def test_ensemble_members_are_trained_apart_and_the_file_runs(tmp_path):
 def test_a_ccn_reading_cpn_logits_refuses_to_run_without_them():
     import torch
 
-    from collect.train.grouped_mlp import build_ccn, build_cpn
     from collect.train.collision_train import weights_payload
+    from collect.train.grouped_mlp import build_ccn, build_cpn
 
     links = hand_links(HAND)
     groups, _ = pair_groups(HAND, links)
@@ -350,7 +430,9 @@ def test_a_ccn_reading_cpn_logits_refuses_to_run_without_them():
     with pytest.raises(ValueError, match="ccn_cpn_inputs"):  # a file whose meta does not say so
         CollisionNets(weights_payload(cpn, ccn, {**meta, "ccn_cpn_inputs": None}))
     with pytest.raises(ValueError, match="ccn_cpn_inputs"):  # nor the other way round
-        CollisionNets(weights_payload(cpn, build_ccn(groups, 16, 2, HAND.lower, HAND.upper), {**meta, "ccn_cpn_inputs": 10.0}))
+        CollisionNets(
+            weights_payload(cpn, build_ccn(groups, 16, 2, HAND.lower, HAND.upper), {**meta, "ccn_cpn_inputs": 10.0})
+        )
     nets = CollisionNets(weights_payload(cpn, ccn, {**meta, "ccn_cpn_inputs": 10.0}))
     with pytest.raises(ValueError, match="extra inputs"):
         nets.ccn(np.zeros(16, np.float32))
@@ -366,7 +448,9 @@ def test_one_group_of_a_grouped_mlp_trains_alone_and_goes_back_in_its_place():
     torch.manual_seed(0)
     net = build_cpn(groups, 16, 2, HAND.lower, HAND.upper)
     norm = Normaliser(HAND.lower, HAND.upper)
-    u = torch.tensor(norm.to_unit(np.random.default_rng(2).uniform(HAND.lower, HAND.upper, (32, 16)).astype(np.float32)))
+    u = torch.tensor(
+        norm.to_unit(np.random.default_rng(2).uniform(HAND.lower, HAND.upper, (32, 16)).astype(np.float32))
+    )
     net.fit_feature_scale(u)  # per-group feature scales travel with the group
     with torch.no_grad():
         before = net(u)
@@ -412,7 +496,9 @@ def test_mlps_of_several_widths_agree_in_torch_numpy_and_files_and_train_apart()
             assert torch.allclose(sub(u)[:, 0], z[:, k], atol=1e-6)
     state = cpn.file_state()
     assert state["weights.1"].numel() == sum(h * h for h in widths)  # packed: 48 * 48 for one MLP, not ten
-    payload = weights_payload(cpn, build_ccn(groups, 16, 2, HAND.lower, HAND.upper), _runtime_meta(links, groups, hidden=16, layers=2))
+    payload = weights_payload(
+        cpn, build_ccn(groups, 16, 2, HAND.lower, HAND.upper), _runtime_meta(links, groups, hidden=16, layers=2)
+    )
     nets = CollisionNets(payload)
     assert [len(c[1][0]) for c in nets.cpn._classes] == [8, 1, 1]  # one batch per width: 16, 24, 48
     for i in range(len(q)):
@@ -449,7 +535,9 @@ def test_a_widened_mlp_computes_what_the_narrow_one_did_and_then_learns_apart():
     torch.manual_seed(5)
     net = build_cpn(groups, 16, 3, HAND.lower, HAND.upper)
     norm = Normaliser(HAND.lower, HAND.upper)
-    u = torch.tensor(norm.to_unit(np.random.default_rng(8).uniform(HAND.lower, HAND.upper, (64, 16)).astype(np.float32)))
+    u = torch.tensor(
+        norm.to_unit(np.random.default_rng(8).uniform(HAND.lower, HAND.upper, (64, 16)).astype(np.float32))
+    )
     net.fit_feature_scale(u)
     sub = net.group(4)
     wide = widen(sub, 40)
@@ -477,20 +565,31 @@ def test_cpn_group_hidden_trains_a_wider_group_fresh_or_warm_and_keeps_the_rest(
 
     train = generate(200, 400, 100, seed=78, workers=2, with_distance=True, n_group_boundary=600)
     norm, groups = Normaliser(HAND.lower, HAND.upper), pair_groups(HAND, train.links)[0]
-    cfg = TrainConfig(hidden=16, layers=2, cpn_epochs=2, cpn_pair_epochs=4, batch=256, workers=1,
-                      cpn_group_hidden=((5, 24),))
+    cfg = TrainConfig(
+        hidden=16, layers=2, cpn_epochs=2, cpn_pair_epochs=4, batch=256, workers=1, cpn_group_hidden=((5, 24),)
+    )
     base, _ = train_cpn(train, cfg, norm, groups, show=False, log=lambda *a: None, twins={9: 5})
     assert base.widths == [16] * 5 + [24] + [16] * 3 + [24]  # 6 and its twin 10: one MLP
     for a, b in zip(base.group(5).parameters(), base.group(9).parameters()):
         assert torch.equal(a, b)
     more = generate(0, 300, 0, seed=79, workers=2, with_distance=True, n_group_boundary=300, boundary_groups=(4,))
-    step = TrainConfig(hidden=16, layers=2, cpn_epochs=2, cpn_pair_epochs=1, batch=256, workers=1, cpn_lr=1e-5,
-                       cpn_group_hidden=((4, 40),))
-    fresh, (fresh_first, _) = train_cpn(more, step, norm, groups, show=False, log=lambda *a: None, keep=base,
-                                        retrain=(4,))
+    step = TrainConfig(
+        hidden=16,
+        layers=2,
+        cpn_epochs=2,
+        cpn_pair_epochs=1,
+        batch=256,
+        workers=1,
+        cpn_lr=1e-5,
+        cpn_group_hidden=((4, 40),),
+    )
+    fresh, (fresh_first, _) = train_cpn(
+        more, step, norm, groups, show=False, log=lambda *a: None, keep=base, retrain=(4,)
+    )
     step.cpn_warm = True
-    warm, (warm_first, _) = train_cpn(more, step, norm, groups, show=False, log=lambda *a: None, keep=base,
-                                      retrain=(4,))
+    warm, (warm_first, _) = train_cpn(
+        more, step, norm, groups, show=False, log=lambda *a: None, keep=base, retrain=(4,)
+    )
     assert fresh.widths[4] == warm.widths[4] == 40 and warm.widths[5] == 24  # the kept width of 6 stays
     assert warm_first < fresh_first
     x = torch.tensor(norm.to_unit(more.q[:200].astype(np.float32)))
@@ -516,7 +615,9 @@ def test_feature_scale_standardises_each_groups_features_and_leaves_constants_al
     groups, _ = pair_groups(HAND, hand_links(HAND))
     net = build_cpn(groups, 16, 2, HAND.lower, HAND.upper)
     norm = Normaliser(HAND.lower, HAND.upper)
-    u = torch.tensor(norm.to_unit(np.random.default_rng(4).uniform(HAND.lower, HAND.upper, (2000, 16)).astype(np.float32)))
+    u = torch.tensor(
+        norm.to_unit(np.random.default_rng(4).uniform(HAND.lower, HAND.upper, (2000, 16)).astype(np.float32))
+    )
     raw = net.features(u)
     net.fit_feature_scale(u)
     x = (raw - net.feature_mean) / net.feature_std
@@ -581,20 +682,39 @@ def test_training_refuses_data_without_group_labels():
     ds = generate(50, 0, 0, seed=2, workers=1)
     old = Dataset(ds.q, ds.labels, ds.kind, ds.distance, ds.links, ds.seed)  # as an older generator wrote it
     with pytest.raises(ValueError, match="generate"):
-        train_cpn(old, TrainConfig(cpn_epochs=1), Normaliser(HAND.lower, HAND.upper), pair_groups(HAND, ds.links)[0],
-                  show=False)
+        train_cpn(
+            old,
+            TrainConfig(cpn_epochs=1),
+            Normaliser(HAND.lower, HAND.upper),
+            pair_groups(HAND, ds.links)[0],
+            show=False,
+        )
     # Distances exact only to 10 mm cannot feed a distance term that reads them to 20 mm.
     near = generate(0, 50, 0, seed=3, workers=1, with_distance=True)
     with pytest.raises(ValueError, match="exact only to 10 mm"):
-        train_cpn(near, TrainConfig(cpn_epochs=1, distance_clip_mm=20.0), Normaliser(HAND.lower, HAND.upper),
-                  pair_groups(HAND, near.links)[0], show=False)
+        train_cpn(
+            near,
+            TrainConfig(cpn_epochs=1, distance_clip_mm=20.0),
+            Normaliser(HAND.lower, HAND.upper),
+            pair_groups(HAND, near.links)[0],
+            show=False,
+        )
 
 
 def test_tiny_training_learns_something_measurable(tmp_path):
     train = generate(3000, 5000, 2000, seed=1, workers=2, with_distance=True)  # the default recipe's distance term
     val = {"boundary": generate(0, 1000, 0, seed=2, workers=2), "uniform": generate(1000, 0, 0, seed=3, workers=2)}
-    cfg = TrainConfig(hidden=64, layers=3, cpn_epochs=40, cpn_pair_epochs=50, ccn_epochs=3, batch=512, grid=((1.0, 0.01),),
-                      ccn_hidden=32, chain_angles=True)
+    cfg = TrainConfig(
+        hidden=64,
+        layers=3,
+        cpn_epochs=40,
+        cpn_pair_epochs=50,
+        ccn_epochs=3,
+        batch=512,
+        grid=((1.0, 0.01),),
+        ccn_hidden=32,
+        chain_angles=True,
+    )
     out = tmp_path / "w.pt"
     manifest = train_all(train, val, HAND, cfg, out, show=False, log=lambda *a: None)
     first, last = manifest["cpn"]["loss_first_last"]
@@ -615,8 +735,9 @@ def test_tiny_training_learns_something_measurable(tmp_path):
     # The default CCN reads its groups' CPN logits beside q, and says so in the file and manifest.
     assert nets.ccn.n_extra == nets.cpn.invalid.shape[1] and nets.cpn_input_clip == cfg.ccn_cpn_inputs
     assert manifest["train_config"]["ccn_penalty"] == "hinge" and manifest["train_config"]["ccn_cpn_inputs"] == 10.0
-    from collect.train.grouped_mlp import cpn_from_payload
     import torch
+
+    from collect.train.grouped_mlp import cpn_from_payload
 
     assert torch.equal(cpn_from_payload(torch.load(out, weights_only=True)).chain[3, 2], torch.tensor(1.0))
 
@@ -630,8 +751,17 @@ def test_training_on_two_processes_gives_the_same_weights_as_on_one(tmp_path):
     val = {"boundary": generate(0, 200, 0, seed=22, workers=1), "uniform": generate(200, 0, 0, seed=23, workers=1)}
     weights = {}
     for workers in (1, 2):
-        cfg = TrainConfig(hidden=16, layers=2, cpn_epochs=2, cpn_pair_epochs=3, ccn_epochs=2, batch=256,
-                          grid=((1.0, 0.003), (1.0, 0.01)), ccn_hidden=16, workers=workers)
+        cfg = TrainConfig(
+            hidden=16,
+            layers=2,
+            cpn_epochs=2,
+            cpn_pair_epochs=3,
+            ccn_epochs=2,
+            batch=256,
+            grid=((1.0, 0.003), (1.0, 0.01)),
+            ccn_hidden=16,
+            workers=workers,
+        )
         out = tmp_path / f"w{workers}.pt"
         manifest = train_all(train, val, HAND, cfg, out, show=False, log=lambda *a: None)
         weights[workers] = (torch.load(out, weights_only=True), manifest)
@@ -663,7 +793,10 @@ def test_shipped_weights_load_and_meet_a_loose_floor():
     from collect.train.collision_train import model_hash
 
     assert manifest["model_hash"] == model_hash(HAND)
-    fresh = {"boundary": generate(0, 800, 0, seed=4242, workers=2), "uniform": generate(800, 0, 0, seed=4243, workers=2)}
+    fresh = {
+        "boundary": generate(0, 800, 0, seed=4242, workers=2),
+        "uniform": generate(800, 0, 0, seed=4243, workers=2),
+    }
     b = binary_metrics([nets.predicts_collision(q) for q in fresh["boundary"].q], fresh["boundary"].any)
     u = binary_metrics([nets.predicts_collision(q) for q in fresh["uniform"].q], fresh["uniform"].any)
     assert b["balanced_accuracy"] > 0.8 and u["accuracy"] > 0.85
@@ -674,15 +807,21 @@ def test_runtime_never_returns_a_colliding_hand_on_adversarial_targets():
     corrector = None
     if DEFAULT_WEIGHTS.exists():
         corrector = CollisionCorrector.load(DEFAULT_WEIGHTS, HAND.in_collision)
-    safety = CommandSafety(JointSafetyFilter(HAND.lower, HAND.upper, 8.48, 170.0, 0.01),
-                           [HoldIfUnsafe(HAND.in_collision, "self-collision", bisect_steps=5)])
+    safety = CommandSafety(
+        JointSafetyFilter(HAND.lower, HAND.upper, 8.48, 170.0, 0.01),
+        [HoldIfUnsafe(HAND.in_collision, "self-collision", bisect_steps=5)],
+    )
     safety.reset(np.zeros(16))
     rng = np.random.default_rng(0)
     held = np.repeat(rng.uniform(HAND.lower, HAND.upper, (15, 16)), 10, axis=0)
-    targets = np.concatenate([rng.uniform(HAND.lower, HAND.upper, (150, 16)),  # mostly colliding
-                              held,  # held
-                              np.clip(held + rng.normal(0, 0.02, held.shape), HAND.lower, HAND.upper),  # held, trembling
-                              np.tile([HAND.upper, HAND.lower], (20, 1))])  # bang-bang between extremes
+    targets = np.concatenate(
+        [
+            rng.uniform(HAND.lower, HAND.upper, (150, 16)),  # mostly colliding
+            held,  # held
+            np.clip(held + rng.normal(0, 0.02, held.shape), HAND.lower, HAND.upper),  # held, trembling
+            np.tile([HAND.upper, HAND.lower], (20, 1)),
+        ]
+    )  # bang-bang between extremes
     for q_t in targets:
         carried = corrector.temporal if corrector is not None else 0
         q_in = corrector(q_t) if corrector is not None else q_t
@@ -783,8 +922,9 @@ def test_under_the_rigs_acceleration_limit_a_held_contact_does_not_freeze_the_ha
     nets = CollisionCorrector.load(DEFAULT_WEIGHTS).nets
     results = {}
     for name, check in (("grown", correction_check(hand)), ("exact", hand.in_collision)):
-        sent, targets, rejected = tracking(CollisionCorrector(nets, check), hand_safety(hand, hand.in_collision, dt),
-                                           raw, adapter.open_q)
+        sent, targets, rejected = tracking(
+            CollisionCorrector(nets, check), hand_safety(hand, hand.in_collision, dt), raw, adapter.open_q
+        )
         assert not any(hand.in_collision(q) for q in sent)
         results[name] = (float(np.mean(np.linalg.norm(sent - targets, axis=1))), rejected)
     assert results["exact"][1] > 3 * results["grown"][1]
@@ -803,10 +943,16 @@ def test_train_cli_refuses_old_data_and_a_bad_cpn_file_in_one_line(tmp_path):
     bogus.write_bytes(b"not a weights file")
     r = run_cli("train-collision", "train", "--data", old, "--out", tmp_path / "w.pt", "--cpn-from", bogus)
     assert r.returncode == 2 and "not a collision weights file" in r.stderr and "Traceback" not in r.stderr
-    for bad, why in ((["--beta", "0.01", "--beta", "-1"], "must be > 0"), (["--ccn-lr", "0"], "must be > 0"),
-                     (["--threads", "0"], "must be >= 1"), (["--distance-weight", "-1"], "must be >= 0"),
-                     (["--ccn-cpn-inputs", "-1"], "must be >= 0"), (["--ccn-penalty", "square"], "softplus or hinge"),
-                     (["--ccn-margin", "-1"], "must be >= 0"), (["--cpn-members", "0"], "must be >= 1")):
+    for bad, why in (
+        (["--beta", "0.01", "--beta", "-1"], "must be > 0"),
+        (["--ccn-lr", "0"], "must be > 0"),
+        (["--threads", "0"], "must be >= 1"),
+        (["--distance-weight", "-1"], "must be >= 0"),
+        (["--ccn-cpn-inputs", "-1"], "must be >= 0"),
+        (["--ccn-penalty", "square"], "softplus or hinge"),
+        (["--ccn-margin", "-1"], "must be >= 0"),
+        (["--cpn-members", "0"], "must be >= 1"),
+    ):
         r = run_cli("train-collision", "train", "--data", old, "--out", tmp_path / "w.pt", *bad)
         assert r.returncode == 2 and why in r.stderr and "Traceback" not in r.stderr
     # Labels without distances: the default recipe's distance term says what to run instead.
@@ -816,11 +962,31 @@ def test_train_cli_refuses_old_data_and_a_bad_cpn_file_in_one_line(tmp_path):
     assert r.returncode == 2 and "generate --distance" in r.stderr and "--distance-weight 0" in r.stderr
     assert "Traceback" not in r.stderr
     # Several files: each is checked on its own, and the message names the one at fault.
-    r = run_cli("train-collision", "train", "--data", no_dist, "--data", tmp_path / "missing.npz", "--out", tmp_path / "w.pt",
-                "--distance-weight", "0")
+    r = run_cli(
+        "train-collision",
+        "train",
+        "--data",
+        no_dist,
+        "--data",
+        tmp_path / "missing.npz",
+        "--out",
+        tmp_path / "w.pt",
+        "--distance-weight",
+        "0",
+    )
     assert r.returncode == 2 and "missing.npz: no training data" in r.stderr and "Traceback" not in r.stderr
-    r = run_cli("train-collision", "train", "--data", no_dist, "--data", bogus, "--out", tmp_path / "w.pt",
-                "--distance-weight", "0")
+    r = run_cli(
+        "train-collision",
+        "train",
+        "--data",
+        no_dist,
+        "--data",
+        bogus,
+        "--out",
+        tmp_path / "w.pt",
+        "--distance-weight",
+        "0",
+    )
     assert r.returncode == 2 and "bogus.pt: not a collision dataset" in r.stderr and "Traceback" not in r.stderr
     r = run_cli("train-collision", "train", "--data", no_dist, "--out", tmp_path / "w.pt", "--workers", "0")
     assert r.returncode == 2 and "--workers must be >= 1" in r.stderr
@@ -830,8 +996,9 @@ def test_train_cli_refuses_old_data_and_a_bad_cpn_file_in_one_line(tmp_path):
 def test_training_leaves_the_processor_able_to_represent_subnormal_floats():
     """Training flushes denormals to zero for speed; the flag is process-wide, and left set it
     breaks any later float code that needs IEEE subnormals (it did: hypothesis refused to run)."""
-    from collect.train.collision_train import fit
     import torch
+
+    from collect.train.collision_train import fit
 
     net = torch.nn.Linear(2, 1)
     x = torch.randn(64, 2)
@@ -888,8 +1055,8 @@ def test_line_search_finds_the_boundary_nearest_the_hand_with_few_exact_checks(b
     corrector = CollisionCorrector(_FixedStep(q_c), colliding, refine_steps=steps)
     out = corrector.correct(q_raw)
     t = out[0] / 0.2
-    assert not colliding(out) and boundary <= t <= boundary + 1 / 2 ** steps + 1e-12
-    assert len(calls) - 1 == (steps if boundary <= 1 - 1 / 2 ** steps else steps + 1)
+    assert not colliding(out) and boundary <= t <= boundary + 1 / 2**steps + 1e-12
+    assert len(calls) - 1 == (steps if boundary <= 1 - 1 / 2**steps else steps + 1)
 
 
 class _DeepFixedStep(_FixedStep):
@@ -952,7 +1119,7 @@ def test_a_first_step_that_falls_short_is_followed_by_one_more_ccn_step_then_the
     corrector = CollisionCorrector(nets, colliding, refine_steps=4)
     out = corrector.correct(q_raw)
     t = out[1] / 0.4
-    assert not colliding(out) and 0.25 / 0.4 <= t <= 0.25 / 0.4 + 1 / 2 ** 2 + 1e-12
+    assert not colliding(out) and 0.25 / 0.4 <= t <= 0.25 / 0.4 + 1 / 2**2 + 1e-12
     assert np.allclose(out, t * second)  # on the segment from the hand to the second step
     assert nets.asked == [1, 2] and corrector.slow == 1 and corrector.extended == 0
     # midpoint, 3 bisection checks, step, double; the second step; 2 bisection checks
@@ -1059,8 +1226,25 @@ def test_train_cli_trains_the_ccn_grid_it_is_given(tmp_path):
     data = tmp_path / "tiny.npz"
     generate(300, 600, 300, seed=5, workers=1).save(data)
     out = tmp_path / "w.pt"
-    r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-from", DEFAULT_WEIGHTS,
-                "--ccn-epochs", "1", "--beta", "0.02", "--beta", "0.05", "--ccn-lr", "2e-3", timeout=600)
+    r = run_cli(
+        "train-collision",
+        "train",
+        "--data",
+        data,
+        "--out",
+        out,
+        "--cpn-from",
+        DEFAULT_WEIGHTS,
+        "--ccn-epochs",
+        "1",
+        "--beta",
+        "0.02",
+        "--beta",
+        "0.05",
+        "--ccn-lr",
+        "2e-3",
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr
     manifest = json.loads(out.with_suffix(".json").read_text())
     assert [p["beta"] for p in manifest["ccn_grid"]] == [0.02, 0.05]
@@ -1095,11 +1279,20 @@ def test_broad_phase_labeller_matches_a_fresh_all_pairs_narrow_phase():
         q_col = rng.uniform(HAND.lower, HAND.upper)
         q_free = np.clip(q_col * rng.uniform(0.0, 0.3), HAND.lower, HAND.upper)
         if HAND.in_collision(q_col) and not HAND.in_collision(q_free):
-            qs.append(np.clip(bisect_to_boundary(HAND, q_free, q_col) + rng.normal(0, 0.01, 16), HAND.lower, HAND.upper))
+            qs.append(
+                np.clip(bisect_to_boundary(HAND, q_free, q_col) + rng.normal(0, 0.01, 16), HAND.lower, HAND.upper)
+            )
     qs = np.concatenate([np.array(qs), rng.uniform(HAND.lower, HAND.upper, (50, 16))])
     labels, dist, link_dist, glabels, gdist = label_batch(HAND, qs, with_distance=True)
-    link_of_pair = np.array([[links.index(HAND.model.frames[HAND.geom_model.geometryObjects[i].parentFrame].name)
-                              for i in (cp.first, cp.second)] for cp in HAND.geom_model.collisionPairs])
+    link_of_pair = np.array(
+        [
+            [
+                links.index(HAND.model.frames[HAND.geom_model.geometryObjects[i].parentFrame].name)
+                for i in (cp.first, cp.second)
+            ]
+            for cp in HAND.geom_model.collisionPairs
+        ]
+    )
     far = 0
     for i, q in enumerate(qs):
         hit, d = _fresh_all_pairs(q)
@@ -1150,18 +1343,46 @@ def test_group_boundary_samples_can_be_drawn_near_chosen_groups(tmp_path):
     with pytest.raises(ValueError, match="groups 0..9"):
         generate(0, 0, 0, seed=9, workers=1, n_group_boundary=10, boundary_groups=[10])
     out = tmp_path / "g.npz"
-    for args, message in ((("--boundary-group", 11), "--boundary-group must be 1..10"),
-                          (("--boundary-group", 5, "--group-boundary", 0), "needs group-boundary samples")):
+    for args, message in (
+        (("--boundary-group", 11), "--boundary-group must be 1..10"),
+        (("--boundary-group", 5, "--group-boundary", 0), "needs group-boundary samples"),
+    ):
         r = run_cli("train-collision", "generate", "--out", out, "--uniform", 0, "--boundary", 0, "--glove", 0, *args)
         assert r.returncode != 0 and message in r.stdout + r.stderr, r.stdout + r.stderr
         assert not out.exists()
-    r = run_cli("train-collision", "generate", "--out", out, "--uniform", 0, "--boundary", 0, "--glove", 0,
-                "--group-boundary", 40, "--boundary-group", 5, "--seed", 9, "--no-distance", "--jitter", 0.02,
-                "--jitter", 0.05, "--jitter", 0.1)
+    r = run_cli(
+        "train-collision",
+        "generate",
+        "--out",
+        out,
+        "--uniform",
+        0,
+        "--boundary",
+        0,
+        "--glove",
+        0,
+        "--group-boundary",
+        40,
+        "--boundary-group",
+        5,
+        "--seed",
+        9,
+        "--no-distance",
+        "--jitter",
+        0.02,
+        "--jitter",
+        0.05,
+        "--jitter",
+        0.1,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     made = Dataset.load(out)
-    assert len(made.q) == 40 and np.array_equal(made.q, generate(0, 0, 0, seed=9, workers=1, n_group_boundary=40,
-                                                                 boundary_groups=[4], boundary_sigma=(0.02, 0.05, 0.1)).q)
+    assert len(made.q) == 40 and np.array_equal(
+        made.q,
+        generate(
+            0, 0, 0, seed=9, workers=1, n_group_boundary=40, boundary_groups=[4], boundary_sigma=(0.02, 0.05, 0.1)
+        ).q,
+    )
 
 
 def test_each_cpn_group_trains_on_its_near_boundary_samples_and_a_weighted_share_of_the_rest():
@@ -1235,8 +1456,9 @@ def test_retraining_some_cpn_groups_keeps_the_others_bit_for_bit(tmp_path):
     base, _ = train_cpn(train, cfg, norm, groups, show=False, log=lambda *a: None, twins={9: 5})
     more = generate(0, 300, 0, seed=72, workers=2, with_distance=True, n_group_boundary=300, boundary_groups=(4, 9))
     logged = []
-    net, (first, last) = train_cpn(more, cfg, norm, groups, show=False, log=logged.append, keep=base, twins={9: 5},
-                                   retrain=(4, 9))  # 9 is 5's twin: 5 is retrained with it
+    net, (first, last) = train_cpn(
+        more, cfg, norm, groups, show=False, log=logged.append, keep=base, twins={9: 5}, retrain=(4, 9)
+    )  # 9 is 5's twin: 5 is retrained with it
     assert last < first
     for k in range(10):
         same = all(torch.equal(a, b) for a, b in zip(net.group(k).parameters(), base.group(k).parameters()))
@@ -1250,8 +1472,17 @@ def test_retraining_some_cpn_groups_keeps_the_others_bit_for_bit(tmp_path):
         train_cpn(more, cfg, norm, groups, show=False, log=lambda *a: None, retrain=(4,))
     val = {"boundary": generate(0, 200, 0, seed=73, workers=1), "uniform": generate(200, 0, 0, seed=74, workers=1)}
     cfg.ccn_epochs, cfg.grid, cfg.ccn_hidden, cfg.cpn_retrain = 1, ((1.0, 0.01),), 16, (4,)
-    manifest = train_all(more, val, HAND, cfg, tmp_path / "w.pt", show=False, log=lambda *a: None, cpn=base,
-                         cpn_record={"hidden": 16, "layers": 2, "from": "base"})
+    manifest = train_all(
+        more,
+        val,
+        HAND,
+        cfg,
+        tmp_path / "w.pt",
+        show=False,
+        log=lambda *a: None,
+        cpn=base,
+        cpn_record={"hidden": 16, "layers": 2, "from": "base"},
+    )
     record = manifest["cpn"]["groups_retrained"]
     assert manifest["cpn"]["from"] == "base" and record["groups"] == [5] and record["twins"] == {"9": 5}
     assert "cpn_retrain" not in manifest["train_config"]  # the record above says it, 1-based
@@ -1271,15 +1502,19 @@ def test_warm_retraining_goes_on_from_the_kept_groups():
     base, _ = train_cpn(train, cfg, norm, groups, show=False, log=lambda *a: None)
     more = generate(0, 300, 0, seed=77, workers=2, with_distance=True, n_group_boundary=300, boundary_groups=(4,))
     step = TrainConfig(hidden=16, layers=2, cpn_epochs=2, cpn_pair_epochs=1, batch=256, workers=1, cpn_lr=1e-5)
-    fresh, (fresh_first, _) = train_cpn(more, step, norm, groups, show=False, log=lambda *a: None, keep=base,
-                                        retrain=(4,))
+    fresh, (fresh_first, _) = train_cpn(
+        more, step, norm, groups, show=False, log=lambda *a: None, keep=base, retrain=(4,)
+    )
     step.cpn_warm = True
-    warm, (warm_first, _) = train_cpn(more, step, norm, groups, show=False, log=lambda *a: None, keep=base,
-                                      retrain=(4,))
+    warm, (warm_first, _) = train_cpn(
+        more, step, norm, groups, show=False, log=lambda *a: None, keep=base, retrain=(4,)
+    )
     # One epoch at a tiny rate: the warm MLP is still (nearly) F's; the fresh one is a new draw.
     for a, b, c in zip(warm.group(4).parameters(), base.group(4).parameters(), fresh.group(4).parameters()):
         assert torch.allclose(a, b, atol=1e-3) and not torch.allclose(c, b, atol=1e-3)
-    assert torch.equal(warm.feature_mean[4], base.feature_mean[4]) and torch.equal(warm.feature_std[4], base.feature_std[4])
+    assert torch.equal(warm.feature_mean[4], base.feature_mean[4]) and torch.equal(
+        warm.feature_std[4], base.feature_std[4]
+    )
     assert warm_first < fresh_first  # it starts from a fit, not from chance
     for k in range(10):
         if k != 4:
@@ -1296,8 +1531,9 @@ def test_cpn_group_needs_a_trained_cpn_and_a_real_group(tmp_path):
     out = tmp_path / "w.pt"
     r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-group", "5")
     assert r.returncode != 0 and "--cpn-from" in r.stderr + r.stdout and not out.exists()
-    r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-from", DEFAULT_WEIGHTS,
-                "--cpn-group", "11")
+    r = run_cli(
+        "train-collision", "train", "--data", data, "--out", out, "--cpn-from", DEFAULT_WEIGHTS, "--cpn-group", "11"
+    )
     assert r.returncode != 0 and "1..10" in r.stderr + r.stdout and not out.exists()
     r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-from", DEFAULT_WEIGHTS, "--cpn-warm")
     assert r.returncode != 0 and "--cpn-group" in r.stderr + r.stdout and not out.exists()
@@ -1309,8 +1545,20 @@ def test_cpn_group_needs_a_trained_cpn_and_a_real_group(tmp_path):
     assert r.returncode != 0 and "GROUP=WIDTH" in r.stderr + r.stdout and not out.exists()
     r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-group-hidden", "11=256")
     assert r.returncode != 0 and "1..10" in r.stderr + r.stdout and not out.exists()
-    r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-from", DEFAULT_WEIGHTS,
-                "--cpn-group", "5", "--cpn-group-hidden", "6=256")
+    r = run_cli(
+        "train-collision",
+        "train",
+        "--data",
+        data,
+        "--out",
+        out,
+        "--cpn-from",
+        DEFAULT_WEIGHTS,
+        "--cpn-group",
+        "5",
+        "--cpn-group-hidden",
+        "6=256",
+    )
     assert r.returncode != 0 and "trained again" in r.stderr + r.stdout and not out.exists()
 
 
@@ -1322,22 +1570,40 @@ def test_a_cpn_stage_keeps_the_ccn_and_the_next_run_trains_it(tmp_path):
     import json
 
     import torch
-
     from conftest import run_cli
 
     data = tmp_path / "tiny.npz"
     generate(100, 300, 100, seed=78, workers=1, with_distance=True).save(data)
     stage = tmp_path / "stage.pt"
-    r = run_cli("train-collision", "train", "--data", data, "--out", stage, "--cpn-from", DEFAULT_WEIGHTS,
-                "--cpn-group", "1", "--cpn-warm", "--cpn-lr", "1e-3", "--cpn-epochs", "1", "--keep-ccn",
-                "--workers", "1", timeout=600)
+    r = run_cli(
+        "train-collision",
+        "train",
+        "--data",
+        data,
+        "--out",
+        stage,
+        "--cpn-from",
+        DEFAULT_WEIGHTS,
+        "--cpn-group",
+        "1",
+        "--cpn-warm",
+        "--cpn-lr",
+        "1e-3",
+        "--cpn-epochs",
+        "1",
+        "--keep-ccn",
+        "--workers",
+        "1",
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr
     shipped, staged = (torch.load(p, map_location="cpu", weights_only=True) for p in (DEFAULT_WEIGHTS, stage))
     assert staged["ccn"].keys() == shipped["ccn"].keys()
     assert all(torch.equal(staged["ccn"][k], shipped["ccn"][k]) for k in shipped["ccn"])
     assert not all(torch.equal(staged["cpn"][k], shipped["cpn"][k]) for k in shipped["cpn"])
-    assert {k: v for k, v in staged["meta"].items() if k != "manifest_hash"} == \
-        {k: v for k, v in shipped["meta"].items() if k != "manifest_hash"}
+    assert {k: v for k, v in staged["meta"].items() if k != "manifest_hash"} == {
+        k: v for k, v in shipped["meta"].items() if k != "manifest_hash"
+    }
     before = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())["cpn"]
     m = json.loads(stage.with_suffix(".json").read_text())
     shipped_manifest = json.loads(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
@@ -1349,8 +1615,25 @@ def test_a_cpn_stage_keeps_the_ccn_and_the_next_run_trains_it(tmp_path):
     earlier = [before[k] for k in ("groups_retrained_before", "groups_retrained") if k in before]
     assert m["cpn"]["groups_retrained_earlier"] == before.get("groups_retrained_earlier", []) + earlier
     out = tmp_path / "w.pt"
-    r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-from", stage, "--ccn-epochs", "1",
-                "--beta", "0.01", "--ccn-samples", "40", "--workers", "1", timeout=600)
+    r = run_cli(
+        "train-collision",
+        "train",
+        "--data",
+        data,
+        "--out",
+        out,
+        "--cpn-from",
+        stage,
+        "--ccn-epochs",
+        "1",
+        "--beta",
+        "0.01",
+        "--ccn-samples",
+        "40",
+        "--workers",
+        "1",
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr
     final = torch.load(out, map_location="cpu", weights_only=True)
     assert all(torch.equal(final["cpn"][k], staged["cpn"][k]) for k in staged["cpn"])
@@ -1367,7 +1650,6 @@ def test_a_warm_ccn_goes_on_from_the_files_ccn_and_the_manifest_names_it(tmp_pat
     import json
 
     import torch
-
     from conftest import run_cli
 
     data = tmp_path / "tiny.npz"
@@ -1375,12 +1657,35 @@ def test_a_warm_ccn_goes_on_from_the_files_ccn_and_the_manifest_names_it(tmp_pat
     outs = {}
     for mode in ("--ccn-warm", "--ccn-fresh"):
         outs[mode] = tmp_path / f"{mode[6:]}.pt"
-        r = run_cli("train-collision", "train", "--data", data, "--out", outs[mode], "--cpn-from", DEFAULT_WEIGHTS,
-                    mode, "--ccn-epochs", "1", "--ccn-lr", "1e-6", "--beta", "0.01", "--ccn-samples", "60",
-                    "--ccn-margin", "0.7", "--workers", "1", timeout=600)
+        r = run_cli(
+            "train-collision",
+            "train",
+            "--data",
+            data,
+            "--out",
+            outs[mode],
+            "--cpn-from",
+            DEFAULT_WEIGHTS,
+            mode,
+            "--ccn-epochs",
+            "1",
+            "--ccn-lr",
+            "1e-6",
+            "--beta",
+            "0.01",
+            "--ccn-samples",
+            "60",
+            "--ccn-margin",
+            "0.7",
+            "--workers",
+            "1",
+            timeout=600,
+        )
         assert r.returncode == 0, r.stderr
     shipped = torch.load(DEFAULT_WEIGHTS, map_location="cpu", weights_only=True)["ccn"]
-    warm, fresh = (torch.load(outs[m], map_location="cpu", weights_only=True)["ccn"] for m in ("--ccn-warm", "--ccn-fresh"))
+    warm, fresh = (
+        torch.load(outs[m], map_location="cpu", weights_only=True)["ccn"] for m in ("--ccn-warm", "--ccn-fresh")
+    )
     assert all(torch.allclose(warm[k], shipped[k], atol=1e-4) for k in shipped)
     assert torch.equal(warm["feature_std"], shipped["feature_std"])
     assert not all(torch.allclose(fresh[k], shipped[k], atol=1e-2) for k in shipped)
@@ -1399,8 +1704,8 @@ def test_a_warm_ccn_goes_on_from_the_files_ccn_and_the_manifest_names_it(tmp_pat
 
 def test_a_warm_ccn_refuses_a_file_of_another_layout_and_a_run_without_one(tmp_path):
     import torch
-
     from conftest import run_cli
+
     from collect.train.collision_train import train_ccn
     from collect.train.grouped_mlp import cpn_from_payload
 
@@ -1444,9 +1749,29 @@ def test_train_cli_pulls_the_ccn_toward_exact_projections_when_asked(tmp_path):
     data = tmp_path / "tiny.npz"
     generate(0, 300, 0, seed=6, workers=1).save(data)
     out, cache = tmp_path / "w.pt", tmp_path / "targets.npz"
-    r = run_cli("train-collision", "train", "--data", data, "--out", out, "--cpn-from", DEFAULT_WEIGHTS,
-                "--ccn-epochs", "1", "--beta", "0.01", "--ccn-samples", "40", "--ccn-target-margin", "1",
-                "--ccn-targets", cache, "--workers", "1", timeout=600)
+    r = run_cli(
+        "train-collision",
+        "train",
+        "--data",
+        data,
+        "--out",
+        out,
+        "--cpn-from",
+        DEFAULT_WEIGHTS,
+        "--ccn-epochs",
+        "1",
+        "--beta",
+        "0.01",
+        "--ccn-samples",
+        "40",
+        "--ccn-target-margin",
+        "1",
+        "--ccn-targets",
+        cache,
+        "--workers",
+        "1",
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr
     manifest = json.loads(out.with_suffix(".json").read_text())
     assert manifest["train_config"]["ccn_target_margin_mm"] == 1.0
@@ -1499,8 +1824,10 @@ def test_merging_groups_retrained_side_by_side_takes_each_groups_mlps_bit_for_bi
     assert all(torch.equal(merged["ccn"][k], payload["ccn"][k]) for k in payload["ccn"])
     assert merged["meta"] == payload["meta"]
     q = np.random.default_rng(3).uniform(HAND.lower, HAND.upper, (20, 16))
-    nets = {name: CollisionNets(p) for name, p in (("merged", merged), ("base", payload), ("d6", d6["payload"]),
-                                                     ("d5", d5["payload"]))}
+    nets = {
+        name: CollisionNets(p)
+        for name, p in (("merged", merged), ("base", payload), ("d6", d6["payload"]), ("d5", d5["payload"]))
+    }
     for x in q:
         z = {name: net.group_logits(x) for name, net in nets.items()}
         assert np.allclose(z["merged"][[5, 9]], z["d6"][[5, 9]]) and np.allclose(z["merged"][4], z["d5"][4])
@@ -1573,7 +1900,9 @@ def test_merge_cli_refuses_a_bad_take_in_one_line(tmp_path):
     out = tmp_path / "m.pt"
     r = run_cli("train-collision", "merge", "--into", DEFAULT_WEIGHTS, "--take", "five=x.pt", "--out", out)
     assert r.returncode != 0 and "x.pt: no such weights file" in r.stderr + r.stdout and not out.exists()
-    r = run_cli("train-collision", "merge", "--into", DEFAULT_WEIGHTS, "--take", f"five={DEFAULT_WEIGHTS}", "--out", out)
+    r = run_cli(
+        "train-collision", "merge", "--into", DEFAULT_WEIGHTS, "--take", f"five={DEFAULT_WEIGHTS}", "--out", out
+    )
     assert r.returncode != 0 and "GROUP=FILE" in r.stderr + r.stdout and not out.exists()
     # (The shipped file's last retrain was of group 6 and its twin 10: group 7 was not retrained there.)
     r = run_cli("train-collision", "merge", "--into", DEFAULT_WEIGHTS, "--take", f"7={DEFAULT_WEIGHTS}", "--out", out)
@@ -1746,7 +2075,10 @@ def test_the_runtime_refuses_nets_that_were_not_trained_for_its_hand(tmp_path):
     import shutil
 
     ok = _shipped_copy(tmp_path)
-    assert CollisionCorrector.load(ok, HAND.in_collision, hand=HAND).nets.links == CollisionNets.load(DEFAULT_WEIGHTS).links
+    assert (
+        CollisionCorrector.load(ok, HAND.in_collision, hand=HAND).nets.links
+        == CollisionNets.load(DEFAULT_WEIGHTS).links
+    )
     # Another hand model's file: its manifest names another model.
     other = _shipped_copy(tmp_path, "other.pt", model_hash="0123456789abcdef")
     with pytest.raises(ValueError, match="trained for another hand model"):
@@ -1785,22 +2117,29 @@ def test_the_runtime_refuses_nets_that_were_not_trained_for_its_hand(tmp_path):
 def test_a_rig_pointing_at_another_hands_nets_fails_in_one_line_naming_the_key(tmp_path):
     import dataclasses
 
+    from conftest import SHORT_TASK, FakeClock
+
     from collect.config import ConfigError, load_rig, load_task
     from collect.rig import build_rig
-    from conftest import SHORT_TASK, FakeClock
 
     base = load_rig()
     task = load_task(str(SHORT_TASK))
-    for path, fragment in ((_shipped_copy(tmp_path, "other.pt", model_hash="0123456789abcdef"), "another hand model"),
-                           (tmp_path / "missing.pt", "FileNotFoundError")):
-        cfg = dataclasses.replace(base, cameras=(), end_effector=dataclasses.replace(
-            base.end_effector, collision_nets=str(path)))
+    for path, fragment in (
+        (_shipped_copy(tmp_path, "other.pt", model_hash="0123456789abcdef"), "another hand model"),
+        (tmp_path / "missing.pt", "FileNotFoundError"),
+    ):
+        cfg = dataclasses.replace(
+            base, cameras=(), end_effector=dataclasses.replace(base.end_effector, collision_nets=str(path))
+        )
         with pytest.raises(ConfigError) as err:
             build_rig(cfg, task, FakeClock(), keyboard=False)
         msg = str(err.value)
         assert "\n" not in msg and "end_effector.collision_nets" in msg and fragment in msg, msg
-    cfg = dataclasses.replace(base, cameras=(), end_effector=dataclasses.replace(
-        base.end_effector, collision_nets=str(_shipped_copy(tmp_path))))
+    cfg = dataclasses.replace(
+        base,
+        cameras=(),
+        end_effector=dataclasses.replace(base.end_effector, collision_nets=str(_shipped_copy(tmp_path))),
+    )
     rig = build_rig(cfg, task, FakeClock(), keyboard=False)
     try:
         assert rig.new_pipeline().corrector is not None
@@ -1810,7 +2149,9 @@ def test_a_rig_pointing_at_another_hands_nets_fails_in_one_line_naming_the_key(t
         assert grown is not rig.hand_model and grown.memo_into is rig.hand_model
     finally:
         rig.close()
-    cfg = dataclasses.replace(base, cameras=(), end_effector=dataclasses.replace(base.end_effector, collision_nets="off"))
+    cfg = dataclasses.replace(
+        base, cameras=(), end_effector=dataclasses.replace(base.end_effector, collision_nets="off")
+    )
     rig = build_rig(cfg, task, FakeClock(), keyboard=False)
     try:
         assert rig.corrector is None and rig.hand_collision == "exact check only (end_effector.collision_nets = off)"
@@ -1818,7 +2159,13 @@ def test_a_rig_pointing_at_another_hands_nets_fails_in_one_line_naming_the_key(t
         rig.close()
 
 
-VENDOR_LEAP = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "robots" / "leap_hand" / "leap_hand_right.urdf"
+VENDOR_LEAP = (
+    __import__("pathlib").Path(__file__).resolve().parents[2]
+    / "shared"
+    / "robots"
+    / "leap_hand"
+    / "leap_hand_right.urdf"
+)
 
 
 @pytest.mark.skipif(not VENDOR_LEAP.exists(), reason="../shared/robots (vendor LEAP URDF) not on this machine")
@@ -1828,19 +2175,24 @@ def test_a_lab_urdf_gets_the_exact_check_by_default_and_the_shipped_nets_are_ref
     only the exact check guards, and says so; pointed at the shipped nets, the rig refuses them."""
     import dataclasses
 
+    from conftest import SHORT_TASK, FakeClock
+
     from collect.config import ConfigError, load_rig, load_task
     from collect.rig import build_rig
-    from conftest import SHORT_TASK, FakeClock
 
     base = load_rig()
     task = load_task(str(SHORT_TASK))
     ee = dataclasses.replace(base.end_effector, model=str(VENDOR_LEAP))
     rig = build_rig(dataclasses.replace(base, cameras=(), end_effector=ee), task, FakeClock(), keyboard=False)
     try:
-        assert rig.corrector is None and rig.hand_collision.startswith("exact check only (the shipped nets are the project's")
+        assert rig.corrector is None and rig.hand_collision.startswith(
+            "exact check only (the shipped nets are the project's"
+        )
     finally:
         rig.close()
-    cfg = dataclasses.replace(base, cameras=(), end_effector=dataclasses.replace(ee, collision_nets=str(DEFAULT_WEIGHTS)))
+    cfg = dataclasses.replace(
+        base, cameras=(), end_effector=dataclasses.replace(ee, collision_nets=str(DEFAULT_WEIGHTS))
+    )
     with pytest.raises(ConfigError, match="trained for another hand model"):
         build_rig(cfg, task, FakeClock(), keyboard=False)
 
@@ -1900,8 +2252,10 @@ def test_the_retarget_benchmarks_anatomy_pass_times_each_part_and_puts_the_pipel
         return hand.in_collision(q)
 
     corrector = CollisionCorrector.load(DEFAULT_WEIGHTS, check)
-    safety = CommandSafety(JointSafetyFilter(hand.lower, hand.upper, 8.48, 1e6, 1 / rig.control_rate_hz),
-                           [HoldIfUnsafe(check_guard, "self-collision", bisect_steps=5)])
+    safety = CommandSafety(
+        JointSafetyFilter(hand.lower, hand.upper, 8.48, 1e6, 1 / rig.control_rate_hz),
+        [HoldIfUnsafe(check_guard, "self-collision", bisect_steps=5)],
+    )
     stream = glove_stream(n_random=40)[-240:]  # the calibration motion's end, then random hands
     parts = (corrector.nets.cpn, corrector.nets.ccn, corrector.in_collision, safety.joint_filter)
     counted[0] = counted_guard[0] = 0

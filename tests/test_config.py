@@ -1,9 +1,9 @@
 """Config loading: good configs load; every bad one fails with one line naming file, key, value."""
 
 import pytest
+from conftest import SHORT_TASK, run_cli
 
 from collect.config import ConfigError, known_tasks, load_rig, load_task
-from conftest import SHORT_TASK, run_cli
 
 TASKS = ["pick_place", "hang", "pour", "box_rotation", "cup_stacking"]
 
@@ -32,13 +32,13 @@ def test_known_tasks_are_the_five_of_the_study():
 BAD_RIGS = [
     ("[rig]\ncontrol_rate_hz = 1000\n", "control_rate_hz", "1000"),
     ("[rig]\ncontol_rate_hz = 100\n", "contol_rate_hz", "no such key"),
-    ("[arm]\nkind = \"ur5\"\n", "arm.kind", "one of"),
+    ('[arm]\nkind = "ur5"\n', "arm.kind", "one of"),
     ("[arm]\nhome_q = [0, 1]\n", "arm.home_q", "6 joint angles"),
-    ("[arm]\nhome_q = [0, 1, 2, 3, 4, \"x\"]\n", "arm.home_q[5]", "'x'"),
-    ("[arm]\nkind = \"xarm\"\n", "arm.ip", "IP address"),
-    ("[pedal]\nlayout = \"two\"\n", "pedal.layout", "three_switch"),
-    ("[[cameras]]\nname = \"a\"\nfps = -1\n", "cameras[0].fps", "-1"),
-    ("[[cameras]]\nname = \"a\"\n[[cameras]]\nname = \"a\"\n", "cameras.name", "unique"),
+    ('[arm]\nhome_q = [0, 1, 2, 3, 4, "x"]\n', "arm.home_q[5]", "'x'"),
+    ('[arm]\nkind = "xarm"\n', "arm.ip", "IP address"),
+    ('[pedal]\nlayout = "two"\n', "pedal.layout", "three_switch"),
+    ('[[cameras]]\nname = "a"\nfps = -1\n', "cameras[0].fps", "-1"),
+    ('[[cameras]]\nname = "a"\n[[cameras]]\nname = "a"\n', "cameras.name", "unique"),
     ("[mapping]\nscale = true\n", "mapping.scale", "True"),
     ("[rig\n", "<syntax>", "valid TOML"),
 ]
@@ -65,7 +65,7 @@ BAD_TASKS = [
     ("keyframes = [{ t = 1.0, pos = [0, 0, 0] }, { t = 0.5, pos = [0, 0, 0] }]", "keyframes[1].t"),
     ("keyframes = [{ t = 0.0, pos = [0, 0] }, { t = 1.0, pos = [0, 0, 0] }]", "pos"),
     ("keyframes = [{ t = 0.0, pos = [0, 0, 0], grip = 2 }, { t = 1.0, pos = [0, 0, 0] }]", "grip"),
-    ("pedal = [{ t = 1.0, action = \"jump\" }]", "action"),
+    ('pedal = [{ t = 1.0, action = "jump" }]', "action"),
 ]
 
 
@@ -92,7 +92,7 @@ def test_bad_task_config(tmp_path, replace, key):
 
 def test_cli_bad_config_unknown_task_unwritable_output_are_one_line_errors(tmp_path):
     bad = tmp_path / "rig.toml"
-    bad.write_text("[rig]\ncontrol_rate_hz = \"fast\"\n")
+    bad.write_text('[rig]\ncontrol_rate_hz = "fast"\n')
     blocker = tmp_path / "a_file"
     blocker.write_text("not a folder")
     cases = [

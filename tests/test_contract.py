@@ -3,13 +3,12 @@ can rely on the same behaviour. Real drivers run at their boundary (emulated bus
 
 import numpy as np
 import pytest
+from conftest import FakeClock, wait_until
+from dxl_emulator import DxlBus
+from test_drivers import HOME, FakeInputDevice, FakeRealSense, FakeXArmAPI
 
-from conftest import FakeClock
 from collect.robots.models import LEAP_LOWER, LEAP_UPPER, ArmKinematics
 from collect.robots.sim import SimArm, SimEndEffector
-from conftest import wait_until
-from test_drivers import HOME, FakeInputDevice, FakeRealSense, FakeXArmAPI
-from dxl_emulator import DxlBus
 
 
 def _sim_arm():
@@ -86,8 +85,13 @@ def _sim_gripper():
 
 @pytest.fixture(params=["sim-leap", "dynamixel-leap", "sim-gripper", "xarm-gripper", "xarm-vacuum"])
 def end_effector(request):
-    ee, cleanup = {"sim-leap": _sim_hand, "dynamixel-leap": _dxl_hand, "sim-gripper": _sim_gripper,
-                   "xarm-gripper": _gripper, "xarm-vacuum": _vacuum}[request.param]()
+    ee, cleanup = {
+        "sim-leap": _sim_hand,
+        "dynamixel-leap": _dxl_hand,
+        "sim-gripper": _sim_gripper,
+        "xarm-gripper": _gripper,
+        "xarm-vacuum": _vacuum,
+    }[request.param]()
     ee.connect()
     yield ee
     ee.close()
@@ -198,11 +202,12 @@ def test_input_source_contract(make, tmp_path):
     and its stream counters."""
     import dataclasses
 
+    from test_devices import FakeRebocapSdk
+
     from collect.config import load_rig, load_task
     from collect.devices.base import BodySource, HandSource
     from collect.devices.streams import StreamStats
     from collect.rig import body_source, hand_source, input_sources
-    from test_devices import FakeRebocapSdk
 
     clock = FakeClock()
     cfg, task = load_rig(), load_task("hang")
@@ -211,11 +216,21 @@ def test_input_source_contract(make, tmp_path):
         src, proto = (body, BodySource) if make == "scripted-body" else (hand, HandSource)
         (hand if src is body else body).close()
     elif make == "vmc":
-        src, proto = body_source(dataclasses.replace(cfg, body=dataclasses.replace(cfg.body, source="vmc", port=0)),
-                                 clock, None), BodySource
+        src, proto = (
+            body_source(
+                dataclasses.replace(cfg, body=dataclasses.replace(cfg.body, source="vmc", port=0)), clock, None
+            ),
+            BodySource,
+        )
     elif make == "udcap":
-        src, proto = hand_source(dataclasses.replace(cfg, hand_input=dataclasses.replace(
-            cfg.hand_input, source="udcap", port=0)), clock, None), HandSource
+        src, proto = (
+            hand_source(
+                dataclasses.replace(cfg, hand_input=dataclasses.replace(cfg.hand_input, source="udcap", port=0)),
+                clock,
+                None,
+            ),
+            HandSource,
+        )
     elif make == "rebocap":
         from collect.devices.body import RebocapSource
 
@@ -229,7 +244,13 @@ def test_input_source_contract(make, tmp_path):
     try:
         assert isinstance(src, proto) and isinstance(src.stats, StreamStats) and src.description
         src.restart(clock.now_ns())
-        assert set(src.stats.since(src.stats.snapshot())) >= {"packets", "frames", "malformed", "disconnects",
-                                                              "malformed_by_reason", "last_error"}
+        assert set(src.stats.since(src.stats.snapshot())) >= {
+            "packets",
+            "frames",
+            "malformed",
+            "disconnects",
+            "malformed_by_reason",
+            "last_error",
+        }
     finally:
         src.close()

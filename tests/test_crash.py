@@ -9,17 +9,31 @@ import time
 
 import numpy as np
 import pytest
+from conftest import ROOT, SMALL_RIG, run_cli
 from mcap.reader import make_reader
 
 from collect.episode.reader import EpisodeFileError, read_episode
-from conftest import ROOT, SMALL_RIG, run_cli
 
 pytestmark = pytest.mark.slow
 
 
 def test_kill_9_then_recover(tmp_path):
-    cmd = [sys.executable, "-m", "collect", "record", "--task", "tests/data/short.toml", "--episodes", "3",
-           "--out", str(tmp_path), "--session", "crash", "--rig", str(SMALL_RIG)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "collect",
+        "record",
+        "--task",
+        "tests/data/short.toml",
+        "--episodes",
+        "3",
+        "--out",
+        str(tmp_path),
+        "--session",
+        "crash",
+        "--rig",
+        str(SMALL_RIG),
+    ]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     folder = tmp_path / "crash" / "short"
     target = folder / "episode_001.mcap"

@@ -8,6 +8,7 @@ import socket
 
 import numpy as np
 import pytest
+from conftest import FakeClock, wait_until
 from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message_builder import OscMessageBuilder
 from scipy.spatial.transform import Rotation
@@ -15,14 +16,11 @@ from scipy.spatial.transform import Rotation
 from collect.devices import udcap
 from collect.devices.body import RebocapSource, VmcSource, amass_replay, mcap_replay
 from collect.teleop.skeleton import JOINT_INDEX
-from conftest import FakeClock, wait_until
 
 
 def _send(port, data):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.sendto(data, ("127.0.0.1", port))
-
-
 
 
 GOOD = np.concatenate([np.linspace(-30, 90, 24), [1.0, 0.0, 0.0, 0.0]])
@@ -103,10 +101,13 @@ def test_vmc_bones_map_to_smplx_joints_with_mirrored_axes():
         expect = Rotation.from_quat([q_unity[0], -q_unity[1], -q_unity[2], q_unity[3]]).as_rotvec()
         assert np.allclose(f.local_rotvec[JOINT_INDEX["right_elbow"]], expect, atol=1e-6)
         assert np.allclose(f.root_trans, [-0.1, 0.9, 0.2], atol=1e-6)
-        fuzz = [os.urandom(64), b"/VMC/Ext/Bone/Pos\x00",
-                _vmc([("RightHand", (0, 0, 0), (float("nan"), 0, 0, 1))]),
-                _vmc([("RightHand", (1e9, 0, 0), (0, 0, 0, 1))]),
-                _vmc([("RightHand", (0, 0, 0), (0, 0, 0, 0))])]
+        fuzz = [
+            os.urandom(64),
+            b"/VMC/Ext/Bone/Pos\x00",
+            _vmc([("RightHand", (0, 0, 0), (float("nan"), 0, 0, 1))]),
+            _vmc([("RightHand", (1e9, 0, 0), (0, 0, 0, 1))]),
+            _vmc([("RightHand", (0, 0, 0), (0, 0, 0, 0))]),
+        ]
         b = OscMessageBuilder("/VMC/Ext/Bone/Pos")
         b.add_arg("RightHand")
         fuzz.append(b.build().dgram)  # too few arguments
@@ -207,8 +208,11 @@ def test_mcap_replay_of_recorded_glove(tmp_path):
     clock = FakeClock()
     log = L.EpisodeLog(tmp_path / "e.mcap", clock)
     for i in range(10):
-        log.write(L.T_GLOVE, clock.now_ns(), {"t_ns": clock.now_ns(), "seq": i, "side": "right",
-                                              "values_deg": [float(i)] * 28})
+        log.write(
+            L.T_GLOVE,
+            clock.now_ns(),
+            {"t_ns": clock.now_ns(), "seq": i, "side": "right", "values_deg": [float(i)] * 28},
+        )
         clock.advance(10_000_000)
     log.close()
     src = mcap_replay(tmp_path / "e.mcap", clock, "/input/glove")
@@ -218,16 +222,16 @@ def test_mcap_replay_of_recorded_glove(tmp_path):
 
 
 def test_stalled_glove_stream_holds_the_robot():
-    from collect.config import load_rig, load_task
-    from collect.episode.loop import EpisodeLoop
-    from collect.rig import build_rig
     from conftest import SHORT_TASK
     from test_modes import ListPedal, NullLog
 
+    from collect.config import load_rig, load_task
+    from collect.episode.loop import EpisodeLoop
+    from collect.rig import build_rig
+
     clock = FakeClock()
     base = load_rig()
-    cfg = dataclasses.replace(base, cameras=(), hand_input=dataclasses.replace(
-        base.hand_input, source="udcap", port=0))
+    cfg = dataclasses.replace(base, cameras=(), hand_input=dataclasses.replace(base.hand_input, source="udcap", port=0))
     task = load_task(str(SHORT_TASK))
     task = dataclasses.replace(task, time_limit_s=100.0, operator=dataclasses.replace(task.operator, pedal=()))
     rig = build_rig(cfg, task, clock, keyboard=False)

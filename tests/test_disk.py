@@ -11,14 +11,20 @@ import subprocess
 import sys
 
 import pytest
+from conftest import ROOT, SHORT_TASK, SMALL_RIG, FakeClock
 from mcap.reader import make_reader
 
 from collect.config import load_rig, load_task
 from collect.episode import log as L
-from collect.episode.manager import (EpisodeManager, OutputError, RecordingError, Session, check_free_space,
-                                     estimated_bytes_per_s)
+from collect.episode.manager import (
+    EpisodeManager,
+    OutputError,
+    RecordingError,
+    Session,
+    check_free_space,
+    estimated_bytes_per_s,
+)
 from collect.episode.reader import read_episode, recover
-from conftest import FakeClock, ROOT, SHORT_TASK, SMALL_RIG
 
 
 class FailingDisk:
@@ -59,9 +65,10 @@ class FailingDisk:
 
 
 def _loop(tmp_path, flush_interval_s=0.02):
+    from test_modes import ListPedal
+
     from collect.episode.loop import EpisodeLoop
     from collect.rig import build_rig
-    from test_modes import ListPedal
 
     clock = FakeClock()
     cfg = dataclasses.replace(load_rig(), cameras=())
@@ -116,7 +123,9 @@ def test_a_failing_write_ends_the_episode_on_the_next_cycle(tmp_path, monkeypatc
         rec = recover(path)
         assert rec.messages >= flushed > 0
         with open(path, "rb") as fh:
-            assert sum(1 for _ in make_reader(fh).iter_messages()) == rec.messages + 2  # + the closed segment and its end
+            assert (
+                sum(1 for _ in make_reader(fh).iter_messages()) == rec.messages + 2
+            )  # + the closed segment and its end
 
 
 def test_the_manager_says_aborted_in_the_manifest_and_stops_the_run(tmp_path, monkeypatch):
@@ -124,7 +133,9 @@ def test_the_manager_says_aborted_in_the_manifest_and_stops_the_run(tmp_path, mo
     from collect.rig import build_rig
 
     FailingDisk(monkeypatch, budget=90_000, err=errno.EIO)  # about half an episode
-    cfg = dataclasses.replace(load_rig(SMALL_RIG), preview=dataclasses.replace(load_rig(SMALL_RIG).preview, viewer=False))
+    cfg = dataclasses.replace(
+        load_rig(SMALL_RIG), preview=dataclasses.replace(load_rig(SMALL_RIG).preview, viewer=False)
+    )
     task = load_task(str(SHORT_TASK))
     clock = make_clock(2.0)  # a few flush intervals long
     sess = Session.open(tmp_path, "s", "op", "preview", cfg)
@@ -177,8 +188,10 @@ def test_record_onto_a_small_filesystem(tmp_path):
     mnt = tmp_path / "mnt"
     mnt.mkdir()
     py = sys.executable
-    rec = (f"{py} -m collect record --task {SHORT_TASK} --rig {SMALL_RIG} --out {mnt}/out --session s "
-           "--no-viewer --episodes 2")
+    rec = (
+        f"{py} -m collect record --task {SHORT_TASK} --rig {SMALL_RIG} --out {mnt}/out --session s "
+        "--no-viewer --episodes 2"
+    )
     script = f"""
 mount -t tmpfs -o size=2m tmpfs {mnt} || exit 90
 {rec} > {res}/small.out 2> {res}/small.err; echo $? > {res}/small.rc
@@ -191,9 +204,14 @@ wait
 rm -f {mnt}/filler
 cp -a {mnt}/out {res}/out
 """
-    r = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", script], cwd=ROOT,
-                       capture_output=True, text=True, timeout=300,
-                       env={**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "200"})
+    r = subprocess.run(
+        ["unshare", "-m", "--propagation", "private", "sh", "-c", script],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "200"},
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     # Too small: refused in one line, nothing created.
     err = (res / "small.err").read_text()

@@ -5,10 +5,11 @@ import socket
 import threading
 import time
 
-from collect import doctor
-from collect.config import load_rig
 from conftest import DATA, run_cli
 from dxl_emulator import DxlBus
+
+from collect import doctor
+from collect.config import load_rig
 
 LAB = DATA / "lab_rig.toml"
 
@@ -109,14 +110,17 @@ def test_doctor_warns_about_a_glove_sending_malformed_packets():
         t.start()
         try:
             h = dataclasses.replace(cfg.hand_input, source="udcap", address="127.0.0.1", port=port)
-            return [c for c in doctor.check_inputs(dataclasses.replace(cfg, hand_input=h), 0.5)
-                    if c.item == "glove input"][0]
+            return [
+                c for c in doctor.check_inputs(dataclasses.replace(cfg, hand_input=h), 0.5) if c.item == "glove input"
+            ][0]
         finally:
             stop.set()
             t.join()
 
     assert verdict([good]).verdict == doctor.OK
     c = verdict([good, nan, b"{not json"])
-    assert c.verdict == doctor.WARN and "malformed" in c.detail and "not JSON" in c.detail and "out of range" in c.detail
+    assert (
+        c.verdict == doctor.WARN and "malformed" in c.detail and "not JSON" in c.detail and "out of range" in c.detail
+    )
     c = verdict([b"{not json"])
     assert c.verdict == doctor.FAIL and "not JSON" in c.detail

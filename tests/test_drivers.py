@@ -6,13 +6,11 @@ import time
 
 import numpy as np
 import pytest
-
 from conftest import wait_until
 from dxl_emulator import SYNC_WRITE, DxlBus
+
 from collect.robots.leap_dynamixel import DynamixelError, LeapDynamixel, to_ticks
 from collect.robots.models import LEAP_LOWER, LEAP_UPPER
-
-
 
 
 @pytest.fixture
@@ -108,9 +106,10 @@ def test_leap_motor_error_status_fails_start_up(bus):
 
 import threading  # noqa: E402
 
+from conftest import FakeClock  # noqa: E402
+
 from collect.robots.models import ArmKinematics  # noqa: E402
 from collect.robots.xarm import XArmDriver, XArmError, XArmGripper, XArmVacuum  # noqa: E402
-from conftest import FakeClock  # noqa: E402
 
 HOME = np.array([0.0, -0.3255, -0.5602, 0.0, 0.8857, 0.0])
 
@@ -221,8 +220,9 @@ def xarm():
         fake["api"] = FakeXArmAPI(ip)
         return fake["api"]
 
-    d = XArmDriver("192.168.1.208", ArmKinematics.xarm6(), velocity_limit=3.14, rate_hz=100, clock=clock,
-                   api_factory=factory)
+    d = XArmDriver(
+        "192.168.1.208", ArmKinematics.xarm6(), velocity_limit=3.14, rate_hz=100, clock=clock, api_factory=factory
+    )
     d.connect()
     yield d, fake["api"], clock
     d.close()
@@ -285,7 +285,9 @@ def test_xarm_error_callback_stops_streaming_and_recovery(xarm):
     time.sleep(0.05)
     assert len(api.servo_commands()) == n  # nothing reaches the arm after an error
     d.recover()
-    tail = [c for c in api.calls if c[0] in ("clean_error", "clean_warn", "motion_enable", "set_mode", "set_state")][-5:]
+    tail = [c for c in api.calls if c[0] in ("clean_error", "clean_warn", "motion_enable", "set_mode", "set_state")][
+        -5:
+    ]
     assert tail == [("clean_error",), ("clean_warn",), ("motion_enable", True), ("set_mode", 1), ("set_state", 0)]
     assert d.fault == ""
     clock.advance(10_000_000)
@@ -309,9 +311,13 @@ def test_xarm_emergency_stop_and_bad_return_code(xarm):
 def test_xarm_connection_and_controller_errors_at_start():
     k = ArmKinematics.xarm6()
     with pytest.raises(XArmError, match="no xArm controller answers at 10.0.0.9"):
-        XArmDriver("10.0.0.9", k, 3.14, 100, FakeClock(), api_factory=lambda ip: FakeXArmAPI(ip, connected=False)).connect()
+        XArmDriver(
+            "10.0.0.9", k, 3.14, 100, FakeClock(), api_factory=lambda ip: FakeXArmAPI(ip, connected=False)
+        ).connect()
     with pytest.raises(XArmError, match="C31"):
-        XArmDriver("10.0.0.9", k, 3.14, 100, FakeClock(), api_factory=lambda ip: FakeXArmAPI(ip, error_code=31)).connect()
+        XArmDriver(
+            "10.0.0.9", k, 3.14, 100, FakeClock(), api_factory=lambda ip: FakeXArmAPI(ip, error_code=31)
+        ).connect()
     with pytest.raises(XArmError, match="arm.ip is empty"):
         XArmDriver("", k, 3.14, 100, FakeClock())
 
@@ -385,8 +391,15 @@ def test_evdev_pedal_maps_keys_to_switches_ignores_repeats():
     try:
         assert dev.grabbed and "grabbed" in pedal.description and "/dev/input/event7" in pedal.description
         K = evdev.ecodes
-        for code, value in ((K.KEY_A, 1), (K.KEY_A, 2), (K.KEY_A, 2), (K.KEY_A, 0), (K.KEY_B, 1), (K.KEY_B, 0),
-                            (K.KEY_Z, 1)):
+        for code, value in (
+            (K.KEY_A, 1),
+            (K.KEY_A, 2),
+            (K.KEY_A, 2),
+            (K.KEY_A, 0),
+            (K.KEY_B, 1),
+            (K.KEY_B, 0),
+            (K.KEY_Z, 1),
+        ):
             dev.push(code, value)
         assert wait_until(lambda: pedal._q.qsize() >= 4)
         events = pedal.poll()
@@ -399,8 +412,10 @@ def test_evdev_pedal_maps_keys_to_switches_ignores_repeats():
 
 
 def test_evdev_device_lookup_by_vendor_product_and_clear_errors():
-    devs = {"/dev/input/event3": FakeInputDevice("/dev/input/event3", "keyboard", 0x046D, 0xC31C),
-            "/dev/input/event7": FakeInputDevice()}
+    devs = {
+        "/dev/input/event3": FakeInputDevice("/dev/input/event3", "keyboard", 0x046D, 0xC31C),
+        "/dev/input/event7": FakeInputDevice(),
+    }
     fake_evdev = SimpleNamespace(list_devices=lambda: list(devs), InputDevice=lambda p: devs[p])
     assert find_evdev_device("0c45:7403", fake_evdev).path == "/dev/input/event7"
     with pytest.raises(PedalDeviceError, match="no input device 05f3:00ff; present: /dev/input/event3 046d:c31c"):
@@ -418,7 +433,10 @@ def _uinput_available():
         evdev.UInput().close()
         return True, ""
     except Exception as exc:
-        return False, f"no virtual input devices here ({type(exc).__name__}: {exc}); /dev/uinput needs the uinput module"
+        return (
+            False,
+            f"no virtual input devices here ({type(exc).__name__}: {exc}); /dev/uinput needs the uinput module",
+        )
 
 
 @pytest.mark.skipif(not _uinput_available()[0], reason=_uinput_available()[1])
@@ -458,7 +476,9 @@ def test_opencv_camera_reads_a_stream_with_intrinsics_from_a_file(tmp_path):
     for k in range(5):
         w.write(np.full((240, 320, 3), 40 * k, np.uint8))
     w.release()
-    (tmp_path / "K.json").write_text('{"fx": 310.5, "fy": 311.0, "cx": 161.0, "cy": 119.5, "distortion": [0.1, 0, 0, 0, 0]}')
+    (tmp_path / "K.json").write_text(
+        '{"fx": 310.5, "fy": 311.0, "cx": 161.0, "cy": 119.5, "distortion": [0.1, 0, 0, 0, 0]}'
+    )
     K = load_intrinsics(str(tmp_path / "K.json"), 320, 240)
     assert (K.fx, K.cy, K.distortion[0]) == (310.5, 119.5, 0.1)
     cam = OpenCVCamera("webcam", str(video), 320, 240, 10, K, FakeClock())
@@ -529,7 +549,9 @@ class FakeRealSense:
 
         class Pipeline:
             def start(self, cfg):
-                prof = SimpleNamespace(as_video_stream_profile=lambda: SimpleNamespace(get_intrinsics=lambda: FakeRealSense._Intr()))
+                prof = SimpleNamespace(
+                    as_video_stream_profile=lambda: SimpleNamespace(get_intrinsics=lambda: FakeRealSense._Intr())
+                )
                 dev = SimpleNamespace(first_depth_sensor=lambda: SimpleNamespace(get_depth_scale=lambda: 0.001))
                 return SimpleNamespace(get_stream=lambda s: prof, get_device=lambda: dev)
 

@@ -7,10 +7,10 @@ import time
 
 import numpy as np
 import pytest
+from conftest import SHORT_TASK, SMALL_RIG, run_cli
 
 from collect.devices import udcap
 from collect.episode.reader import read_episode
-from conftest import SHORT_TASK, SMALL_RIG, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -20,11 +20,16 @@ def test_inspect_shows_malformed_udcap_packets_by_reason(tmp_path):
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
     rig = tmp_path / "rig.toml"
-    rig.write_text(SMALL_RIG.read_text() + f'\n[hand_input]\nsource = "udcap"\nport = {port}\nstall_timeout_ms = 500\n'
-                   "\n[preview]\nviewer = false\n")
+    rig.write_text(
+        SMALL_RIG.read_text() + f'\n[hand_input]\nsource = "udcap"\nport = {port}\nstall_timeout_ms = 500\n'
+        "\n[preview]\nviewer = false\n"
+    )
     good = udcap.encode(np.r_[np.full(24, 5.0), [1.0, 0.0, 0.0, 0.0]])
-    bad = {"not JSON": b"\x00garbage", "out of range": udcap.encode(np.r_[np.full(24, 5000.0), [1, 0, 0, 0]]),
-           "incomplete": udcap.encode(np.full(10, 5.0))}
+    bad = {
+        "not JSON": b"\x00garbage",
+        "out of range": udcap.encode(np.r_[np.full(24, 5000.0), [1, 0, 0, 0]]),
+        "incomplete": udcap.encode(np.full(10, 5.0)),
+    }
     stop = threading.Event()
     sent = {k: 0 for k in bad}
 
@@ -43,8 +48,9 @@ def test_inspect_shows_malformed_udcap_packets_by_reason(tmp_path):
     t = threading.Thread(target=glove, daemon=True)
     t.start()
     try:
-        r = run_cli("record", "--task", SHORT_TASK, "--rig", rig, "--out", tmp_path / "out", "--speed", "1",
-                    timeout=300)
+        r = run_cli(
+            "record", "--task", SHORT_TASK, "--rig", rig, "--out", tmp_path / "out", "--speed", "1", timeout=300
+        )
     finally:
         stop.set()
         t.join()

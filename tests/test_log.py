@@ -3,12 +3,12 @@
 import os
 
 import pytest
+from conftest import FakeClock
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from mcap.reader import make_reader
 
 from collect.episode import log as L
 from collect.episode.reader import EpisodeFileError, check_segments, read_episode, recover
-from conftest import FakeClock
 
 
 def _write_episode(path, clock, n=300, close=True, flush_interval_s=0.5):
@@ -16,15 +16,19 @@ def _write_episode(path, clock, n=300, close=True, flush_interval_s=0.5):
     log.metadata("session", {"operator": "u01"})
     t0 = clock.now_ns()
     log.write(L.T_EVENT, t0, {"t_ns": t0, "event": "start"})
-    log.write(L.T_MODE, t0, {"t_ns": t0, "log_time_ns": log.log_time(t0), "mode": "TELEOP",
-                             "previous": "TELEOP", "reason": "start"})
+    log.write(
+        L.T_MODE,
+        t0,
+        {"t_ns": t0, "log_time_ns": log.log_time(t0), "mode": "TELEOP", "previous": "TELEOP", "reason": "start"},
+    )
     for i in range(n):
         clock.advance(10_000_000)
         log.write(L.T_STATE, clock.now_ns(), {"arm_q": [i * 0.001] * 6, "ee_q": [0.0] * 16})
     end = clock.now_ns()
     if close:
-        log.write(L.T_SEGMENT, end, {"index": 0, "kind": "continuous", "start_ns": t0, "end_ns": end,
-                                     "excluded": False})
+        log.write(
+            L.T_SEGMENT, end, {"index": 0, "kind": "continuous", "start_ns": t0, "end_ns": end, "excluded": False}
+        )
         log.write(L.T_EVENT, end, {"t_ns": end, "event": "end"})
         log.metadata("outcome", {"outcome": "success"})
         log.close()

@@ -4,16 +4,18 @@ import dataclasses
 from concurrent import futures
 
 import numpy as np
-from hypothesis import given, settings, strategies as st
+from conftest import SHORT_TASK, FakeClock
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from collect.config import load_rig, load_task
 from collect.devices.pedal import FAILURE, PREVIEW, SUCCESS, OutcomeDecoder
 from collect.messages import PedalEvent
 from collect.preview.modes import Mode, ModeMachine
-from conftest import SHORT_TASK, FakeClock
 
-events = st.lists(st.tuples(st.sampled_from(["press", "release", "arrive", "fail"]),
-                            st.integers(0, 10**9)), max_size=60)
+events = st.lists(
+    st.tuples(st.sampled_from(["press", "release", "arrive", "fail"]), st.integers(0, 10**9)), max_size=60
+)
 
 
 @given(events, st.booleans())
@@ -23,8 +25,12 @@ def test_no_sequence_reaches_an_undefined_state(seq, preview_enabled):
     for kind, dt in seq:
         t += dt
         before = m.mode
-        tr = {"press": lambda: m.pedal(True, t), "release": lambda: m.pedal(False, t),
-              "arrive": lambda: m.align_arrived(t), "fail": lambda: m.align_failed(t, "x")}[kind]()
+        tr = {
+            "press": lambda t=t: m.pedal(True, t),
+            "release": lambda t=t: m.pedal(False, t),
+            "arrive": lambda t=t: m.align_arrived(t),
+            "fail": lambda t=t: m.align_failed(t, "x"),
+        }[kind]()
         assert m.mode in Mode
         if tr is not None:
             assert tr.src is before and tr.dst is m.mode and tr.src is not tr.dst
@@ -110,8 +116,7 @@ def make_loop(clock, condition="preview"):
 
     rig_cfg = dataclasses.replace(load_rig(), cameras=())
     task = load_task(str(SHORT_TASK))
-    task = dataclasses.replace(task, time_limit_s=1000.0,
-                               operator=dataclasses.replace(task.operator, pedal=()))
+    task = dataclasses.replace(task, time_limit_s=1000.0, operator=dataclasses.replace(task.operator, pedal=()))
     rig = build_rig(rig_cfg, task, clock, keyboard=False)
     rig.pedal = ListPedal(clock)
     rig.reset_episode()
@@ -169,8 +174,7 @@ def test_preview_holds_robot_and_align_reaches_preview_pose_then_resumes_without
     rig, loop, log, sent_in = make_loop(clock)
     loop.begin(clock.now_ns())
     t0 = clock.now_ns()
-    rig.pedal.pending += [PedalEvent(t0 + int(0.5e9), PREVIEW, True),
-                          PedalEvent(t0 + int(1.4e9), PREVIEW, False)]
+    rig.pedal.pending += [PedalEvent(t0 + int(0.5e9), PREVIEW, True), PedalEvent(t0 + int(1.4e9), PREVIEW, False)]
     modes, goal, arrived = [], None, False
     last_cmd = None
     while clock.now_ns() < t0 + int(3.0e9):

@@ -6,18 +6,25 @@ import re
 
 import numpy as np
 import pytest
+from conftest import ROOT, in_own_process
 from scipy.spatial.transform import Rotation
 
 from collect.config import load_rig, load_task
-from collect.messages import CameraIntrinsics, CameraFrame
-from collect.preview.calibration import (CalibrationError, RigCalibration, calibration_path, camera_entry, inv,
-                                         new_calibration, pose_error, solve_eye_to_hand)
+from collect.messages import CameraFrame, CameraIntrinsics
+from collect.preview.calibration import (
+    CalibrationError,
+    RigCalibration,
+    calibration_path,
+    camera_entry,
+    inv,
+    new_calibration,
+    pose_error,
+    solve_eye_to_hand,
+)
 from collect.preview.composite import composite, iou, layout, visible_mask
-from collect.preview.render import RobotRenderer
+from collect.preview.render import RobotRenderer, robot_geometry
 from collect.preview.tags import TagDetector, tag_image, tag_svg
-from collect.preview.render import robot_geometry
 from collect.sim.scene import SimWorld, intrinsics_of, look_at
-from conftest import ROOT, in_own_process
 
 
 def _random_pose(rng, spread=0.3):
@@ -61,9 +68,13 @@ def test_tag_on_the_table_is_detected_with_its_pose():
     K, T = intrinsics_of(cam), look_at(cam.position_m, cam.look_at_m)
     img = w.render("t", T, K, np.asarray(rig.arm.home_q), np.zeros(16)).color
     cc = rig.calibration
-    dets = {d.tag_id: d for d in TagDetector(cc.tag_size_m, sizes={cc.table_tag_id: cc.table_tag_size_m}).detect(img, K)}
+    dets = {
+        d.tag_id: d for d in TagDetector(cc.tag_size_m, sizes={cc.table_tag_id: cc.table_tag_size_m}).detect(img, K)
+    }
     assert rig.calibration.table_tag_id in dets and rig.calibration.ee_tag_id not in dets  # no bracket mounted
-    T_true = inv(T) @ w.T_base_table_tag() @ np.diag([-1.0, 1.0, -1.0, 1.0])  # pupil: our quad turned about y, z into the tag
+    T_true = (
+        inv(T) @ w.T_base_table_tag() @ np.diag([-1.0, 1.0, -1.0, 1.0])
+    )  # pupil: our quad turned about y, z into the tag
     e_t, e_r = pose_error(dets[rig.calibration.table_tag_id].T_camera_tag, T_true)
     assert e_t < 3.0 and e_r < 1.0
 
@@ -158,14 +169,22 @@ def test_calibration_file_warns_when_old_or_mismatched_and_refuses_garbage(tmp_p
     path = cal.save(calibration_path(tmp_path, "sim"))
     back = RigCalibration.load(path)
     assert back.warnings("sim", {"top": K}, 30.0) == []
-    later = dt.datetime.now(dt.timezone.utc) + dt.timedelta(days=45)
+    later = dt.datetime.now(dt.UTC) + dt.timedelta(days=45)
     w = back.warnings("lab", {"top": CameraIntrinsics(1280, 720, 900, 900, 640, 360), "side": K}, 30.0, now=later)
     text = " | ".join(w)
     assert "days old" in text and "rig 'sim', not 'lab'" in text
     assert "calibrated at 640x480, runs at 1280x720" in text and "'side' has no calibration" in text
     bad = tmp_path / "bad.json"
-    for content in ("{not json", json.dumps({"rig": "x"}), json.dumps({**json.loads(path.read_text()),
-                    "cameras": {"top": {**json.loads(path.read_text())["cameras"]["top"], "T_base_camera": [1, 2]}}})):
+    for content in (
+        "{not json",
+        json.dumps({"rig": "x"}),
+        json.dumps(
+            {
+                **json.loads(path.read_text()),
+                "cameras": {"top": {**json.loads(path.read_text())["cameras"]["top"], "T_base_camera": [1, 2]}},
+            }
+        ),
+    ):
         bad.write_text(content)
         with pytest.raises(CalibrationError, match="not a camera calibration file"):
             RigCalibration.load(bad)
@@ -186,7 +205,9 @@ class _Cam:
 
     def push(self, n):
         self.frames += n
-        self.latest = CameraFrame(self.frames, self.name, color=np.zeros((self.intrinsics.height, self.intrinsics.width, 3), np.uint8))
+        self.latest = CameraFrame(
+            self.frames, self.name, color=np.zeros((self.intrinsics.height, self.intrinsics.width, 3), np.uint8)
+        )
 
 
 @in_own_process
@@ -213,7 +234,13 @@ def test_preview_service_counts_camera_frames_it_never_composited():
         r.close()
 
 
-VENDOR_LEAP = __import__("pathlib").Path(__file__).resolve().parents[2] / "shared" / "robots" / "leap_hand" / "leap_hand_right.urdf"
+VENDOR_LEAP = (
+    __import__("pathlib").Path(__file__).resolve().parents[2]
+    / "shared"
+    / "robots"
+    / "leap_hand"
+    / "leap_hand_right.urdf"
+)
 
 
 @pytest.mark.slow
@@ -260,8 +287,11 @@ def test_floating_camera_is_placed_from_the_table_tag(tmp_path):
     from conftest import run_cli
 
     rig = tmp_path / "floating.toml"
-    rig.write_text((ROOT / "collect" / "rigs" / "sim.toml").read_text().replace(
-        "poses = 12", 'poses = 8\nfloating_cameras = ["third_person"]'))
+    rig.write_text(
+        (ROOT / "collect" / "rigs" / "sim.toml")
+        .read_text()
+        .replace("poses = 12", 'poses = 8\nfloating_cameras = ["third_person"]')
+    )
     rep = tmp_path / "report.json"
     r = run_cli("calibrate", "cameras", "--rig", rig, "--out", tmp_path / "c.json", "--report", rep, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr

@@ -3,12 +3,12 @@
 import json
 
 import pytest
+from conftest import SMALL_RIG, run_cli
 from mcap.reader import make_reader
 
 from collect.episode.reader import check_segments, read_episode
 from collect.teleop.collision.nets import CollisionNets
 from collect.teleop.collision.runtime import DEFAULT_WEIGHTS
-from conftest import SMALL_RIG, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -19,8 +19,22 @@ def _session(out):
 
 
 def test_record_hang_two_episodes(tmp_path):
-    r = run_cli("record", "--task", "hang", "--episodes", "2", "--speed", "10", "--out", tmp_path,
-                "--operator", "u01", "--rig", SMALL_RIG, timeout=600)
+    r = run_cli(
+        "record",
+        "--task",
+        "hang",
+        "--episodes",
+        "2",
+        "--speed",
+        "10",
+        "--out",
+        tmp_path,
+        "--operator",
+        "u01",
+        "--rig",
+        SMALL_RIG,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     assert "pedal: scripted pedal" in r.stdout and "terminal keys: off" in r.stdout
     manifest_hash = CollisionNets.load(DEFAULT_WEIGHTS).meta["manifest_hash"]
@@ -44,9 +58,18 @@ def test_record_hang_two_episodes(tmp_path):
         inc = sum(s["end_ns"] - s["start_ns"] for s in ep.included_segments()) / 1e9
         assert o["included_time_s"] == pytest.approx(inc)
         assert 20 < o["wall_time_s"] < 40 and 0 < inc < o["wall_time_s"]
-        for topic in ("/input/body", "/input/glove", "/teleop/target", "/robot/command",
-                      "/robot/state", "/preview/state", "/mode", "/camera/top_down/image",
-                      "/camera/third_person/calibration", "/loop/stats"):
+        for topic in (
+            "/input/body",
+            "/input/glove",
+            "/teleop/target",
+            "/robot/command",
+            "/robot/state",
+            "/preview/state",
+            "/mode",
+            "/camera/top_down/image",
+            "/camera/third_person/calibration",
+            "/loop/stats",
+        ):
             assert ep.counts.get(topic, 0) > 0, topic
         for name in ("session", "task", "rig", "episode", "outcome", "loop"):
             assert name in ep.metadata
@@ -63,14 +86,40 @@ def test_record_hang_two_episodes(tmp_path):
                     assert json.loads(msg.data)["mode"] != "PREVIEW"
     r = run_cli("inspect", files[0])
     assert r.returncode == 0, r.stderr
-    for word in ("continuous", "preview", "aligned", "excluded", "included", "success", "/robot/command",
-                 "loop", "missed", "dropped frames"):
+    for word in (
+        "continuous",
+        "preview",
+        "aligned",
+        "excluded",
+        "included",
+        "success",
+        "/robot/command",
+        "loop",
+        "missed",
+        "dropped frames",
+    ):
         assert word in r.stdout, word
 
 
 def test_no_preview_condition_never_previews(tmp_path):
-    r = run_cli("record", "--task", "pick_place", "--condition", "no-preview", "--operator", "u03",
-                "--episodes", "1", "--speed", "10", "--out", tmp_path, "--rig", SMALL_RIG, timeout=600)
+    r = run_cli(
+        "record",
+        "--task",
+        "pick_place",
+        "--condition",
+        "no-preview",
+        "--operator",
+        "u03",
+        "--episodes",
+        "1",
+        "--speed",
+        "10",
+        "--out",
+        tmp_path,
+        "--rig",
+        SMALL_RIG,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     (f,) = (_session(tmp_path) / "pick_place").glob("episode_*.mcap")
     ep = read_episode(f)
@@ -80,8 +129,19 @@ def test_no_preview_condition_never_previews(tmp_path):
 
 
 def test_discard_renames_and_number_is_recorded_again(tmp_path):
-    args = ("record", "--task", "tests/data/short.toml", "--speed", "10", "--out", tmp_path,
-            "--rig", SMALL_RIG, "--session", "s1")
+    args = (
+        "record",
+        "--task",
+        "tests/data/short.toml",
+        "--speed",
+        "10",
+        "--out",
+        tmp_path,
+        "--rig",
+        SMALL_RIG,
+        "--session",
+        "s1",
+    )
     assert run_cli(*args, "--episodes", "2").returncode == 0
     folder = tmp_path / "s1" / "short"
     r = run_cli("discard", folder / "episode_001.mcap")
@@ -92,6 +152,9 @@ def test_discard_renames_and_number_is_recorded_again(tmp_path):
     assert names == ["episode_000.mcap", "episode_001.discarded-1.mcap", "episode_001.mcap"]
     manifest = json.loads((tmp_path / "s1" / "session.json").read_text())
     assert [(e["index"], e["status"]) for e in manifest["episodes"]] == [
-        (0, "recorded"), (1, "discarded"), (1, "recorded")]
+        (0, "recorded"),
+        (1, "discarded"),
+        (1, "recorded"),
+    ]
     # The discarded take is still a complete, readable episode (nothing is lost).
     assert read_episode(folder / "episode_001.discarded-1.mcap").outcome["outcome"] == "success"

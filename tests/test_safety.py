@@ -1,7 +1,8 @@
 """The safety filter: limits, per-cycle velocity and acceleration, and the hold-if-unsafe guards."""
 
 import numpy as np
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from collect.robots.leap import HandModel
@@ -10,8 +11,11 @@ from collect.teleop.safety import CommandSafety, HoldIfUnsafe, JointSafetyFilter
 LO, HI = np.array([-1.0, -2.0, 0.0]), np.array([1.0, 2.0, 0.5])
 DT, VMAX, AMAX = 0.01, 3.0, 20.0
 
-targets = st.lists(arrays(np.float64, 3, elements=st.one_of(st.floats(-1e6, 1e6), st.just(np.nan), st.just(np.inf))),
-                   min_size=1, max_size=80)
+targets = st.lists(
+    arrays(np.float64, 3, elements=st.one_of(st.floats(-1e6, 1e6), st.just(np.nan), st.just(np.inf))),
+    min_size=1,
+    max_size=80,
+)
 
 
 @given(targets)

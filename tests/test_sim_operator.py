@@ -30,8 +30,9 @@ def test_every_task_script_maps_through_the_pipeline_to_the_keyframes():
     for name in known_tasks():
         task = load_task(name)
         op = ScriptedOperator(task.operator.keyframes, Skeleton(), WristMapper(MappingConfig()))
-        pipe = TeleopPipeline(Skeleton(), WristMapper(MappingConfig()), kin,
-                              LeapAdapter("udcap_leap_right", hand.lower, hand.upper))
+        pipe = TeleopPipeline(
+            Skeleton(), WristMapper(MappingConfig()), kin, LeapAdapter("udcap_leap_right", hand.lower, hand.upper)
+        )
         q = home.copy()
         pipe.anchor(op.body_frame(0), q)
         p0, _ = kin.fk(q)

@@ -6,17 +6,23 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import DATA, SMALL_RIG, FakeClock, run_cli
 
 from collect.clock import wall_ns
 from collect.episode import log as L
 from collect.episode.manager import OutputError, Session
-from collect.episode.questionnaire import (ITEM_KEYS, AnswerError, practice_start, practice_stop, record_practice,
-                                           record_questionnaire)
+from collect.episode.questionnaire import (
+    ITEM_KEYS,
+    AnswerError,
+    practice_start,
+    practice_stop,
+    record_practice,
+    record_questionnaire,
+)
 from collect.episode.reader import read_episode
-from conftest import DATA, SMALL_RIG, FakeClock, run_cli
-
 
 # ------------------------------------------------------------------ synthetic sessions (stats)
+
 
 def _fake_episode(path, outcome, wall_s, included_s, ee_kind="leap"):
     clock = FakeClock()
@@ -24,18 +30,37 @@ def _fake_episode(path, outcome, wall_s, included_s, ee_kind="leap"):
     t0 = clock.now_ns()
     log.metadata("rig", {"end_effector": {"kind": ee_kind}})
     clock.advance(int(wall_s * 1e9))
-    log.write(L.T_SEGMENT, clock.now_ns(), {"index": 0, "kind": "continuous", "start_ns": t0,
-                                            "end_ns": clock.now_ns(), "excluded": False})
-    log.metadata("outcome", {"outcome": outcome, "reason": "test", "start_ns": t0, "mark_ns": clock.now_ns(),
-                             "end_ns": clock.now_ns(), "wall_time_s": wall_s, "included_time_s": included_s})
+    log.write(
+        L.T_SEGMENT,
+        clock.now_ns(),
+        {"index": 0, "kind": "continuous", "start_ns": t0, "end_ns": clock.now_ns(), "excluded": False},
+    )
+    log.metadata(
+        "outcome",
+        {
+            "outcome": outcome,
+            "reason": "test",
+            "start_ns": t0,
+            "mark_ns": clock.now_ns(),
+            "end_ns": clock.now_ns(),
+            "wall_time_s": wall_s,
+            "included_time_s": included_s,
+        },
+    )
     log.close()
 
 
 def _fake_session(root, operator, condition, episodes, ee_kind="leap", answers=None, practice_s=None):
     """episodes: [(task, outcome, wall_s)]"""
     folder = root / f"{operator}_{condition}"
-    manifest = {"session": folder.name, "operator": operator, "condition": condition, "created_wall_ns": wall_ns(),
-                "rig": {"end_effector": {"kind": ee_kind}}, "episodes": []}
+    manifest = {
+        "session": folder.name,
+        "operator": operator,
+        "condition": condition,
+        "created_wall_ns": wall_ns(),
+        "rig": {"end_effector": {"kind": ee_kind}},
+        "episodes": [],
+    }
     for k, (task, outcome, wall_s) in enumerate(episodes):
         (folder / task).mkdir(parents=True, exist_ok=True)
         rel = f"{task}/episode_{k:03d}.mcap"
@@ -57,19 +82,42 @@ def study(tmp_path):
     roots = []
     for k in range(5):
         op = f"u{k}"
-        roots.append(_fake_session(tmp_path, op, "preview",
-                                   [("hang", "success", 20.0 + k), ("hang", "success", 22.0 + k), ("pour", "success", 30.0)],
-                                   answers=[2, 2, 1, 2, 5], practice_s=100.0 + 10 * k))
-        roots.append(_fake_session(tmp_path, op, "no-preview",
-                                   [("hang", "success", 30.0 + k), ("hang", "failure", 50.0), ("pour", "success", 30.0)],
-                                   ee_kind="gripper" if k == 4 else "leap",
-                                   answers=[4, 3, 3, 4, 3], practice_s=200.0))
+        roots.append(
+            _fake_session(
+                tmp_path,
+                op,
+                "preview",
+                [("hang", "success", 20.0 + k), ("hang", "success", 22.0 + k), ("pour", "success", 30.0)],
+                answers=[2, 2, 1, 2, 5],
+                practice_s=100.0 + 10 * k,
+            )
+        )
+        roots.append(
+            _fake_session(
+                tmp_path,
+                op,
+                "no-preview",
+                [("hang", "success", 30.0 + k), ("hang", "failure", 50.0), ("pour", "success", 30.0)],
+                ee_kind="gripper" if k == 4 else "leap",
+                answers=[4, 3, 3, 4, 3],
+                practice_s=200.0,
+            )
+        )
     return tmp_path, roots
 
 
 def test_stats_reproduce_known_answers_exactly(study):
-    from collect.study.stats import (condition_difference, episode_table, likert_summary, load_sessions,
-                                     paired_tests, practice_summary, practice_table, questionnaire_table, table_ii)
+    from collect.study.stats import (
+        condition_difference,
+        episode_table,
+        likert_summary,
+        load_sessions,
+        paired_tests,
+        practice_summary,
+        practice_table,
+        questionnaire_table,
+        table_ii,
+    )
 
     _, roots = study
     ss = load_sessions(roots)
@@ -81,7 +129,9 @@ def test_stats_reproduce_known_answers_exactly(study):
     times_p = np.array([20.0 + k for k in range(5)] + [22.0 + k for k in range(5)])
     assert hang_p["time_mean_s"] == pytest.approx(times_p.mean())
     assert hang_p["time_std_s"] == pytest.approx(times_p.std(ddof=1))
-    assert hang_n["time_mean_s"] == pytest.approx(32.0) and hang_n["time_std_s"] == pytest.approx(np.std([30, 31, 32, 33, 34], ddof=1))
+    assert hang_n["time_mean_s"] == pytest.approx(32.0) and hang_n["time_std_s"] == pytest.approx(
+        np.std([30, 31, 32, 33, 34], ddof=1)
+    )
     assert t2.loc[("pour", "preview"), "time_std_s"] == 0.0
     diff = condition_difference(table_ii(df)).set_index("task")
     assert diff.loc["hang", "success_rate_diff"] == -0.5
@@ -89,7 +139,9 @@ def test_stats_reproduce_known_answers_exactly(study):
     lk = likert_summary(questionnaire_table(ss)).set_index(["item", "condition"])
     assert lk.loc[("mental_demand", "no-preview"), "mean"] == 4.0 and lk.loc[("mental_demand", "preview"), "std"] == 0.0
     ps = practice_summary(practice_table(ss)).set_index("modality")
-    assert ps.loc["preview", "mean_s"] == 120.0 and ps.loc["preview", "std_s"] == pytest.approx(np.std([100, 110, 120, 130, 140], ddof=1))
+    assert ps.loc["preview", "mean_s"] == 120.0 and ps.loc["preview", "std_s"] == pytest.approx(
+        np.std([100, 110, 120, 130, 140], ddof=1)
+    )
     tests = paired_tests(df, questionnaire_table(ss), min_pairs=5).set_index(["task", "measure"])
     # Every operator faster with preview (5 pairs, all the same sign): exact two-sided p = 2 / 2^5.
     t = tests.loc[("hang", "time_s")]
@@ -104,8 +156,17 @@ def test_stats_report_files_and_end_effector_table(study, tmp_path):
     r = run_cli("stats", *roots, "--out", out)
     assert r.returncode == 0, r.stderr
     names = set(os.listdir(out))
-    for f in ("index.md", "episodes.csv", "table_ii.csv", "table_ii.tex", "table_iii.csv", "workload.png",
-              "practice.png", "paired_tests.csv", "workload.tex"):
+    for f in (
+        "index.md",
+        "episodes.csv",
+        "table_ii.csv",
+        "table_ii.tex",
+        "table_iii.csv",
+        "workload.png",
+        "practice.png",
+        "paired_tests.csv",
+        "workload.tex",
+    ):
         assert f in names, f
     index = (out / "index.md").read_text()
     assert "Table II" in index and "Table III" in index and "gripper" in index
@@ -135,7 +196,9 @@ def test_questionnaire_refuses_answers_outside_1_to_5(tmp_path):
     r = run_cli("questionnaire", "--session", folder, "--answers", "1,2,3,4,5", "--task", "hang")
     assert r.returncode == 0, r.stderr
     q = json.loads((folder / "session.json").read_text())["questionnaires"]
-    assert q[0]["answers"] == dict(zip(ITEM_KEYS, [1, 2, 3, 4, 5])) and q[0]["operator"] == "u9" and q[0]["task"] == "hang"
+    assert (
+        q[0]["answers"] == dict(zip(ITEM_KEYS, [1, 2, 3, 4, 5])) and q[0]["operator"] == "u9" and q[0]["task"] == "hang"
+    )
 
 
 def test_practice_start_stop_and_misuse(tmp_path):
@@ -157,13 +220,32 @@ def test_practice_start_stop_and_misuse(tmp_path):
 
 # ------------------------------------------------------------------ recorded sessions (export)
 
+
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     out = tmp_path_factory.mktemp("rec")
     for cond in ("preview", "no-preview"):
-        r = run_cli("record", "--task", DATA / "short.toml", "--episodes", "2", "--speed", "5", "--out", out,
-                    "--session", f"u1_{cond}", "--operator", "u1", "--condition", cond, "--rig", SMALL_RIG,
-                    "--no-viewer", timeout=600)
+        r = run_cli(
+            "record",
+            "--task",
+            DATA / "short.toml",
+            "--episodes",
+            "2",
+            "--speed",
+            "5",
+            "--out",
+            out,
+            "--session",
+            f"u1_{cond}",
+            "--operator",
+            "u1",
+            "--condition",
+            cond,
+            "--rig",
+            SMALL_RIG,
+            "--no-viewer",
+            timeout=600,
+        )
         assert r.returncode == 0, r.stdout + r.stderr
     return out
 
@@ -214,7 +296,9 @@ def test_export_lerobot_from_included_segments_only(recorded, tmp_path):
         assert np.allclose(np.diff(frames["timestamp"].to_numpy()), 0.1, atol=1e-4)
         # Labels and timings match the MCAP outcome.
         row = eps[eps["episode_index"] == i].iloc[0]
-        assert row["outcome"] == src.outcome["outcome"] and bool(row["success"]) == (src.outcome["outcome"] == "success")
+        assert row["outcome"] == src.outcome["outcome"] and bool(row["success"]) == (
+            src.outcome["outcome"] == "success"
+        )
         assert row["wall_time_s"] == pytest.approx(src.outcome["wall_time_s"])
         assert row["included_time_s"] == pytest.approx(src.outcome["included_time_s"])
         succ = np.array([bool(np.ravel(v)[0]) for v in frames["next.success"]])
@@ -315,7 +399,7 @@ def test_fast_video_encoder_keeps_every_frame_and_reports_failures(tmp_path):
     frames = [np.full((48, 64, 3), (10 * k, 255 - 10 * k, 128), np.uint8) for k in range(25)]
     for f in frames:
         enc.feed_frame("observation.images.cam", f)
-    (path, stats), = enc.finish_episode().values()
+    ((path, stats),) = enc.finish_episode().values()
     with av.open(str(path)) as c:
         decoded = [fr.to_ndarray(format="rgb24") for fr in c.decode(video=0)]
     assert len(decoded) == 25
@@ -342,10 +426,10 @@ def test_skipping_lerobots_image_embedding_changes_nothing_for_a_video_dataset()
     """The export skips lerobot's per-row ``embed_images`` while saving a dataset without image
     features; on such a table lerobot's function must be the identity (else the skip would
     change the data), and with an image feature it must stay in place."""
-    import datasets
     import lerobot.datasets.lerobot_dataset as lds
     from lerobot.datasets.utils import embed_images, get_hf_features_from_features
 
+    import datasets
     from collect.export.lerobot_compat import no_image_embedding
 
     features = {
@@ -361,11 +445,16 @@ def test_skipping_lerobots_image_embedding_changes_nothing_for_a_video_dataset()
     }
     hf = get_hf_features_from_features(features)
     n = 5
-    rows = {"observation.state": np.arange(3 * n, dtype=np.float32).reshape(n, 3),
-            "next.success": np.array([[False]] * (n - 1) + [[True]]),
-            "source_time_s": np.linspace(0, 1, n, dtype=np.float32)[:, None],
-            "timestamp": np.linspace(0, 1, n, dtype=np.float32), "frame_index": np.arange(n),
-            "episode_index": np.zeros(n, int), "index": np.arange(n), "task_index": np.zeros(n, int)}
+    rows = {
+        "observation.state": np.arange(3 * n, dtype=np.float32).reshape(n, 3),
+        "next.success": np.array([[False]] * (n - 1) + [[True]]),
+        "source_time_s": np.linspace(0, 1, n, dtype=np.float32)[:, None],
+        "timestamp": np.linspace(0, 1, n, dtype=np.float32),
+        "frame_index": np.arange(n),
+        "episode_index": np.zeros(n, int),
+        "index": np.arange(n),
+        "task_index": np.zeros(n, int),
+    }
     table = datasets.Dataset.from_dict({k: rows[k] for k in hf}, features=hf, split="train")
     assert embed_images(table).data.table.equals(table.data.table)
     original = lds.embed_images
@@ -379,10 +468,12 @@ def test_skipping_lerobots_image_embedding_changes_nothing_for_a_video_dataset()
 def test_export_refuses_a_bad_codec_or_preset_before_touching_anything(tmp_path):
     from collect.export.lerobot_export import ExportError, export_lerobot
 
-    for kw, match in (({"vcodec": "mjpeg"}, "unknown video codec"),
-                      ({"vcodec": "libsvtav1", "video_preset": "superfast"}, "libsvtav1 takes 0"),
-                      ({"vcodec": "h264", "video_preset": "12"}, "h264 takes one of"),
-                      ({"vcodec": "h264", "video_preset": "superfast", "fast_encoder": False}, "needs our encoder")):
+    for kw, match in (
+        ({"vcodec": "mjpeg"}, "unknown video codec"),
+        ({"vcodec": "libsvtav1", "video_preset": "superfast"}, "libsvtav1 takes 0"),
+        ({"vcodec": "h264", "video_preset": "12"}, "h264 takes one of"),
+        ({"vcodec": "h264", "video_preset": "superfast", "fast_encoder": False}, "needs our encoder"),
+    ):
         with pytest.raises(ExportError, match=match):
             export_lerobot([tmp_path / "no-session"], tmp_path / "out", **kw)
     assert not (tmp_path / "out").exists()

@@ -4,7 +4,9 @@ import json
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from conftest import run_cli
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.spatial.transform import Rotation
 
@@ -13,7 +15,6 @@ from collect.robots.models import LEAP_LOWER, LEAP_UPPER
 from collect.teleop.hand import GripperAdapter, JointMap, VacuumAdapter
 from collect.teleop.skeleton import JOINT_INDEX, PARENTS, REST_POSITIONS, Skeleton
 from collect.teleop.wrist import WristMapper
-from conftest import run_cli
 
 vec3 = arrays(np.float64, 3, elements=st.floats(-1.0, 1.0))
 
@@ -77,8 +78,11 @@ def test_hand_map_outputs_never_leave_limits(glove):
     assert np.all(q >= MAP.lower) and np.all(q <= MAP.upper)
 
 
-@given(arrays(np.float64, 28, elements=st.floats(-90, 0)), arrays(np.float64, 28, elements=st.floats(10, 120)),
-       st.lists(st.sampled_from([1.0, -1.0]), min_size=16, max_size=16))
+@given(
+    arrays(np.float64, 28, elements=st.floats(-90, 0)),
+    arrays(np.float64, 28, elements=st.floats(10, 120)),
+    st.lists(st.sampled_from([1.0, -1.0]), min_size=16, max_size=16),
+)
 def test_calibration_sends_glove_min_max_to_joint_min_max(lo, span_hi, signs):
     hi = lo + span_hi
     base = JointMap(MAP.source, MAP.scale, MAP.bias, np.array(signs), MAP.lower, MAP.upper, MAP.names)
@@ -131,8 +135,19 @@ def test_calibrate_glove_cli_then_record_uses_the_operators_map(tmp_path):
     assert not np.allclose(m.scale, MAP.scale)  # really calibrated
     lo = np.zeros(28)
     assert np.isclose(m(lo)[1], LEAP_LOWER[1])  # open hand -> joint 1 at its min
-    r = run_cli("record", "--task", "tests/data/short.toml", "--operator", "u07", "--rig", rig, "--speed", "10",
-                "--out", tmp_path / "ds")
+    r = run_cli(
+        "record",
+        "--task",
+        "tests/data/short.toml",
+        "--operator",
+        "u07",
+        "--rig",
+        rig,
+        "--speed",
+        "10",
+        "--out",
+        tmp_path / "ds",
+    )
     assert r.returncode == 0, r.stderr
     from collect.episode.reader import read_episode
 

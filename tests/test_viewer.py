@@ -14,11 +14,11 @@ import urllib.request
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
+from cdp import Browser, find_browser
+from conftest import DATA, ROOT
 from mcap.reader import make_reader
 
-from cdp import Browser, find_browser
 from collect.episode.reader import read_episode
-from conftest import DATA, ROOT
 
 pytestmark = pytest.mark.slow
 
@@ -102,14 +102,34 @@ def test_viewer_page_buttons_drive_the_pedal(tmp_path):
     if path is None:
         pytest.skip("no Chromium on this machine (scripts/setup.sh installs chromium-headless-shell)")
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "200"}
-    proc = subprocess.Popen([sys.executable, "-m", "collect", "record", "--task", DATA / "web_task.toml",
-                             "--rig", DATA / "web_pedal.toml", "--out", tmp_path, "--viewer-port", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT, env=env)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "collect",
+            "record",
+            "--task",
+            DATA / "web_task.toml",
+            "--rig",
+            DATA / "web_pedal.toml",
+            "--out",
+            tmp_path,
+            "--viewer-port",
+            "0",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=ROOT,
+        env=env,
+    )
     browser = evil = None
     try:
         url, token = _wait_for_url(proc)
         auth = {"X-Collect-Token": token}
-        state = json.loads(urllib.request.urlopen(urllib.request.Request(url + "state", headers=auth), timeout=10).read())
+        state = json.loads(
+            urllib.request.urlopen(urllib.request.Request(url + "state", headers=auth), timeout=10).read()
+        )
         assert "mode" in state or "preview" in state
         browser = Browser(path)
         # First a page from another local port tries the pedal and the camera stream.
@@ -135,16 +155,26 @@ def test_viewer_page_buttons_drive_the_pedal(tmp_path):
         browser.mouse("mouseReleased", x, y)
         browser.wait_for(f"{mode} === 'TELEOP'", 30)  # aligned, then teleop again
         # The questionnaire on the viewer page: an answer outside 1-5 is refused, a full one stored.
-        bad = urllib.request.Request(url + "questionnaire", method="POST", headers={"Content-Type": "application/json", **auth},
-                                     data=json.dumps({"answers": {"mental_demand": 7}}).encode())
+        bad = urllib.request.Request(
+            url + "questionnaire",
+            method="POST",
+            headers={"Content-Type": "application/json", **auth},
+            data=json.dumps({"answers": {"mental_demand": 7}}).encode(),
+        )
         try:
             urllib.request.urlopen(bad, timeout=10)
             raise AssertionError("a bad questionnaire was accepted")
         except urllib.error.HTTPError as e:
             assert e.code == 400
-        good = dict(zip(["mental_demand", "physical_demand", "frustration", "effort", "perceived_success"], [2, 3, 1, 2, 5]))
-        ok = urllib.request.Request(url + "questionnaire", method="POST", headers={"Content-Type": "application/json", **auth},
-                                    data=json.dumps({"answers": good}).encode())
+        good = dict(
+            zip(["mental_demand", "physical_demand", "frustration", "effort", "perceived_success"], [2, 3, 1, 2, 5])
+        )
+        ok = urllib.request.Request(
+            url + "questionnaire",
+            method="POST",
+            headers={"Content-Type": "application/json", **auth},
+            data=json.dumps({"answers": good}).encode(),
+        )
         assert urllib.request.urlopen(ok, timeout=10).status == 200
         x, y = browser.center_of("success")
         browser.mouse("mouseMoved", x, y)

@@ -5,16 +5,22 @@ import http.client
 import json
 
 import pytest
+from conftest import FakeClock
 
 from collect.preview.viewer import MAX_BODY_BYTES, PEDAL_BURST, RateLimiter, Viewer, WebPedal
-from conftest import FakeClock
 
 
 @pytest.fixture
 def viewer():
     pedal = WebPedal(FakeClock())
-    v = Viewer({"mode": "TELEOP", "task": "hang", "big": object()}, None, pedal, "127.0.0.1", 0,
-               extra_routes={"/questionnaire": lambda body: (200, {"ok": True, "got": body})}).start()
+    v = Viewer(
+        {"mode": "TELEOP", "task": "hang", "big": object()},
+        None,
+        pedal,
+        "127.0.0.1",
+        0,
+        extra_routes={"/questionnaire": lambda body: (200, {"ok": True, "got": body})},
+    ).start()
     try:
         yield v
     finally:
@@ -84,15 +90,26 @@ def test_pedal_posts_need_token_json_own_host_and_origin(viewer):
     for extra, ctype, host in refused:
         code, body, _ = request(v, "POST", "/pedal", PRESS, {**extra, **ctype}, host=host)
         assert code in (403, 415), (extra, ctype, host, code, body)
-        assert code == (415 if ("X-Collect-Token" in extra and extra["X-Collect-Token"] == v.token
-                                and "Origin" not in extra and "Sec-Fetch-Site" not in extra and host is None)
-                        else 403), (extra, ctype, host, code)
+        assert code == (
+            415
+            if (
+                "X-Collect-Token" in extra
+                and extra["X-Collect-Token"] == v.token
+                and "Origin" not in extra
+                and "Sec-Fetch-Site" not in extra
+                and host is None
+            )
+            else 403
+        ), (extra, ctype, host, code)
     assert pedal.poll() == []  # nothing reached the loop
     assert v.guard.refused["token"] == 2 and v.guard.refused["host"] == 3 and v.guard.refused["content type"] == 3
 
     ok = authed(v, {**JSON, "Origin": own})
     assert request(v, "POST", "/pedal", PRESS, ok)[0] == 200
-    assert request(v, "POST", "/pedal", '{"switch": 0, "pressed": false}', authed(v, JSON), host=f"localhost:{v.port}")[0] == 200
+    assert (
+        request(v, "POST", "/pedal", '{"switch": 0, "pressed": false}', authed(v, JSON), host=f"localhost:{v.port}")[0]
+        == 200
+    )
     assert [(e.switch, e.pressed) for e in pedal.poll()] == [(0, True), (0, False)]
     for bad in ("{oops", '{"switch": 9, "pressed": true}', '{"switch": "0", "pressed": true}', "[1, 2]"):
         assert request(v, "POST", "/pedal", bad, authed(v, JSON))[0] == 400, bad
@@ -107,16 +124,17 @@ def test_bodies_are_small_and_sized(viewer):
     assert code == 200 and json.loads(body)["got"] == {"answers": {}}
     # No Content-Length (a chunked body): refused without reading it.
     conn = http.client.HTTPConnection(v.host, v.port, timeout=5)
-    conn.request("POST", "/questionnaire", body=iter([b'{"a": 1}']), headers=authed(v, JSON),
-                 encode_chunked=True)
+    conn.request("POST", "/questionnaire", body=iter([b'{"a": 1}']), headers=authed(v, JSON), encode_chunked=True)
     assert conn.getresponse().status == 411
     conn.close()
 
 
 def test_pedal_rate_limit_per_client(viewer):
     v = viewer
-    codes = [request(v, "POST", "/pedal", json.dumps({"switch": 0, "pressed": i % 2 == 0}), authed(v, JSON))[0]
-             for i in range(PEDAL_BURST + 10)]
+    codes = [
+        request(v, "POST", "/pedal", json.dumps({"switch": 0, "pressed": i % 2 == 0}), authed(v, JSON))[0]
+        for i in range(PEDAL_BURST + 10)
+    ]
     assert codes[:PEDAL_BURST] == [200] * PEDAL_BURST and 429 in codes[PEDAL_BURST:]
     assert len(v.pedal.poll()) == codes.count(200) < len(codes)  # the refused ones never reached the loop
 
@@ -135,11 +153,13 @@ def test_a_fixed_token_from_the_rig_is_used_and_never_logged(tmp_path):
 
     rig = tmp_path / "rig.toml"
     base = (__import__("conftest").ROOT / "collect" / "rigs" / "sim.toml").read_text()
-    rig.write_text(base.replace('port = 8765', 'port = 8765\ntoken = "headset-bookmark-0123456789"'))
+    rig.write_text(base.replace("port = 8765", 'port = 8765\ntoken = "headset-bookmark-0123456789"'))
     cfg = load_rig(rig)
     assert cfg.preview.token == "headset-bookmark-0123456789"
     assert "headset-bookmark" not in json.dumps(to_dict(cfg)) and to_dict(cfg)["preview"]["token"] == "<redacted>"
-    assert to_dict(dataclasses.replace(cfg, preview=dataclasses.replace(cfg.preview, token="")))["preview"]["token"] == ""
+    assert (
+        to_dict(dataclasses.replace(cfg, preview=dataclasses.replace(cfg.preview, token="")))["preview"]["token"] == ""
+    )
     v = Viewer({}, None, None, "127.0.0.1", 0, token=cfg.preview.token).start()
     try:
         assert v.url.endswith("?token=headset-bookmark-0123456789")
@@ -147,7 +167,7 @@ def test_a_fixed_token_from_the_rig_is_used_and_never_logged(tmp_path):
     finally:
         v.close()
     for weak in ('"short"', '"has spaces in it, sixteen+"'):
-        rig.write_text(base.replace('port = 8765', f'port = 8765\ntoken = {weak}'))
+        rig.write_text(base.replace("port = 8765", f"port = 8765\ntoken = {weak}"))
         with pytest.raises(ConfigError, match="preview.token"):
             load_rig(rig)
 
@@ -170,15 +190,21 @@ def test_questionnaire_web_page_is_guarded_too(tmp_path):
     import sys
     import time
 
+    from conftest import ROOT
+
     from collect.config import load_rig
     from collect.episode.manager import Session
-    from conftest import ROOT
 
     Session.open(tmp_path, "s1", "u01", "preview", load_rig())
     env = {**__import__("os").environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "250"}
-    proc = subprocess.Popen([sys.executable, "-m", "collect", "questionnaire", "--session", str(tmp_path / "s1"),
-                             "--web", "--port", "0"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "collect", "questionnaire", "--session", str(tmp_path / "s1"), "--web", "--port", "0"],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         line = ""
         deadline = time.monotonic() + 60
@@ -192,15 +218,39 @@ def test_questionnaire_web_page_is_guarded_too(tmp_path):
             host = "127.0.0.1"
 
         V.port = port
-        answers = json.dumps({"answers": dict(zip(["mental_demand", "physical_demand", "frustration", "effort",
-                                                   "perceived_success"], [2, 2, 2, 2, 4]))})
+        answers = json.dumps(
+            {
+                "answers": dict(
+                    zip(
+                        ["mental_demand", "physical_demand", "frustration", "effort", "perceived_success"],
+                        [2, 2, 2, 2, 4],
+                    )
+                )
+            }
+        )
         assert request(V, "GET", "/")[0] == 200  # the page itself
         assert request(V, "POST", "/questionnaire", answers, {"Content-Type": "application/json"})[0] == 403
-        assert request(V, "POST", "/questionnaire", answers, {"Content-Type": "text/plain", "X-Collect-Token": token})[0] == 415
-        assert request(V, "POST", "/questionnaire", answers,
-                       {"Content-Type": "application/json", "X-Collect-Token": token, "Origin": "http://evil.example"})[0] == 403
+        assert (
+            request(V, "POST", "/questionnaire", answers, {"Content-Type": "text/plain", "X-Collect-Token": token})[0]
+            == 415
+        )
+        assert (
+            request(
+                V,
+                "POST",
+                "/questionnaire",
+                answers,
+                {"Content-Type": "application/json", "X-Collect-Token": token, "Origin": "http://evil.example"},
+            )[0]
+            == 403
+        )
         assert "questionnaires" not in json.loads((tmp_path / "s1" / "session.json").read_text())
-        assert request(V, "POST", "/questionnaire", answers, {"Content-Type": "application/json", "X-Collect-Token": token})[0] == 200
+        assert (
+            request(
+                V, "POST", "/questionnaire", answers, {"Content-Type": "application/json", "X-Collect-Token": token}
+            )[0]
+            == 200
+        )
         out, _ = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:

@@ -56,7 +56,11 @@ def task_variant(task_name: str, slow: float, fail: bool, folder: Path) -> Path:
     lines = ["[task]"] + [f"{k} = {_toml_value(v)}" for k, v in data["task"].items()]
     for ob in data.get("scene", []):
         lines += ["[[scene]]"] + [f"{k} = {_toml_value(v)}" for k, v in ob.items()]
-    lines += ["[operator]", "keyframes = " + _toml_value(op["keyframes"]), "pedal = " + _toml_value(op.get("pedal", []))]
+    lines += [
+        "[operator]",
+        "keyframes = " + _toml_value(op["keyframes"]),
+        "pedal = " + _toml_value(op.get("pedal", [])),
+    ]
     path = folder / f"{task_name}-{slow:.2f}-{'fail' if fail else 'ok'}.toml"
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -89,20 +93,42 @@ def main() -> None:
                 for e in range(args.episodes):
                     fail = condition == "no-preview" and t_i == 0 and e == args.episodes - 1
                     variant = task_variant(task, slow, fail, tmp)
-                    cmd = [sys.executable, "-m", "collect", "record", "--task", str(variant), "--out", str(args.out),
-                           "--session", session, "--operator", op, "--condition", condition, "--rig", str(SMALL_RIG),
-                           "--speed", str(args.speed), "--no-viewer"]
+                    cmd = [
+                        sys.executable,
+                        "-m",
+                        "collect",
+                        "record",
+                        "--task",
+                        str(variant),
+                        "--out",
+                        str(args.out),
+                        "--session",
+                        session,
+                        "--operator",
+                        op,
+                        "--condition",
+                        condition,
+                        "--rig",
+                        str(SMALL_RIG),
+                        "--speed",
+                        str(args.speed),
+                        "--no-viewer",
+                    ]
                     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
                     if r.returncode != 0:
                         sys.exit(f"recording failed: {' '.join(cmd)}\n{r.stdout}\n{r.stderr}")
-                    print(f"{session}: {task} episode {e} ({'failure' if fail else 'success'}, x{slow:.2f})", flush=True)
+                    print(
+                        f"{session}: {task} episode {e} ({'failure' if fail else 'success'}, x{slow:.2f})", flush=True
+                    )
             s = Session.load(args.out / session)
             base = np.array([2, 2, 1, 2, 4]) if condition == "preview" else np.array([3, 3, 2, 3, 3])
             answers = np.clip(base + rng.integers(-1, 2, 5), 1, 5)
             record_questionnaire(s, dict(zip(ITEM_KEYS, map(int, answers))), "+".join(tasks), via="fixture")
             record_practice(s, op, condition, float(round(120 + 60 * k + (30 if condition == "no-preview" else 0), 1)))
-    print(f"study fixture in {args.out}: {args.operators} operators x 2 conditions x {len(tasks)} tasks x "
-          f"{args.episodes} episodes")
+    print(
+        f"study fixture in {args.out}: {args.operators} operators x 2 conditions x {len(tasks)} tasks x "
+        f"{args.episodes} episodes"
+    )
 
 
 if __name__ == "__main__":

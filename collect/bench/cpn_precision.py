@@ -116,8 +116,7 @@ def main(weights: Path = DEFAULT_WEIGHTS) -> dict:
     threshold = base.logit_threshold
     z32 = {k: largest_logits(base, s.q) for k, s in sets.items()}
     acc32 = {k: binary_metrics(z32[k] > threshold, s.any)["balanced_accuracy"] for k, s in sets.items()}
-    print(f"CPN weights {weights}: float32 balanced accuracy " +
-          ", ".join(f"{k} {v:.4f}" for k, v in acc32.items()))
+    print(f"CPN weights {weights}: float32 balanced accuracy " + ", ".join(f"{k} {v:.4f}" for k, v in acc32.items()))
     print(f"{'weights':<14}{'set':<14}{'max |dlogit|':>13}{'p99 |dlogit|':>13}{'flipped':>10}{'bal. acc':>10}")
     figures = {"fp32_balanced_accuracy_20k": round(acc32["boundary_20k"], 4)}
     for layers in ("hidden", "all"):
@@ -131,12 +130,15 @@ def main(weights: Path = DEFAULT_WEIGHTS) -> dict:
                 acc = binary_metrics(z > threshold, s.any)["balanced_accuracy"]
                 print(f"{variant:<14}{k:<14}{dz.max():>13.3f}{np.percentile(dz, 99):>13.3f}{flips:>10.5f}{acc:>10.4f}")
                 if k == "boundary_20k":
-                    figures.update({f"{variant}_flip_frac_20k": round(flips, 5),
-                                    f"{variant}_balanced_accuracy_20k": round(acc, 4),
-                                    f"{variant}_max_logit_change_20k": round(float(dz.max()), 4)})
+                    figures.update(
+                        {
+                            f"{variant}_flip_frac_20k": round(flips, 5),
+                            f"{variant}_balanced_accuracy_20k": round(acc, 4),
+                            f"{variant}_max_logit_change_20k": round(float(dz.max()), 4),
+                        }
+                    )
     t = kernel_times()
-    print("one 256 x 256 layer at batch 1, one core (median us): " +
-          ", ".join(f"{k} {v:.2f}" for k, v in t.items()))
+    print("one 256 x 256 layer at batch 1, one core (median us): " + ", ".join(f"{k} {v:.2f}" for k, v in t.items()))
     figures.update({f"{k}_256_us": round(v, 2) for k, v in t.items()})
     figures["torch_bf16_vs_numpy"] = round(t["torch_bf16"] / t["numpy_fp32"], 2)
     figures["torch_int8_vs_numpy"] = round(t["torch_int8"] / t["numpy_fp32"], 2)

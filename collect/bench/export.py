@@ -26,16 +26,35 @@ def main(episodes: int = 2, task: str = "hang", session: Path | None = None) -> 
     tmp = Path(tempfile.mkdtemp(prefix="collect-bench-export-"))
     if session is None:
         t = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "collect", "record", "--task", task, "--episodes", str(episodes),
-                            "--out", str(tmp / "rec"), "--session", "bench", "--no-viewer"],
-                           capture_output=True, text=True)
+        r = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "collect",
+                "record",
+                "--task",
+                task,
+                "--episodes",
+                str(episodes),
+                "--out",
+                str(tmp / "rec"),
+                "--session",
+                "bench",
+                "--no-viewer",
+            ],
+            capture_output=True,
+            text=True,
+        )
         if r.returncode != 0:
             raise SystemExit(f"recording failed:\n{r.stdout}\n{r.stderr}")
         session = tmp / "rec" / "bench"
         print(f"recorded {episodes} x {task} on the sim rig in {time.perf_counter() - t:.0f} s")
     manifest = json.loads((session / "session.json").read_text())
-    ready = [(e["closed_wall_ns"] - e["finished_wall_ns"]) / 1e9 for e in manifest["episodes"]
-             if "closed_wall_ns" in e and "finished_wall_ns" in e]
+    ready = [
+        (e["closed_wall_ns"] - e["finished_wall_ns"]) / 1e9
+        for e in manifest["episodes"]
+        if "closed_wall_ns" in e and "finished_wall_ns" in e
+    ]
 
     t = time.perf_counter()
     # One-time imports of a command (lerobot, PyAV, OpenCV, pandas, pyarrow, the MCAP reader, the
@@ -56,19 +75,28 @@ def main(episodes: int = 2, task: str = "hang", session: Path | None = None) -> 
     from collect.export.lerobot_export import export_lerobot
 
     results = {}
-    runs = (("ours: h264 ultrafast (default)", True, "h264", True, None),
-            ("ours: h264 superfast (--video-preset)", True, "h264", True, "superfast"),
-            ("ours: libsvtav1 preset 12 (--vcodec)", True, "libsvtav1", True, None),
-            ("lerobot's streaming encoder, h264 (its preset: medium)", True, "h264", False, None),
-            ("lerobot's streaming encoder, libsvtav1", True, "libsvtav1", False, None),
-            ("baseline: lerobot default (PNG files, libsvtav1 at save)", False, "libsvtav1", False, None))
+    runs = (
+        ("ours: h264 ultrafast (default)", True, "h264", True, None),
+        ("ours: h264 superfast (--video-preset)", True, "h264", True, "superfast"),
+        ("ours: libsvtav1 preset 12 (--vcodec)", True, "libsvtav1", True, None),
+        ("lerobot's streaming encoder, h264 (its preset: medium)", True, "h264", False, None),
+        ("lerobot's streaming encoder, libsvtav1", True, "libsvtav1", False, None),
+        ("baseline: lerobot default (PNG files, libsvtav1 at save)", False, "libsvtav1", False, None),
+    )
     # The default runs first and again last; its figure is the mean of both (the first export in a
     # process is slower, and the machine's load drifts over the run).
     order = list(runs) + [runs[0]]
     for k, (name, streaming, vcodec, fast, preset) in enumerate(order):
         t = time.perf_counter()
-        rep = export_lerobot([session], tmp / f"ds-{k}", overwrite=True, streaming=streaming, vcodec=vcodec,
-                             fast_encoder=fast, video_preset=preset)
+        rep = export_lerobot(
+            [session],
+            tmp / f"ds-{k}",
+            overwrite=True,
+            streaming=streaming,
+            vcodec=vcodec,
+            fast_encoder=fast,
+            video_preset=preset,
+        )
         dt = time.perf_counter() - t
         video_mb = sum(f.stat().st_size for f in (tmp / f"ds-{k}" / "videos").rglob("*.mp4")) / 1e6
         if name in results:
@@ -77,18 +105,23 @@ def main(episodes: int = 2, task: str = "hang", session: Path | None = None) -> 
         results[name] = (dt, rep, video_mb)
     ours_dt, rep, _ = results[runs[0][0]]
     base_dt = results[runs[-1][0]][0]
-    print(f"export benchmark: {len([c for c in rep.episodes if c.included])} episodes, {rep.recorded_s:.1f} s recorded, "
-          f"{rep.included_s:.1f} s included, {rep.frames} frames at {rep.fps} fps, "
-          f"{len([k for k in json.loads((tmp / 'ds-0' / 'meta' / 'info.json').read_text())['features'] if k.startswith('observation.images')])} cameras")
+    info_features = json.loads((tmp / "ds-0" / "meta" / "info.json").read_text())["features"]
+    print(
+        f"export benchmark: {len([c for c in rep.episodes if c.included])} episodes, {rep.recorded_s:.1f} s recorded, "
+        f"{rep.included_s:.1f} s included, {rep.frames} frames at {rep.fps} fps, "
+        f"{sum(k.startswith('observation.images') for k in info_features)} cameras"
+    )
     print(f"{'path':<60}{'export s':>10}{'x real time':>13}{'vs ours':>9}{'video MB':>10}")
     for name, (dt, _, mb) in results.items():
         print(f"{name:<60}{dt:>10.2f}{rep.recorded_s / dt:>13.2f}{dt / ours_dt:>9.2f}{mb:>10.1f}")
     print(f"ratio baseline / ours: {base_dt / ours_dt:.2f}; one-time imports (once per command): {import_s:.1f} s")
     print(f"episode end -> file complete: {', '.join(f'{r * 1000:.0f} ms' for r in ready)}")
-    figures = {"realtime_factor": round(rep.recorded_s / ours_dt, 3),
-               "speedup_vs_lerobot_default": round(base_dt / ours_dt, 2),
-               "lerobot_default_realtime_factor": round(rep.recorded_s / base_dt, 3),
-               "ready_after_episode_s": round(max(ready), 4) if ready else None}
+    figures = {
+        "realtime_factor": round(rep.recorded_s / ours_dt, 3),
+        "speedup_vs_lerobot_default": round(base_dt / ours_dt, 2),
+        "lerobot_default_realtime_factor": round(rep.recorded_s / base_dt, 3),
+        "ready_after_episode_s": round(max(ready), 4) if ready else None,
+    }
     print(json.dumps(figures))
     return figures
 

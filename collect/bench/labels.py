@@ -40,8 +40,14 @@ def main(n: int = 600, n_generate: int = 20000) -> dict:
     cd.init_worker(None)  # the generator's samplers, in this process
     rng = np.random.default_rng(0)
     k = n // 4
-    qs = np.concatenate([cd.boundary_chunk((1, k, 0.05)), cd.group_boundary_chunk((2, k, 0.05)),
-                         rng.uniform(hand.lower, hand.upper, (k, 16)), cd.glove_like(rng, n - 3 * k, hand.lower, hand.upper)])
+    qs = np.concatenate(
+        [
+            cd.boundary_chunk((1, k, 0.05)),
+            cd.group_boundary_chunk((2, k, 0.05)),
+            rng.uniform(hand.lower, hand.upper, (k, 16)),
+            cd.glove_like(rng, n - 3 * k, hand.lower, hand.upper),
+        ]
+    )
     rows = {}
     for with_distance in (True, False):
         new, t_new = _timed(cd.label_batch, hand, qs, with_distance)
@@ -56,8 +62,16 @@ def main(n: int = 600, n_generate: int = 20000) -> dict:
     workers = cores or cd.cpu_workers(None)
     share = n_generate // 10  # the recipe's mix: uniform, boundary, glove, group boundary
     t0 = time.perf_counter()
-    cd.generate(share, 3 * share, share, seed=5, with_distance=True, workers=workers,
-                boundary_sigma=cd.RECIPE_JITTERS, n_group_boundary=n_generate - 5 * share)
+    cd.generate(
+        share,
+        3 * share,
+        share,
+        seed=5,
+        with_distance=True,
+        workers=workers,
+        boundary_sigma=cd.RECIPE_JITTERS,
+        n_group_boundary=n_generate - 5 * share,
+    )
     rate = n_generate / (time.perf_counter() - t0)
 
     print(f"labeller benchmark: {len(qs)} hands (near-boundary, per-group near-boundary, uniform, glove), one core")
@@ -65,18 +79,25 @@ def main(n: int = 600, n_generate: int = 20000) -> dict:
     for with_distance, label in ((True, "labels + distances"), (False, "labels only")):
         b, a, m, _ = rows[with_distance]
         print(f"{label:<28}{b:>16.0f}{a:>14.0f}{a / b:>10.1f}{m:>12d}")
-    print(f"largest distance difference: {rows[True][3]:.2e} m (distances exact within "
-          f"{cd.DISTANCE_RANGE_M * 1e3:g} mm of contact, that value beyond)")
-    print(f"generate (recipe mix, with distances) on {workers} processes: {rate:.0f} samples/s "
-          f"(580000 in {580000 / rate / 60:.1f} min)")
+    print(
+        f"largest distance difference: {rows[True][3]:.2e} m (distances exact within "
+        f"{cd.DISTANCE_RANGE_M * 1e3:g} mm of contact, that value beyond)"
+    )
+    print(
+        f"generate (recipe mix, with distances) on {workers} processes: {rate:.0f} samples/s "
+        f"(580000 in {580000 / rate / 60:.1f} min)"
+    )
     figures = {
-        "broadphase_us_per_hand": round(rows[True][0], 1), "allpairs_us_per_hand": round(rows[True][1], 1),
+        "broadphase_us_per_hand": round(rows[True][0], 1),
+        "allpairs_us_per_hand": round(rows[True][1], 1),
         "speedup_with_distance": round(rows[True][1] / rows[True][0], 2),
         "broadphase_labels_only_us_per_hand": round(rows[False][0], 1),
         "allpairs_labels_only_us_per_hand": round(rows[False][1], 1),
         "speedup_labels_only": round(rows[False][1] / rows[False][0], 2),
-        "label_mismatches": rows[True][2] + rows[False][2], "max_distance_diff_m": rows[True][3],
-        "generate_samples_per_s": round(rate, 1), "generate_workers": workers,
+        "label_mismatches": rows[True][2] + rows[False][2],
+        "max_distance_diff_m": rows[True][3],
+        "generate_samples_per_s": round(rate, 1),
+        "generate_workers": workers,
     }
     print(json.dumps(figures))
     return figures

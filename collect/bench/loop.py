@@ -102,8 +102,10 @@ def main(seconds: float = 60.0, out: Path | None = None, task: str = "hang") -> 
         "mcap_bytes_per_s": round(size / duration, 1),
     }
     nominal = rig_cfg.control_rate_hz
-    print(f"loop benchmark: {duration:.1f} s recorded on the sim rig ({len(rig_cfg.cameras)} cameras "
-          f"at {rig_cfg.cameras[0].width}x{rig_cfg.cameras[0].height}), file {path}")
+    print(
+        f"loop benchmark: {duration:.1f} s recorded on the sim rig ({len(rig_cfg.cameras)} cameras "
+        f"at {rig_cfg.cameras[0].width}x{rig_cfg.cameras[0].height}), file {path}"
+    )
     print(f"{'figure':<22}{'recording':>12}{'baseline':>12}{'ratio':>8}   (baseline: same loop, no cameras, no disk)")
     for key in ("rate_hz", "period_err_p50_ms", "period_err_p99_ms", "missed_cycles"):
         b = base[key]
@@ -114,14 +116,19 @@ def main(seconds: float = 60.0, out: Path | None = None, task: str = "hang") -> 
     if "preview" in summary:
         print(f"preview (2 views, in its own thread): {summary['preview']}")
     print(f"{'mcap_bytes_per_s':<22}{figures['mcap_bytes_per_s']:>12.0f}")
-    print(f"machine floor (bare sleep schedule, no work): period error p50 {floor['period_err_p50_ms']:.3f} ms, "
-          f"p99 {floor['period_err_p99_ms']:.3f} ms; recording p99 / floor p99 = "
-          f"{figures['period_err_p99_ms'] / max(floor['period_err_p99_ms'], 1e-9):.2f}")
+    print(
+        f"machine floor (bare sleep schedule, no work): period error p50 {floor['period_err_p50_ms']:.3f} ms, "
+        f"p99 {floor['period_err_p99_ms']:.3f} ms; recording p99 / floor p99 = "
+        f"{figures['period_err_p99_ms'] / max(floor['period_err_p99_ms'], 1e-9):.2f}"
+    )
     figures["machine_sleep_err_p99_ms"] = round(floor["period_err_p99_ms"], 4)
     # Ratios against the baselines of this run: absolute figures on a shared VM move 2x within an hour.
-    figures["period_err_p99_vs_bare_sleep"] = round(figures["period_err_p99_ms"] / max(floor["period_err_p99_ms"], 1e-9), 3)
-    figures["period_err_p99_vs_no_camera_loop"] = round(figures["period_err_p99_ms"]
-                                                        / max(base["period_err_p99_ms"], 1e-9), 3)
+    figures["period_err_p99_vs_bare_sleep"] = round(
+        figures["period_err_p99_ms"] / max(floor["period_err_p99_ms"], 1e-9), 3
+    )
+    figures["period_err_p99_vs_no_camera_loop"] = round(
+        figures["period_err_p99_ms"] / max(base["period_err_p99_ms"], 1e-9), 3
+    )
     figures["rate_vs_nominal"] = round(figures["rate_hz"] / nominal, 4)
     print(json.dumps(figures))
     return figures

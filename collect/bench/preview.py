@@ -99,23 +99,37 @@ def main(frames: int = 60, seed: int = 0) -> dict:
 
     worst_t = max(e[0] for e in errs.values())
     worst_r = max(e[1] for e in errs.values())
-    figures = {"fps_2views_640x480": round(fps, 2), "render_ms_per_view": round(render_ms, 2),
-               "composite_ms": round(comp_ms, 3), "calib_trans_err_mm": round(worst_t, 3),
-               "calib_rot_err_deg": round(worst_r, 4), "overlay_iou_min": round(min(ious.values()), 4),
-               # against the same run's baselines (a node per mesh part; float compositing of the full frame)
-               "render_speedup_vs_node_per_part": round(base_render / render_ms, 2),
-               "composite_speedup_vs_float": round(base_comp / ours_comp_same, 2)}
-    print(f"preview benchmark: sim rig, {len(rig.cameras)} views at {K.width}x{K.height}, {frames} frames, CPU (OSMesa)")
+    figures = {
+        "fps_2views_640x480": round(fps, 2),
+        "render_ms_per_view": round(render_ms, 2),
+        "composite_ms": round(comp_ms, 3),
+        "calib_trans_err_mm": round(worst_t, 3),
+        "calib_rot_err_deg": round(worst_r, 4),
+        "overlay_iou_min": round(min(ious.values()), 4),
+        # against the same run's baselines (a node per mesh part; float compositing of the full frame)
+        "render_speedup_vs_node_per_part": round(base_render / render_ms, 2),
+        "composite_speedup_vs_float": round(base_comp / ours_comp_same, 2),
+    }
+    print(
+        f"preview benchmark: sim rig, {len(rig.cameras)} views at {K.width}x{K.height}, {frames} frames, CPU (OSMesa)"
+    )
     print(f"calibration on rendered images ({calib_s:.1f} s, 12 poses per camera):")
     for name, (et, er) in errs.items():
         c = cal.cameras[name]
-        print(f"  {name:<14} {c.method:<12} reprojection {c.reprojection_rms_px:5.2f} px   error {et:6.2f} mm {er:6.3f} deg"
-              f"   overlay IoU (worst of 5 poses) {ious[name]:.4f}")
+        print(
+            f"  {name:<14} {c.method:<12} reprojection {c.reprojection_rms_px:5.2f} px   "
+            f"error {et:6.2f} mm {er:6.3f} deg"
+            f"   overlay IoU (worst of 5 poses) {ious[name]:.4f}"
+        )
     print(f"{'stage':<44}{'ours ms':>10}{'baseline ms':>13}{'ratio':>8}")
-    print(f"{'render one view (merged mesh | node per part)':<44}{render_ms:>10.2f}{base_render:>13.2f}"
-          f"{base_render / render_ms:>8.2f}")
-    print(f"{'composite one view (uint16 bbox | float full)':<44}{ours_comp_same:>10.2f}{base_comp:>13.2f}"
-          f"{base_comp / ours_comp_same:>8.2f}")
+    print(
+        f"{'render one view (merged mesh | node per part)':<44}{render_ms:>10.2f}{base_render:>13.2f}"
+        f"{base_render / render_ms:>8.2f}"
+    )
+    print(
+        f"{'composite one view (uint16 bbox | float full)':<44}{ours_comp_same:>10.2f}{base_comp:>13.2f}"
+        f"{base_comp / ours_comp_same:>8.2f}"
+    )
     print(f"2 views rendered + composited + laid out: {fps:.1f} frames/s ({1000 / fps:.1f} ms per frame)")
     print(json.dumps(figures))
     return figures

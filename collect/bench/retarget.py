@@ -3,15 +3,14 @@ against dex-retargeting 0.5.0 (vector and DexPilot, LEAP right configs), on the 
 
 The stream: every task's scripted glove motion, the calibration motion, and glove-like random hands.
 dex-retargeting takes 21 hand keypoints (MANO order), made from the same glove values through the
-SMPL-X hand skeleton (flexion about each finger's bend axis), expressed in the robot hand's frame
-by one fixed rotation fitted on the open hand. Every output frame of every method is checked by
-the exact self-collision check of the project's model. Each method runs the stream once untimed
-before the timed pass (ours: that cold pass is reported too, as ``ours_p99_cold_ms``). Also: the CCN's deviation against an optimal
-projection (SLSQP minimising ||q - q_raw|| subject to the exact signed distance >= margin) on the
-same colliding inputs. Needs `pip install dex-retargeting==0.5.0` and the vendor's LEAP URDF, which
-dex-retargeting loads (``COLLECT_VENDOR_ROBOTS``: a folder with leap_hand/leap_hand_right.urdf).
-Last line: one JSON object (keys in docs/benchmarks.md).
-"""
+SMPL-X hand skeleton (flexion about each finger's bend axis), expressed in the robot hand's frame by
+one fixed rotation fitted on the open hand. Every output frame of every method is checked by the
+exact self-collision check of the project's model. Each method runs the stream once untimed before
+the timed pass (ours: that cold pass is reported too, as ``ours_p99_cold_ms``). Also: the CCN's
+deviation against an optimal projection (SLSQP minimising ||q - q_raw|| subject to the exact signed
+distance >= margin) on the same colliding inputs. Needs `pip install dex-retargeting==0.5.0` and the
+vendor's LEAP URDF, which dex-retargeting loads (``COLLECT_VENDOR_ROBOTS``: a folder with
+leap_hand/leap_hand_right.urdf). Last line: one JSON object (keys in docs/benchmarks.md)."""
 
 from __future__ import annotations
 
@@ -26,22 +25,27 @@ from scipy.spatial.transform import Rotation
 
 from collect.config import known_tasks, load_rig, load_task
 from collect.robots.leap import JOINT_NAMES, HandModel
-from collect.sim.operator import ScriptedOperator, calibration_glove_values
-from collect.train.collision_data import generate
 from collect.robots.models import LEAP_VELOCITY
-from collect.teleop.collision.runtime import CLEARANCE_M, CollisionCorrector
-from collect.teleop.collision.runtime import DEFAULT_WEIGHTS
-from collect.train.collision_train import binary_metrics, ccn_metrics
-from collect.train.projection import ExactProjector
+from collect.sim.operator import ScriptedOperator, calibration_glove_values
+from collect.teleop.collision.runtime import CLEARANCE_M, DEFAULT_WEIGHTS, CollisionCorrector
 from collect.teleop.hand import LeapAdapter
 from collect.teleop.safety import CommandSafety, end_effector_chain
 from collect.teleop.skeleton import Skeleton
 from collect.teleop.wrist import WristMapper
+from collect.train.collision_data import generate
+from collect.train.collision_train import binary_metrics, ccn_metrics
+from collect.train.projection import ExactProjector
 
 # The vendor model folder (leap_hand/leap_hand_right.urdf): the lab's copy, by default beside the checkout.
 ROBOTS = Path(os.environ.get("COLLECT_VENDOR_ROBOTS", Path(__file__).resolve().parents[3] / "shared" / "robots"))
 FINGERS = ("thumb", "index", "middle", "ring", "pinky")
-GLOVE_PITCH = {"thumb": (2, 1, 0), "index": (6, 5, 4), "middle": (10, 9, 8), "ring": (14, 13, 12), "pinky": (18, 17, 16)}
+GLOVE_PITCH = {
+    "thumb": (2, 1, 0),
+    "index": (6, 5, 4),
+    "middle": (10, 9, 8),
+    "ring": (14, 13, 12),
+    "pinky": (18, 17, 16),
+}
 GLOVE_YAW = {"thumb": 3, "index": 7, "middle": 11, "ring": 15, "pinky": 19}
 BANDS_MM = ((0, 0.5), (0.5, 1), (1, 2), (2, 5), (5, 1e9))  # |distance to contact| bands of the CPN report
 
@@ -88,15 +92,19 @@ class GloveKeypoints:
             bend_axis = np.array([0.0, 0.0, 1.0]) if f != "thumb" else np.array([0.7, 0.0, 0.7]) / np.hypot(0.7, 0.7)
             for k in range(3):
                 R = R * Rotation.from_rotvec(bend_axis * pitches[k])
-                bone = (sk.rest[chain[k + 1]] - sk.rest[chain[k]]) if k < 2 else 0.8 * (sk.rest[chain[2]] - sk.rest[chain[1]])
+                bone = (
+                    (sk.rest[chain[k + 1]] - sk.rest[chain[k]])
+                    if k < 2
+                    else 0.8 * (sk.rest[chain[2]] - sk.rest[chain[1]])
+                )
                 p = p + R.apply(bone)
                 pts.append(p.copy())
         return np.array(pts)
 
 
 def _dex(config_name: str):
-    from dex_retargeting.retargeting_config import RetargetingConfig
     import dex_retargeting
+    from dex_retargeting.retargeting_config import RetargetingConfig
 
     RetargetingConfig.set_default_urdf_dir(str(ROBOTS))
     path = Path(dex_retargeting.__file__).parent / "configs" / "teleop" / config_name
@@ -114,7 +122,7 @@ def _pct(a, p):
     return float(np.percentile(np.asarray(a) * 1e3, p))
 
 
-def optimal_projection(hand, q_raw, margin=0.0005, maxiter: int = 300):
+def optimal_projection(hand, q_raw, margin=0.0005, maxiter: int = 300) -> np.ndarray:
     """The nearest configuration (joint space) whose exact signed distance is >= margin (SLSQP).
 
     Run to convergence: at 60 iterations ~3% of inputs stopped at the limit, and which ones did
@@ -125,9 +133,15 @@ def optimal_projection(hand, q_raw, margin=0.0005, maxiter: int = 300):
     BLAS (mean 0.0603 against 0.0579 rad): the benchmark takes the best of several solves
     (``best_projection``)."""
     cons = {"type": "ineq", "fun": lambda q: hand.min_distance(q) - margin}
-    res = minimize(lambda q: float(np.sum((q - q_raw) ** 2)), q_raw, jac=lambda q: 2 * (q - q_raw),
-                   method="SLSQP", bounds=list(zip(hand.lower, hand.upper)), constraints=[cons],
-                   options={"maxiter": maxiter, "ftol": 1e-7})
+    res = minimize(
+        lambda q: float(np.sum((q - q_raw) ** 2)),
+        q_raw,
+        jac=lambda q: 2 * (q - q_raw),
+        method="SLSQP",
+        bounds=list(zip(hand.lower, hand.upper)),
+        constraints=[cons],
+        options={"maxiter": maxiter, "ftol": 1e-7},
+    )
     return res.x
 
 
@@ -152,13 +166,15 @@ def best_projection(hand, projector, q_raw, starts=(), margin=0.0005) -> tuple[n
     return best, best_k
 
 
-def cpn_eval_sets(with_distance: bool = False):
+def cpn_eval_sets(with_distance: bool = False) -> tuple:
     """The CPN's evaluation sets: 3000 near-boundary hands (seed 777; ``with_distance``: with their
     exact signed distances), 3000 uniform ones (778) and 20000 more near-boundary ones (779, labels
     only: seconds to make). Also what ``collect bench cpn-precision`` compares on."""
-    return (generate(0, 3000, 0, seed=777, workers=1, with_distance=with_distance),
-            generate(3000, 0, 0, seed=778, workers=1),
-            generate(0, 20000, 0, seed=779, workers=1))
+    return (
+        generate(0, 3000, 0, seed=777, workers=1, with_distance=with_distance),
+        generate(3000, 0, 0, seed=778, workers=1),
+        generate(0, 20000, 0, seed=779, workers=1),
+    )
 
 
 class _Timed:
@@ -212,8 +228,9 @@ def frame_anatomy(stream, adapter, corrector, safety, open_q, models=()) -> dict
             safety(corrector(timed_map(v)))
             total = time.perf_counter_ns() - t0
             computed = sum(m.checks_computed for m in models) - computed if models else -1
-            rows.append([total, corrector.predicted > predicted, *(spent[p] for p in PARTS), computed,
-                         spent["exact_calls"]])
+            rows.append(
+                [total, corrector.predicted > predicted, *(spent[p] for p in PARTS), computed, spent["exact_calls"]]
+            )
     finally:
         nets.cpn, nets.ccn, corrector.in_collision, guard.is_unsafe, safety.joint_filter = saved
         corrector.forget()
@@ -307,10 +324,18 @@ def ours_passes(s: Setup) -> dict:
         raw.append(q_raw)
         ours_checks.append(s.checks[0])
         ours_pred.append(corrector.predicted > predicted)
-    r = {"cold_t": cold_t, "ours_t": ours_t, "ours_cpu": ours_cpu, "ours_out": np.array(ours_out), "raw": np.array(raw),
-         "ours_checks": np.array(ours_checks), "ours_pred": np.array(ours_pred),
-         "ours_slow": corrector.slow,  # frames whose first CCN step fell short: the latency tail
-         "ours_temporal": corrector.temporal, "ours_temporal_misses": corrector.temporal_misses}
+    r = {
+        "cold_t": cold_t,
+        "ours_t": ours_t,
+        "ours_cpu": ours_cpu,
+        "ours_out": np.array(ours_out),
+        "raw": np.array(raw),
+        "ours_checks": np.array(ours_checks),
+        "ours_pred": np.array(ours_pred),
+        "ours_slow": corrector.slow,  # frames whose first CCN step fell short: the latency tail
+        "ours_temporal": corrector.temporal,
+        "ours_temporal_misses": corrector.temporal_misses,
+    }
     # The pipeline is deterministic (the same work per frame): the per-frame minimum of three passes
     # separates what the work costs from this VM's stalls.
     r["passes"] = [np.array(ours_t), s.timed_pass(), s.timed_pass()]
@@ -343,11 +368,16 @@ def tracking_pass(s: Setup, raw: np.ndarray) -> dict:
     surface, where the filter's steps between them dip into it)."""
     sent, targets, rejected = tracking(s.corrector, s.safety, raw, s.adapter.open_q)
     on_contact = CollisionCorrector(s.corrector.nets, s.hand.in_collision)
-    sent0, targets0, rejected0 = tracking(on_contact, hand_safety(s.hand, s.hand.in_collision, s.dt), raw,
-                                          s.adapter.open_q)
-    gaps = [np.linalg.norm(a - b, axis=1)[:s.n_moving] for a, b in ((sent, targets), (sent0, targets0))]
-    return {"lag": [float(np.mean(g)) for g in gaps], "lag_p95": [float(np.percentile(g, 95)) for g in gaps],
-            "rejected": rejected, "rejected0": rejected0}
+    sent0, targets0, rejected0 = tracking(
+        on_contact, hand_safety(s.hand, s.hand.in_collision, s.dt), raw, s.adapter.open_q
+    )
+    gaps = [np.linalg.norm(a - b, axis=1)[: s.n_moving] for a, b in ((sent, targets), (sent0, targets0))]
+    return {
+        "lag": [float(np.mean(g)) for g in gaps],
+        "lag_p95": [float(np.percentile(g, 95)) for g in gaps],
+        "rejected": rejected,
+        "rejected0": rejected0,
+    }
 
 
 def dex_passes(s: Setup) -> dict:
@@ -356,8 +386,9 @@ def dex_passes(s: Setup) -> dict:
     hand = s.hand
     kp_of = GloveKeypoints()
     kps = np.array([kp_of(v) for v in s.stream])
-    robot_tips = hand.frame_positions(np.zeros(16), [f for f in ("thumb_tip_head", "index_tip_head",
-                                                                 "middle_tip_head", "ring_tip_head")])
+    robot_tips = hand.frame_positions(
+        np.zeros(16), [f for f in ("thumb_tip_head", "index_tip_head", "middle_tip_head", "ring_tip_head")]
+    )
     base = hand.frame_positions(np.zeros(16), ["base"])[0]
     open_kp = kp_of(np.where(np.arange(28) < 24, 0.0, calibration_glove_values(0.0)))
     human_vecs = open_kp[[4, 8, 12, 16]] - open_kp[0]
@@ -383,8 +414,11 @@ def dex_passes(s: Setup) -> dict:
             times.append(time.perf_counter() - t0)
             outs.append(np.asarray(qpos)[order])
         outs = np.array(outs)
-        results[label] = {"times": times, "collision_frac": float(np.mean([hand.in_collision(q) for q in outs])),
-                          "min_of_2": np.minimum(warm, times)}
+        results[label] = {
+            "times": times,
+            "collision_frac": float(np.mean([hand.in_collision(q) for q in outs])),
+            "min_of_2": np.minimum(warm, times),
+        }
     return results
 
 
@@ -393,17 +427,29 @@ def cpn_figures(s: Setup) -> dict:
     fresh_b, fresh_u, large_b = cpn_eval_sets(with_distance=True)
     nets = s.corrector.nets
     pred_b = np.array([nets.predicts_collision(q) for q in fresh_b.q])
-    r = {"fresh_b": fresh_b, "large_b": large_b, "cpn_b": binary_metrics(pred_b, fresh_b.any),
-         "cpn_u": binary_metrics([nets.predicts_collision(q) for q in fresh_u.q], fresh_u.any),
-         # on 3000 hands the balanced accuracy's standard error is ~0.004: the larger set too
-         "cpn_large": binary_metrics([nets.predicts_collision(q) for q in large_b.q], large_b.any)}
+    r = {
+        "fresh_b": fresh_b,
+        "large_b": large_b,
+        "cpn_b": binary_metrics(pred_b, fresh_b.any),
+        "cpn_u": binary_metrics([nets.predicts_collision(q) for q in fresh_u.q], fresh_u.any),
+        # on 3000 hands the balanced accuracy's standard error is ~0.004: the larger set too
+        "cpn_large": binary_metrics([nets.predicts_collision(q) for q in large_b.q], large_b.any),
+    }
     depth_mm = np.abs(fresh_b.distance) * 1e3
     bands = {}
     for lo, hi in BANDS_MM:
         m = (depth_mm >= lo) & (depth_mm < hi)
-        bands[(lo, hi)] = (int(m.sum()), binary_metrics(pred_b[m], fresh_b.any[m])["balanced_accuracy"] if m.any() else float("nan"))
-    r.update(depth_mm=depth_mm, bands=bands, beyond={
-        b: binary_metrics(pred_b[depth_mm >= b], fresh_b.any[depth_mm >= b])["balanced_accuracy"] for b in (1, 2, 5)})
+        bands[(lo, hi)] = (
+            int(m.sum()),
+            binary_metrics(pred_b[m], fresh_b.any[m])["balanced_accuracy"] if m.any() else float("nan"),
+        )
+    r.update(
+        depth_mm=depth_mm,
+        bands=bands,
+        beyond={
+            b: binary_metrics(pred_b[depth_mm >= b], fresh_b.any[depth_mm >= b])["balanced_accuracy"] for b in (1, 2, 5)
+        },
+    )
     return r
 
 
@@ -437,9 +483,18 @@ def ccn_figures(s: Setup, raw: np.ndarray, fresh_b, n_projection: int) -> dict:
     # comparison (the runtime's stops at the collision surface itself).
     fair = CollisionCorrector(nets, lambda q: hand.min_distance(q) < 0.0005, corrector.refine_steps)
     dev_fair = [np.linalg.norm(fair.correct(colliding[i]) - colliding[i]) for i in solved]
-    return {"colliding": colliding, "ccn_free": ccn_eval["collision_free_frac"],
-            "ccn_first": ccn_eval["first_step_free_frac"], "dev_ccn": dev_ccn, "dev_opt": dev_opt, "dev_run": dev_run,
-            "opt_from": opt_from, "dev_ratio": ratio(dev_ccn), "run_ratio": ratio(dev_run), "fair_ratio": ratio(dev_fair)}
+    return {
+        "colliding": colliding,
+        "ccn_free": ccn_eval["collision_free_frac"],
+        "ccn_first": ccn_eval["first_step_free_frac"],
+        "dev_ccn": dev_ccn,
+        "dev_opt": dev_opt,
+        "dev_run": dev_run,
+        "opt_from": opt_from,
+        "dev_ratio": ratio(dev_ccn),
+        "run_ratio": ratio(dev_run),
+        "fair_ratio": ratio(dev_fair),
+    }
 
 
 def batch1_kernels(weights: Path, nets, fresh_b) -> tuple[float, float]:
@@ -485,19 +540,27 @@ def main(weights: Path = DEFAULT_WEIGHTS, n_random: int = 800, n_projection: int
 
 def headline_figures(o: dict, stream_dev, tr: dict, results: dict, c: dict, cc: dict) -> dict:
     """The JSON line's keys."""
-    ours_t, ours_cpu, ours_min3, cold_t, passes, anatomy = (o["ours_t"], o["ours_cpu"], o["ours_min3"], o["cold_t"],
-                                                            o["passes"], o["anatomy"])
+    ours_t, ours_cpu, ours_min3, cold_t, passes, anatomy = (
+        o["ours_t"],
+        o["ours_cpu"],
+        o["ours_min3"],
+        o["cold_t"],
+        o["passes"],
+        o["anatomy"],
+    )
     n_moving, lag = o["n_moving"], tr["lag"]
     return {
-        "ours_p50_ms": round(_pct(ours_t, 50), 4), "ours_p99_ms": round(_pct(ours_t, 99), 4),
+        "ours_p50_ms": round(_pct(ours_t, 50), 4),
+        "ours_p99_ms": round(_pct(ours_t, 99), 4),
         "dex_vector_p99_ms": round(_pct(results["vector"]["times"], 99), 3),
         "dex_dexpilot_p99_ms": round(_pct(results["dexpilot"]["times"], 99), 3),
         "speedup_vs_dex_vector": round(_pct(results["vector"]["times"], 99) / max(_pct(ours_t, 99), 1e-9), 1),
         # Each side's p99 of the per-frame minimum of 2 passes (ours: the timed pass and the next;
         # dex-retargeting: its warm-up and timed pass): a slow stretch of a shared VM that falls on
         # one side's single pass moves the ratio above.
-        "speedup_vs_dex_vector_min_of_2": round(_pct(results["vector"]["min_of_2"], 99)
-                                                / max(_pct(np.minimum(passes[0], passes[1]), 99), 1e-9), 1),
+        "speedup_vs_dex_vector_min_of_2": round(
+            _pct(results["vector"]["min_of_2"], 99) / max(_pct(np.minimum(passes[0], passes[1]), 99), 1e-9), 1
+        ),
         "ours_collision_frac": float(o["ours_col"]),
         "dex_vector_collision_frac": round(results["vector"]["collision_frac"], 4),
         "dex_dexpilot_collision_frac": round(results["dexpilot"]["collision_frac"], 4),
@@ -508,8 +571,10 @@ def headline_figures(o: dict, stream_dev, tr: dict, results: dict, c: dict, cc: 
         "ccn_deviation_ratio_vs_optimal": round(cc["dev_ratio"], 3),
         "runtime_deviation_ratio_vs_optimal": round(cc["run_ratio"], 3),
         "runtime_deviation_ratio_same_margin": round(cc["fair_ratio"], 3),
-        **{f"ours_predicted_{p}_us": round(float(np.median(anatomy[p][anatomy["predicted"]])) / 1e3, 1)
-           for p in (*PARTS, "rest", "total")},
+        **{
+            f"ours_predicted_{p}_us": round(float(np.median(anatomy[p][anatomy["predicted"]])) / 1e3, 1)
+            for p in (*PARTS, "rest", "total")
+        },
         "ours_predicted_exact_checks": round(float(np.mean(anatomy["exact_checks"][anatomy["predicted"]])), 2),
         "ours_predicted_exact_computed": round(float(np.mean(anatomy["exact_computed"][anatomy["predicted"]])), 2),
         "ours_p99_cpu_ms": round(_pct(ours_cpu, 99), 4),
@@ -530,57 +595,87 @@ def headline_figures(o: dict, stream_dev, tr: dict, results: dict, c: dict, cc: 
     }
 
 
-def print_report(s: Setup, o: dict, stream_dev, tr: dict, results: dict, c: dict, cc: dict,
-                 numpy_us: float, torch_us: float) -> None:
+def print_report(
+    s: Setup, o: dict, stream_dev, tr: dict, results: dict, c: dict, cc: dict, numpy_us: float, torch_us: float
+) -> None:
     """The human-readable tables and lines before the JSON line."""
     stream, n_moving, safety = s.stream, s.n_moving, s.safety
     ours_t, ours_cpu, ours_min3, cold_t, anatomy = o["ours_t"], o["ours_cpu"], o["ours_min3"], o["cold_t"], o["anatomy"]
     ours_col, raw_col, ours_slow = o["ours_col"], o["raw_col"], o["ours_slow"]
     ours_temporal, ours_temporal_misses = o["ours_temporal"], o["ours_temporal_misses"]
     lag, lag_p95, rejected, rejected0 = tr["lag"], tr["lag_p95"], tr["rejected"], tr["rejected0"]
-    cpn_b, cpn_u, cpn_large, large_b, depth_mm, bands, beyond = (c["cpn_b"], c["cpn_u"], c["cpn_large"], c["large_b"],
-                                                                c["depth_mm"], c["bands"], c["beyond"])
+    cpn_b, cpn_u, cpn_large, large_b, depth_mm, bands, beyond = (
+        c["cpn_b"],
+        c["cpn_u"],
+        c["cpn_large"],
+        c["large_b"],
+        c["depth_mm"],
+        c["bands"],
+        c["beyond"],
+    )
     colliding, ccn_free, ccn_first = cc["colliding"], cc["ccn_free"], cc["ccn_first"]
     dev_ccn, dev_opt, dev_run, opt_from = cc["dev_ccn"], cc["dev_opt"], cc["dev_run"], cc["opt_from"]
     dev_ratio, run_ratio, fair_ratio = cc["dev_ratio"], cc["run_ratio"], cc["fair_ratio"]
-    print(f"retarget benchmark: {len(stream)} glove frames (tasks, calibration motion, random hands); "
-          f"raw glove map output in collision: {raw_col:.3f}")
+    print(
+        f"retarget benchmark: {len(stream)} glove frames (tasks, calibration motion, random hands); "
+        f"raw glove map output in collision: {raw_col:.3f}"
+    )
     print(f"{'method':<34}{'p50 ms':>9}{'p99 ms':>9}{'collision frac':>16}{'p99 / ours':>12}")
-    for label, t, col in (("ours (map+CPN+CCN+exact check)", ours_t, ours_col),
-                          ("dex-retargeting vector", results["vector"]["times"], results["vector"]["collision_frac"]),
-                          ("dex-retargeting DexPilot", results["dexpilot"]["times"], results["dexpilot"]["collision_frac"])):
+    for label, t, col in (
+        ("ours (map+CPN+CCN+exact check)", ours_t, ours_col),
+        ("dex-retargeting vector", results["vector"]["times"], results["vector"]["collision_frac"]),
+        ("dex-retargeting DexPilot", results["dexpilot"]["times"], results["dexpilot"]["collision_frac"]),
+    ):
         print(f"{label:<34}{_pct(t, 50):>9.3f}{_pct(t, 99):>9.3f}{col:>16.4f}{_pct(t, 99) / _pct(ours_t, 99):>12.1f}")
-    print(f"ours, thread CPU time instead of wall time (excludes this shared VM's stalls): "
-          f"p50 {_pct(ours_cpu, 50):.3f} ms, p99 {_pct(ours_cpu, 99):.3f} ms; per-frame minimum of 3 passes: "
-          f"p50 {_pct(ours_min3, 50):.3f} ms, p99 {_pct(ours_min3, 99):.3f} ms; the cold first pass (not in the table): "
-          f"p50 {_pct(cold_t, 50):.3f} ms, p99 {_pct(cold_t, 99):.3f} ms")
+    print(
+        f"ours, thread CPU time instead of wall time (excludes this shared VM's stalls): "
+        f"p50 {_pct(ours_cpu, 50):.3f} ms, p99 {_pct(ours_cpu, 99):.3f} ms; per-frame minimum of 3 passes: "
+        f"p50 {_pct(ours_min3, 50):.3f} ms, p99 {_pct(ours_min3, 99):.3f} ms; the cold first pass (not in the table): "
+        f"p50 {_pct(cold_t, 50):.3f} ms, p99 {_pct(cold_t, 99):.3f} ms"
+    )
     ours_checks, ours_pred, t_ms = o["ours_checks"], o["ours_pred"], np.array(ours_t) * 1e3
-    print(f"ours, frames the CPN calls colliding: {ours_pred.mean():.3f} of the stream, p50 "
-          f"{np.percentile(t_ms[ours_pred], 50) if ours_pred.any() else float('nan'):.3f} ms; the others p50 "
-          f"{np.percentile(t_ms[~ours_pred], 50):.3f} ms; exact checks a frame: mean {ours_checks.mean():.2f}, "
-          f"p99 {np.percentile(ours_checks, 99):.0f}; a second CCN step on {ours_slow} frames")
-    print(f"ours on the moving hand alone (the stream's first {n_moving} frames: tasks and calibration motion): "
-          f"p99 {_pct(ours_t[:n_moving], 99):.3f} ms, per-frame minimum of 3 passes {_pct(ours_min3[:n_moving], 99):.3f} ms")
-    print(f"ours, frame to frame: {ours_temporal} frames corrected along the last frame's correction (no CCN "
-          f"call), {ours_temporal_misses} tried and collided; mean deviation on the predicted frames "
-          f"{stream_dev[0]:.4f} rad against {stream_dev[1]:.4f} with each frame corrected on its own")
+    print(
+        f"ours, frames the CPN calls colliding: {ours_pred.mean():.3f} of the stream, p50 "
+        f"{np.percentile(t_ms[ours_pred], 50) if ours_pred.any() else float('nan'):.3f} ms; the others p50 "
+        f"{np.percentile(t_ms[~ours_pred], 50):.3f} ms; exact checks a frame: mean {ours_checks.mean():.2f}, "
+        f"p99 {np.percentile(ours_checks, 99):.0f}; a second CCN step on {ours_slow} frames"
+    )
+    print(
+        f"ours on the moving hand alone (the stream's first {n_moving} frames: tasks and calibration motion): "
+        f"p99 {_pct(ours_t[:n_moving], 99):.3f} ms, "
+        f"per-frame minimum of 3 passes {_pct(ours_min3[:n_moving], 99):.3f} ms"
+    )
+    print(
+        f"ours, frame to frame: {ours_temporal} frames corrected along the last frame's correction (no CCN "
+        f"call), {ours_temporal_misses} tried and collided; mean deviation on the predicted frames "
+        f"{stream_dev[0]:.4f} rad against {stream_dev[1]:.4f} with each frame corrected on its own"
+    )
     limits = safety.joint_filter  # the limits the tracking passes ran under, as the chain holds them
-    print(f"ours, tracking under the rig's limits ({limits.vmax.max():.2f} rad/s, {limits.amax.max():.0f} "
-          f"rad/s^2): |sent - corrected target| on the moving hand mean {lag[0]:.4f} rad (p95 {lag_p95[0]:.4f}), "
-          f"{rejected} frames rejected by the safety chain's exact check; with the corrector's checks on the "
-          f"exact hand instead of {CLEARANCE_M * 1e3:.1f} mm grown (targets on the contact surface): "
-          f"{lag[1]:.4f} rad (p95 {lag_p95[1]:.4f}), {rejected0} rejected")
+    print(
+        f"ours, tracking under the rig's limits ({limits.vmax.max():.2f} rad/s, {limits.amax.max():.0f} "
+        f"rad/s^2): |sent - corrected target| on the moving hand mean {lag[0]:.4f} rad (p95 {lag_p95[0]:.4f}), "
+        f"{rejected} frames rejected by the safety chain's exact check; with the corrector's checks on the "
+        f"exact hand instead of {CLEARANCE_M * 1e3:.1f} mm grown (targets on the contact surface): "
+        f"{lag[1]:.4f} rad (p95 {lag_p95[1]:.4f}), {rejected0} rejected"
+    )
     pred = anatomy["predicted"]
     slowest = anatomy["total"] >= np.percentile(anatomy["total"], 99)
-    views = (("predicted frames, median", pred, np.median), ("the others, median", ~pred, np.median),
-             (f"the slowest 1% ({int(slowest.sum())}), mean", slowest, np.mean))
-    print("ours, where a frame's time goes (a pass with each part timed; us): "
-          + "; ".join(f"{label} " + ", ".join(f"{p} {stat(anatomy[p][m]) / 1e3:.0f}" for p in (*PARTS, "rest", "total"))
-                      for label, m, stat in views)
-          + f"; exact checks per predicted frame {np.mean(anatomy['exact_checks'][pred]):.2f} "
-          f"({np.mean(anatomy['exact_computed'][pred]):.2f} computed, the others answered from the hand "
-          f"model's last free configuration), per slowest frame {np.mean(anatomy['exact_checks'][slowest]):.2f} "
-          f"({np.mean(anatomy['exact_computed'][slowest]):.2f})")
+    views = (
+        ("predicted frames, median", pred, np.median),
+        ("the others, median", ~pred, np.median),
+        (f"the slowest 1% ({int(slowest.sum())}), mean", slowest, np.mean),
+    )
+    print(
+        "ours, where a frame's time goes (a pass with each part timed; us): "
+        + "; ".join(
+            f"{label} " + ", ".join(f"{p} {stat(anatomy[p][m]) / 1e3:.0f}" for p in (*PARTS, "rest", "total"))
+            for label, m, stat in views
+        )
+        + f"; exact checks per predicted frame {np.mean(anatomy['exact_checks'][pred]):.2f} "
+        f"({np.mean(anatomy['exact_computed'][pred]):.2f} computed, the others answered from the hand "
+        f"model's last free configuration), per slowest frame {np.mean(anatomy['exact_checks'][slowest]):.2f} "
+        f"({np.mean(anatomy['exact_computed'][slowest]):.2f})"
+    )
     print(f"CPN 'any collision' near the boundary: {cpn_b}")
     print(f"CPN 'any collision' uniform: {cpn_u}")
     print(f"CPN 'any collision' on {len(large_b.q)} more near-boundary hands: {cpn_large}")
@@ -590,15 +685,19 @@ def print_report(s: Setup, o: dict, stream_dev, tr: dict, results: dict, c: dict
         label = f"{lo}-{hi}" if hi < 1e9 else f">= {lo}"
         print(f"{label:<16}{n:>7}{acc:>14.4f}")
     print("  at least 1 / 2 / 5 mm from contact: " + " / ".join(f"{v:.4f}" for v in beyond.values()))
-    print(f"CCN on {len(colliding)} colliding inputs: {ccn_free:.4f} collision-free before the fallback "
-          f"({ccn_first:.4f} after its first step); "
-          f"deviation {np.mean(dev_ccn) if dev_ccn else float('nan'):.4f} rad vs optimal projection "
-          f"{np.mean(dev_opt) if dev_opt else float('nan'):.4f} rad over {len(dev_opt)} inputs (ratio {dev_ratio:.2f}); "
-          f"CCN + exact line search (what the runtime sends) {np.mean(dev_run) if dev_run else float('nan'):.4f} rad "
-          f"(ratio {run_ratio:.2f}; held to the optimizer's 0.5 mm margin: ratio {fair_ratio:.2f})")
-    print(f"  the optimal projection per input: the least-moving clear answer of 4 solves (reference SLSQP / "
-          f"per-pair projector from the hand / from the CCN's answer / from the runtime's): "
-          f"{' / '.join(str(int(n)) for n in opt_from)} inputs")
+    print(
+        f"CCN on {len(colliding)} colliding inputs: {ccn_free:.4f} collision-free before the fallback "
+        f"({ccn_first:.4f} after its first step); "
+        f"deviation {np.mean(dev_ccn) if dev_ccn else float('nan'):.4f} rad vs optimal projection "
+        f"{np.mean(dev_opt) if dev_opt else float('nan'):.4f} rad over {len(dev_opt)} inputs (ratio {dev_ratio:.2f}); "
+        f"CCN + exact line search (what the runtime sends) {np.mean(dev_run) if dev_run else float('nan'):.4f} rad "
+        f"(ratio {run_ratio:.2f}; held to the optimizer's 0.5 mm margin: ratio {fair_ratio:.2f})"
+    )
+    print(
+        f"  the optimal projection per input: the least-moving clear answer of 4 solves (reference SLSQP / "
+        f"per-pair projector from the hand / from the CCN's answer / from the runtime's): "
+        f"{' / '.join(str(int(n)) for n in opt_from)} inputs"
+    )
     print(f"CPN at batch 1: numpy {numpy_us:.1f} us, torch {torch_us:.1f} us (ratio {torch_us / numpy_us:.1f})")
 
 

@@ -43,8 +43,10 @@ def main(frames_per_task: int = 1500) -> dict:
         op = ScriptedOperator(task.operator.keyframes, Skeleton(), WristMapper(rig.mapping))
         adapter = LeapAdapter(rig.end_effector.glove_map, hand.lower, hand.upper)
         pipe = TeleopPipeline(Skeleton(), WristMapper(rig.mapping), kin, adapter)
-        safety = CommandSafety(JointSafetyFilter(hand.lower, hand.upper, 8.48, 170.0, dt),
-                               [HoldIfUnsafe(hand.in_collision, "self-collision")])
+        safety = CommandSafety(
+            JointSafetyFilter(hand.lower, hand.upper, 8.48, 170.0, dt),
+            [HoldIfUnsafe(hand.in_collision, "self-collision")],
+        )
         safety.reset(adapter.open_q)
         q = np.asarray(rig.arm.home_q, float)
         pipe.anchor(op.body_frame(0), q)
@@ -67,19 +69,29 @@ def main(frames_per_task: int = 1500) -> dict:
             hand_ms.append((t2 - t1) * 1e3)
     a, h = np.array(arm_ms), np.array(hand_ms)
     budget = dt * 1e3
-    figures = {"arm_p50_ms": round(float(np.percentile(a, 50)), 4), "arm_p99_ms": round(float(np.percentile(a, 99)), 4),
-               "hand_p50_ms": round(float(np.percentile(h, 50)), 4), "hand_p99_ms": round(float(np.percentile(h, 99)), 4),
-               "ik_fail_frac": round(fails / n, 5),
-               # against the control period, the budget every cycle has
-               "arm_p99_vs_budget": round(float(np.percentile(a, 99)) / budget, 4),
-               "hand_p99_vs_budget": round(float(np.percentile(h, 99)) / budget, 4)}
-    print(f"teleop benchmark: {n} frames from {len(known_tasks())} tasks' scripted operators, "
-          f"{'one core' if pinned else 'unpinned'}; budget {budget:.1f} ms per cycle at {rig.control_rate_hz:g} Hz")
+    figures = {
+        "arm_p50_ms": round(float(np.percentile(a, 50)), 4),
+        "arm_p99_ms": round(float(np.percentile(a, 99)), 4),
+        "hand_p50_ms": round(float(np.percentile(h, 50)), 4),
+        "hand_p99_ms": round(float(np.percentile(h, 99)), 4),
+        "ik_fail_frac": round(fails / n, 5),
+        # against the control period, the budget every cycle has
+        "arm_p99_vs_budget": round(float(np.percentile(a, 99)) / budget, 4),
+        "hand_p99_vs_budget": round(float(np.percentile(h, 99)) / budget, 4),
+    }
+    print(
+        f"teleop benchmark: {n} frames from {len(known_tasks())} tasks' scripted operators, "
+        f"{'one core' if pinned else 'unpinned'}; budget {budget:.1f} ms per cycle at {rig.control_rate_hz:g} Hz"
+    )
     print(f"{'stage':<44}{'p50 ms':>9}{'p99 ms':>9}{'p99/budget':>12}")
-    print(f"{'body FK + wrist map + arm IK':<44}{figures['arm_p50_ms']:>9.3f}{figures['arm_p99_ms']:>9.3f}"
-          f"{figures['arm_p99_ms'] / budget:>12.3f}")
-    print(f"{'glove map + safety (limits, vel, collision)':<44}{figures['hand_p50_ms']:>9.3f}"
-          f"{figures['hand_p99_ms']:>9.3f}{figures['hand_p99_ms'] / budget:>12.3f}")
+    print(
+        f"{'body FK + wrist map + arm IK':<44}{figures['arm_p50_ms']:>9.3f}{figures['arm_p99_ms']:>9.3f}"
+        f"{figures['arm_p99_ms'] / budget:>12.3f}"
+    )
+    print(
+        f"{'glove map + safety (limits, vel, collision)':<44}{figures['hand_p50_ms']:>9.3f}"
+        f"{figures['hand_p99_ms']:>9.3f}{figures['hand_p99_ms'] / budget:>12.3f}"
+    )
     print(f"IK failures: {fails} of {n} frames")
     print(json.dumps(figures))
     return figures

@@ -7,11 +7,17 @@ from typing import NoReturn
 import typer
 from rich.console import Console
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_show_locals=False,
-                  help="Teleoperation data collection with a virtual-robot preview.")
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_show_locals=False,
+    help="Teleoperation data collection with a virtual-robot preview.",
+)
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks (each ends with one JSON line).")
 app.add_typer(bench_app, name="bench")
-calibrate_app = typer.Typer(no_args_is_help=True, help="Calibrations: the glove per operator, the cameras, printable tags.")
+calibrate_app = typer.Typer(
+    no_args_is_help=True, help="Calibrations: the glove per operator, the cameras, printable tags."
+)
 app.add_typer(calibrate_app, name="calibrate")
 console = Console()
 err_console = Console(stderr=True)

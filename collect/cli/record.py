@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.live import Live
@@ -13,6 +12,7 @@ from rich.text import Text
 
 from collect.cli.common import app, console, fail
 from collect.config import ConfigError, load_rig, load_task
+
 
 class StatusLine:
     """The live status line: task, episode, mode, elapsed, loop rate."""
@@ -43,17 +43,21 @@ class StatusLine:
 
 @app.command()
 def record(
-    task: str = typer.Option(..., "--task", help="A shipped task (hang, pick_place, pour, box_rotation, cup_stacking) or a task TOML file."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Output root (default: the rig's, datasets/)."),
+    task: str = typer.Option(
+        ..., "--task", help="A shipped task (hang, pick_place, pour, box_rotation, cup_stacking) or a task TOML file."
+    ),
+    out: Path | None = typer.Option(None, "--out", help="Output root (default: the rig's, datasets/)."),
     episodes: int = typer.Option(1, "--episodes", min=1, help="Episodes to keep in this run."),
     operator: str = typer.Option("op", "--operator", help="Operator id (no names: study privacy)."),
     condition: str = typer.Option("preview", "--condition", help="preview | no-preview"),
-    rig: Optional[Path] = typer.Option(None, "--rig", help="Rig TOML (default: the simulated rig)."),
-    session: Optional[str] = typer.Option(None, "--session", help="Append to this session instead of a new one."),
+    rig: Path | None = typer.Option(None, "--rig", help="Rig TOML (default: the simulated rig)."),
+    session: str | None = typer.Option(None, "--session", help="Append to this session instead of a new one."),
     speed: float = typer.Option(1.0, "--speed", help="Sim clock speed factor (tests: e.g. 10)."),
-    viewer: Optional[bool] = typer.Option(None, "--viewer/--no-viewer", help="Serve the viewer page (default: rig config)."),
-    viewer_port: Optional[int] = typer.Option(None, "--viewer-port", help="Viewer port (0: any free one)."),
-):
+    viewer: bool | None = typer.Option(
+        None, "--viewer/--no-viewer", help="Serve the viewer page (default: rig config)."
+    ),
+    viewer_port: int | None = typer.Option(None, "--viewer-port", help="Viewer port (0: any free one)."),
+) -> None:
     """Record episodes of a task on a rig (default: the simulated rig, no hardware)."""
     from collect.clock import make_clock
     from collect.episode.manager import EpisodeManager, OutputError, Session, check_free_space
@@ -89,21 +93,32 @@ def record(
         return 200, {"ok": True}
 
     try:
-        the_rig.start_preview(status, lambda m: console.print(f"  {m}", highlight=False), viewer, viewer_port,
-                              {"/questionnaire": submit_questionnaire}, {"/questionnaire": QUESTIONNAIRE_PAGE})
+        the_rig.start_preview(
+            status,
+            lambda m: console.print(f"  {m}", highlight=False),
+            viewer,
+            viewer_port,
+            {"/questionnaire": submit_questionnaire},
+            {"/questionnaire": QUESTIONNAIRE_PAGE},
+        )
     except OSError as exc:
         the_rig.close()
         fail(f"viewer: cannot listen on {rig_cfg.preview.host}:{viewer_port or rig_cfg.preview.port} ({exc})")
     console.print(f"[bold]collect record[/] task [cyan]{task_cfg.name}[/] ({task_cfg.instruction})")
     console.print(f"  session {sess.root}  operator {operator}  condition {condition}  rig {rig_cfg.name}")
     console.print(f"  pedal: {the_rig.pedal.description}")
-    console.print(f"  body: {the_rig.body.description}; glove: {the_rig.hand.description}; "
-                  f"glove map: {the_rig.glove_map}", highlight=False)
+    console.print(
+        f"  body: {the_rig.body.description}; glove: {the_rig.hand.description}; glove map: {the_rig.glove_map}",
+        highlight=False,
+    )
     if the_rig.hand_collision:
         console.print(f"  hand self-collision: {the_rig.hand_collision}", highlight=False)
     if the_rig.viewer is not None:
-        console.print(f"  viewer: {the_rig.viewer.url}  (views, mode, timer; pedal buttons and keys)",
-                      highlight=False, soft_wrap=True)
+        console.print(
+            f"  viewer: {the_rig.viewer.url}  (views, mode, timer; pedal buttons and keys)",
+            highlight=False,
+            soft_wrap=True,
+        )
     mgr = EpisodeManager(sess, the_rig, task_cfg, condition, status)
     # The control loop shares the interpreter with cameras, the log writer and the planner: a 1 ms
     # switch interval (default 5 ms) lets it take the GIL back within a millisecond when it wakes.
@@ -123,7 +138,8 @@ def record(
                     f"wall {result.wall_s:.1f} s, included {result.included_s:.1f} s, "
                     f"{len(result.segments)} segments; loop {summary['rate_hz']:.1f} Hz, "
                     f"missed {summary['missed_cycles']}, dropped frames {summary['dropped_frames']}",
-                    highlight=False)
+                    highlight=False,
+                )
                 if result.outcome == "discarded":
                     console.print("  take discarded (kept aside); re-recording the same episode number")
                     continue
@@ -136,7 +152,7 @@ def record(
 
 
 @app.command()
-def inspect(path: Path = typer.Argument(..., help="An episode .mcap file.")):
+def inspect(path: Path = typer.Argument(..., help="An episode .mcap file.")) -> None:
     """Print an episode's metadata, segments, outcome, loop figures and message counts."""
     from collect.episode.reader import EpisodeFileError, check_segments, read_episode
 
@@ -148,40 +164,55 @@ def inspect(path: Path = typer.Argument(..., help="An episode .mcap file.")):
     e, s, t = md.get("episode", {}), md.get("session", {}), md.get("task", {})
     console.print(f"[bold]{path}[/]")
     console.print(f"  session {s.get('session')}  operator {s.get('operator')}  condition {s.get('condition')}")
-    console.print(f"  task {t.get('name')}: {t.get('instruction')}  episode {e.get('index')}  "
-                  f"pedal: {e.get('pedal')}")
+    console.print(f"  task {t.get('name')}: {t.get('instruction')}  episode {e.get('index')}  pedal: {e.get('pedal')}")
     if "recovery" in md:
-        console.print(f"  [yellow]recovered[/] from {md['recovery'].get('source')} "
-                      f"({md['recovery'].get('messages')} messages)")
+        console.print(
+            f"  [yellow]recovered[/] from {md['recovery'].get('source')} ({md['recovery'].get('messages')} messages)"
+        )
     t0 = ep.start_ns if ep.start_ns is not None else (ep.segments[0]["start_ns"] if ep.segments else 0)
     table = Table(title="segments", show_edge=False)
     for col in ("#", "kind", "start s", "end s", "length s", "dataset"):
         table.add_column(col)
     for seg in ep.segments:
-        table.add_row(str(seg["index"]), seg["kind"], f"{(seg['start_ns'] - t0) / 1e9:.2f}",
-                      f"{(seg['end_ns'] - t0) / 1e9:.2f}", f"{(seg['end_ns'] - seg['start_ns']) / 1e9:.2f}",
-                      "[red]excluded[/]" if seg["excluded"] else "[green]included[/]"
-                      + (" (truncated)" if seg.get("truncated") else ""))
+        table.add_row(
+            str(seg["index"]),
+            seg["kind"],
+            f"{(seg['start_ns'] - t0) / 1e9:.2f}",
+            f"{(seg['end_ns'] - t0) / 1e9:.2f}",
+            f"{(seg['end_ns'] - seg['start_ns']) / 1e9:.2f}",
+            "[red]excluded[/]"
+            if seg["excluded"]
+            else "[green]included[/]" + (" (truncated)" if seg.get("truncated") else ""),
+        )
     console.print(table)
     o = ep.outcome
+
     def secs(key):
         v = o.get(key)
         return f"{v:.2f} s" if isinstance(v, (int, float)) else "-"
 
-    console.print(f"  outcome [bold]{o.get('outcome', '?')}[/] ({o.get('reason', '')}); "
-                  f"wall {secs('wall_time_s')}, included {secs('included_time_s')}")
+    console.print(
+        f"  outcome [bold]{o.get('outcome', '?')}[/] ({o.get('reason', '')}); "
+        f"wall {secs('wall_time_s')}, included {secs('included_time_s')}"
+    )
     loop = md.get("loop", {})
     if loop:
-        console.print(f"  loop {loop.get('rate_hz', 0):.1f} Hz over {loop.get('cycles')} cycles; period error "
-                      f"p50 {loop.get('period_err_p50_ms', 0):.3f} ms, p99 {loop.get('period_err_p99_ms', 0):.3f} ms; "
-                      f"missed {loop.get('missed_cycles')}; dropped frames {loop.get('dropped_frames')}; "
-                      f"stalls {loop.get('stall_events')}; IK failures {loop.get('ik_failures')}")
+        console.print(
+            f"  loop {loop.get('rate_hz', 0):.1f} Hz over {loop.get('cycles')} cycles; period error "
+            f"p50 {loop.get('period_err_p50_ms', 0):.3f} ms, p99 {loop.get('period_err_p99_ms', 0):.3f} ms; "
+            f"missed {loop.get('missed_cycles')}; dropped frames {loop.get('dropped_frames')}; "
+            f"stalls {loop.get('stall_events')}; IK failures {loop.get('ik_failures')}"
+        )
     for name, d in (loop.get("inputs") or {}).items():  # each input stream's health over the episode
         why = ", ".join(f"{k} {n}" for k, n in d.get("malformed_by_reason", {}).items())
-        line = Text(f"  input {name} ({d.get('source', '?')}): {d.get('packets', 0)} packets, {d.get('frames', 0)} frames "
-                    f"({d.get('frames_used', 0)} used), ")
-        line.append(f"{d.get('malformed', 0)} malformed" + (f" ({why})" if why else ""),
-                    style="yellow" if d.get("malformed") else "")
+        line = Text(
+            f"  input {name} ({d.get('source', '?')}): {d.get('packets', 0)} packets, {d.get('frames', 0)} frames "
+            f"({d.get('frames_used', 0)} used), "
+        )
+        line.append(
+            f"{d.get('malformed', 0)} malformed" + (f" ({why})" if why else ""),
+            style="yellow" if d.get("malformed") else "",
+        )
         line.append(f", {d.get('stalls', 0)} stalls, {d.get('disconnects', 0)} disconnects")
         if d.get("last_error"):
             line.append(f"; last error: {d['last_error']}")
@@ -198,10 +229,11 @@ def inspect(path: Path = typer.Argument(..., help="An episode .mcap file.")):
 
 
 @app.command()
-def recover(path: Path = typer.Argument(..., help="An episode .mcap file cut off by a crash.")):
+def recover(path: Path = typer.Argument(..., help="An episode .mcap file cut off by a crash.")) -> None:
     """Rebuild a readable episode file from what a crashed recorder left (original kept)."""
     from collect.episode.manager import MANIFEST
-    from collect.episode.reader import EpisodeFileError, recover as do_recover
+    from collect.episode.reader import EpisodeFileError
+    from collect.episode.reader import recover as do_recover
 
     try:
         rec = do_recover(path)
@@ -221,14 +253,15 @@ def recover(path: Path = typer.Argument(..., help="An episode .mcap file cut off
         rel = str(path.resolve().relative_to(manifest.parent))
         for e in data.get("episodes", []):
             if e.get("file") == rel:
-                e.update(status="recovered", outcome=e.get("outcome", "incomplete"),
-                         recovered_messages=rec.messages)
+                e.update(status="recovered", outcome=e.get("outcome", "incomplete"), recovered_messages=rec.messages)
         atomic_write_json(manifest, data)
 
 
 @app.command()
-def discard(path: Path = typer.Argument(..., help="An episode .mcap file of a session."),
-            reason: str = typer.Option("discarded by the operator", "--reason")):
+def discard(
+    path: Path = typer.Argument(..., help="An episode .mcap file of a session."),
+    reason: str = typer.Option("discarded by the operator", "--reason"),
+) -> None:
     """Set an episode aside (renamed, never deleted); its number is recorded again next time."""
     import json
 

@@ -4,22 +4,22 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.table import Table
 
 from collect.cli.common import app, console, fail
 
+
 @app.command()
 def questionnaire(
     session: Path = typer.Option(..., "--session", help="The session folder (datasets/<session>)."),
-    task: Optional[str] = typer.Option(None, "--task", help="Task the answers are about (default: the session's)."),
-    answers: Optional[str] = typer.Option(None, "--answers", help="Five answers 1-5, comma separated (no prompt)."),
+    task: str | None = typer.Option(None, "--task", help="Task the answers are about (default: the session's)."),
+    answers: str | None = typer.Option(None, "--answers", help="Five answers 1-5, comma separated (no prompt)."),
     web: bool = typer.Option(False, "--web", help="Ask on a web page (e.g. a headset) instead of the terminal."),
     port: int = typer.Option(8766, "--port", help="Web page port (--web; 0: any free one)."),
     host: str = typer.Option("127.0.0.1", "--host", help="Web page address (--web)."),
-):
+) -> None:
     """After each condition: the five workload items (1-5), stored in the session."""
     from collect.episode.manager import OutputError, Session
     from collect.episode.questionnaire import ITEM_KEYS, AnswerError, ask_in_terminal, record_questionnaire
@@ -29,7 +29,9 @@ def questionnaire(
     except OutputError as exc:
         fail(str(exc))
     m = sess.manifest
-    console.print(f"questionnaire: operator [bold]{m['operator']}[/], condition [bold]{m['condition']}[/], session {sess.name}")
+    console.print(
+        f"questionnaire: operator [bold]{m['operator']}[/], condition [bold]{m['condition']}[/], session {sess.name}"
+    )
     try:
         if answers is not None:
             vals = [a.strip() for a in answers.split(",")]
@@ -52,8 +54,15 @@ def questionnaire(
                 done.set()
                 return 200, {"ok": True}
 
-            v = Viewer({}, None, None, host, port, extra_routes={"/questionnaire": submit},
-                       pages={"/": QUESTIONNAIRE_PAGE, "/questionnaire": QUESTIONNAIRE_PAGE}).start()
+            v = Viewer(
+                {},
+                None,
+                None,
+                host,
+                port,
+                extra_routes={"/questionnaire": submit},
+                pages={"/": QUESTIONNAIRE_PAGE, "/questionnaire": QUESTIONNAIRE_PAGE},
+            ).start()
             console.print(f"open {v.url} to answer (Ctrl+C to cancel)", highlight=False)
             try:
                 while not done.wait(0.5):
@@ -67,7 +76,9 @@ def questionnaire(
             entry = record_questionnaire(sess, ask_in_terminal(console), task, via="terminal")
     except (AnswerError, OutputError) as exc:
         fail(str(exc))
-    console.print(f"saved in {sess.root / 'session.json'}: " + ", ".join(f"{k} {v}" for k, v in entry["answers"].items()))
+    console.print(
+        f"saved in {sess.root / 'session.json'}: " + ", ".join(f"{k} {v}" for k, v in entry["answers"].items())
+    )
 
 
 @app.command()
@@ -76,7 +87,7 @@ def practice(
     operator: str = typer.Option(..., "--operator"),
     modality: str = typer.Option(..., "--modality", help="preview | no-preview | other"),
     session: Path = typer.Option(..., "--session", help="The session folder the practice belongs to."),
-):
+) -> None:
     """Practice time until the operator is ready, per modality: start, then stop."""
     from collect.episode.manager import OutputError, Session
     from collect.episode.questionnaire import practice_start, practice_stop
@@ -100,18 +111,25 @@ def export_cmd(
     sessions: list[Path] = typer.Argument(..., help="Session folders (datasets/<session>)."),
     fmt: str = typer.Option("lerobot", "--format", help="lerobot (v3.0)"),
     out: Path = typer.Option(..., "--out", help="Dataset folder to create."),
-    repo_id: Optional[str] = typer.Option(None, "--repo-id", help="Dataset id (default: local/<out name>)."),
-    fps: Optional[int] = typer.Option(None, "--fps", help="Dataset fps (default: the cameras' fps)."),
+    repo_id: str | None = typer.Option(None, "--repo-id", help="Dataset id (default: local/<out name>)."),
+    fps: int | None = typer.Option(None, "--fps", help="Dataset fps (default: the cameras' fps)."),
     only_success: bool = typer.Option(False, "--only-success", help="Only successful episodes."),
-    condition: Optional[list[str]] = typer.Option(None, "--condition", help="Only this condition (repeatable)."),
-    operator: Optional[list[str]] = typer.Option(None, "--operator", help="Only these operators (repeatable)."),
-    task: Optional[list[str]] = typer.Option(None, "--task", help="Only these tasks (repeatable)."),
+    condition: list[str] | None = typer.Option(None, "--condition", help="Only this condition (repeatable)."),
+    operator: list[str] | None = typer.Option(None, "--operator", help="Only these operators (repeatable)."),
+    task: list[str] | None = typer.Option(None, "--task", help="Only these tasks (repeatable)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace --out if it exists."),
-    vcodec: str = typer.Option("h264", "--vcodec",
-                               help="lerobot's video codec: h264 (fast), libsvtav1 (lerobot's default, smaller files), hevc."),
-    video_preset: Optional[str] = typer.Option(None, "--video-preset",
-                                               help="Encoder speed preset: x264 names (default ultrafast; slower presets give smaller files) or 0-13 for libsvtav1 (default 12)."),
-):
+    vcodec: str = typer.Option(
+        "h264",
+        "--vcodec",
+        help="lerobot's video codec: h264 (fast), libsvtav1 (lerobot's default, smaller files), hevc.",
+    ),
+    video_preset: str | None = typer.Option(
+        None,
+        "--video-preset",
+        help="Encoder speed preset: x264 names (default ultrafast; slower presets give smaller files) "
+        "or 0-13 for libsvtav1 (default 12).",
+    ),
+) -> None:
     """Sessions -> a LeRobot v3.0 dataset of the included segments, with success labels and timings."""
     import time
 
@@ -125,10 +143,28 @@ def export_cmd(
         fail(f"--fps {fps}: expected 1..120")
     t0 = time.perf_counter()
     try:
-        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                      console=console, transient=True) as progress:
-            rep = export_lerobot(sessions, out, fps, repo_id, only_success, condition, operator, task, overwrite,
-                                 progress, vcodec=vcodec, video_preset=video_preset)
+        with Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeRemainingColumn(),
+            console=console,
+            transient=True,
+        ) as progress:
+            rep = export_lerobot(
+                sessions,
+                out,
+                fps,
+                repo_id,
+                only_success,
+                condition,
+                operator,
+                task,
+                overwrite,
+                progress,
+                vcodec=vcodec,
+                video_preset=video_preset,
+            )
     except ExportError as exc:
         fail(str(exc))
     dt = time.perf_counter() - t0
@@ -136,20 +172,31 @@ def export_cmd(
     for col in ("session", "episode", "operator", "condition", "outcome", "frames", "included / why not"):
         table.add_column(col)
     for c in rep.episodes:
-        table.add_row(c.session, c.path.name, c.operator, c.condition, c.outcome or "-", str(c.frames) if c.included else "-",
-                      "[green]included[/]" if c.included else f"[yellow]{c.reason}[/]")
+        table.add_row(
+            c.session,
+            c.path.name,
+            c.operator,
+            c.condition,
+            c.outcome or "-",
+            str(c.frames) if c.included else "-",
+            "[green]included[/]" if c.included else f"[yellow]{c.reason}[/]",
+        )
     console.print(table)
     n_in = sum(c.included for c in rep.episodes)
-    console.print(f"{n_in} of {len(rep.episodes)} episodes, {rep.frames} frames, {rep.included_s:.1f} s included "
-                  f"of {rep.recorded_s:.1f} s recorded, in {dt:.1f} s; report: {out}/meta/collect_export.json")
+    console.print(
+        f"{n_in} of {len(rep.episodes)} episodes, {rep.frames} frames, {rep.included_s:.1f} s included "
+        f"of {rep.recorded_s:.1f} s recorded, in {dt:.1f} s; report: {out}/meta/collect_export.json"
+    )
 
 
 @app.command()
 def stats(
     sessions: list[Path] = typer.Argument(..., help="Session folders (datasets/<session>)."),
     out: Path = typer.Option(Path("reports/study"), "--out", help="Report folder (index.md, CSV, LaTeX, PNG)."),
-    min_pairs: int = typer.Option(5, "--min-pairs", min=2, help="Operators with both conditions needed for a paired test."),
-):
+    min_pairs: int = typer.Option(
+        5, "--min-pairs", min=2, help="Operators with both conditions needed for a paired test."
+    ),
+) -> None:
     """Study statistics from the logs: success, time, workload, practice, paired tests."""
     from collect.episode.manager import OutputError
     from collect.study.stats import report

@@ -26,14 +26,35 @@ from collect.messages import SMPLX_NUM_JOINTS, BodyFrame, GloveFrame
 from collect.smplx import JOINT_INDEX
 
 UNITY_TO_SMPLX = {
-    "Hips": "pelvis", "Spine": "spine1", "Chest": "spine2", "UpperChest": "spine3", "Neck": "neck",
-    "Head": "head", "Jaw": "jaw", "LeftEye": "left_eye_smplhf", "RightEye": "right_eye_smplhf",
-    **{f"{side}{u}": f"{side.lower()}_{s}" for side in ("Left", "Right") for u, s in (
-        ("UpperLeg", "hip"), ("LowerLeg", "knee"), ("Foot", "ankle"), ("Toes", "foot"),
-        ("Shoulder", "collar"), ("UpperArm", "shoulder"), ("LowerArm", "elbow"), ("Hand", "wrist"))},
-    **{f"{side}{f}{u}": f"{side.lower()}_{f.lower()}{i}" for side in ("Left", "Right")
-       for f in ("Thumb", "Index", "Middle", "Ring", "Little")
-       for i, u in ((1, "Proximal"), (2, "Intermediate"), (3, "Distal"))},
+    "Hips": "pelvis",
+    "Spine": "spine1",
+    "Chest": "spine2",
+    "UpperChest": "spine3",
+    "Neck": "neck",
+    "Head": "head",
+    "Jaw": "jaw",
+    "LeftEye": "left_eye_smplhf",
+    "RightEye": "right_eye_smplhf",
+    **{
+        f"{side}{u}": f"{side.lower()}_{s}"
+        for side in ("Left", "Right")
+        for u, s in (
+            ("UpperLeg", "hip"),
+            ("LowerLeg", "knee"),
+            ("Foot", "ankle"),
+            ("Toes", "foot"),
+            ("Shoulder", "collar"),
+            ("UpperArm", "shoulder"),
+            ("LowerArm", "elbow"),
+            ("Hand", "wrist"),
+        )
+    },
+    **{
+        f"{side}{f}{u}": f"{side.lower()}_{f.lower()}{i}"
+        for side in ("Left", "Right")
+        for f in ("Thumb", "Index", "Middle", "Ring", "Little")
+        for i, u in ((1, "Proximal"), (2, "Intermediate"), (3, "Distal"))
+    },
 }
 for _k in list(UNITY_TO_SMPLX):  # Unity says "Little", SMPL-X says "pinky"
     UNITY_TO_SMPLX[_k] = UNITY_TO_SMPLX[_k].replace("little", "pinky")
@@ -126,14 +147,23 @@ class RebocapSource:
     # Rebocap's Default preset is x left, y up, z backward (left-handed): flipping z gives SMPL-X.
     PRESET_FLIP_Z = {"default": True, "smplx": False}
 
-    def __init__(self, clock, port: int = 7690, quat_order: str = "xyzw", preset: str = "default",
-                 sdk_module=None, use_global_rotation: bool = False):
+    def __init__(
+        self,
+        clock,
+        port: int = 7690,
+        quat_order: str = "xyzw",
+        preset: str = "default",
+        sdk_module=None,
+        use_global_rotation: bool = False,
+    ):
         if sdk_module is None:
             try:
                 import rebocap_ws_sdk as sdk_module  # type: ignore[import-not-found]
             except ImportError:
-                raise RuntimeError("body.source = 'rebocap' needs the vendor's rebocap_ws_sdk Python "
-                                   "wrapper (not on PyPI): install it from the Rebocap SDK") from None
+                raise RuntimeError(
+                    "body.source = 'rebocap' needs the vendor's rebocap_ws_sdk Python "
+                    "wrapper (not on PyPI): install it from the Rebocap SDK"
+                ) from None
         if quat_order not in ("xyzw", "wxyz") or preset not in self.PRESET_FLIP_Z:
             raise ValueError(f"rebocap: quat_order {quat_order!r} / preset {preset!r} not supported")
         self.clock, self.quat_order, self.flip_z = clock, quat_order, self.PRESET_FLIP_Z[preset]
@@ -151,8 +181,10 @@ class RebocapSource:
         self.sdk.set_exception_close_callback(self._on_close)
         code = self.sdk.open(port)
         if code != 0:
-            raise RuntimeError(f"rebocap: open({port}) returned {code} "
-                               f"({self.OPEN_CODES.get(code, 'unknown')}); is the Rebocap app running?")
+            raise RuntimeError(
+                f"rebocap: open({port}) returned {code} "
+                f"({self.OPEN_CODES.get(code, 'unknown')}); is the Rebocap app running?"
+            )
         self.description = f"Rebocap SDK, local WebSocket port {port}"
 
     def decode(self, trans, pose24) -> BodyFrame:
@@ -250,8 +282,13 @@ def amass_replay(path, clock, loop: bool = False) -> _Replay:
         rv[:, 25:55] = poses[:, 75:165].reshape(n, 30, 3)
     else:  # SMPL+H: hands at 66:111 / 111:156
         rv[:, 25:55] = poses[:, 66:156].reshape(n, 30, 3)
-    return _Replay(clock, np.arange(n) / fps, lambda i, t: BodyFrame(t, rv[i], trans[i], i), loop,
-                   f"replay of {path} (AMASS, {n} frames at {fps:g} fps)")
+    return _Replay(
+        clock,
+        np.arange(n) / fps,
+        lambda i, t: BodyFrame(t, rv[i], trans[i], i),
+        loop,
+        f"replay of {path} (AMASS, {n} frames at {fps:g} fps)",
+    )
 
 
 def mcap_replay(path, clock, topic: str, loop: bool = False) -> _Replay:
@@ -271,13 +308,19 @@ def mcap_replay(path, clock, topic: str, loop: bool = False) -> _Replay:
     t0 = frames[0]["t_ns"]
     times = np.array([(f["t_ns"] - t0) / 1e9 for f in frames])
     if topic == T_BODY:
+
         def make(i, t):
             f = frames[i]
-            return BodyFrame(t, np.asarray(f["local_rotvec"], float).reshape(SMPLX_NUM_JOINTS, 3),
-                             np.asarray(f["root_trans"], float), i)
+            return BodyFrame(
+                t,
+                np.asarray(f["local_rotvec"], float).reshape(SMPLX_NUM_JOINTS, 3),
+                np.asarray(f["root_trans"], float),
+                i,
+            )
     else:
+
         def make(i, t):
             f = frames[i]
             return GloveFrame(t, np.asarray(f["values_deg"], float), f.get("side", "right"), i)
-    return _Replay(clock, times, make, loop, f"replay of {topic} from {path}")
 
+    return _Replay(clock, times, make, loop, f"replay of {topic} from {path}")

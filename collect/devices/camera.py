@@ -9,7 +9,8 @@ drivers arrive with the hardware issue behind the same interface.
 from __future__ import annotations
 
 import threading
-from typing import Callable, Protocol, runtime_checkable
+from collections.abc import Callable
+from typing import Protocol, runtime_checkable
 
 import cv2
 import numpy as np
@@ -133,9 +134,16 @@ class ThreadedCamera:
 class SimCamera(ThreadedCamera):
     """The sim rig's camera: a known pose (the ground truth) and a render function."""
 
-    def __init__(self, name: str, intrinsics: CameraIntrinsics, T_base_camera: np.ndarray,
-                 fps: float, render: Callable[[np.ndarray, CameraIntrinsics], np.ndarray], clock,
-                 jpeg_quality: int = 85):
+    def __init__(
+        self,
+        name: str,
+        intrinsics: CameraIntrinsics,
+        T_base_camera: np.ndarray,
+        fps: float,
+        render: Callable[[np.ndarray, CameraIntrinsics], np.ndarray],
+        clock,
+        jpeg_quality: int = 85,
+    ):
         super().__init__(name, intrinsics, fps, clock, jpeg_quality)
         self.T_base_camera, self.render = T_base_camera, render
         self.description = f"sim camera {name}"
@@ -149,8 +157,17 @@ class OpenCVCamera(ThreadedCamera):
     """A plain RGB camera (a UVC webcam, or a video file) through OpenCV; intrinsics come from a
     calibration file (or the config's fx / fy with the centre as principal point)."""
 
-    def __init__(self, name: str, source: str, width: int, height: int, fps: float, intrinsics: CameraIntrinsics,
-                 clock, jpeg_quality: int = 85):
+    def __init__(
+        self,
+        name: str,
+        source: str,
+        width: int,
+        height: int,
+        fps: float,
+        intrinsics: CameraIntrinsics,
+        clock,
+        jpeg_quality: int = 85,
+    ):
         super().__init__(name, intrinsics, fps, clock, jpeg_quality)
         self.source = source
         self.cap = cv2.VideoCapture(int(source) if source.isdigit() else source)
@@ -177,14 +194,26 @@ class RealSenseCamera(ThreadedCamera):
     """An Intel RealSense (pyrealsense2) by serial: color + depth aligned to color; the intrinsics
     and the depth scale come from the device."""
 
-    def __init__(self, name: str, serial: str, width: int, height: int, fps: float, clock, jpeg_quality: int = 85,
-                 rs=None, timeout_ms: int = 1000):
+    def __init__(
+        self,
+        name: str,
+        serial: str,
+        width: int,
+        height: int,
+        fps: float,
+        clock,
+        jpeg_quality: int = 85,
+        rs=None,
+        timeout_ms: int = 1000,
+    ):
         if rs is None:
             import pyrealsense2 as rs
         self.rs = rs
         serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
         if serial and serial not in serials:
-            raise OSError(f"camera {name}: no RealSense with serial {serial} (connected: {', '.join(serials) or 'none'})")
+            raise OSError(
+                f"camera {name}: no RealSense with serial {serial} (connected: {', '.join(serials) or 'none'})"
+            )
         self.pipeline = rs.pipeline()
         cfg = rs.config()
         if serial:

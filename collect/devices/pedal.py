@@ -153,8 +153,11 @@ class TerminalKeys(QueuedPedal):
         self._stop = threading.Event()
         self._old_attrs = None
         self.live = self._is_tty()
-        self.description = ("terminal keys (space = preview, s/f = success/failure, x = discard, q = stop)"
-                            if self.live else "terminal keys: off (stdin is not a terminal)")
+        self.description = (
+            "terminal keys (space = preview, s/f = success/failure, x = discard, q = stop)"
+            if self.live
+            else "terminal keys: off (stdin is not a terminal)"
+        )
         if self.live:
             self._enter_cbreak()
             threading.Thread(target=self._run, name="terminal-keys", daemon=True).start()
@@ -221,7 +224,7 @@ class PedalDeviceError(RuntimeError):
     pass
 
 
-def find_evdev_device(spec: str, evdev_module=None):
+def find_evdev_device(spec: str, evdev_module=None) -> object:
     """An input device by path (/dev/input/eventN) or by vendor:product in hex (0c45:7403)."""
     evdev = evdev_module
     if evdev is None:
@@ -232,7 +235,9 @@ def find_evdev_device(spec: str, evdev_module=None):
         try:
             return evdev.InputDevice(spec)
         except (OSError, PermissionError) as exc:
-            raise PedalDeviceError(f"cannot open pedal {spec}: {exc.strerror or exc} (input group or a udev rule?)") from None
+            raise PedalDeviceError(
+                f"cannot open pedal {spec}: {exc.strerror or exc} (input group or a udev rule?)"
+            ) from None
     try:
         vendor, product = (int(x, 16) for x in spec.split(":"))
     except ValueError:
@@ -274,8 +279,9 @@ class EvdevPedal(QueuedPedal):
                 self.grabbed = True
             except OSError:
                 pass  # someone else holds it: still readable
-        self.description = (f"evdev pedal {device.path} ({device.name}){', grabbed' if self.grabbed else ''}; "
-                            f"keys {', '.join(keys)}")
+        self.description = (
+            f"evdev pedal {device.path} ({device.name}){', grabbed' if self.grabbed else ''}; keys {', '.join(keys)}"
+        )
         self._thread = threading.Thread(target=self._run, name="evdev-pedal", daemon=True)
         self._thread.start()
 

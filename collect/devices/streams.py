@@ -47,8 +47,11 @@ class StreamStats:
         out = {k: now[k] - before.get(k, 0) for k in COUNTERS}
         errors = {k: n - before.get("errors", {}).get(k, 0) for k, n in now["errors"].items()}
         out["malformed_by_reason"] = {k: n for k, n in errors.items() if n > 0}
-        out["last_error"] = now["last_error"] if now["last_error"] != before.get("last_error", "") or (
-            out["malformed"] or out["disconnects"]) else ""
+        out["last_error"] = (
+            now["last_error"]
+            if now["last_error"] != before.get("last_error", "") or (out["malformed"] or out["disconnects"])
+            else ""
+        )
         return out
 
 
@@ -63,7 +66,7 @@ class LatestSlot:
         with self._lock:
             self._value = value
 
-    def get(self):
+    def get(self) -> object:
         with self._lock:
             return self._value
 
@@ -95,7 +98,7 @@ class UdpListener:
         while not self._stop.is_set():
             try:
                 data, _ = self.sock.recvfrom(self.bufsize)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 break
@@ -128,7 +131,7 @@ class UdpFrameSource:
         self._listener = UdpListener(address, port, self._handle, self.stats, self.name)
         self.address, self.port = self._listener.address, self._listener.port
 
-    def make_frame(self, data: bytes, t_ns: int, seq: int):
+    def make_frame(self, data: bytes, t_ns: int, seq: int) -> object:
         raise NotImplementedError
 
     def _handle(self, data: bytes) -> None:
@@ -138,7 +141,7 @@ class UdpFrameSource:
             self.stats.frames += 1
             self._slot.put(frame)
 
-    def latest(self):
+    def latest(self) -> object:
         return self._slot.get()
 
     def restart(self, t0_ns: int) -> None:

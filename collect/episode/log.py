@@ -66,39 +66,105 @@ def camera_of(topic: str) -> str | None:
 
 _NUM_ARRAY = {"type": "array", "items": {"type": "number"}}
 JSON_SCHEMAS: dict[str, dict] = {
-    T_BODY: {"title": "collect.BodyFrame", "type": "object", "properties": {
-        "t_ns": {"type": "integer"}, "seq": {"type": "integer"},
-        "local_rotvec": _NUM_ARRAY, "root_trans": _NUM_ARRAY}},
-    T_GLOVE: {"title": "collect.GloveFrame", "type": "object", "properties": {
-        "t_ns": {"type": "integer"}, "seq": {"type": "integer"}, "side": {"type": "string"},
-        "values_deg": _NUM_ARRAY}},
-    T_PEDAL: {"title": "collect.PedalEvent", "type": "object", "properties": {
-        "t_ns": {"type": "integer"}, "switch": {"type": "integer"}, "pressed": {"type": "boolean"}}},
-    T_TARGET: {"title": "collect.Targets", "type": "object", "properties": {
-        "arm_q": _NUM_ARRAY, "ee_q": _NUM_ARRAY, "ee_pos": _NUM_ARRAY, "ee_quat_xyzw": _NUM_ARRAY,
-        "ik_ok": {"type": "boolean"}, "mode": {"type": "string"}}},
-    T_COMMAND: {"title": "collect.Command", "type": "object", "properties": {
-        "arm_q": _NUM_ARRAY, "ee_q": _NUM_ARRAY, "mode": {"type": "string"}}},
-    T_STATE: {"title": "collect.RobotState", "type": "object", "properties": {
-        "arm_q": _NUM_ARRAY, "ee_q": _NUM_ARRAY, "ee_pos": _NUM_ARRAY}},
-    T_PREVIEW: {"title": "collect.PreviewState", "type": "object", "properties": {
-        "arm_q": _NUM_ARRAY, "ee_q": _NUM_ARRAY, "ee_pos": _NUM_ARRAY}},
-    T_ALIGN: {"title": "collect.AlignTrajectory", "type": "object", "properties": {
-        "duration_s": {"type": "number"}, "waypoints": {"type": "array", "items": _NUM_ARRAY},
-        "planner": {"type": "string"}}},
-    T_MODE: {"title": "collect.ModeChange", "type": "object", "properties": {
-        "t_ns": {"type": "integer"}, "mode": {"type": "string"}, "previous": {"type": "string"},
-        "reason": {"type": "string"}}},
-    T_SEGMENT: {"title": "collect.Segment", "type": "object", "properties": {
-        "index": {"type": "integer"}, "kind": {"type": "string"},
-        "start_ns": {"type": "integer"}, "end_ns": {"type": "integer"},
-        "excluded": {"type": "boolean"}}},
-    T_EVENT: {"title": "collect.EpisodeEvent", "type": "object", "properties": {
-        "t_ns": {"type": "integer"}, "event": {"type": "string"}}},
-    T_LOOP: {"title": "collect.LoopStats", "type": "object", "properties": {
-        "cycles": {"type": "integer"}, "missed_cycles": {"type": "integer"},
-        "rate_hz": {"type": "number"}, "period_err_p50_ms": {"type": "number"},
-        "period_err_p99_ms": {"type": "number"}, "dropped_frames": {"type": "integer"}}},
+    T_BODY: {
+        "title": "collect.BodyFrame",
+        "type": "object",
+        "properties": {
+            "t_ns": {"type": "integer"},
+            "seq": {"type": "integer"},
+            "local_rotvec": _NUM_ARRAY,
+            "root_trans": _NUM_ARRAY,
+        },
+    },
+    T_GLOVE: {
+        "title": "collect.GloveFrame",
+        "type": "object",
+        "properties": {
+            "t_ns": {"type": "integer"},
+            "seq": {"type": "integer"},
+            "side": {"type": "string"},
+            "values_deg": _NUM_ARRAY,
+        },
+    },
+    T_PEDAL: {
+        "title": "collect.PedalEvent",
+        "type": "object",
+        "properties": {"t_ns": {"type": "integer"}, "switch": {"type": "integer"}, "pressed": {"type": "boolean"}},
+    },
+    T_TARGET: {
+        "title": "collect.Targets",
+        "type": "object",
+        "properties": {
+            "arm_q": _NUM_ARRAY,
+            "ee_q": _NUM_ARRAY,
+            "ee_pos": _NUM_ARRAY,
+            "ee_quat_xyzw": _NUM_ARRAY,
+            "ik_ok": {"type": "boolean"},
+            "mode": {"type": "string"},
+        },
+    },
+    T_COMMAND: {
+        "title": "collect.Command",
+        "type": "object",
+        "properties": {"arm_q": _NUM_ARRAY, "ee_q": _NUM_ARRAY, "mode": {"type": "string"}},
+    },
+    T_STATE: {
+        "title": "collect.RobotState",
+        "type": "object",
+        "properties": {"arm_q": _NUM_ARRAY, "ee_q": _NUM_ARRAY, "ee_pos": _NUM_ARRAY},
+    },
+    T_PREVIEW: {
+        "title": "collect.PreviewState",
+        "type": "object",
+        "properties": {"arm_q": _NUM_ARRAY, "ee_q": _NUM_ARRAY, "ee_pos": _NUM_ARRAY},
+    },
+    T_ALIGN: {
+        "title": "collect.AlignTrajectory",
+        "type": "object",
+        "properties": {
+            "duration_s": {"type": "number"},
+            "waypoints": {"type": "array", "items": _NUM_ARRAY},
+            "planner": {"type": "string"},
+        },
+    },
+    T_MODE: {
+        "title": "collect.ModeChange",
+        "type": "object",
+        "properties": {
+            "t_ns": {"type": "integer"},
+            "mode": {"type": "string"},
+            "previous": {"type": "string"},
+            "reason": {"type": "string"},
+        },
+    },
+    T_SEGMENT: {
+        "title": "collect.Segment",
+        "type": "object",
+        "properties": {
+            "index": {"type": "integer"},
+            "kind": {"type": "string"},
+            "start_ns": {"type": "integer"},
+            "end_ns": {"type": "integer"},
+            "excluded": {"type": "boolean"},
+        },
+    },
+    T_EVENT: {
+        "title": "collect.EpisodeEvent",
+        "type": "object",
+        "properties": {"t_ns": {"type": "integer"}, "event": {"type": "string"}},
+    },
+    T_LOOP: {
+        "title": "collect.LoopStats",
+        "type": "object",
+        "properties": {
+            "cycles": {"type": "integer"},
+            "missed_cycles": {"type": "integer"},
+            "rate_hz": {"type": "number"},
+            "period_err_p50_ms": {"type": "number"},
+            "period_err_p99_ms": {"type": "number"},
+            "dropped_frames": {"type": "integer"},
+        },
+    },
 }
 
 
@@ -209,9 +275,15 @@ class EpisodeFile:
 class EpisodeLog:
     """Writes one episode's MCAP file from a background thread."""
 
-    def __init__(self, path: str | Path, clock, flush_interval_s: float = 0.5,
-                 max_pending_images: int = 64, compression: str = "zstd",
-                 reserve_bytes: int = DEFAULT_RESERVE_BYTES):
+    def __init__(
+        self,
+        path: str | Path,
+        clock,
+        flush_interval_s: float = 0.5,
+        max_pending_images: int = 64,
+        compression: str = "zstd",
+        reserve_bytes: int = DEFAULT_RESERVE_BYTES,
+    ):
         self.path = Path(path)
         self.clock = clock
         self.flush_interval_s = flush_interval_s
@@ -230,8 +302,11 @@ class EpisodeLog:
         self._error: BaseException | None = None
         self._error_ns: int | None = None
         self._fh = EpisodeFile(self.path, clock, reserve_bytes)
-        self._writer = Writer(self._fh, chunk_size=4 * 1024 * 1024,
-                              compression=CompressionType.ZSTD if compression == "zstd" else CompressionType.LZ4)
+        self._writer = Writer(
+            self._fh,
+            chunk_size=4 * 1024 * 1024,
+            compression=CompressionType.ZSTD if compression == "zstd" else CompressionType.LZ4,
+        )
         self._writer.start(profile="", library="collect")
         self._channels: dict[str, int] = {}
         self._closed = False
@@ -277,7 +352,8 @@ class EpisodeLog:
         if exc is None:
             return ""
         if isinstance(exc, OSError) and exc.errno is not None:
-            return f"{exc.strerror or os.strerror(exc.errno)} ({errno.errorcode.get(exc.errno, exc.errno)}) writing {self.path}"
+            code = errno.errorcode.get(exc.errno, exc.errno)
+            return f"{exc.strerror or os.strerror(exc.errno)} ({code}) writing {self.path}"
         return f"{type(exc).__name__}: {exc} writing {self.path}"
 
     def close(self) -> bool:
@@ -296,8 +372,9 @@ class EpisodeLog:
             return ch
         if kind == "json":
             schema = JSON_SCHEMAS.get(topic, {"type": "object"})
-            sid = self._writer.register_schema(name=schema.get("title", topic), encoding="jsonschema",
-                                               data=json.dumps(schema).encode())
+            sid = self._writer.register_schema(
+                name=schema.get("title", topic), encoding="jsonschema", data=json.dumps(schema).encode()
+            )
             ch = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
         else:
             from mcap_protobuf.schema import register_schema

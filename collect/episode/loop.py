@@ -51,7 +51,7 @@ class LoopTimer:
         self.first_ns: int | None = None
         self.last_ns: int | None = None
 
-    def record(self, scheduled_ns: int, actual_ns: int):
+    def record(self, scheduled_ns: int, actual_ns: int) -> None:
         self.errors_ns.append(actual_ns - scheduled_ns)
         if self.first_ns is None:
             self.first_ns = actual_ns
@@ -62,7 +62,8 @@ class LoopTimer:
         n = len(self.errors_ns)
         span = (self.last_ns - self.first_ns) / 1e9 if n > 1 else 0.0
         return {
-            "cycles": n, "missed_cycles": self.missed,
+            "cycles": n,
+            "missed_cycles": self.missed,
             "rate_hz": (n - 1) / span if span > 0 else 0.0,
             "period_err_p50_ms": float(np.percentile(errs, 50)) if len(errs) else 0.0,
             "period_err_p99_ms": float(np.percentile(errs, 99)) if len(errs) else 0.0,
@@ -78,8 +79,13 @@ class EpisodeLoop:
         self.modes = ModeMachine(preview_enabled=(condition == "preview"))
         self.decoder = OutcomeDecoder(cfg.pedal.layout, cfg.pedal.tap_max_s, cfg.pedal.gesture_window_s)
         kin = rig.kin
-        arm_lim = dict(lower=kin.lower, upper=kin.upper, velocity_limit=cfg.arm.velocity_limit_rad_s,
-                       acceleration_limit=cfg.arm.acceleration_limit_rad_s2, dt=self.dt)
+        arm_lim = dict(
+            lower=kin.lower,
+            upper=kin.upper,
+            velocity_limit=cfg.arm.velocity_limit_rad_s,
+            acceleration_limit=cfg.arm.acceleration_limit_rad_s2,
+            dt=self.dt,
+        )
         ad = rig.adapter
         outside = workspace_checker(kin.fk, cfg.arm.workspace_min_m, cfg.arm.workspace_max_m)
         collides = rig.hand_model.in_collision if rig.hand_model is not None else None
@@ -88,9 +94,9 @@ class EpisodeLoop:
         # The virtual robot obeys the same limits and checks, so the preview shows what the robot can do.
         self.preview_arm_safety = guarded_chain(outside, "workspace", **arm_lim)
         self.preview_ee_safety = end_effector_chain(collides, ad.lower, ad.upper, rig.ee_velocity_limit, self.dt)
-        self.planner = rig.planner or JointInterpolationPlanner(cfg.arm.velocity_limit_rad_s,
-                                                                cfg.arm.acceleration_limit_rad_s2,
-                                                                rig.ee_velocity_limit, kin.lower, kin.upper)
+        self.planner = rig.planner or JointInterpolationPlanner(
+            cfg.arm.velocity_limit_rad_s, cfg.arm.acceleration_limit_rad_s2, rig.ee_velocity_limit, kin.lower, kin.upper
+        )
         # Planning runs beside the loop: the loop never waits on it (the robot holds meanwhile).
         self._plan_pool = ThreadPoolExecutor(1, thread_name_prefix="align-plan")
         self.plan_future = None
@@ -131,18 +137,32 @@ class EpisodeLoop:
         self._log_mode(Transition(now_ns, Mode.TELEOP, Mode.TELEOP, "episode start"))
 
     def _log_mode(self, tr: Transition):
-        self.log.write(L.T_MODE, tr.t_ns, {"t_ns": tr.t_ns, "log_time_ns": self.log.log_time(tr.t_ns),
-                                           "mode": tr.dst.value, "previous": tr.src.value,
-                                           "reason": tr.reason})
-        self.log.write(L.T_EVENT, tr.t_ns, {"t_ns": tr.t_ns, "event": "mode", "mode": tr.dst.value,
-                                            "reason": tr.reason})
+        self.log.write(
+            L.T_MODE,
+            tr.t_ns,
+            {
+                "t_ns": tr.t_ns,
+                "log_time_ns": self.log.log_time(tr.t_ns),
+                "mode": tr.dst.value,
+                "previous": tr.src.value,
+                "reason": tr.reason,
+            },
+        )
+        self.log.write(
+            L.T_EVENT, tr.t_ns, {"t_ns": tr.t_ns, "event": "mode", "mode": tr.dst.value, "reason": tr.reason}
+        )
 
     def _close_segment(self, end_ns: int, mode: Mode):
         if end_ns <= self.seg_start and self.segments:
             return
         kind = SEGMENT_KIND[mode]
-        seg = {"index": len(self.segments), "kind": kind, "start_ns": self.seg_start,
-               "end_ns": end_ns, "excluded": kind == "preview"}
+        seg = {
+            "index": len(self.segments),
+            "kind": kind,
+            "start_ns": self.seg_start,
+            "end_ns": end_ns,
+            "excluded": kind == "preview",
+        }
         self.segments.append(seg)
         self.log.write(L.T_SEGMENT, end_ns, seg)
         self.seg_start = end_ns
@@ -161,8 +181,13 @@ class EpisodeLoop:
             self.plan_future = None  # a plan still running for an abandoned align is ignored
         elif tr.dst is Mode.ALIGN:
             self.traj = None
-            self.plan_future = self._plan_pool.submit(self.planner.plan, self.cmd_arm.copy(), self.preview_arm.copy(),
-                                                      self.cmd_ee.copy(), self.preview_ee.copy())
+            self.plan_future = self._plan_pool.submit(
+                self.planner.plan,
+                self.cmd_arm.copy(),
+                self.preview_arm.copy(),
+                self.cmd_ee.copy(),
+                self.preview_ee.copy(),
+            )
             self.status["message"] = "planning the align"
         elif tr.dst is Mode.TELEOP:
             self.need_anchor = True
@@ -186,19 +211,28 @@ class EpisodeLoop:
         preview = self.rig.preview
         if preview is not None:  # the viewer draws the planned tool path over the views
             n = 40
-            preview.set_path(np.array([self.rig.kin.fk(traj.sample(traj.duration_s * k / (n - 1))[0])[0]
-                                       for k in range(n)]))
-        self.log.write(L.T_ALIGN, now_ns, {"duration_s": traj.duration_s, "planner": traj.planner,
-                                           "waypoints": traj.waypoints(), "timings_ms": traj.timings})
+            preview.set_path(
+                np.array([self.rig.kin.fk(traj.sample(traj.duration_s * k / (n - 1))[0])[0] for k in range(n)])
+            )
+        self.log.write(
+            L.T_ALIGN,
+            now_ns,
+            {
+                "duration_s": traj.duration_s,
+                "planner": traj.planner,
+                "waypoints": traj.waypoints(),
+                "timings_ms": traj.timings,
+            },
+        )
 
     def finish(self, now_ns: int, outcome: str, reason: str, mark_ns: int | None = None) -> EpisodeResult:
         self._close_segment(now_ns, self.modes.mode)
-        self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "outcome", "outcome": outcome,
-                                           "reason": reason})
+        self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "outcome", "outcome": outcome, "reason": reason})
         self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "end"})
         self._plan_pool.shutdown(wait=False, cancel_futures=True)
-        self.result = EpisodeResult(outcome, reason, self.start_ns, now_ns,
-                                    mark_ns if mark_ns is not None else now_ns, list(self.segments))
+        self.result = EpisodeResult(
+            outcome, reason, self.start_ns, now_ns, mark_ns if mark_ns is not None else now_ns, list(self.segments)
+        )
         return self.result
 
     # -- one cycle -----------------------------------------------------------------------------
@@ -213,8 +247,11 @@ class EpisodeLoop:
     def step(self, now_ns: int) -> EpisodeResult | None:
         rig, log = self.rig, self.log
         if log.error is not None:  # the episode can no longer be recorded: stop before anything is sent
-            return self._abort(now_ns, {"event": "log_failed", "error": log.describe_error(),
-                                        "error_ns": log.error_ns}, f"the episode log failed: {log.describe_error()}")
+            return self._abort(
+                now_ns,
+                {"event": "log_failed", "error": log.describe_error(), "error_ns": log.error_ns},
+                f"the episode log failed: {log.describe_error()}",
+            )
         if self.abort_reason:
             return self._abort(now_ns, {"event": "abort", "reason": self.abort_reason}, self.abort_reason)
         mark: Mark | None = None
@@ -231,8 +268,17 @@ class EpisodeLoop:
         for dev in (rig.arm, rig.ee):  # a driver that gave up (robot error, e-stop, bus failure)
             fault = dev.fault
             if fault:
-                self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "device_fault", "device": type(dev).__name__,
-                                                   "fault": fault, "code": dev.error_code})
+                self.log.write(
+                    L.T_EVENT,
+                    now_ns,
+                    {
+                        "t_ns": now_ns,
+                        "event": "device_fault",
+                        "device": type(dev).__name__,
+                        "fault": fault,
+                        "code": dev.error_code,
+                    },
+                )
                 rig.arm.hold()
                 return self.finish(now_ns, "aborted", fault)
         if mark is not None:
@@ -242,8 +288,10 @@ class EpisodeLoop:
 
         body, glove = rig.body.latest(), rig.hand.latest()
         self._log_inputs(body, glove)
-        each = {"body": body is None or now_ns - body.t_ns > self.body_stall_ns,
-                "hand": glove is None or now_ns - glove.t_ns > self.glove_stall_ns}
+        each = {
+            "body": body is None or now_ns - body.t_ns > self.body_stall_ns,
+            "hand": glove is None or now_ns - glove.t_ns > self.glove_stall_ns,
+        }
         for name, st in each.items():
             self.input_stalls[name] += st and not self.source_stalled[name]
             self.source_stalled[name] = st
@@ -251,8 +299,15 @@ class EpisodeLoop:
         if stalled != self.stalled:
             self.stalled = stalled
             self.stall_events += stalled
-            log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "stall" if stalled else "stall_end",
-                                          "sources": [n for n, st in each.items() if st]})
+            log.write(
+                L.T_EVENT,
+                now_ns,
+                {
+                    "t_ns": now_ns,
+                    "event": "stall" if stalled else "stall_end",
+                    "sources": [n for n, st in each.items() if st],
+                },
+            )
             if stalled:
                 # Hold where the arm is, and command from there when the stream comes back.
                 rig.arm.hold()
@@ -291,8 +346,7 @@ class EpisodeLoop:
         arm_q, ee_q = rig.arm.read_q(), rig.ee.read_q()
         pos, _ = rig.kin.fk(arm_q)
         log.write(L.T_STATE, now_ns, {"arm_q": arm_q, "ee_q": ee_q, "ee_pos": pos})
-        self.status.update(mode=self.modes.mode.value, elapsed_s=(now_ns - self.start_ns) / 1e9,
-                           stalled=stalled)
+        self.status.update(mode=self.modes.mode.value, elapsed_s=(now_ns - self.start_ns) / 1e9, stalled=stalled)
         preview = rig.preview
         if preview is not None:  # a tuple swap: the preview thread renders it when it can
             m = self.modes.mode
@@ -322,10 +376,18 @@ class EpisodeLoop:
             self.status["message"] = f"target out of reach ({tg.ik_err_m * 1000:.0f} mm): holding"
         elif self.status.get("message", "").startswith("target out of reach"):
             self.status["message"] = ""
-        self.log.write(L.T_TARGET, now_ns, {
-            "arm_q": tg.arm_q, "ee_q": tg.ee_q, "ee_pos": tg.ee_pos,
-            "ee_quat_xyzw": Rotation.from_matrix(tg.ee_rot).as_quat(), "ik_ok": tg.ik_ok,
-            "mode": mode.value})
+        self.log.write(
+            L.T_TARGET,
+            now_ns,
+            {
+                "arm_q": tg.arm_q,
+                "ee_q": tg.ee_q,
+                "ee_pos": tg.ee_pos,
+                "ee_quat_xyzw": Rotation.from_matrix(tg.ee_rot).as_quat(),
+                "ik_ok": tg.ik_ok,
+                "mode": mode.value,
+            },
+        )
 
     def input_health(self) -> dict:
         """Each input source's counters over this episode (packets, frames, malformed by reason,
@@ -344,13 +406,25 @@ class EpisodeLoop:
         for name, d in health.items():
             if d["last_error"] and d["last_error"] != self._reported_error[name]:
                 self._reported_error[name] = d["last_error"]
-                self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "input_error", "source": name,
-                                                   "error": d["last_error"], "malformed": d["malformed"],
-                                                   "disconnects": d["disconnects"]})
+                self.log.write(
+                    L.T_EVENT,
+                    now_ns,
+                    {
+                        "t_ns": now_ns,
+                        "event": "input_error",
+                        "source": name,
+                        "error": d["last_error"],
+                        "malformed": d["malformed"],
+                        "disconnects": d["disconnects"],
+                    },
+                )
             if d["malformed"] or d["disconnects"]:
                 why = ", ".join(f"{k} {n}" for k, n in d["malformed_by_reason"].items())
-                troubles.append(f"{name}: {d['malformed']} malformed" + (f" ({why})" if why else "")
-                                + (f", {d['disconnects']} disconnects" if d["disconnects"] else ""))
+                troubles.append(
+                    f"{name}: {d['malformed']} malformed"
+                    + (f" ({why})" if why else "")
+                    + (f", {d['disconnects']} disconnects" if d["disconnects"] else "")
+                )
         self.status["inputs"] = "; ".join(troubles)
         return health
 
@@ -358,14 +432,24 @@ class EpisodeLoop:
         if body is not None and body.seq != self._last_body_seq:
             self.frames_used["body"] += 1
             self._last_body_seq = body.seq
-            self.log.write(L.T_BODY, body.t_ns, {"t_ns": body.t_ns, "seq": body.seq,
-                                                 "local_rotvec": body.local_rotvec.ravel(),
-                                                 "root_trans": body.root_trans})
+            self.log.write(
+                L.T_BODY,
+                body.t_ns,
+                {
+                    "t_ns": body.t_ns,
+                    "seq": body.seq,
+                    "local_rotvec": body.local_rotvec.ravel(),
+                    "root_trans": body.root_trans,
+                },
+            )
         if glove is not None and glove.seq != self._last_glove_seq:
             self.frames_used["hand"] += 1
             self._last_glove_seq = glove.seq
-            self.log.write(L.T_GLOVE, glove.t_ns, {"t_ns": glove.t_ns, "seq": glove.seq,
-                                                   "side": glove.side, "values_deg": glove.values_deg})
+            self.log.write(
+                L.T_GLOVE,
+                glove.t_ns,
+                {"t_ns": glove.t_ns, "seq": glove.seq, "side": glove.side, "values_deg": glove.values_deg},
+            )
 
 
 def run_fixed_rate(loop: EpisodeLoop, clock, rate_hz: float, timer: LoopTimer, on_second=None) -> EpisodeResult:

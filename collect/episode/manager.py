@@ -46,8 +46,11 @@ MiB = 1024 * 1024
 
 def estimated_bytes_per_s(rig_cfg, manifest: dict | None = None) -> tuple[float, str]:
     """The episode's write rate: measured on the session's recorded episodes, else a conservative default."""
-    rates = [e["bytes"] / e["wall_time_s"] for e in (manifest or {}).get("episodes", [])
-             if e.get("bytes") and (e.get("wall_time_s") or 0) > 1.0]
+    rates = [
+        e["bytes"] / e["wall_time_s"]
+        for e in (manifest or {}).get("episodes", [])
+        if e.get("bytes") and (e.get("wall_time_s") or 0) > 1.0
+    ]
     if rates:
         return max(rates), "measured on this session's episodes"
     pixels = sum(c.width * c.height * c.fps for c in rig_cfg.cameras)
@@ -68,9 +71,11 @@ def check_free_space(folder: Path, rig_cfg, task, manifest: dict | None = None) 
     where = _existing_parent(folder)
     free = shutil.disk_usage(where).free
     if free < need:
-        raise OutputError(f"not enough free space in {where}: {free / MiB:.1f} MiB free, an episode of "
-                          f"{task.name} can take {need / MiB:.1f} MiB ({rate / MiB:.2f} MiB/s, {how}, x "
-                          f"{task.time_limit_s:g} s time limit x 2); free some space or use --out elsewhere")
+        raise OutputError(
+            f"not enough free space in {where}: {free / MiB:.1f} MiB free, an episode of "
+            f"{task.name} can take {need / MiB:.1f} MiB ({rate / MiB:.2f} MiB/s, {how}, x "
+            f"{task.time_limit_s:g} s time limit x 2); free some space or use --out elsewhere"
+        )
     return need
 
 
@@ -103,7 +108,7 @@ class Session:
     manifest: dict
 
     @classmethod
-    def open(cls, out: Path, name: str | None, operator: str, condition: str, rig_cfg) -> "Session":
+    def open(cls, out: Path, name: str | None, operator: str, condition: str, rig_cfg) -> Session:
         check_writable(out)
         if name is None:
             stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -118,19 +123,28 @@ class Session:
             except json.JSONDecodeError as exc:
                 raise OutputError(f"{path}: unreadable session manifest ({exc})") from None
             if manifest.get("operator") != operator or manifest.get("condition") != condition:
-                raise OutputError(f"{path}: session belongs to operator {manifest.get('operator')!r}, "
-                                  f"condition {manifest.get('condition')!r}; start a new session")
+                raise OutputError(
+                    f"{path}: session belongs to operator {manifest.get('operator')!r}, "
+                    f"condition {manifest.get('condition')!r}; start a new session"
+                )
         else:
             check_writable(root)
-            manifest = {"session": name, "operator": operator, "condition": condition,
-                        "created_wall_ns": wall_ns(), "host": socket.gethostname(),
-                        "collect_version": __version__, "rig": to_dict(rig_cfg), "episodes": []}
+            manifest = {
+                "session": name,
+                "operator": operator,
+                "condition": condition,
+                "created_wall_ns": wall_ns(),
+                "host": socket.gethostname(),
+                "collect_version": __version__,
+                "rig": to_dict(rig_cfg),
+                "episodes": [],
+            }
         s = cls(root, manifest)
         s.save()
         return s
 
     @classmethod
-    def load(cls, root: Path) -> "Session":
+    def load(cls, root: Path) -> Session:
         """An existing session folder (questionnaires, practice, export, stats)."""
         root = Path(root)
         path = root / MANIFEST
@@ -185,11 +199,16 @@ def _camera_messages(log: L.EpisodeLog, cam, t_ns):
     from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 
     K = cam.intrinsics
-    msg = CameraCalibration(frame_id=cam.name, width=K.width, height=K.height,
-                            distortion_model="plumb_bob", D=list(K.distortion),
-                            K=[K.fx, 0, K.cx, 0, K.fy, K.cy, 0, 0, 1],
-                            R=[1, 0, 0, 0, 1, 0, 0, 0, 1],
-                            P=[K.fx, 0, K.cx, 0, 0, K.fy, K.cy, 0, 0, 0, 1, 0])
+    msg = CameraCalibration(
+        frame_id=cam.name,
+        width=K.width,
+        height=K.height,
+        distortion_model="plumb_bob",
+        D=list(K.distortion),
+        K=[K.fx, 0, K.cx, 0, K.fy, K.cy, 0, 0, 1],
+        R=[1, 0, 0, 0, 1, 0, 0, 0, 1],
+        P=[K.fx, 0, K.cx, 0, 0, K.fy, K.cy, 0, 0, 0, 1, 0],
+    )
     msg.timestamp.FromNanoseconds(log.log_time(t_ns))
     log.write_proto(L.calibration_topic(cam.name), t_ns, msg)
 
@@ -223,8 +242,13 @@ class EpisodeManager:
         check_free_space(folder, rig.cfg, task, session.manifest)
         check_writable(folder)
         path = folder / f"episode_{index:03d}.mcap"
-        entry = {"task": task.name, "index": index, "file": str(path.relative_to(session.root)),
-                 "status": "recording", "started_wall_ns": wall_ns()}
+        entry = {
+            "task": task.name,
+            "index": index,
+            "file": str(path.relative_to(session.root)),
+            "status": "recording",
+            "started_wall_ns": wall_ns(),
+        }
         session.manifest["episodes"].append(entry)
         session.save()
 
@@ -238,12 +262,23 @@ class EpisodeManager:
         log.metadata("session", {k: v for k, v in session.manifest.items() if k not in ("episodes", "rig")})
         log.metadata("task", to_dict(task))
         log.metadata("rig", to_dict(rig.cfg))
-        log.metadata("episode", {"index": index, "task": task.name, "condition": self.condition,
-                                 "operator": session.manifest["operator"],
-                                 "control_rate_hz": rig.cfg.control_rate_hz, "clock_speed": clock.speed,
-                                 "pedal": rig.pedal.description, "instruction": task.instruction,
-                                 "body_source": rig.body.description, "hand_source": rig.hand.description,
-                                 "glove_map": rig.glove_map, "hand_collision": rig.hand_collision})
+        log.metadata(
+            "episode",
+            {
+                "index": index,
+                "task": task.name,
+                "condition": self.condition,
+                "operator": session.manifest["operator"],
+                "control_rate_hz": rig.cfg.control_rate_hz,
+                "clock_speed": clock.speed,
+                "pedal": rig.pedal.description,
+                "instruction": task.instruction,
+                "body_source": rig.body.description,
+                "hand_source": rig.hand.description,
+                "glove_map": rig.glove_map,
+                "hand_collision": rig.hand_collision,
+            },
+        )
         for cam in rig.cameras:
             _camera_messages(log, cam, t0)
             cam.reset_counters()
@@ -266,8 +301,10 @@ class EpisodeManager:
             except OSError:
                 free = None
             if free is not None and free < rate and not loop.abort_reason:
-                loop.abort_reason = (f"the disk is nearly full: {free / MiB:.1f} MiB free in {folder}, "
-                                     f"less than a second of this episode ({rate / MiB:.2f} MiB/s)")
+                loop.abort_reason = (
+                    f"the disk is nearly full: {free / MiB:.1f} MiB free in {folder}, "
+                    f"less than a second of this episode ({rate / MiB:.2f} MiB/s)"
+                )
 
         try:
             result = run_fixed_rate(loop, clock, rig.cfg.control_rate_hz, timer, per_second)
@@ -285,11 +322,17 @@ class EpisodeManager:
         summary["workspace_holds"] = loop.arm_safety.guards[0].rejected
         summary["commands_by_mode"] = {m.value: n for m, n in loop.commands_by_mode.items()}
         log.write(L.T_LOOP, result.end_ns, {**summary, "final": True})
-        outcome = {"outcome": result.outcome, "reason": result.reason,
-                   "start_ns": result.start_ns, "mark_ns": result.mark_ns, "end_ns": result.end_ns,
-                   "wall_time_s": result.wall_s, "included_time_s": result.included_s,
-                   "segments": len(result.segments),
-                   "excluded_segments": sum(s["excluded"] for s in result.segments)}
+        outcome = {
+            "outcome": result.outcome,
+            "reason": result.reason,
+            "start_ns": result.start_ns,
+            "mark_ns": result.mark_ns,
+            "end_ns": result.end_ns,
+            "wall_time_s": result.wall_s,
+            "included_time_s": result.included_s,
+            "segments": len(result.segments),
+            "excluded_segments": sum(s["excluded"] for s in result.segments),
+        }
         log.metadata("outcome", outcome)
         self.status["outcome"] = result.outcome
         if rig.preview is not None:
@@ -298,16 +341,25 @@ class EpisodeManager:
         complete = log.close()
         # From here the file is complete (summary written, fsynced): export can read it.
         entry.update(finished_wall_ns=finished_wall_ns, closed_wall_ns=wall_ns())
-        entry.update(status="recorded", outcome=result.outcome, reason=result.reason,
-                     wall_time_s=result.wall_s, included_time_s=result.included_s,
-                     loop_rate_hz=summary["rate_hz"], missed_cycles=summary["missed_cycles"],
-                     dropped_frames=summary["dropped_frames"], bytes=log.bytes_written)
+        entry.update(
+            status="recorded",
+            outcome=result.outcome,
+            reason=result.reason,
+            wall_time_s=result.wall_s,
+            included_time_s=result.included_s,
+            loop_rate_hz=summary["rate_hz"],
+            missed_cycles=summary["missed_cycles"],
+            dropped_frames=summary["dropped_frames"],
+            bytes=log.bytes_written,
+        )
         if log.error is not None:
             return self._write_failed(entry, path, log, complete, result)
         session.save()
         if loop.abort_reason:  # the disk watch stopped it: the next episode would not fit either
-            raise RecordingError(f"episode {path.name} aborted: {loop.abort_reason}; the robot holds; "
-                                 "the file is complete; the session manifest says so")
+            raise RecordingError(
+                f"episode {path.name} aborted: {loop.abort_reason}; the robot holds; "
+                "the file is complete; the session manifest says so"
+            )
         if result.outcome == "discarded":
             session.discard(task.name, index, result.reason)
         return result, path, summary
@@ -315,8 +367,11 @@ class EpisodeManager:
     def _write_failed(self, entry: dict, path: Path, log: L.EpisodeLog, complete: bool, result: EpisodeResult):
         """The log failed: say so in the manifest (if the disk lets us) and stop the run."""
         entry.update(status="recorded" if complete else "needs_recovery", write_error=log.describe_error())
-        what = ("the file is complete" if complete else
-                f"`collect recover {path}` gets back what was written before the failure")
+        what = (
+            "the file is complete"
+            if complete
+            else f"`collect recover {path}` gets back what was written before the failure"
+        )
         try:
             self.session.save()
             manifest = "the session manifest says so"

@@ -26,7 +26,9 @@ ITEMS = (
     Item("physical_demand", "How physically demanding was the task?", "very low", "very high"),
     Item("frustration", "How insecure, discouraged, irritated, stressed or annoyed were you?", "very low", "very high"),
     Item("effort", "How hard did you have to work to accomplish your level of performance?", "very low", "very high"),
-    Item("perceived_success", "How successful were you in accomplishing what you were asked to do?", "failure", "perfect"),
+    Item(
+        "perceived_success", "How successful were you in accomplishing what you were asked to do?", "failure", "perfect"
+    ),
 )
 ITEM_KEYS = tuple(i.key for i in ITEMS)
 MODALITIES = ("preview", "no-preview", "other")
@@ -52,9 +54,11 @@ def check_answers(answers: dict) -> dict[str, int]:
     missing = [k for k in ITEM_KEYS if k not in answers]
     extra = [k for k in answers if k not in ITEM_KEYS]
     if missing or extra:
-        raise AnswerError(f"answers must have exactly {', '.join(ITEM_KEYS)}"
-                          + (f"; missing {', '.join(missing)}" if missing else "")
-                          + (f"; unknown {', '.join(extra)}" if extra else ""))
+        raise AnswerError(
+            f"answers must have exactly {', '.join(ITEM_KEYS)}"
+            + (f"; missing {', '.join(missing)}" if missing else "")
+            + (f"; unknown {', '.join(extra)}" if extra else "")
+        )
     return {i.key: check_answer(i, answers[i.key]) for i in ITEMS}
 
 
@@ -64,8 +68,14 @@ def record_questionnaire(session: Session, answers: dict, task: str | None = Non
     if task is None:
         tasks = sorted({e["task"] for e in session.manifest["episodes"]})
         task = tasks[0] if len(tasks) == 1 else ("+".join(tasks) if tasks else "")
-    entry = {"operator": session.manifest["operator"], "condition": session.manifest["condition"],
-             "task": task, "answers": clean, "wall_ns": wall_ns(), "via": via}
+    entry = {
+        "operator": session.manifest["operator"],
+        "condition": session.manifest["condition"],
+        "task": task,
+        "answers": clean,
+        "wall_ns": wall_ns(),
+        "via": via,
+    }
     session.manifest.setdefault("questionnaires", []).append(entry)
     session.save()
     return entry
@@ -77,10 +87,16 @@ def practice_start(session: Session, operator: str, modality: str) -> dict:
     practice = session.manifest.setdefault("practice", [])
     for p in practice:
         if p["operator"] == operator and p["modality"] == modality and p.get("stop_wall_ns") is None:
-            raise OutputError(f"practice of {operator} with {modality} is already running (since "
-                              f"{p['start_wall_ns']}); stop it first")
-    entry = {"operator": operator, "modality": modality, "start_wall_ns": wall_ns(), "stop_wall_ns": None,
-             "seconds": None}
+            raise OutputError(
+                f"practice of {operator} with {modality} is already running (since {p['start_wall_ns']}); stop it first"
+            )
+    entry = {
+        "operator": operator,
+        "modality": modality,
+        "start_wall_ns": wall_ns(),
+        "stop_wall_ns": None,
+        "seconds": None,
+    }
     practice.append(entry)
     session.save()
     return entry
@@ -113,15 +129,22 @@ def ask_in_terminal(console, prompt_fn=None) -> dict[str, int]:
     return out
 
 
-def record_practice(session: Session, operator: str, modality: str, seconds: float, start_wall_ns: int | None = None) -> dict:
+def record_practice(
+    session: Session, operator: str, modality: str, seconds: float, start_wall_ns: int | None = None
+) -> dict:
     """A practice time measured elsewhere (a stopwatch, the fixture generator)."""
     if modality not in MODALITIES:
         raise OutputError(f"modality {modality!r}: expected one of {', '.join(MODALITIES)}")
     if not seconds >= 0:
         raise OutputError(f"practice time {seconds!r}: expected seconds >= 0")
     start = start_wall_ns if start_wall_ns is not None else wall_ns() - int(seconds * 1e9)
-    entry = {"operator": operator, "modality": modality, "start_wall_ns": start,
-             "stop_wall_ns": start + int(seconds * 1e9), "seconds": round(float(seconds), 3)}
+    entry = {
+        "operator": operator,
+        "modality": modality,
+        "start_wall_ns": start,
+        "stop_wall_ns": start + int(seconds * 1e9),
+        "seconds": round(float(seconds), 3),
+    }
     session.manifest.setdefault("practice", []).append(entry)
     session.save()
     return entry

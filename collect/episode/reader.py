@@ -63,7 +63,8 @@ def read_episode(path: str | Path) -> Episode:
         except Exception as exc:  # mcap raises several types for a cut or foreign file
             raise EpisodeFileError(
                 f"{path}: not a complete MCAP file ({type(exc).__name__}); if the recorder "
-                f"crashed, run: collect recover {path}") from None
+                f"crashed, run: collect recover {path}"
+            ) from None
         if summary is None:
             raise EpisodeFileError(f"{path}: MCAP file has no summary; run: collect recover {path}")
         topics = {cid: ch.topic for cid, ch in summary.channels.items()}
@@ -73,8 +74,9 @@ def read_episode(path: str | Path) -> Episode:
         wanted = [T_SEGMENT, T_EVENT, T_MODE, T_LOOP]
         for _schema, channel, message in reader.iter_messages(topics=wanted):
             rec = json.loads(message.data)
-            {T_SEGMENT: ep.segments, T_EVENT: ep.events, T_MODE: ep.modes,
-             T_LOOP: ep.loop_stats}[channel.topic].append(rec)
+            {T_SEGMENT: ep.segments, T_EVENT: ep.events, T_MODE: ep.modes, T_LOOP: ep.loop_stats}[channel.topic].append(
+                rec
+            )
     ep.segments.sort(key=lambda s: s["start_ns"])
     for e in ep.events:
         if e["event"] == "start":
@@ -161,8 +163,10 @@ def recover(path: str | Path) -> Recovery:
         return _rewrite(path, tmp)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
-        raise EpisodeFileError(f"{path}: cannot write the recovered copy beside it ({exc.strerror or exc}); "
-                               "free some space and run collect recover again (the original is untouched)") from None
+        raise EpisodeFileError(
+            f"{path}: cannot write the recovered copy beside it ({exc.strerror or exc}); "
+            "free some space and run collect recover again (the original is untouched)"
+        ) from None
 
 
 def _rewrite(path: Path, tmp: Path) -> Recovery:
@@ -186,14 +190,12 @@ def _rewrite(path: Path, tmp: Path) -> Recovery:
             elif isinstance(rec, Channel):
                 if rec.id not in channels:
                     sid = schemas.get(rec.schema_id, 0)
-                    channels[rec.id] = w.register_channel(rec.topic, rec.message_encoding, sid,
-                                                          dict(rec.metadata))
+                    channels[rec.id] = w.register_channel(rec.topic, rec.message_encoding, sid, dict(rec.metadata))
                     channel_topics[rec.id] = rec.topic
             elif isinstance(rec, Message):
                 if rec.channel_id not in channels:
                     continue
-                w.add_message(channels[rec.channel_id], rec.log_time, rec.data, rec.publish_time,
-                              rec.sequence)
+                w.add_message(channels[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
                 n += 1
                 last_t = rec.log_time if last_t is None else max(last_t, rec.log_time)
                 topic = channel_topics[rec.channel_id]
@@ -212,8 +214,14 @@ def _rewrite(path: Path, tmp: Path) -> Recovery:
             end = last_t - (last_mode["log_time_ns"] - last_mode["t_ns"])
             if end > start:
                 kind = {"TELEOP": "continuous", "PREVIEW": "preview", "ALIGN": "aligned"}[last_mode["mode"]]
-                closed = {"index": len(segments), "kind": kind, "start_ns": start, "end_ns": end,
-                          "excluded": kind == "preview", "truncated": True}
+                closed = {
+                    "index": len(segments),
+                    "kind": kind,
+                    "start_ns": start,
+                    "end_ns": end,
+                    "excluded": kind == "preview",
+                    "truncated": True,
+                }
                 sch = w.register_schema("collect.Segment", "jsonschema", b'{"type":"object"}')
                 seg_ch = next((channels[c] for c, t in channel_topics.items() if t == T_SEGMENT), None)
                 if seg_ch is None:
@@ -222,20 +230,28 @@ def _rewrite(path: Path, tmp: Path) -> Recovery:
                 ev_ch = next((channels[c] for c, t in channel_topics.items() if t == T_EVENT), None)
                 if ev_ch is None:
                     ev_ch = w.register_channel(T_EVENT, "json", sch)
-                w.add_message(ev_ch, last_t, json.dumps({"t_ns": end, "event": "end", "truncated": True}).encode(), last_t)
+                w.add_message(
+                    ev_ch, last_t, json.dumps({"t_ns": end, "event": "end", "truncated": True}).encode(), last_t
+                )
         if "outcome" not in seen_metadata:
             all_segs = segments + ([closed] if closed else [])
             start = next((e["t_ns"] for e in events if e.get("event") == "start"), None)
             end = max((s["end_ns"] for s in all_segs), default=start)
             included = sum(s["end_ns"] - s["start_ns"] for s in all_segs if not s["excluded"]) / 1e9
-            w.add_metadata("outcome", {
-                "outcome": "incomplete",
-                "reason": "recorder stopped before the episode ended; recovered",
-                "start_ns": json.dumps(start), "end_ns": json.dumps(end),
-                "wall_time_s": json.dumps((end - start) / 1e9 if start is not None else None),
-                "included_time_s": json.dumps(included)})
-        w.add_metadata("recovery", {"source": path.name + ".crashed", "messages": str(n),
-                                    "last_log_time_ns": str(last_t)})
+            w.add_metadata(
+                "outcome",
+                {
+                    "outcome": "incomplete",
+                    "reason": "recorder stopped before the episode ended; recovered",
+                    "start_ns": json.dumps(start),
+                    "end_ns": json.dumps(end),
+                    "wall_time_s": json.dumps((end - start) / 1e9 if start is not None else None),
+                    "included_time_s": json.dumps(included),
+                },
+            )
+        w.add_metadata(
+            "recovery", {"source": path.name + ".crashed", "messages": str(n), "last_log_time_ns": str(last_t)}
+        )
         w.finish()
         dst.flush()
         os.fsync(dst.fileno())

@@ -11,6 +11,7 @@ image features. The video encoder also uses lerobot's statistics helpers. These 
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from contextlib import contextmanager
 from importlib import metadata
 
@@ -26,23 +27,34 @@ def check_lerobot() -> str:
     try:
         version = metadata.version("lerobot")
     except metadata.PackageNotFoundError:
-        raise LerobotVersionError("lerobot is not installed (bash scripts/setup.sh installs the pinned 0.4.4)") from None
+        raise LerobotVersionError(
+            "lerobot is not installed (bash scripts/setup.sh installs the pinned 0.4.4)"
+        ) from None
     if not version.startswith(SUPPORTED):
         raise LerobotVersionError(
             f"lerobot {version} is installed; collect's export is written for lerobot {SUPPORTED}x (its streaming "
-            "encoder and image-embedding hooks use private names): install lerobot==0.4.4 (requirements/constraints.txt)")
+            "encoder and image-embedding hooks use private names): install lerobot==0.4.4 "
+            "(requirements/constraints.txt)"
+        )
     import lerobot.datasets.compute_stats as cs
     import lerobot.datasets.lerobot_dataset as lds
 
-    missing = [f"{m.__name__}.{n}" for m, n in ((lds, "embed_images"), (cs, "RunningQuantileStats"),
-                                                 (cs, "auto_downsample_height_width"), (cs, "sample_indices"))
-               if not hasattr(m, n)]
+    missing = [
+        f"{m.__name__}.{n}"
+        for m, n in (
+            (lds, "embed_images"),
+            (cs, "RunningQuantileStats"),
+            (cs, "auto_downsample_height_width"),
+            (cs, "sample_indices"),
+        )
+        if not hasattr(m, n)
+    ]
     if missing:
         raise LerobotVersionError(f"lerobot {version} lacks {', '.join(missing)}, which collect's export uses")
     return version
 
 
-def stats_helpers():
+def stats_helpers() -> tuple:
     """lerobot's image statistics: (RunningQuantileStats, auto_downsample_height_width, sample_indices)."""
     from lerobot.datasets.compute_stats import RunningQuantileStats, auto_downsample_height_width, sample_indices
 
@@ -76,7 +88,7 @@ def dropped_frames(ds) -> dict[str, int]:
 
 
 @contextmanager
-def no_image_embedding(features: dict):
+def no_image_embedding(features: dict) -> Iterator[None]:
     """Skip ``save_episode``'s ``embed_images`` (a row-by-row ``datasets.map`` that embeds image
     bytes) while a dataset without ``image`` features saves: it has nothing to embed, and the pass
     costs ~2 ms a frame in the main thread while the encoders wait. With image features lerobot's

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,7 +28,6 @@ import numpy as np
 from collect.episode.log import T_COMMAND, T_SEGMENT, T_STATE, camera_of, image_topic
 from collect.episode.reader import EpisodeFileError, read_episode
 from collect.export import lerobot_compat
-
 
 # lerobot's software codecs. The default is h264 at x264's ultrafast preset rather than lerobot's
 # libsvtav1: with lerobot's GOP of 2 AV1 is several times slower to encode on a CPU, and h264 decodes in
@@ -67,12 +67,28 @@ class ExportReport:
     included_s: float = 0.0
 
     def to_dict(self) -> dict:
-        return {"out": str(self.out), "fps": self.fps, "frames": self.frames,
-                "recorded_s": round(self.recorded_s, 3), "included_s": round(self.included_s, 3),
-                "episodes": [{"session": c.session, "file": str(c.path), "operator": c.operator,
-                              "condition": c.condition, "task": c.task, "outcome": c.outcome,
-                              "included": c.included, "reason": c.reason, "frames": c.frames,
-                              "lerobot_episode_index": c.episode_index} for c in self.episodes]}
+        return {
+            "out": str(self.out),
+            "fps": self.fps,
+            "frames": self.frames,
+            "recorded_s": round(self.recorded_s, 3),
+            "included_s": round(self.included_s, 3),
+            "episodes": [
+                {
+                    "session": c.session,
+                    "file": str(c.path),
+                    "operator": c.operator,
+                    "condition": c.condition,
+                    "task": c.task,
+                    "outcome": c.outcome,
+                    "included": c.included,
+                    "reason": c.reason,
+                    "frames": c.frames,
+                    "lerobot_episode_index": c.episode_index,
+                }
+                for c in self.episodes
+            ],
+        }
 
 
 def discover(sessions: list[Path]) -> tuple[list[Candidate], list[dict]]:
@@ -94,8 +110,11 @@ def discover(sessions: list[Path]) -> tuple[list[Candidate], list[dict]]:
             out.append(Candidate(s.name, s.root, path, e, s.manifest["operator"], s.manifest["condition"], e["task"]))
         for path in sorted(s.root.glob("*/episode_*.mcap")):  # files the manifest does not know
             if path.resolve() not in seen:
-                out.append(Candidate(s.name, s.root, path, None, s.manifest["operator"], s.manifest["condition"],
-                                     path.parent.name))
+                out.append(
+                    Candidate(
+                        s.name, s.root, path, None, s.manifest["operator"], s.manifest["condition"], path.parent.name
+                    )
+                )
     return out, manifests
 
 
@@ -147,7 +166,7 @@ class EpisodeData:
         self.n_arm = len(_rig_of(self.ep).get("arm", {}).get("home_q", [])) or 6
         # Commands: arm and hand may be sent separately (one of them held by safety): keep each
         # part's newest value, starting from the measured state.
-        arm, ee = self.state[0][: self.n_arm].copy(), self.state[0][self.n_arm:].copy()
+        arm, ee = self.state[0][: self.n_arm].copy(), self.state[0][self.n_arm :].copy()
         actions = []
         for a, e in zip(cmd_arm, cmd_ee):
             if a is not None:
@@ -173,7 +192,7 @@ class EpisodeData:
     def _latest(ts: np.ndarray, t: np.ndarray) -> np.ndarray:
         return np.clip(np.searchsorted(ts, t, side="right") - 1, 0, max(len(ts) - 1, 0))
 
-    def frames(self, fps: int, cameras: list[str], lookahead: int = 12):
+    def frames(self, fps: int, cameras: list[str], lookahead: int = 12) -> Iterator[tuple]:
         """Yield (t_log_ns, state, action, {camera: rgb}) per sample time of every included segment.
         The JPEGs are decoded ``lookahead`` frames ahead on a thread pool (OpenCV's decoder releases
         the GIL, so decoding overlaps the encoders)."""
@@ -260,6 +279,7 @@ def _quiet_libraries() -> None:
     os.environ.setdefault("SVT_LOG", "1")  # the AV1 encoder's banner: errors only
     try:
         import av
+
         import datasets
 
         av.logging.set_level(av.logging.ERROR)  # FFmpeg's muxer notes
@@ -270,8 +290,13 @@ def _quiet_libraries() -> None:
     warnings.filterwarnings("ignore", message="Converting input from bool", category=RuntimeWarning)
 
 
-def choose_episodes(candidates: list[Candidate], only_success: bool = False, conditions: list[str] | None = None,
-                    operators: list[str] | None = None, tasks: list[str] | None = None) -> dict[Path, object]:
+def choose_episodes(
+    candidates: list[Candidate],
+    only_success: bool = False,
+    conditions: list[str] | None = None,
+    operators: list[str] | None = None,
+    tasks: list[str] | None = None,
+) -> dict[Path, object]:
     """Decide for each candidate whether it goes in, with a reason either way; returns the
     episodes read on the way (path -> Episode), so that each file's summary is read once."""
     read = {}
@@ -358,8 +383,11 @@ def dataset_layout(probe: EpisodeData, fps: int | None = None) -> DatasetLayout:
         "source_time_s": {"dtype": "float32", "shape": (1,), "names": None},
     }
     for cam in cameras:
-        features[f"observation.images.{cam}"] = {"dtype": "video", "shape": shapes[cam],
-                                                 "names": ["height", "width", "channels"]}
+        features[f"observation.images.{cam}"] = {
+            "dtype": "video",
+            "shape": shapes[cam],
+            "names": ["height", "width", "channels"],
+        }
     robot_type = f"{rig.get('arm', {}).get('model', 'xarm6')}_{rig.get('end_effector', {}).get('kind', 'leap')}"
     return DatasetLayout(fps, cameras, shapes, names, robot_type, features)
 
@@ -369,8 +397,10 @@ def check_no_frames_dropped(ds, path: Path) -> None:
     table's rows)."""
     dropped = lerobot_compat.dropped_frames(ds)
     if dropped:
-        raise ExportError(f"{path}: lerobot's video encoder dropped frames {dropped}; nothing of this "
-                          "episode was saved (the recording is untouched)")
+        raise ExportError(
+            f"{path}: lerobot's video encoder dropped frames {dropped}; nothing of this "
+            "episode was saved (the recording is untouched)"
+        )
 
 
 def write_episode(ds, c: Candidate, data: EpisodeData, layout: DatasetLayout, fast, progress=None) -> dict:
@@ -386,9 +416,14 @@ def write_episode(ds, c: Candidate, data: EpisodeData, layout: DatasetLayout, fa
     t0 = data.ep.outcome.get("start_ns", data.ep.segments[0]["start_ns"]) + data.offset
     for k, (t, state, action, imgs) in enumerate(data.frames(fps, cameras)):
         last = k == n - 1
-        frame = {"observation.state": state, "action": action,
-                 "next.success": np.array([success and last]), "next.done": np.array([last]),
-                 "source_time_s": np.array([(t - t0) / 1e9], np.float32), "task": task}
+        frame = {
+            "observation.state": state,
+            "action": action,
+            "next.success": np.array([success and last]),
+            "next.done": np.array([last]),
+            "source_time_s": np.array([(t - t0) / 1e9], np.float32),
+            "task": task,
+        }
         for cam in cameras:
             if imgs[cam].shape != layout.shapes[cam]:
                 raise ExportError(f"{c.path}: camera {cam} changed size to {imgs[cam].shape}")
@@ -411,19 +446,35 @@ def write_episode(ds, c: Candidate, data: EpisodeData, layout: DatasetLayout, fa
         progress.update(bar, completed=n)
     o = data.ep.outcome
     c.frames = n
-    return {"success": success, "outcome": o.get("outcome"),
-            "wall_time_s": float(o.get("wall_time_s", 0.0)),
-            "included_time_s": float(o.get("included_time_s", 0.0)),
-            "operator": c.operator, "condition": c.condition, "session": c.session,
-            "collect_task": c.task, "source_mcap": str(c.path)}
+    return {
+        "success": success,
+        "outcome": o.get("outcome"),
+        "wall_time_s": float(o.get("wall_time_s", 0.0)),
+        "included_time_s": float(o.get("included_time_s", 0.0)),
+        "operator": c.operator,
+        "condition": c.condition,
+        "session": c.session,
+        "collect_task": c.task,
+        "source_mcap": str(c.path),
+    }
 
 
-def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo_id: str | None = None,
-                   only_success: bool = False, conditions: list[str] | None = None,
-                   operators: list[str] | None = None, tasks: list[str] | None = None,
-                   overwrite: bool = False, progress=None, streaming: bool = True,
-                   vcodec: str = DEFAULT_VCODEC, fast_encoder: bool = True,
-                   video_preset: str | None = None) -> ExportReport:
+def export_lerobot(
+    sessions: list[Path],
+    out: Path,
+    fps: int | None = None,
+    repo_id: str | None = None,
+    only_success: bool = False,
+    conditions: list[str] | None = None,
+    operators: list[str] | None = None,
+    tasks: list[str] | None = None,
+    overwrite: bool = False,
+    progress=None,
+    streaming: bool = True,
+    vcodec: str = DEFAULT_VCODEC,
+    fast_encoder: bool = True,
+    video_preset: str | None = None,
+) -> ExportReport:
     """``streaming``: frames go straight to video encoder threads (no PNG files on the way; the
     benchmark compares both). ``fast_encoder``: those threads are ``video.FastVideoEncoder``
     rather than lerobot's own ``StreamingVideoEncoder`` (same interface and output; see there).
@@ -455,24 +506,35 @@ def export_lerobot(sessions: list[Path], out: Path, fps: int | None = None, repo
     layout = dataset_layout(probe, fps)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    ds = LeRobotDataset.create(repo_id or f"local/{out.name}", layout.fps, layout.features, root=out,
-                               robot_type=layout.robot_type, use_videos=bool(cameras),
-                               streaming_encoding=streaming and bool(cameras),
-                               image_writer_threads=0 if streaming else 4, vcodec=vcodec)
+    ds = LeRobotDataset.create(
+        repo_id or f"local/{out.name}",
+        layout.fps,
+        layout.features,
+        root=out,
+        robot_type=layout.robot_type,
+        use_videos=bool(cameras),
+        streaming_encoding=streaming and bool(cameras),
+        image_writer_threads=0 if streaming else 4,
+        vcodec=vcodec,
+    )
     fast = None
     if streaming and cameras and fast_encoder:
         from collect.export.video import FastVideoEncoder
 
-        fast = FastVideoEncoder(layout.fps, vcodec, preset=video_preset,
-                                threads=max(1, (os.cpu_count() or 1) // len(cameras)))
+        fast = FastVideoEncoder(
+            layout.fps, vcodec, preset=video_preset, threads=max(1, (os.cpu_count() or 1) // len(cameras))
+        )
         lerobot_compat.install_encoder(ds, fast)
     report = ExportReport(out, layout.fps, candidates)
     episode_rows = []
     # The next episode's MCAP is parsed on a thread while this one encodes (the parse is Python and
     # holds the GIL, but the main thread mostly waits for the encoders then).
     reader = ThreadPoolExecutor(1, thread_name_prefix="mcap-read")
-    pending = ({chosen[1].path: reader.submit(EpisodeData, chosen[1].path, cameras, read[chosen[1].path])}
-               if len(chosen) > 1 else {})
+    pending = (
+        {chosen[1].path: reader.submit(EpisodeData, chosen[1].path, cameras, read[chosen[1].path])}
+        if len(chosen) > 1
+        else {}
+    )
     try:
         for k_ep, c in enumerate(chosen):
             if k_ep + 2 < len(chosen):
@@ -523,8 +585,16 @@ def _write_study_tables(root: Path, manifests: list[dict]) -> None:
     q_rows, p_rows = [], []
     for m in manifests:
         for q in m.get("questionnaires", []):
-            q_rows.append({"session": m["session"], "operator": q["operator"], "condition": q["condition"],
-                           "task": q["task"], "wall_ns": q["wall_ns"], **q["answers"]})
+            q_rows.append(
+                {
+                    "session": m["session"],
+                    "operator": q["operator"],
+                    "condition": q["condition"],
+                    "task": q["task"],
+                    "wall_ns": q["wall_ns"],
+                    **q["answers"],
+                }
+            )
         for p in m.get("practice", []):
             p_rows.append({"session": m["session"], **p})
     if q_rows:

@@ -28,8 +28,9 @@ H264_PRESET = "ultrafast"
 
 
 class _CameraThread(threading.Thread):
-    def __init__(self, path: Path, fps: int, vcodec: str, options: dict, frames: queue.Queue,
-                 stats_at: set[int] | None):
+    def __init__(
+        self, path: Path, fps: int, vcodec: str, options: dict, frames: queue.Queue, stats_at: set[int] | None
+    ):
         super().__init__(daemon=True, name=f"encode-{path.stem}")
         self.path, self.fps, self.vcodec, self.options = path, fps, vcodec, options
         self.frames, self.stats_at = frames, stats_at
@@ -39,6 +40,7 @@ class _CameraThread(threading.Thread):
     def run(self) -> None:
         import av
         import cv2
+
         from collect.export.lerobot_compat import stats_helpers
 
         RunningQuantileStats, auto_downsample_height_width, _ = stats_helpers()
@@ -93,8 +95,16 @@ class FastVideoEncoder:
     ``streaming_encoding=True``. Set ``episode_length`` before an episode's first frame to sample
     the statistics as lerobot does (otherwise every frame counts)."""
 
-    def __init__(self, fps: int, vcodec: str = "h264", crf: int = 30, g: int = 2, preset: str | None = None,
-                 threads: int = 1, queue_maxsize: int = 16):
+    def __init__(
+        self,
+        fps: int,
+        vcodec: str = "h264",
+        crf: int = 30,
+        g: int = 2,
+        preset: str | None = None,
+        threads: int = 1,
+        queue_maxsize: int = 16,
+    ):
         self.fps, self.vcodec, self.queue_maxsize = fps, vcodec, queue_maxsize
         self.options = {"g": str(g), "crf": str(crf)}
         if vcodec in ("h264", "hevc"):
@@ -120,8 +130,9 @@ class FastVideoEncoder:
             d = Path(tempfile.mkdtemp(dir=temp_dir))
             self._dirs.append(d)
             q: queue.Queue = queue.Queue(maxsize=self.queue_maxsize)
-            t = _CameraThread(d / f"{key.replace('/', '_')}_streaming.mp4", self.fps, self.vcodec,
-                              self.options, q, stats_at)
+            t = _CameraThread(
+                d / f"{key.replace('/', '_')}_streaming.mp4", self.fps, self.vcodec, self.options, q, stats_at
+            )
             t.start()
             self._threads[key], self._frame_queues[key] = t, q
 

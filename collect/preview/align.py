@@ -20,7 +20,7 @@ PEAK_ACC = 5.7735
 
 def min_jerk(u: float) -> float:
     u = min(1.0, max(0.0, u))
-    return u ** 3 * (10 - 15 * u + 6 * u * u)
+    return u**3 * (10 - 15 * u + 6 * u * u)
 
 
 class Trajectory(Protocol):
@@ -50,10 +50,9 @@ class JointTrajectory:
     planner: str = "joint-interpolation"
     timings: dict = field(default_factory=dict)
 
-    def sample(self, t_s: float):
+    def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         s = min_jerk(t_s / self.duration_s) if self.duration_s > 0 else 1.0
-        return (self.arm_from + s * (self.arm_to - self.arm_from),
-                self.ee_from + s * (self.ee_to - self.ee_from))
+        return (self.arm_from + s * (self.arm_to - self.arm_from), self.ee_from + s * (self.ee_to - self.ee_from))
 
     def waypoints(self, n: int = 20) -> list[list[float]]:
         return [self.sample(self.duration_s * i / (n - 1))[0].tolist() for i in range(n)]
@@ -63,7 +62,9 @@ class PlanningError(RuntimeError):
     pass
 
 
-def checked_request(arm_from, arm_to, ee_from, ee_to, lower, upper):
+def checked_request(
+    arm_from, arm_to, ee_from, ee_to, lower, upper
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The plan request as float arrays, or PlanningError when the goal is not finite or is
     outside the joint limits (every planner refuses those the same way)."""
     arm_from, arm_to = np.asarray(arm_from, float), np.asarray(arm_to, float)

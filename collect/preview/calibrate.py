@@ -16,9 +16,19 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from collect.preview.calibration import (CalibrationError, RigCalibration, camera_entry, floating_camera_pose,
-                                         inv, mean_pose, new_calibration, refine_eye_to_hand, reprojection_rms,
-                                         solve_eye_to_hand, tool_tag_pose)
+from collect.preview.calibration import (
+    CalibrationError,
+    RigCalibration,
+    camera_entry,
+    floating_camera_pose,
+    inv,
+    mean_pose,
+    new_calibration,
+    refine_eye_to_hand,
+    reprojection_rms,
+    solve_eye_to_hand,
+    tool_tag_pose,
+)
 from collect.preview.tags import TagDetector
 from collect.teleop.ik import DlsIk
 
@@ -42,9 +52,9 @@ class ArmMover:
             rig.arm.teleport(q)
             return rig.arm.read_q()
         cfg = rig.cfg
-        planner = rig.planner or JointInterpolationPlanner(cfg.arm.velocity_limit_rad_s,
-                                                           cfg.arm.acceleration_limit_rad_s2, 1.0,
-                                                           rig.kin.lower, rig.kin.upper)
+        planner = rig.planner or JointInterpolationPlanner(
+            cfg.arm.velocity_limit_rad_s, cfg.arm.acceleration_limit_rad_s2, 1.0, rig.kin.lower, rig.kin.upper
+        )
         ee = rig.ee.read_q()
         traj = planner.plan(rig.arm.read_q(), q, ee, ee)
         clock, dt_ns = rig.clock, int(1e9 / cfg.control_rate_hz)
@@ -66,15 +76,17 @@ class CameraCalibrationRun:
     def __init__(self, rig, log=print, seed: int = 0):
         self.rig, self.log = rig, log
         self.cal_cfg = rig.cfg.calibration
-        self.detector = TagDetector(self.cal_cfg.tag_size_m,
-                                    sizes={self.cal_cfg.table_tag_id: self.cal_cfg.table_tag_size_m})
+        self.detector = TagDetector(
+            self.cal_cfg.tag_size_m, sizes={self.cal_cfg.table_tag_id: self.cal_cfg.table_tag_size_m}
+        )
         self.mover = ArmMover(rig)
         self.rng = np.random.default_rng(seed)
         self.ik = DlsIk(rig.kin, max_iters=100)
         from collect.robots.models import ArmCollision
 
-        self.collision = ArmCollision(rig.kin, rig.cfg.end_effector.collision_box_m, rig.cfg.table_top_m,
-                                      rig.cfg.table_xy_m)
+        self.collision = ArmCollision(
+            rig.kin, rig.cfg.end_effector.collision_box_m, rig.cfg.table_top_m, rig.cfg.table_xy_m
+        )
         cfg_cams = {c.name: c for c in rig.cfg.cameras}
         self.cam_cfg = cfg_cams
         self.T_tool_tag_guess = tool_tag_pose(self.cal_cfg)
@@ -106,7 +118,7 @@ class CameraCalibrationRun:
             R = R @ Rotation.from_euler("z", self.rng.uniform(-60, 60), degrees=True).as_matrix()
             yield _T(p, R) @ inv(self.T_tool_tag_guess)
 
-    def fixed_camera(self, cam, n_poses: int):
+    def fixed_camera(self, cam, n_poses: int) -> tuple:
         """Eye-to-hand calibration of one camera; returns (T_base_camera, T_tool_tag, samples)."""
         cfg = self.cam_cfg.get(cam.name)
         cam_pos = cfg.position_m if cfg is not None else (1.2, 0.0, 0.8)
@@ -129,8 +141,10 @@ class CameraCalibrationRun:
             tag_poses.append(d.T_camera_tag)
             dets.append(d)
         if len(tool_poses) < max(4, n_poses // 2):
-            raise CalibrationError(f"camera {cam.name!r}: the tag was seen in only {len(tool_poses)} of "
-                                   f"{attempts} poses (need {max(4, n_poses // 2)}); is it mounted and in view?")
+            raise CalibrationError(
+                f"camera {cam.name!r}: the tag was seen in only {len(tool_poses)} of "
+                f"{attempts} poses (need {max(4, n_poses // 2)}); is it mounted and in view?"
+            )
         T_base_camera, T_tool_tag = solve_eye_to_hand(tool_poses, tag_poses)
         T_base_camera, T_tool_tag = refine_eye_to_hand(cam.intrinsics, tool_poses, dets, T_base_camera, T_tool_tag)
         rms = reprojection_rms(cam.intrinsics, T_base_camera, [Tb @ T_tool_tag for Tb in tool_poses], dets)
@@ -174,8 +188,9 @@ class CameraCalibrationRun:
             if cam.name not in floating:
                 continue
             if cal.T_base_table_tag is None:
-                raise CalibrationError(f"camera {cam.name!r} is floating but no fixed camera saw table tag "
-                                       f"{self.cal_cfg.table_tag_id}")
+                raise CalibrationError(
+                    f"camera {cam.name!r} is floating but no fixed camera saw table tag {self.cal_cfg.table_tag_id}"
+                )
             d = self._detect(cam, self.cal_cfg.table_tag_id)
             if d is None:
                 raise CalibrationError(f"camera {cam.name!r}: table tag {self.cal_cfg.table_tag_id} not in view")
@@ -202,8 +217,9 @@ def sim_overlay_iou(rig, cal: RigCalibration, arm_qs, ee_q=None) -> dict[str, fl
         K = cam.intrinsics
         r = RobotRenderProcess(rig.cfg, K.width, K.height, (0.35, 0.8, 1.0))  # GL out of this process
         try:
-            vals = [iou(r.render(q, ee_q, c.pose, K).mask, r.render(q, ee_q, cam.T_base_camera, K).mask)
-                    for q in arm_qs]
+            vals = [
+                iou(r.render(q, ee_q, c.pose, K).mask, r.render(q, ee_q, cam.T_base_camera, K).mask) for q in arm_qs
+            ]
         finally:
             r.close()
         out[cam.name] = min(vals)

@@ -45,8 +45,10 @@ def inv(T: np.ndarray) -> np.ndarray:
 def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
     """(translation error in mm, rotation error in deg)."""
     d = inv(T_true) @ T_est
-    return (float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]) * 1000.0),
-            float(np.degrees(Rotation.from_matrix(d[:3, :3]).magnitude())))
+    return (
+        float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]) * 1000.0),
+        float(np.degrees(Rotation.from_matrix(d[:3, :3]).magnitude())),
+    )
 
 
 def mean_pose(Ts: list[np.ndarray]) -> np.ndarray:
@@ -65,16 +67,20 @@ def tool_tag_pose(calib) -> np.ndarray:
     return T
 
 
-def solve_eye_to_hand(T_base_tool: list[np.ndarray], T_camera_tag: list[np.ndarray]):
+def solve_eye_to_hand(T_base_tool: list[np.ndarray], T_camera_tag: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """T_base_camera and T_tool_tag from paired robot poses and tag detections (>= 3, varied)."""
     import cv2
 
     if len(T_base_tool) < 3 or len(T_base_tool) != len(T_camera_tag):
         raise CalibrationError(f"hand-eye needs at least 3 paired poses, got {len(T_base_tool)}")
     T_tool_base = [inv(T) for T in T_base_tool]  # eye-to-hand: the solver takes base->gripper
-    R, t = cv2.calibrateHandEye([T[:3, :3] for T in T_tool_base], [T[:3, 3] for T in T_tool_base],
-                                [T[:3, :3] for T in T_camera_tag], [T[:3, 3] for T in T_camera_tag],
-                                method=cv2.CALIB_HAND_EYE_PARK)
+    R, t = cv2.calibrateHandEye(
+        [T[:3, :3] for T in T_tool_base],
+        [T[:3, 3] for T in T_tool_base],
+        [T[:3, :3] for T in T_camera_tag],
+        [T[:3, 3] for T in T_camera_tag],
+        method=cv2.CALIB_HAND_EYE_PARK,
+    )
     T_base_camera = np.eye(4)
     T_base_camera[:3, :3], T_base_camera[:3, 3] = R, np.ravel(t)
     T_tool_tag = mean_pose([inv(Tb) @ T_base_camera @ Tc for Tb, Tc in zip(T_base_tool, T_camera_tag)])
@@ -91,8 +97,9 @@ def _pose_vec(T) -> np.ndarray:
     return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
 
 
-def refine_eye_to_hand(K, T_base_tool, detections: list[TagDetection],
-                       T_base_camera0: np.ndarray, T_tool_tag0: np.ndarray):
+def refine_eye_to_hand(
+    K, T_base_tool, detections: list[TagDetection], T_base_camera0: np.ndarray, T_tool_tag0: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Joint least-squares refinement of (T_base_camera, T_tool_tag) on the tag corners' pixel
     reprojection error, from the closed-form hand-eye solution. The closed form weighs every
     detected rotation equally; a small tag's rotation is its noisiest part (a degree is common),
@@ -104,8 +111,12 @@ def refine_eye_to_hand(K, T_base_tool, detections: list[TagDetection],
     def residuals(x):
         T_cam_base = inv(_pose_from(x[:6]))
         T_tt = _pose_from(x[6:])
-        return np.concatenate([(project(K, T_cam_base @ Tb @ T_tt, c) - d.corners_px).ravel()
-                               for Tb, c, d in zip(T_base_tool, corners, detections)])
+        return np.concatenate(
+            [
+                (project(K, T_cam_base @ Tb @ T_tt, c) - d.corners_px).ravel()
+                for Tb, c, d in zip(T_base_tool, corners, detections)
+            ]
+        )
 
     x0 = np.concatenate([_pose_vec(T_base_camera0), _pose_vec(T_tool_tag0)])
     sol = least_squares(residuals, x0, method="lm")
@@ -169,7 +180,7 @@ class RigCalibration:
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "RigCalibration":
+    def load(cls, path: str | Path) -> RigCalibration:
         path = Path(path)
         try:
             data = json.loads(path.read_text())
@@ -182,18 +193,21 @@ class RigCalibration:
             raise CalibrationError(f"{path}: not a camera calibration file ({type(exc).__name__}: {exc})") from None
         return cal
 
-    def warnings(self, rig_name: str, cameras: dict[str, CameraIntrinsics], max_age_days: float,
-                 now: dt.datetime | None = None) -> list[str]:
+    def warnings(
+        self, rig_name: str, cameras: dict[str, CameraIntrinsics], max_age_days: float, now: dt.datetime | None = None
+    ) -> list[str]:
         """What makes this calibration doubtful for the rig as configured now."""
         out = []
-        now = now or dt.datetime.now(dt.timezone.utc)
+        now = now or dt.datetime.now(dt.UTC)
         try:
             age = (now - dt.datetime.fromisoformat(self.created)).total_seconds() / 86400.0
         except ValueError:
             age = float("inf")
         if age > max_age_days:
-            out.append(f"camera calibration is {age:.0f} days old (made {self.created}); "
-                       "run `collect calibrate cameras` if a camera or the robot moved")
+            out.append(
+                f"camera calibration is {age:.0f} days old (made {self.created}); "
+                "run `collect calibrate cameras` if a camera or the robot moved"
+            )
         if self.rig != rig_name:
             out.append(f"camera calibration was made for rig {self.rig!r}, not {rig_name!r}")
         for name, K in cameras.items():
@@ -209,9 +223,12 @@ class RigCalibration:
 
 
 def new_calibration(rig: str, tag_size_m: float) -> RigCalibration:
-    return RigCalibration(rig, dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), FAMILY, tag_size_m)
+    return RigCalibration(rig, dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), FAMILY, tag_size_m)
 
 
-def camera_entry(name: str, K: CameraIntrinsics, T: np.ndarray, method: str, rms: float, views: int):
-    return CameraCalibration(name, K.width, K.height, K.fx, K.fy, K.cx, K.cy, np.round(T, 9).tolist(),
-                             method, round(rms, 4), views)
+def camera_entry(
+    name: str, K: CameraIntrinsics, T: np.ndarray, method: str, rms: float, views: int
+) -> CameraCalibration:
+    return CameraCalibration(
+        name, K.width, K.height, K.fx, K.fy, K.cx, K.cy, np.round(T, 9).tolist(), method, round(rms, 4), views
+    )

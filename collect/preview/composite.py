@@ -26,9 +26,15 @@ def visible_mask(rendered: Rendered, real_depth_m: np.ndarray | None, margin_m: 
     return mask
 
 
-def composite(image_rgb: np.ndarray, rendered: Rendered, real_depth_m: np.ndarray | None = None,
-              opacity: float = 0.55, tint_rgb=(60, 200, 255), outline: bool = True,
-              margin_m: float = 0.01) -> np.ndarray:
+def composite(
+    image_rgb: np.ndarray,
+    rendered: Rendered,
+    real_depth_m: np.ndarray | None = None,
+    opacity: float = 0.55,
+    tint_rgb=(60, 200, 255),
+    outline: bool = True,
+    margin_m: float = 0.01,
+) -> np.ndarray:
     """The camera image with the virtual robot blended in, tinted so it reads as virtual."""
     if image_rgb.shape[:2] != rendered.depth.shape:
         raise ValueError(f"camera image {image_rgb.shape[:2]} and render {rendered.depth.shape} differ in size")
@@ -57,8 +63,9 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.count_nonzero(a & b) / union) if union else 1.0
 
 
-def layout(views: list[tuple[str, np.ndarray]], columns: int | None = None, header: str = "",
-           mode_color=(255, 255, 255)) -> np.ndarray:
+def layout(
+    views: list[tuple[str, np.ndarray]], columns: int | None = None, header: str = "", mode_color=(255, 255, 255)
+) -> np.ndarray:
     """N views in one frame, a grid of equal cells (each view scaled to the first's size), each
     labelled with its camera name, with an optional header line (mode, task, timer)."""
     if not views:
@@ -73,11 +80,12 @@ def layout(views: list[tuple[str, np.ndarray]], columns: int | None = None, head
         if img.shape[:2] != (h, w):
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
         r, c = divmod(k, cols)
-        cell = canvas[bar + r * h: bar + (r + 1) * h, c * w: (c + 1) * w]
+        cell = canvas[bar + r * h : bar + (r + 1) * h, c * w : (c + 1) * w]
         cell[:] = img
         cv2.putText(cell, name, (10, h - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
         cv2.putText(cell, name, (10, h - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
     if header:
-        cv2.putText(canvas, header, (10, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.7, tuple(int(v) for v in mode_color), 2,
-                    cv2.LINE_AA)
+        cv2.putText(
+            canvas, header, (10, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.7, tuple(int(v) for v in mode_color), 2, cv2.LINE_AA
+        )
     return canvas

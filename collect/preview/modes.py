@@ -15,7 +15,7 @@ import enum
 from dataclasses import dataclass
 
 
-class Mode(str, enum.Enum):
+class Mode(enum.StrEnum):
     TELEOP = "TELEOP"
     PREVIEW = "PREVIEW"
     ALIGN = "ALIGN"

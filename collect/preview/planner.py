@@ -30,7 +30,7 @@ class TimedTrajectory:
     timings: dict = field(default_factory=dict)
     planner: str = "ompl-rrtconnect+toppra"
 
-    def sample(self, t_s: float):
+    def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
         ta = min(max(t_s, 0.0), self.arm_duration_s)
         qa = np.asarray(self.arm(ta), float) if ta < self.arm_duration_s else self.arm_to.copy()
         s = min_jerk(t_s / self.duration_s) if self.duration_s > 0 else 1.0
@@ -57,9 +57,20 @@ class _PiecewiseMinJerk:
 
 
 class OmplPlanner:
-    def __init__(self, is_valid, why_invalid, lower, upper, velocity_limit: float, acceleration_limit: float,
-                 ee_velocity_limit: float, timeout_s: float = 1.0, resolution: float = 0.01,
-                 check_dt: float = 0.01, simplify_s: float = 0.2):
+    def __init__(
+        self,
+        is_valid,
+        why_invalid,
+        lower,
+        upper,
+        velocity_limit: float,
+        acceleration_limit: float,
+        ee_velocity_limit: float,
+        timeout_s: float = 1.0,
+        resolution: float = 0.01,
+        check_dt: float = 0.01,
+        simplify_s: float = 0.2,
+    ):
         self.is_valid, self.why_invalid = is_valid, why_invalid
         self.lower, self.upper = np.asarray(lower, float), np.asarray(upper, float)
         self.vmax, self.amax, self.ee_vmax = float(velocity_limit), float(acceleration_limit), float(ee_velocity_limit)
@@ -71,7 +82,9 @@ class OmplPlanner:
         return all(self.is_valid(a + (b - a) * u) for u in np.linspace(0.0, 1.0, n))
 
     def _search(self, start, goal) -> np.ndarray:
-        from ompl import base as ob, geometric as og, util as ou
+        from ompl import base as ob
+        from ompl import geometric as og
+        from ompl import util as ou
 
         ou.setLogLevel(ou.LOG_WARN)
         space = ob.RealVectorStateSpace(len(start))
@@ -118,8 +131,11 @@ class OmplPlanner:
         spline = ta.SplineInterpolator(ss, path)  # fitted to the raw waypoints (no resampling)
         vlim = np.tile([-self.vmax, self.vmax], (n, 1))
         alim = np.tile([-self.amax, self.amax], (n, 1))
-        inst = algo.TOPPRA([constraint.JointVelocityConstraint(vlim), constraint.JointAccelerationConstraint(alim)],
-                           spline, parametrizer="ParametrizeConstAccel")
+        inst = algo.TOPPRA(
+            [constraint.JointVelocityConstraint(vlim), constraint.JointAccelerationConstraint(alim)],
+            spline,
+            parametrizer="ParametrizeConstAccel",
+        )
         traj = inst.compute_trajectory()
         if traj is None:
             return None
@@ -165,5 +181,14 @@ class OmplPlanner:
         t2 = time.perf_counter()
         ee_duration = PEAK_VEL * float(np.abs(ee_to - ee_from).max(initial=0.0)) / self.ee_vmax * 1.05
         duration = max(arm_duration, ee_duration)
-        return TimedTrajectory(arm, ee_from, ee_to, arm_duration, duration, path, b,
-                               {"search_ms": (t1 - t0) * 1e3, "timing_ms": (t2 - t1) * 1e3}, planner)
+        return TimedTrajectory(
+            arm,
+            ee_from,
+            ee_to,
+            arm_duration,
+            duration,
+            path,
+            b,
+            {"search_ms": (t1 - t0) * 1e3, "timing_ms": (t2 - t1) * 1e3},
+            planner,
+        )

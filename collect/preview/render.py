@@ -1,8 +1,9 @@
 """Offscreen rendering of the robot (and, for the sim rig, its world) with pyrender.
 
-Headless GL: OSMesa by default (faster than EGL/llvmpipe on CPU-only machines); ``PYOPENGL_PLATFORM=egl`` selects EGL where a GPU driver exists. Two
-traps of pyrender 0.1.45 are handled once in :func:`gl_setup`: numpy 2 removed ``np.infty``, and
-on OSMesa pyrender believes there is no framebuffer support and silently drops the RGBA flag.
+Headless GL: OSMesa by default (faster than EGL/llvmpipe on CPU-only machines);
+``PYOPENGL_PLATFORM=egl`` selects EGL where a GPU driver exists. Two traps of pyrender 0.1.45 are
+handled once in :func:`gl_setup`: numpy 2 removed ``np.infty``, and on OSMesa pyrender believes
+there is no framebuffer support and silently drops the RGBA flag.
 
 The robot's meshes come from its pinocchio geometry models: the project's primitives (cylinders,
 spheres, boxes) or a user URDF's meshes, posed by FK at the q to show. One :class:`ViewRenderer`
@@ -14,8 +15,8 @@ from __future__ import annotations
 
 import os
 import threading
-from pathlib import Path
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -60,7 +61,7 @@ def gl_setup() -> None:
         _GL_READY = True
 
 
-def shape_mesh(geom_obj, sections: int = 20):
+def shape_mesh(geom_obj, sections: int = 20) -> object:
     """A trimesh for one pinocchio GeometryObject: coal primitives, or the mesh file it names."""
     import coal
     import trimesh
@@ -98,8 +99,15 @@ class RobotGeometry:
     The hand (or gripper box) is mounted on the arm's tool frame.
     """
 
-    def __init__(self, kin, hand_model=None, tool_box_m=(0.10, 0.10, 0.08), arm_urdf: str | None = None,
-                 geometry_type: str = "collision", hand_urdf_path: str | None = None):
+    def __init__(
+        self,
+        kin,
+        hand_model=None,
+        tool_box_m=(0.10, 0.10, 0.08),
+        arm_urdf: str | None = None,
+        geometry_type: str = "collision",
+        hand_urdf_path: str | None = None,
+    ):
         import pinocchio as pin
 
         from collect.robots.models import XARM6_FLANGE, xarm6_urdf
@@ -116,8 +124,12 @@ class RobotGeometry:
             self.hand_data = hand_model.model.createData()
             self.hand_geom = hand_model.geom_model
             if hand_urdf_path is not None:  # a user URDF: draw its visual meshes
-                self.hand_geom = pin.buildGeomFromUrdf(hand_model.model, str(hand_urdf_path), pin.GeometryType.VISUAL,
-                                                       package_dirs=[str(Path(hand_urdf_path).parent)])
+                self.hand_geom = pin.buildGeomFromUrdf(
+                    hand_model.model,
+                    str(hand_urdf_path),
+                    pin.GeometryType.VISUAL,
+                    package_dirs=[str(Path(hand_urdf_path).parent)],
+                )
             for g in self.hand_geom.geometryObjects:
                 self.parts.append(Part("hand", g.parentJoint, g.placement.homogeneous, shape_mesh(g)))
         else:  # a gripper or vacuum tool: its bounding box below the flange
@@ -159,7 +171,7 @@ class Rendered:
         return self.depth > 0
 
 
-def textured_quad(image_rgb: np.ndarray, size_m: float):
+def textured_quad(image_rgb: np.ndarray, size_m: float) -> object:
     """A square of side ``size_m`` in its xy plane (normal +z) showing ``image_rgb``; image up = +y."""
     import trimesh
     from PIL import Image
@@ -194,17 +206,18 @@ class PosedMesh:
         self.local_pos, self.local_nrm = np.concatenate(pos), np.concatenate(nrm)
         self.part = np.concatenate(part)
         self.n_parts = len(meshes)
-        mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=list(color) + [1.0] * (4 - len(color)),
-                                                 metallicFactor=0.1, roughnessFactor=0.7)
-        self.primitive = pyrender.Primitive(positions=self.local_pos.astype(np.float32),
-                                            normals=self.local_nrm.astype(np.float32), material=mat, mode=4)
+        mat = pyrender.MetallicRoughnessMaterial(
+            baseColorFactor=list(color) + [1.0] * (4 - len(color)), metallicFactor=0.1, roughnessFactor=0.7
+        )
+        self.primitive = pyrender.Primitive(
+            positions=self.local_pos.astype(np.float32), normals=self.local_nrm.astype(np.float32), material=mat, mode=4
+        )
         self.mesh = pyrender.Mesh([self.primitive])
 
     def vertices(self, poses) -> tuple[np.ndarray, np.ndarray]:
         P = np.asarray(poses, float)
         R, t = P[self.part, :3, :3], P[self.part, :3, 3]
-        return (np.einsum("nij,nj->ni", R, self.local_pos) + t,
-                np.einsum("nij,nj->ni", R, self.local_nrm))
+        return (np.einsum("nij,nj->ni", R, self.local_pos) + t, np.einsum("nij,nj->ni", R, self.local_nrm))
 
     def upload(self, poses) -> None:
         """Move the parts. The GL context must be current (ViewRenderer.render makes it so)."""
@@ -234,15 +247,16 @@ class ViewRenderer:
         self._K = None
         self.renderer = pyrender.OffscreenRenderer(width, height)
 
-    def add_static(self, mesh, pose=None, color=None):
+    def add_static(self, mesh, pose=None, color=None) -> object:
         """A trimesh that does not move; ``color`` None keeps its own (texture) material."""
         import pyrender
 
         if color is None:
             pm = pyrender.Mesh.from_trimesh(mesh)
         else:
-            mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=list(color) + [1.0] * (4 - len(color)),
-                                                     metallicFactor=0.0, roughnessFactor=0.9)
+            mat = pyrender.MetallicRoughnessMaterial(
+                baseColorFactor=list(color) + [1.0] * (4 - len(color)), metallicFactor=0.0, roughnessFactor=0.9
+            )
             pm = pyrender.Mesh.from_trimesh(mesh, material=mat)
         return self.scene.add(pm, pose=np.eye(4) if pose is None else pose)
 

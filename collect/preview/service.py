@@ -41,8 +41,12 @@ class PreviewStats:
         def p50(x):
             return round(float(np.median(x)), 3) if x else None
 
-        return {"composited": self.composited, "dropped_frames": self.dropped_frames,
-                "render_ms_p50": p50(self.render_ms), "composite_ms_p50": p50(self.composite_ms)}
+        return {
+            "composited": self.composited,
+            "dropped_frames": self.dropped_frames,
+            "render_ms_p50": p50(self.render_ms),
+            "composite_ms_p50": p50(self.composite_ms),
+        }
 
 
 def camera_poses(rig, log=print) -> dict[str, ViewPose]:
@@ -54,8 +58,7 @@ def camera_poses(rig, log=print) -> dict[str, ViewPose]:
     if path.exists():
         try:
             cal = RigCalibration.load(path)
-            for w in cal.warnings(cfg.name, {c.name: c.intrinsics for c in rig.cameras},
-                                  cfg.calibration.max_age_days):
+            for w in cal.warnings(cfg.name, {c.name: c.intrinsics for c in rig.cameras}, cfg.calibration.max_age_days):
                 log(f"warning: {w}")
         except CalibrationError as exc:
             log(f"warning: {exc}; ignoring it")
@@ -68,15 +71,18 @@ def camera_poses(rig, log=print) -> dict[str, ViewPose]:
         elif cam.T_base_camera is not None:
             out[cam.name] = ViewPose(np.asarray(cam.T_base_camera), cam.intrinsics, "sim truth")
             if cal is None:
-                log(f"note: camera {cam.name!r} has no calibration ({path}); the sim rig uses its true pose. "
-                    "Run `collect calibrate cameras` to calibrate it from images.")
+                log(
+                    f"note: camera {cam.name!r} has no calibration ({path}); the sim rig uses its true pose. "
+                    "Run `collect calibrate cameras` to calibrate it from images."
+                )
         else:
             log(f"warning: camera {cam.name!r} has no calibration ({path}): no virtual robot in that view")
     return out
 
 
-def draw_path(img: np.ndarray, points_base: np.ndarray, T_base_camera: np.ndarray, K,
-              color=(255, 200, 60)) -> np.ndarray:
+def draw_path(
+    img: np.ndarray, points_base: np.ndarray, T_base_camera: np.ndarray, K, color=(255, 200, 60)
+) -> np.ndarray:
     """A polyline of base-frame points (the planned tool path) projected into a camera image."""
     from collect.preview.calibration import inv
     from collect.preview.tags import project
@@ -95,8 +101,15 @@ def draw_path(img: np.ndarray, points_base: np.ndarray, T_base_camera: np.ndarra
 
 
 class PreviewService:
-    def __init__(self, geometry, cameras: list, poses: dict[str, ViewPose], cfg, status: dict | None = None,
-                 renderers: dict | None = None):
+    def __init__(
+        self,
+        geometry,
+        cameras: list,
+        poses: dict[str, ViewPose],
+        cfg,
+        status: dict | None = None,
+        renderers: dict | None = None,
+    ):
         """``renderers``: camera name -> a renderer made beforehand (e.g. RobotRenderProcess, so the
         GL work runs out of this process); without one, a RobotRenderer is made in the thread."""
         self.geometry, self.cameras, self.poses, self.cfg = geometry, cameras, poses, cfg
@@ -126,8 +139,9 @@ class PreviewService:
     def _renderer(self, name: str, K) -> RobotRenderer:
         r = self._renderers.get(name)
         if r is None:
-            r = self._renderers[name] = RobotRenderer(self.geometry, K.width, K.height,
-                                                      tuple(c / 255 for c in self.cfg.tint_rgb))
+            r = self._renderers[name] = RobotRenderer(
+                self.geometry, K.width, K.height, tuple(c / 255 for c in self.cfg.tint_rgb)
+            )
         return r
 
     def compose(self, frames: dict, state: tuple | None) -> np.ndarray:
@@ -212,4 +226,3 @@ class PreviewService:
         if self._thread is not None:
             self._thread.join(timeout=3)
             self._thread = None
-

@@ -37,16 +37,21 @@ def tag_svg(tag_id: int, size_mm: float, label: bool = True) -> str:
     for r in range(CELLS):
         for c in range(CELLS):
             if img[r, c] < 128:
-                rects.append(f'<rect x="{x0 + c * cell:.4f}" y="{y0 + r * cell:.4f}" '
-                             f'width="{cell:.4f}" height="{cell:.4f}"/>')
+                rects.append(
+                    f'<rect x="{x0 + c * cell:.4f}" y="{y0 + r * cell:.4f}" width="{cell:.4f}" height="{cell:.4f}"/>'
+                )
     text = ""
     if label:
-        text = (f'<text x="{page_w / 2}" y="{y0 + CELLS * cell + 12}" font-size="5" text-anchor="middle" '
-                f'font-family="sans-serif">{FAMILY} id {tag_id}: the black square must measure '
-                f'{size_mm:g} mm (print at 100%, no scaling)</text>')
-    return (f'<svg xmlns="http://www.w3.org/2000/svg" width="{page_w}mm" height="{page_h}mm" '
-            f'viewBox="0 0 {page_w} {page_h}"><rect width="100%" height="100%" fill="white"/>'
-            f'<g fill="black" shape-rendering="crispEdges">{"".join(rects)}</g>{text}</svg>\n')
+        text = (
+            f'<text x="{page_w / 2}" y="{y0 + CELLS * cell + 12}" font-size="5" text-anchor="middle" '
+            f'font-family="sans-serif">{FAMILY} id {tag_id}: the black square must measure '
+            f"{size_mm:g} mm (print at 100%, no scaling)</text>"
+        )
+    return (
+        f'<svg xmlns="http://www.w3.org/2000/svg" width="{page_w}mm" height="{page_h}mm" '
+        f'viewBox="0 0 {page_w} {page_h}"><rect width="100%" height="100%" fill="white"/>'
+        f'<g fill="black" shape-rendering="crispEdges">{"".join(rects)}</g>{text}</svg>\n'
+    )
 
 
 @dataclass
@@ -70,8 +75,7 @@ class TagDetector:
 
         self.tag_size = float(tag_size_m)
         self.sizes = {int(k): float(v) for k, v in (sizes or {}).items()}
-        self.detector = Detector(families=FAMILY, nthreads=threads, quad_decimate=quad_decimate,
-                                 refine_edges=True)
+        self.detector = Detector(families=FAMILY, nthreads=threads, quad_decimate=quad_decimate, refine_edges=True)
 
     def detect(self, rgb: np.ndarray, K) -> list[TagDetection]:
         """Tags and their poses. pupil-apriltags finds the corners; the pose comes from OpenCV's

@@ -151,13 +151,13 @@ class ViewerRequestHandler(BaseHTTPRequestHandler):
     """One request to the viewer; ``server.viewer`` is the Viewer it serves."""
 
     @property
-    def viewer(self) -> "Viewer":
+    def viewer(self) -> Viewer:
         return self.server.viewer
 
     protocol_version = "HTTP/1.1"
     timeout = 15  # an idle or trickling connection gives its thread back
 
-    def log_message(self, *args):  # the terminal belongs to the status line
+    def log_message(self, *args) -> None:  # the terminal belongs to the status line
         pass
 
     def _send(self, code: int, body: bytes, ctype: str):
@@ -183,7 +183,7 @@ class ViewerRequestHandler(BaseHTTPRequestHandler):
             return None
         return parts.path, query
 
-    def do_GET(self):
+    def do_GET(self) -> None:
         got = self._guarded("GET")
         if got is None:
             return
@@ -217,12 +217,19 @@ class ViewerRequestHandler(BaseHTTPRequestHandler):
         try:
             while not self.viewer.closed.is_set():
                 with pv.new_frame:
-                    pv.new_frame.wait_for(lambda: pv.latest_seq != seq or self.viewer.closed.is_set(), timeout=1.0)
+                    pv.new_frame.wait_for(
+                        lambda seq=seq: pv.latest_seq != seq or self.viewer.closed.is_set(), timeout=1.0
+                    )
                     jpg, seq = pv.latest_jpeg, pv.latest_seq
                 if jpg is None:
                     continue
-                self.wfile.write(b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: "
-                                 + str(len(jpg)).encode() + b"\r\n\r\n" + jpg + b"\r\n")
+                self.wfile.write(
+                    b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: "
+                    + str(len(jpg)).encode()
+                    + b"\r\n\r\n"
+                    + jpg
+                    + b"\r\n"
+                )
         except (BrokenPipeError, ConnectionResetError, TimeoutError):
             pass
         self.close_connection = True
@@ -254,15 +261,14 @@ class ViewerRequestHandler(BaseHTTPRequestHandler):
             return None
         return body
 
-    def do_POST(self):
+    def do_POST(self) -> None:
         got = self._guarded("POST")
         if got is None:
             return
         path = got[0]
         if path == "/pedal" and not self.viewer.guard.pedal_limit.allow(self.client_address[0]):
             self.close_connection = True
-            self._error(429, "too many pedal events: at most "
-                             f"{PEDAL_PER_S:g}/s after a burst of {PEDAL_BURST}")
+            self._error(429, f"too many pedal events: at most {PEDAL_PER_S:g}/s after a burst of {PEDAL_BURST}")
             return
         body = self._body()
         if body is None:
@@ -271,7 +277,7 @@ class ViewerRequestHandler(BaseHTTPRequestHandler):
             try:
                 sw, pressed = body["switch"], body["pressed"]
                 if not isinstance(sw, int) or isinstance(sw, bool) or not isinstance(pressed, bool):
-                    raise ValueError("expected {\"switch\": int, \"pressed\": bool}")
+                    raise ValueError('expected {"switch": int, "pressed": bool}')
                 if self.viewer.pedal is None:
                     raise ValueError("this session has no web pedal")
                 self.viewer.pedal.press(sw, pressed)
@@ -288,7 +294,7 @@ class ViewerRequestHandler(BaseHTTPRequestHandler):
         else:
             self._send(404, b"not found", "text/plain")
 
-    def do_PUT(self):
+    def do_PUT(self) -> None:
         self._error(405, "method not allowed")
 
     do_DELETE = do_PATCH = do_PUT
@@ -297,9 +303,17 @@ class ViewerRequestHandler(BaseHTTPRequestHandler):
 class Viewer:
     """The viewer's HTTP server. ``token``: the page's access token (default: a new random one)."""
 
-    def __init__(self, status: dict, preview=None, pedal: WebPedal | None = None, host: str = "127.0.0.1",
-                 port: int = 8765, extra_routes: dict | None = None, pages: dict | None = None,
-                 token: str | None = None):
+    def __init__(
+        self,
+        status: dict,
+        preview=None,
+        pedal: WebPedal | None = None,
+        host: str = "127.0.0.1",
+        port: int = 8765,
+        extra_routes: dict | None = None,
+        pages: dict | None = None,
+        token: str | None = None,
+    ):
         self.status, self.preview, self.pedal = status, preview, pedal
         self.extra_routes = extra_routes or {}  # POST path -> fn(body) -> (code, reply)
         self.pages = {"/": PAGE, **(pages or {})}  # GET path -> HTML file
@@ -327,7 +341,7 @@ class Viewer:
             s["preview"] = self.preview.stats.summary()
         return s
 
-    def start(self) -> "Viewer":
+    def start(self) -> Viewer:
         self._thread.start()
         return self
 
@@ -340,8 +354,17 @@ class Viewer:
         self.server.server_close()
 
 
-def start_viewer(status: dict, preview, clock, host: str, port: int, log=print, extra_routes=None, pages=None,
-                 token: str | None = None):
+def start_viewer(
+    status: dict,
+    preview,
+    clock,
+    host: str,
+    port: int,
+    log=print,
+    extra_routes=None,
+    pages=None,
+    token: str | None = None,
+) -> tuple[Viewer, WebPedal]:
     """The viewer on host:port; a busy port falls back to a free one (and says so)."""
     pedal = WebPedal(clock)
     try:

@@ -46,9 +46,21 @@ def from_ticks(ticks: np.ndarray) -> np.ndarray:
 class LeapDynamixel:
     kind, dof = "leap", 16
 
-    def __init__(self, port: str, baudrate: int = 4_000_000, kp: int = 600, kp_side: int = 450, kd: int = 200,
-                 kd_side: int = 150, ki: int = 0, current_limit_ma: float = 350.0, retries: int = 3,
-                 lower=LEAP_LOWER, upper=LEAP_UPPER, sdk=None):
+    def __init__(
+        self,
+        port: str,
+        baudrate: int = 4_000_000,
+        kp: int = 600,
+        kp_side: int = 450,
+        kd: int = 200,
+        kd_side: int = 150,
+        ki: int = 0,
+        current_limit_ma: float = 350.0,
+        retries: int = 3,
+        lower=LEAP_LOWER,
+        upper=LEAP_UPPER,
+        sdk=None,
+    ):
         import dynamixel_sdk
 
         self.sdk = sdk or dynamixel_sdk
@@ -73,8 +85,11 @@ class LeapDynamixel:
         if result == sdk.COMM_SUCCESS and not error:
             return True
         self.comm_errors += 1
-        self.last_error = (f"{what}: {self.packet.getTxRxResult(result)}" if result != sdk.COMM_SUCCESS
-                           else f"{what}: motor error {self.packet.getRxPacketError(error)}")
+        self.last_error = (
+            f"{what}: {self.packet.getTxRxResult(result)}"
+            if result != sdk.COMM_SUCCESS
+            else f"{what}: motor error {self.packet.getRxPacketError(error)}"
+        )
         return False
 
     def _retried(self, what: str, transfer) -> bool:
@@ -103,7 +118,9 @@ class LeapDynamixel:
         missing = [i for i in self.ids if not self._ping(i)]
         if missing:
             self.port.closePort()
-            raise DynamixelError(f"{self.port_name}: no reply from motor(s) {missing} (power, cabling, ids, baud rate?)")
+            raise DynamixelError(
+                f"{self.port_name}: no reply from motor(s) {missing} (power, cabling, ids, baud rate?)"
+            )
         kp, kp_side, kd, kd_side, ki = self.gains
         for i in self.ids:
             side = i in SIDE_MOTORS

@@ -1,5 +1,6 @@
 """Robot models written by the project from the vendors' published kinematics (UFactory's xArm6
-user manual and URDF joint origins, the LEAP hand's), and loaded through pinocchio. Any user URDF can replace them by config.
+user manual and URDF joint origins, the LEAP hand's), and loaded through pinocchio. Any user URDF
+can replace them by config.
 
 The xArm6 URDF here is generated from UFactory's joint origins and limits; links carry simple
 capsule-like collision cylinders sized from the link lengths (enough for self-collision and
@@ -15,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 
-def exact_geometry_data(geom):
+def exact_geometry_data(geom) -> object:
     """A ``pin.GeometryData`` for ``geom`` whose collision and distance answers depend on the
     configuration alone.
 
@@ -68,8 +69,10 @@ def xarm6_urdf() -> str:
     # at the joint when the next joint shares its origin; link6 gets the end effector's box.
     for i, name in enumerate(links):
         parts.append(f'  <link name="{name}">')
-        parts.append('    <inertial><mass value="1.0"/><origin xyz="0 0 0"/>'
-                     '<inertia ixx="0.01" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial>')
+        parts.append(
+            '    <inertial><mass value="1.0"/><origin xyz="0 0 0"/>'
+            '<inertia ixx="0.01" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial>'
+        )
         if i < len(XARM6_JOINT_ORIGINS):
             (x, y, z), _ = XARM6_JOINT_ORIGINS[i]
             length = math.sqrt(x * x + y * y + z * z)
@@ -81,17 +84,21 @@ def xarm6_urdf() -> str:
                 # Stop 4 cm short of each joint: the housings there belong to the joints' links.
                 parts.append(
                     f'    <collision><origin xyz="{x / 2} {y / 2} {z / 2}" rpy="0 {pitch} {yaw}"/>'
-                    f'<geometry><cylinder radius="0.045" length="{max(0.01, length - 0.08)}"/></geometry></collision>')
+                    f'<geometry><cylinder radius="0.045" length="{max(0.01, length - 0.08)}"/></geometry></collision>'
+                )
             else:  # joint housings whose next joint sits at the same origin (shoulder, wrist)
-                parts.append('    <collision><origin xyz="0 0 0" rpy="0 0 0"/>'
-                             '<geometry><sphere radius="0.055"/></geometry></collision>')
+                parts.append(
+                    '    <collision><origin xyz="0 0 0" rpy="0 0 0"/>'
+                    '<geometry><sphere radius="0.055"/></geometry></collision>'
+                )
         parts.append("  </link>")
     for i, ((xyz, rpy), lo, hi) in enumerate(zip(XARM6_JOINT_ORIGINS, XARM6_LOWER, XARM6_UPPER)):
         parts.append(
             f'  <joint name="joint{i + 1}" type="revolute"><parent link="{links[i]}"/>'
             f'<child link="{links[i + 1]}"/><origin xyz="{" ".join(map(str, xyz))}" '
             f'rpy="{" ".join(map(str, rpy))}"/><axis xyz="0 0 1"/>'
-            f'<limit lower="{lo}" upper="{hi}" velocity="{XARM6_VELOCITY}" effort="50"/></joint>')
+            f'<limit lower="{lo}" upper="{hi}" velocity="{XARM6_VELOCITY}" effort="50"/></joint>'
+        )
     parts.append("</robot>")
     return "\n".join(parts)
 
@@ -109,14 +116,14 @@ class ArmKinematics:
     tool_offset: np.ndarray
 
     @classmethod
-    def xarm6(cls, tool_offset=(0.0, 0.0, 0.0)) -> "ArmKinematics":
+    def xarm6(cls, tool_offset=(0.0, 0.0, 0.0)) -> ArmKinematics:
         import pinocchio as pin
 
         model = pin.buildModelFromXML(xarm6_urdf())
         return cls._from_model(model, XARM6_FLANGE, XARM6_JOINT_NAMES, tool_offset)
 
     @classmethod
-    def from_config(cls, model_name: str, tool_offset=(0.0, 0.0, 0.0)) -> "ArmKinematics":
+    def from_config(cls, model_name: str, tool_offset=(0.0, 0.0, 0.0)) -> ArmKinematics:
         if model_name == "xarm6":
             return cls.xarm6(tool_offset)
         import pinocchio as pin
@@ -140,15 +147,21 @@ class ArmKinematics:
         parent_joint = model.frames[parent_frame].parentJoint
         placement = model.frames[parent_frame].placement * pin.SE3(np.eye(3), np.asarray(tool_offset, float))
         ee = model.addFrame(pin.Frame("tool", parent_joint, parent_frame, placement, pin.FrameType.OP_FRAME))
-        return cls(model, model.createData(), ee, tuple(joint_names),
-                   np.array(model.lowerPositionLimit), np.array(model.upperPositionLimit),
-                   np.asarray(tool_offset, float))
+        return cls(
+            model,
+            model.createData(),
+            ee,
+            tuple(joint_names),
+            np.array(model.lowerPositionLimit),
+            np.array(model.upperPositionLimit),
+            np.asarray(tool_offset, float),
+        )
 
     @property
     def nq(self) -> int:
         return self.model.nq
 
-    def fk(self, q: np.ndarray):
+    def fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tool pose in the base frame as (position (3,), rotation (3, 3))."""
         import pinocchio as pin
 
@@ -171,8 +184,15 @@ class ArmCollision:
     and the table, through pinocchio + coal. Pairs of adjacent links and pairs that can never touch
     (sampled once: tools/derive_xarm_disabled_pairs.py -> xarm6_disabled_pairs.py) are skipped."""
 
-    def __init__(self, kin: ArmKinematics, tool_box_m=(0.10, 0.10, 0.08), table_top_m: float = 0.0,
-                 table_xy_m=(-0.3, -0.8, 1.0, 0.8), disabled=None, urdf: str | None = None):
+    def __init__(
+        self,
+        kin: ArmKinematics,
+        tool_box_m=(0.10, 0.10, 0.08),
+        table_top_m: float = 0.0,
+        table_xy_m=(-0.3, -0.8, 1.0, 0.8),
+        disabled=None,
+        urdf: str | None = None,
+    ):
         import coal
         import pinocchio as pin
 
@@ -183,14 +203,26 @@ class ArmCollision:
         geom = pin.buildGeomFromUrdfString(model, urdf or xarm6_urdf(), pin.GeometryType.COLLISION)
         link6 = model.getFrameId(XARM6_FLANGE)
         sx, sy, sz = tool_box_m
-        geom.addGeometryObject(pin.GeometryObject("tool_box", model.frames[link6].parentJoint, link6,
-                                                  pin.SE3(np.eye(3), np.array([0.0, 0.0, sz / 2])),
-                                                  coal.Box(sx, sy, sz)))
+        geom.addGeometryObject(
+            pin.GeometryObject(
+                "tool_box",
+                model.frames[link6].parentJoint,
+                link6,
+                pin.SE3(np.eye(3), np.array([0.0, 0.0, sz / 2])),
+                coal.Box(sx, sy, sz),
+            )
+        )
         x0, y0, x1, y1 = table_xy_m
         table_frame = model.getFrameId("universe")
-        geom.addGeometryObject(pin.GeometryObject(
-            "table", 0, table_frame, pin.SE3(np.eye(3), np.array([(x0 + x1) / 2, (y0 + y1) / 2, table_top_m - 0.05])),
-            coal.Box(x1 - x0, y1 - y0, 0.1)))
+        geom.addGeometryObject(
+            pin.GeometryObject(
+                "table",
+                0,
+                table_frame,
+                pin.SE3(np.eye(3), np.array([(x0 + x1) / 2, (y0 + y1) / 2, table_top_m - 0.05])),
+                coal.Box(x1 - x0, y1 - y0, 0.1),
+            )
+        )
         disabled = set(map(frozenset, DISABLED if disabled is None else disabled))
         objs = geom.geometryObjects
         link_of = [o.name.rsplit("_", 1)[0] if o.name not in ("tool_box", "table") else o.name for o in objs]

@@ -22,14 +22,32 @@ import numpy as np
 
 # Controller error codes (xarm6.md), for the log and the status line.
 ERROR_MEANINGS = {
-    1: "emergency stop (button)", 2: "emergency stop (IO)", 3: "emergency stop (three-state switch)",
-    10: "servo error", 11: "servo error (joint 1)", 12: "servo error (joint 2)", 13: "servo error (joint 3)",
-    14: "servo error (joint 4)", 15: "servo error (joint 5)", 16: "servo error (joint 6)", 17: "servo error (joint 7)",
-    22: "self-collision", 23: "joint limit", 24: "speed limit", 31: "collision (abnormal current)",
-    35: "safety boundary", 40: "no IK solution",
+    1: "emergency stop (button)",
+    2: "emergency stop (IO)",
+    3: "emergency stop (three-state switch)",
+    10: "servo error",
+    11: "servo error (joint 1)",
+    12: "servo error (joint 2)",
+    13: "servo error (joint 3)",
+    14: "servo error (joint 4)",
+    15: "servo error (joint 5)",
+    16: "servo error (joint 6)",
+    17: "servo error (joint 7)",
+    22: "self-collision",
+    23: "joint limit",
+    24: "speed limit",
+    31: "collision (abnormal current)",
+    35: "safety boundary",
+    40: "no IK solution",
 }
-RETURN_CODES = {-9: "emergency stop", -7: "joint limit", -6: "Cartesian limit", 1: "uncleared error",
-                2: "uncleared warning", 9: "not ready"}
+RETURN_CODES = {
+    -9: "emergency stop",
+    -7: "joint limit",
+    -6: "Cartesian limit",
+    1: "uncleared error",
+    2: "uncleared warning",
+    9: "not ready",
+}
 SERVO_MODE = 1
 MAX_SERVO_HZ = 250.0
 MAX_STEP_M = 0.010
@@ -51,8 +69,16 @@ def _default_api(ip: str):
 
 
 class XArmDriver:
-    def __init__(self, ip: str, kin, velocity_limit: float, rate_hz: float, clock, api_factory=None,
-                 max_step_m: float = MAX_STEP_M):
+    def __init__(
+        self,
+        ip: str,
+        kin,
+        velocity_limit: float,
+        rate_hz: float,
+        clock,
+        api_factory=None,
+        max_step_m: float = MAX_STEP_M,
+    ):
         if not ip:
             raise XArmError("arm.ip is empty: the xArm driver needs the controller's address")
         self.ip, self.kin, self.clock = ip, kin, clock
@@ -121,8 +147,10 @@ class XArmDriver:
             raise XArmError(f"no xArm controller answers at {self.ip}")
         if getattr(api, "error_code", 0):
             code = api.error_code
-            raise XArmError(f"the xArm reports error C{code} ({error_meaning(code)}): clear it on the "
-                            "controller (or `recover`) before a session")
+            raise XArmError(
+                f"the xArm reports error C{code} ({error_meaning(code)}): clear it on the "
+                "controller (or `recover`) before a session"
+            )
         self._start_streaming()
         code, q = api.get_servo_angle(is_radian=True)
         if code != 0:
@@ -201,8 +229,9 @@ class XArmDriver:
                 self.slow_calls += 1
             code = code[0] if isinstance(code, (tuple, list)) else code
             if code not in (0, None):
-                self._set_fault(int(code), f"xArm: set_servo_angle_j returned {code} "
-                                           f"({RETURN_CODES.get(code, 'see the SDK docs')})")
+                self._set_fault(
+                    int(code), f"xArm: set_servo_angle_j returned {code} ({RETURN_CODES.get(code, 'see the SDK docs')})"
+                )
                 continue
             self.sent += 1
             self._refresh_state()

@@ -2,6 +2,6 @@
 tools/derive_xarm_disabled_pairs.py over 20000 random configurations)."""
 
 DISABLED = (
-    ('link2', 'link4'),  # never
-    ('link2', 'link5'),  # never
+    ("link2", "link4"),  # never
+    ("link2", "link5"),  # never
 )

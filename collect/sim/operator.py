@@ -59,8 +59,9 @@ class CalibrationGloveSource:
 
     def latest(self) -> GloveFrame:
         k = (self.clock.now_ns() - self.t0) // self.period_ns
-        return GloveFrame(self.t0 + k * self.period_ns, calibration_glove_values(k * self.period_ns / 1e9),
-                          "right", int(k))
+        return GloveFrame(
+            self.t0 + k * self.period_ns, calibration_glove_values(k * self.period_ns / 1e9), "right", int(k)
+        )
 
     def restart(self, t0_ns: int) -> None:
         self.t0 = t0_ns  # the calibration motion from its beginning
@@ -71,12 +72,18 @@ class CalibrationGloveSource:
 
 def _min_jerk(u):
     u = np.clip(u, 0.0, 1.0)
-    return u ** 3 * (10 - 15 * u + 6 * u * u)
+    return u**3 * (10 - 15 * u + 6 * u * u)
 
 
 class ScriptedOperator:
-    def __init__(self, keyframes: tuple[Keyframe, ...], skeleton: Skeleton, mapper: WristMapper,
-                 body_rate_hz: float = 60.0, glove_rate_hz: float = 100.0):
+    def __init__(
+        self,
+        keyframes: tuple[Keyframe, ...],
+        skeleton: Skeleton,
+        mapper: WristMapper,
+        body_rate_hz: float = 60.0,
+        glove_rate_hz: float = 100.0,
+    ):
         self.skeleton, self.mapper = skeleton, mapper
         self.body_period_ns = int(1e9 / body_rate_hz)
         self.glove_period_ns = int(1e9 / glove_rate_hz)
@@ -117,8 +124,7 @@ class ScriptedOperator:
             elbows.append(x[3:6].copy())
             wrists.append(Rotation.from_matrix(R_elbow.T @ R_w).as_rotvec())
             roots.append(root)
-        self._slerps = [Slerp(self.times, Rotation.from_rotvec(np.array(v)))
-                        for v in (shoulders, elbows, wrists)]
+        self._slerps = [Slerp(self.times, Rotation.from_rotvec(np.array(v))) for v in (shoulders, elbows, wrists)]
         self.roots = np.array(roots)
 
     def _phase(self, t_s: float) -> float:

@@ -9,10 +9,11 @@ correct calibration the preview's virtual robot at the real robot's q lies exact
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 
 import numpy as np
 
-from collect.config import CameraConfig, CalibrationConfig, SceneObject
+from collect.config import CalibrationConfig, CameraConfig, SceneObject
 from collect.messages import CameraIntrinsics
 from collect.preview.calibration import tool_tag_pose
 from collect.preview.render import Rendered, RobotGeometry, ViewRenderer, textured_quad
@@ -38,8 +39,9 @@ def look_at(position, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
 
 
 def intrinsics_of(cfg: CameraConfig) -> CameraIntrinsics:
-    return CameraIntrinsics(cfg.width, cfg.height, cfg.fx * cfg.width / 640.0,
-                            cfg.fy * cfg.width / 640.0, cfg.width / 2.0, cfg.height / 2.0)
+    return CameraIntrinsics(
+        cfg.width, cfg.height, cfg.fx * cfg.width / 640.0, cfg.fy * cfg.width / 640.0, cfg.width / 2.0, cfg.height / 2.0
+    )
 
 
 def rpy_matrix(rpy_deg) -> np.ndarray:
@@ -54,8 +56,15 @@ class SimWorld:
     The rig does not use this directly in its camera threads: :class:`WorldProcesses` runs one
     of these per camera in a child process (see there why)."""
 
-    def __init__(self, geometry: RobotGeometry, objects: tuple[SceneObject, ...], calib: CalibrationConfig,
-                 table_top_m: float = 0.0, table_xy_m=(-0.3, -0.8, 1.0, 0.8), robot_only_color=None):
+    def __init__(
+        self,
+        geometry: RobotGeometry,
+        objects: tuple[SceneObject, ...],
+        calib: CalibrationConfig,
+        table_top_m: float = 0.0,
+        table_xy_m=(-0.3, -0.8, 1.0, 0.8),
+        robot_only_color=None,
+    ):
         """``robot_only_color``: draw nothing but the robot, in that color (the preview's virtual
         robot, rendered out of the control process)."""
         self.robot_only_color = robot_only_color
@@ -87,11 +96,15 @@ class SimWorld:
         for ob in self.objects:
             T = np.eye(4)
             T[:3, 3] = ob.position_m
-            static.append(view.add_static(trimesh.creation.box(extents=ob.size_m), T,
-                                          tuple(c / 255.0 for c in ob.color)))
+            static.append(
+                view.add_static(trimesh.creation.box(extents=ob.size_m), T, tuple(c / 255.0 for c in ob.color))
+            )
         cal = self.calib
-        static.append(view.add_static(textured_quad(tag_image(cal.table_tag_id), cal.table_tag_size_m * CELLS / 8.0),
-                                      self.T_base_table_tag()))
+        static.append(
+            view.add_static(
+                textured_quad(tag_image(cal.table_tag_id), cal.table_tag_size_m * CELLS / 8.0), self.T_base_table_tag()
+            )
+        )
         ee_tag = view.add_static(textured_quad(tag_image(cal.ee_tag_id), cal.tag_size_m * CELLS / 8.0))
         robot = view.add_posed([p.mesh for p in self.geometry.parts], ROBOT_GREY)
         return {"view": view, "static": static, "robot": robot, "ee_tag": ee_tag, "background": None}
@@ -101,8 +114,9 @@ class SimWorld:
         for n in nodes:
             n.mesh.is_visible = visible
 
-    def render(self, key, T_base_camera: np.ndarray, K: CameraIntrinsics, arm_q, ee_q,
-               ee_tag_mounted: bool = False) -> Rendered:
+    def render(
+        self, key, T_base_camera: np.ndarray, K: CameraIntrinsics, arm_q, ee_q, ee_tag_mounted: bool = False
+    ) -> Rendered:
         """The world from one camera. What never moves (table, objects, table tag) is drawn once per
         camera pose and kept; each frame draws the robot (and the tool's tag) alone and merges it
         in by depth, which halves the cost of a frame (the table fills most of the image)."""
@@ -160,8 +174,9 @@ def _attach(name: str):
     return shm
 
 
-def _serve_world(conn, rig_cfg, objects, width: int, height: int, color_name: str, depth_name: str,
-                 robot_only_color=None):
+def _serve_world(
+    conn, rig_cfg, objects, width: int, height: int, color_name: str, depth_name: str, robot_only_color=None
+):
     """Child process: build the world, then render on request into the shared buffers."""
     from collect.preview.render import robot_geometry
 
@@ -170,8 +185,14 @@ def _serve_world(conn, rig_cfg, objects, width: int, height: int, color_name: st
     depth = np.ndarray((height, width), np.float32, buffer=depth_shm.buf)
     world = None
     try:
-        world = SimWorld(robot_geometry(rig_cfg), objects, rig_cfg.calibration, rig_cfg.table_top_m,
-                         rig_cfg.table_xy_m, robot_only_color)
+        world = SimWorld(
+            robot_geometry(rig_cfg),
+            objects,
+            rig_cfg.calibration,
+            rig_cfg.table_top_m,
+            rig_cfg.table_xy_m,
+            robot_only_color,
+        )
         conn.send("ready")
         while True:
             try:
@@ -225,8 +246,9 @@ class WorldProcess:
         # re-imports the caller's main script, which breaks any user script without a main guard.
         # Never fork: this process runs threads.
         mine, theirs = socket.socketpair()
-        self.proc = subprocess.Popen([sys.executable, "-m", "collect.sim.scene", str(theirs.fileno())],
-                                     pass_fds=[theirs.fileno()])
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "collect.sim.scene", str(theirs.fileno())], pass_fds=[theirs.fileno()]
+        )
         theirs.close()
         self.conn = Connection(mine.detach())
         self.conn.send((rig_cfg, objects, width, height, self._color.name, self._depth.name, robot_only_color))
@@ -250,8 +272,15 @@ class WorldProcess:
 
     def render(self, T_base_camera, K, arm_q, ee_q, ee_tag_mounted=False, timeout_s: float = 5.0) -> Rendered:
         with self._lock:
-            self.conn.send((np.asarray(T_base_camera, float), K, np.asarray(arm_q, float),
-                            np.asarray(ee_q, float), bool(ee_tag_mounted)))
+            self.conn.send(
+                (
+                    np.asarray(T_base_camera, float),
+                    K,
+                    np.asarray(arm_q, float),
+                    np.asarray(ee_q, float),
+                    bool(ee_tag_mounted),
+                )
+            )
             if not self.conn.poll(timeout_s):
                 raise RuntimeError(f"sim camera render took over {timeout_s:g} s")
             msg = self.conn.recv()
@@ -325,7 +354,7 @@ class WorldProcesses:
         for p in self._procs.values():
             p.wait_ready()
 
-    def camera_renderer(self, name: str):
+    def camera_renderer(self, name: str) -> Callable:
         proc = self._procs[name]
         return lambda T, K: proc.render(T, K, self.arm_q_fn(), self.ee_q_fn(), self.ee_tag_mounted)
 

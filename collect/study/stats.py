@@ -25,7 +25,7 @@ from collect.episode.questionnaire import ITEM_KEYS, ITEMS
 CONDITIONS = ("preview", "no-preview")
 
 
-def load_sessions(sessions: list[Path]):
+def load_sessions(sessions: list[Path]) -> list:
     from collect.episode.manager import Session
 
     return [Session.load(Path(s)) for s in sessions]
@@ -45,13 +45,23 @@ def episode_table(sessions) -> tuple[pd.DataFrame, list[str]]:
                 notes.append(f"{s.name}/{e['file']}: discarded take, not counted")
                 continue
             path = s.root / e["file"]
-            row = {"session": s.name, "operator": m["operator"], "condition": m["condition"], "task": e["task"],
-                   "end_effector": ee_kind, "episode": e["index"], "file": str(path)}
+            row = {
+                "session": s.name,
+                "operator": m["operator"],
+                "condition": m["condition"],
+                "task": e["task"],
+                "end_effector": ee_kind,
+                "episode": e["index"],
+                "file": str(path),
+            }
             try:
                 ep = read_episode(path)
                 o = ep.outcome
-                row.update(outcome=o.get("outcome", ""), wall_time_s=float(o.get("wall_time_s", np.nan)),
-                           included_time_s=float(o.get("included_time_s", np.nan)))
+                row.update(
+                    outcome=o.get("outcome", ""),
+                    wall_time_s=float(o.get("wall_time_s", np.nan)),
+                    included_time_s=float(o.get("included_time_s", np.nan)),
+                )
                 ee_kind_file = ep.metadata.get("rig", {}).get("end_effector", {}).get("kind")
                 if ee_kind_file:
                     row["end_effector"] = ee_kind_file
@@ -63,20 +73,38 @@ def episode_table(sessions) -> tuple[pd.DataFrame, list[str]]:
                 continue
             row["success"] = row["outcome"] == "success"
             rows.append(row)
-    cols = ["session", "operator", "condition", "task", "end_effector", "episode", "file", "outcome",
-            "success", "wall_time_s", "included_time_s"]
+    cols = [
+        "session",
+        "operator",
+        "condition",
+        "task",
+        "end_effector",
+        "episode",
+        "file",
+        "outcome",
+        "success",
+        "wall_time_s",
+        "included_time_s",
+    ]
     return pd.DataFrame(rows, columns=cols), notes
 
 
 def questionnaire_table(sessions) -> pd.DataFrame:
-    rows = [{"session": s.name, "operator": q["operator"], "condition": q["condition"], "task": q["task"],
-             **q["answers"]} for s in sessions for q in s.manifest.get("questionnaires", [])]
+    rows = [
+        {"session": s.name, "operator": q["operator"], "condition": q["condition"], "task": q["task"], **q["answers"]}
+        for s in sessions
+        for q in s.manifest.get("questionnaires", [])
+    ]
     return pd.DataFrame(rows, columns=["session", "operator", "condition", "task", *ITEM_KEYS])
 
 
 def practice_table(sessions) -> pd.DataFrame:
-    rows = [{"session": s.name, "operator": p["operator"], "modality": p["modality"], "seconds": p["seconds"]}
-            for s in sessions for p in s.manifest.get("practice", []) if p.get("seconds") is not None]
+    rows = [
+        {"session": s.name, "operator": p["operator"], "modality": p["modality"], "seconds": p["seconds"]}
+        for s in sessions
+        for p in s.manifest.get("practice", [])
+        if p.get("seconds") is not None
+    ]
     return pd.DataFrame(rows, columns=["session", "operator", "modality", "seconds"])
 
 
@@ -91,8 +119,16 @@ def table_ii(df: pd.DataFrame, by=("task",), time_col: str = "wall_time_s") -> p
     for keys, g in df.groupby(list(by) + ["condition"], sort=True):
         keys = keys if isinstance(keys, tuple) else (keys,)
         mean, std, n_ok = _mean_std(g.loc[g["success"], time_col])
-        rows.append({**dict(zip(list(by) + ["condition"], keys)), "episodes": len(g), "successes": int(g["success"].sum()),
-                     "success_rate": float(g["success"].mean()), "time_mean_s": mean, "time_std_s": std})
+        rows.append(
+            {
+                **dict(zip(list(by) + ["condition"], keys)),
+                "episodes": len(g),
+                "successes": int(g["success"].sum()),
+                "success_rate": float(g["success"].mean()),
+                "time_mean_s": mean,
+                "time_std_s": std,
+            }
+        )
     return pd.DataFrame(rows)
 
 
@@ -105,9 +141,13 @@ def condition_difference(t2: pd.DataFrame, by=("task",)) -> pd.DataFrame:
         c = g.set_index("condition")
         if not set(CONDITIONS) <= set(c.index):
             continue
-        rows.append({**dict(zip(by, keys)),
-                     "success_rate_diff": c.loc["no-preview", "success_rate"] - c.loc["preview", "success_rate"],
-                     "time_mean_diff_s": c.loc["no-preview", "time_mean_s"] - c.loc["preview", "time_mean_s"]})
+        rows.append(
+            {
+                **dict(zip(by, keys)),
+                "success_rate_diff": c.loc["no-preview", "success_rate"] - c.loc["preview", "success_rate"],
+                "time_mean_diff_s": c.loc["no-preview", "time_mean_s"] - c.loc["preview", "time_mean_s"],
+            }
+        )
     return pd.DataFrame(rows)
 
 
@@ -144,22 +184,34 @@ def paired_tests(df: pd.DataFrame, q: pd.DataFrame, min_pairs: int = 5, time_col
     """Within-subject comparisons, preview vs no-preview, one value per operator and condition."""
     rows = []
     for task, g in df.groupby("task", sort=True):
-        for measure, values in (("success_rate", g.groupby(["operator", "condition"])["success"].mean()),
-                                ("time_s", g[g["success"]].groupby(["operator", "condition"])[time_col].mean())):
+        for measure, values in (
+            ("success_rate", g.groupby(["operator", "condition"])["success"].mean()),
+            ("time_s", g[g["success"]].groupby(["operator", "condition"])[time_col].mean()),
+        ):
             w = values.unstack("condition")
             if not set(CONDITIONS) <= set(w.columns):
                 continue
             w = w[list(CONDITIONS)].dropna()
-            rows.append({"task": task, "measure": measure,
-                         **_wilcoxon(w["preview"].to_numpy(float), w["no-preview"].to_numpy(float), min_pairs)})
+            rows.append(
+                {
+                    "task": task,
+                    "measure": measure,
+                    **_wilcoxon(w["preview"].to_numpy(float), w["no-preview"].to_numpy(float), min_pairs),
+                }
+            )
     if len(q):
         for item in ITEM_KEYS:
             w = q.groupby(["operator", "condition"])[item].mean().unstack("condition")
             if not set(CONDITIONS) <= set(w.columns):
                 continue
             w = w[list(CONDITIONS)].dropna()
-            rows.append({"task": "all", "measure": item,
-                         **_wilcoxon(w["preview"].to_numpy(float), w["no-preview"].to_numpy(float), min_pairs)})
+            rows.append(
+                {
+                    "task": "all",
+                    "measure": item,
+                    **_wilcoxon(w["preview"].to_numpy(float), w["no-preview"].to_numpy(float), min_pairs),
+                }
+            )
     return pd.DataFrame(rows, columns=["task", "measure", "n", "statistic", "p", "note"])
 
 
@@ -170,12 +222,20 @@ def _fmt(mean, std, digits=1) -> str:
     return s + (f" ± {std:.{digits}f}" if std is not None and not np.isnan(std) else " ± -")
 
 
-def _save(df: pd.DataFrame, out: Path, name: str, index_lines: list[str], title: str, display: pd.DataFrame | None = None):
+def _save(
+    df: pd.DataFrame, out: Path, name: str, index_lines: list[str], title: str, display: pd.DataFrame | None = None
+):
     df.to_csv(out / f"{name}.csv", index=False)
     shown = display if display is not None else df
     (out / f"{name}.tex").write_text(shown.to_latex(index=False, na_rep="-", float_format="%.3f"))
-    index_lines += [f"## {title}", "", shown.to_markdown(index=False) if len(shown) else "(no data)", "",
-                    f"Files: [{name}.csv]({name}.csv), [{name}.tex]({name}.tex)", ""]
+    index_lines += [
+        f"## {title}",
+        "",
+        shown.to_markdown(index=False) if len(shown) else "(no data)",
+        "",
+        f"Files: [{name}.csv]({name}.csv), [{name}.tex]({name}.tex)",
+        "",
+    ]
 
 
 def report(sessions: list[Path], out: Path, min_pairs: int = 5) -> dict:
@@ -190,27 +250,34 @@ def report(sessions: list[Path], out: Path, min_pairs: int = 5) -> dict:
     ss = load_sessions(sessions)
     df, notes = episode_table(ss)
     q, p = questionnaire_table(ss), practice_table(ss)
-    lines = ["# Study statistics", "", f"Sessions: {', '.join(s.name for s in ss)}",
-             f"Episodes counted: {len(df)} (times: wall time from start to the outcome mark, "
-             "mean ± sample std over successful episodes)", ""]
+    lines = [
+        "# Study statistics",
+        "",
+        f"Sessions: {', '.join(s.name for s in ss)}",
+        f"Episodes counted: {len(df)} (times: wall time from start to the outcome mark, "
+        "mean ± sample std over successful episodes)",
+        "",
+    ]
     if notes:
         lines += ["Not counted:", ""] + [f"- {n}" for n in notes] + [""]
     df.to_csv(out / "episodes.csv", index=False)
     lines += ["Every episode: [episodes.csv](episodes.csv)", ""]
     t2 = table_ii(df) if len(df) else pd.DataFrame()
     if len(t2):
-        disp = t2.assign(success=[f"{r.successes}/{r.episodes} ({100 * r.success_rate:.0f}%)" for r in t2.itertuples()],
-                         time_s=[_fmt(r.time_mean_s, r.time_std_s) for r in t2.itertuples()])[
-            ["task", "condition", "success", "time_s"]]
+        disp = t2.assign(
+            success=[f"{r.successes}/{r.episodes} ({100 * r.success_rate:.0f}%)" for r in t2.itertuples()],
+            time_s=[_fmt(r.time_mean_s, r.time_std_s) for r in t2.itertuples()],
+        )[["task", "condition", "success", "time_s"]]
         _save(t2, out, "table_ii", lines, "Table II: success rate and execution time per task and condition", disp)
         diff = condition_difference(t2)
         if len(diff):
             _save(diff, out, "table_ii_difference", lines, "Difference, no-preview minus preview")
     if len(df) and df["end_effector"].nunique() > 1:
         t3 = table_ii(df, by=("end_effector", "task"))
-        disp = t3.assign(success=[f"{r.successes}/{r.episodes} ({100 * r.success_rate:.0f}%)" for r in t3.itertuples()],
-                         time_s=[_fmt(r.time_mean_s, r.time_std_s) for r in t3.itertuples()])[
-            ["end_effector", "task", "condition", "success", "time_s"]]
+        disp = t3.assign(
+            success=[f"{r.successes}/{r.episodes} ({100 * r.success_rate:.0f}%)" for r in t3.itertuples()],
+            time_s=[_fmt(r.time_mean_s, r.time_std_s) for r in t3.itertuples()],
+        )[["end_effector", "task", "condition", "success", "time_s"]]
         _save(t3, out, "table_iii", lines, "Table III: per end effector", disp)
     lk = likert_summary(q) if len(q) else pd.DataFrame()
     if len(lk):
@@ -221,8 +288,14 @@ def report(sessions: list[Path], out: Path, min_pairs: int = 5) -> dict:
         x = np.arange(len(ITEM_KEYS))
         for k, cond in enumerate(conds):
             sub = lk[lk["condition"] == cond].set_index("item").reindex(ITEM_KEYS)
-            ax.bar(x + (k - (len(conds) - 1) / 2) * 0.38, sub["mean"], 0.38, yerr=sub["std"].fillna(0), capsize=3,
-                   label=cond)
+            ax.bar(
+                x + (k - (len(conds) - 1) / 2) * 0.38,
+                sub["mean"],
+                0.38,
+                yerr=sub["std"].fillna(0),
+                capsize=3,
+                label=cond,
+            )
         ax.set_xticks(x, [k.replace("_", "\n") for k in ITEM_KEYS])
         ax.set_ylim(0, 5.5)
         ax.set_ylabel("rating (1-5)")
@@ -248,9 +321,19 @@ def report(sessions: list[Path], out: Path, min_pairs: int = 5) -> dict:
         lines += ["![practice](practice.png)", ""]
     tests = paired_tests(df, q, min_pairs) if len(df) else pd.DataFrame()
     if len(tests):
-        _save(tests, out, "paired_tests", lines, f"Paired tests across operators (Wilcoxon signed-rank, at least {min_pairs} pairs)")
+        _save(
+            tests,
+            out,
+            "paired_tests",
+            lines,
+            f"Paired tests across operators (Wilcoxon signed-rank, at least {min_pairs} pairs)",
+        )
     (out / "index.md").write_text("\n".join(lines))
-    summary = {"episodes": len(df), "not_counted": len(notes), "out": str(out),
-               "files": sorted(p.name for p in out.iterdir())}
+    summary = {
+        "episodes": len(df),
+        "not_counted": len(notes),
+        "out": str(out),
+        "files": sorted(p.name for p in out.iterdir()),
+    }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary

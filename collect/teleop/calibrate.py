@@ -45,17 +45,23 @@ def collect_range(source, clock, seconds: float, on_progress=None) -> GloveRange
     return GloveRange(lo, hi, n)
 
 
-def calibrate_and_save(base: JointMap, rng: GloveRange, path: Path, operator: str, source: str):
+def calibrate_and_save(
+    base: JointMap, rng: GloveRange, path: Path, operator: str, source: str
+) -> tuple[JointMap, np.ndarray]:
     new, flat = base.calibrated(rng.minimum, rng.maximum)
     used = base.source
-    header = "\n".join([
-        f"Glove calibration of operator {operator}, {_dt.datetime.now().isoformat(timespec='seconds')}",
-        f"source: {source}; {rng.frames} frames",
-        "per joint: glove value index, observed min .. max (deg) -> joint min .. max (rad)",
-        *[f"  joint {i}: glove {int(k)}: {rng.minimum[k]:.1f} .. {rng.maximum[k]:.1f} -> "
-          f"{base.lower[i]:.3f} .. {base.upper[i]:.3f}{'  (barely moved: default kept)' if flat[i] else ''}"
-          for i, k in enumerate(used)],
-    ])
+    header = "\n".join(
+        [
+            f"Glove calibration of operator {operator}, {_dt.datetime.now().isoformat(timespec='seconds')}",
+            f"source: {source}; {rng.frames} frames",
+            "per joint: glove value index, observed min .. max (deg) -> joint min .. max (rad)",
+            *[
+                f"  joint {i}: glove {int(k)}: {rng.minimum[k]:.1f} .. {rng.maximum[k]:.1f} -> "
+                f"{base.lower[i]:.3f} .. {base.upper[i]:.3f}{'  (barely moved: default kept)' if flat[i] else ''}"
+                for i, k in enumerate(used)
+            ],
+        ]
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(new.to_toml(header))

@@ -7,12 +7,11 @@ value mapped linearly to the opening. Vacuum: the same value with a threshold an
 
 from __future__ import annotations
 
-from typing import Protocol
-
 import json
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -30,7 +29,7 @@ class JointMap:
     names: tuple[str, ...]
 
     @classmethod
-    def load(cls, name_or_path: str, lower, upper) -> "JointMap":
+    def load(cls, name_or_path: str, lower, upper) -> JointMap:
         path = Path(name_or_path)
         if not path.suffix:
             path = MAPS_DIR / f"{name_or_path}.toml"
@@ -42,8 +41,10 @@ class JointMap:
             raise ValueError(f"{path}: <syntax> = {exc}: expected valid TOML") from None
         joints = data.get("joint")
         if not isinstance(joints, list) or len(joints) != len(lower):
-            raise ValueError(f"{path}: joint = {len(joints) if isinstance(joints, list) else joints!r}:"
-                             f" expected {len(lower)} [[joint]] tables")
+            raise ValueError(
+                f"{path}: joint = {len(joints) if isinstance(joints, list) else joints!r}:"
+                f" expected {len(lower)} [[joint]] tables"
+            )
         rows = []
         for i, j in enumerate(joints):
             try:
@@ -54,14 +55,21 @@ class JointMap:
                 raise ValueError(f"{path}: joint[{i}] = {j!r}: expected glove in 0..27 and sign +-1")
             rows.append((k, s, b, r, str(j.get("name", i))))
         k, s, b, r, names = zip(*rows)
-        return cls(np.array(k), np.array(s), np.array(b), np.array(r),
-                   np.asarray(lower, float), np.asarray(upper, float), tuple(names))
+        return cls(
+            np.array(k),
+            np.array(s),
+            np.array(b),
+            np.array(r),
+            np.asarray(lower, float),
+            np.asarray(upper, float),
+            tuple(names),
+        )
 
     def __call__(self, glove_deg: np.ndarray) -> np.ndarray:
         q = self.scale * (np.asarray(glove_deg, float)[self.source] - self.bias) * self.sign
         return np.clip(q, self.lower, self.upper)
 
-    def calibrated(self, glove_min: np.ndarray, glove_max: np.ndarray, min_range_deg: float = 5.0):
+    def calibrated(self, glove_min: np.ndarray, glove_max: np.ndarray, min_range_deg: float = 5.0) -> JointMap:
         """Range alignment: a map whose glove min/max (per used value) meet the joint min/max.
 
         With r = +1 the glove's min goes to the joint's min; with r = -1 to its max. A value that
@@ -80,9 +88,15 @@ class JointMap:
     def to_toml(self, header: str = "") -> str:
         lines = [f"# {ln}" for ln in header.splitlines()] + [""]
         for i in range(len(self.source)):
-            lines += ["[[joint]]", f"name = {json.dumps(self.names[i])}", f"glove = {int(self.source[i])}",
-                      f"scale = {float(self.scale[i])!r}", f"bias = {float(self.bias[i])!r}",
-                      f"sign = {int(self.sign[i])}", ""]
+            lines += [
+                "[[joint]]",
+                f"name = {json.dumps(self.names[i])}",
+                f"glove = {int(self.source[i])}",
+                f"scale = {float(self.scale[i])!r}",
+                f"bias = {float(self.bias[i])!r}",
+                f"sign = {int(self.sign[i])}",
+                "",
+            ]
         return "\n".join(lines)
 
 

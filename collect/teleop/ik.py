@@ -17,8 +17,15 @@ class DlsIk:
     it did not (an unreachable target must hold the arm, not make it jump).
     """
 
-    def __init__(self, kin, damping: float = 1e-2, max_iters: int = 30,
-                 pos_tol: float = 1e-3, rot_tol: float = 1e-2, max_step: float = 0.2):
+    def __init__(
+        self,
+        kin,
+        damping: float = 1e-2,
+        max_iters: int = 30,
+        pos_tol: float = 1e-3,
+        rot_tol: float = 1e-2,
+        max_step: float = 0.2,
+    ):
         self.kin, self.damping, self.max_iters = kin, damping, max_iters
         self.pos_tol, self.rot_tol, self.max_step = pos_tol, rot_tol, max_step
 
@@ -28,7 +35,7 @@ class DlsIk:
         kin = self.kin
         target = pin.SE3(np.asarray(rotation, float), np.asarray(position, float))
         q = np.clip(np.asarray(q0, float).copy(), kin.lower, kin.upper)
-        lam2 = self.damping ** 2
+        lam2 = self.damping**2
         err = np.inf
         for _ in range(self.max_iters):
             pin.framesForwardKinematics(kin.model, kin.data, q)

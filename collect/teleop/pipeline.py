@@ -29,8 +29,7 @@ class Targets:
 
 
 class TeleopPipeline:
-    def __init__(self, skeleton: Skeleton, mapper: WristMapper, kin, adapter,
-                 side: str = "right", corrector=None):
+    def __init__(self, skeleton: Skeleton, mapper: WristMapper, kin, adapter, side: str = "right", corrector=None):
         self.skeleton, self.mapper, self.kin, self.adapter = skeleton, mapper, kin, adapter
         # CPN -> CCN on the mapped hand q (the exact check comes later): called per frame, forget() per episode
         self.corrector = corrector
@@ -46,7 +45,7 @@ class TeleopPipeline:
         if self.corrector is not None:
             self.corrector.forget()
 
-    def wrist_pose(self, body: BodyFrame):
+    def wrist_pose(self, body: BodyFrame) -> tuple[np.ndarray, np.ndarray]:
         return self.skeleton.joint_pose(body.local_rotvec, body.root_trans, self.wrist_joint)
 
     def anchor(self, body: BodyFrame, arm_q: np.ndarray) -> None:

@@ -7,8 +7,9 @@ distance d, so a target that stops suddenly does not make the joint overshoot it
 
 from __future__ import annotations
 
-import numpy as np
+from collections.abc import Callable
 
+import numpy as np
 
 # The end effector's acceleration limit as a multiple of its velocity limit (1/s: from rest to full
 # speed in 1/20 s), as the rig sets it.
@@ -71,8 +72,9 @@ class JointSafetyFilter:
         return q.copy()
 
 
-def bisect_segment(is_unsafe, origin: np.ndarray, d: np.ndarray, safe: float, unsafe: float,
-                   steps: int) -> tuple[float, float]:
+def bisect_segment(
+    is_unsafe, origin: np.ndarray, d: np.ndarray, safe: float, unsafe: float, steps: int
+) -> tuple[float, float]:
     """Bisection on the segment ``origin + t * d`` between the fraction ``safe`` (the side kept) and
     ``unsafe`` (the side ``is_unsafe`` rejects): ``steps`` checks, each at the middle; returns the
     narrowed ``(safe, unsafe)``. Every ``safe`` it moves to was checked."""
@@ -120,7 +122,7 @@ class HoldIfUnsafe:
         return self.last_safe.copy(), False
 
 
-def workspace_checker(fk, lo, hi):
+def workspace_checker(fk, lo, hi) -> Callable[[np.ndarray], bool]:
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
 
     def outside(q) -> bool:
@@ -138,8 +140,16 @@ WORKSPACE_BISECT_STEPS = 5
 SELF_COLLISION_BISECT_STEPS = 3
 
 
-def guarded_chain(is_unsafe, name: str, lower, upper, velocity_limit, acceleration_limit, dt: float,
-                  bisect_steps: int = WORKSPACE_BISECT_STEPS) -> CommandSafety:
+def guarded_chain(
+    is_unsafe,
+    name: str,
+    lower,
+    upper,
+    velocity_limit,
+    acceleration_limit,
+    dt: float,
+    bisect_steps: int = WORKSPACE_BISECT_STEPS,
+) -> CommandSafety:
     """The rig's safety chain for one limb: its joint filter, then ``is_unsafe`` (None: no guard)
     with ``bisect_steps`` bisection steps toward a rejected command to find the nearest safe point
     on the way."""
@@ -151,8 +161,16 @@ def end_effector_chain(collides, lower, upper, velocity_limit, dt: float) -> Com
     """The rig's chain for the end effector (hand or gripper): its acceleration limit
     EE_ACCELERATION_PER_VELOCITY times its velocity limit, and the self-collision guard ``collides``
     (None: none) falling back in SELF_COLLISION_BISECT_STEPS exact checks."""
-    return guarded_chain(collides, "self-collision", lower, upper, velocity_limit,
-                         velocity_limit * EE_ACCELERATION_PER_VELOCITY, dt, SELF_COLLISION_BISECT_STEPS)
+    return guarded_chain(
+        collides,
+        "self-collision",
+        lower,
+        upper,
+        velocity_limit,
+        velocity_limit * EE_ACCELERATION_PER_VELOCITY,
+        dt,
+        SELF_COLLISION_BISECT_STEPS,
+    )
 
 
 class CommandSafety:

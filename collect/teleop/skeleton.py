@@ -28,13 +28,20 @@ def _rest_positions() -> np.ndarray:
     """Approximate rest joint positions of a neutral body, SMPL-X model space (m)."""
     p = np.zeros((55, 3))
     body = {
-        "pelvis": (0.003, -0.351, 0.012), "left_hip": (0.061, -0.444, -0.014),
-        "spine1": (0.004, -0.239, -0.025), "left_knee": (0.109, -0.826, -0.005),
-        "spine2": (0.008, -0.105, 0.000), "left_ankle": (0.072, -1.226, -0.044),
-        "spine3": (0.006, -0.048, 0.025), "left_foot": (0.121, -1.282, 0.083),
-        "neck": (0.000, 0.170, -0.012), "left_collar": (0.076, 0.078, -0.006),
-        "head": (0.005, 0.327, 0.036), "left_shoulder": (0.170, 0.122, -0.018),
-        "jaw": (0.002, 0.280, 0.050), "left_eye_smplhf": (0.031, 0.360, 0.070),
+        "pelvis": (0.003, -0.351, 0.012),
+        "left_hip": (0.061, -0.444, -0.014),
+        "spine1": (0.004, -0.239, -0.025),
+        "left_knee": (0.109, -0.826, -0.005),
+        "spine2": (0.008, -0.105, 0.000),
+        "left_ankle": (0.072, -1.226, -0.044),
+        "spine3": (0.006, -0.048, 0.025),
+        "left_foot": (0.121, -1.282, 0.083),
+        "neck": (0.000, 0.170, -0.012),
+        "left_collar": (0.076, 0.078, -0.006),
+        "head": (0.005, 0.327, 0.036),
+        "left_shoulder": (0.170, 0.122, -0.018),
+        "jaw": (0.002, 0.280, 0.050),
+        "left_eye_smplhf": (0.031, 0.360, 0.070),
     }
     for name, xyz in body.items():
         p[JOINT_INDEX[name]] = xyz
@@ -75,15 +82,14 @@ class Skeleton:
         if rest.shape != (55, 3):
             raise ValueError(f"rest positions must be (55, 3), got {rest.shape}")
         self.rest = rest
-        self.offsets = np.array([rest[i] - (rest[PARENTS[i]] if PARENTS[i] >= 0 else 0.0)
-                                 for i in range(55)])
+        self.offsets = np.array([rest[i] - (rest[PARENTS[i]] if PARENTS[i] >= 0 else 0.0) for i in range(55)])
         # World frame of the paper: the midpoint between the feet, axes of SMPL-X.
         feet = (rest[JOINT_INDEX["left_foot"]] + rest[JOINT_INDEX["right_foot"]]) / 2
         self.world_origin = np.array([feet[0], feet[1], feet[2]])
         self._chains: dict[int, list[int]] = {}
 
     @classmethod
-    def from_file(cls, path: str | Path) -> "Skeleton":
+    def from_file(cls, path: str | Path) -> Skeleton:
         """Per-operator override: {"offsets": {"right_elbow": [x, y, z], ...}} (JSON or TOML),
         offsets from the parent joint in SMPL-X model space (m)."""
         path = Path(path)
@@ -115,7 +121,7 @@ class Skeleton:
             self._chains[joint] = c[::-1]
         return self._chains[joint]
 
-    def forward(self, local_rotvec: np.ndarray, root_trans: np.ndarray):
+    def forward(self, local_rotvec: np.ndarray, root_trans: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Global rotations (55, 3, 3) and positions (55, 3) in model space."""
         local = Rotation.from_rotvec(np.asarray(local_rotvec, float).reshape(55, 3)).as_matrix()
         R = np.empty((55, 3, 3))
@@ -130,7 +136,9 @@ class Skeleton:
                 P[i] = P[pi] + R[pi] @ self.offsets[i]
         return R, P
 
-    def joint_pose(self, local_rotvec: np.ndarray, root_trans: np.ndarray, joint: int | str):
+    def joint_pose(
+        self, local_rotvec: np.ndarray, root_trans: np.ndarray, joint: int | str
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Global (position, rotation) of one joint in the world frame (feet midpoint), computed
         along its chain only: the per-frame teleop path needs the wrist, not all 55 joints."""
         j = JOINT_INDEX[joint] if isinstance(joint, str) else joint

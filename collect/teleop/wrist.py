@@ -57,7 +57,7 @@ class WristMapper:
         self._last_t_ns = t_ns
         return self._filtered
 
-    def map(self, p_w: np.ndarray, R_w: np.ndarray, t_ns: int | None = None):
+    def map(self, p_w: np.ndarray, R_w: np.ndarray, t_ns: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         if not self.anchored:
             raise RuntimeError("wrist mapping used before anchor()")
         p = self._filter(np.asarray(p_w, float), t_ns)

@@ -36,7 +36,7 @@ from collect.teleop.safety import bisect_segment
 _WORKER = {}
 
 
-def init_worker(urdf_path: str | None):
+def init_worker(urdf_path: str | None) -> None:
     from collect.robots.leap import HandModel
 
     _WORKER["hand"] = HandModel.load(urdf_path)
@@ -100,8 +100,10 @@ class _Labeller:
 
         hand = self.hand
         pin.computeCollisions(hand.model, hand.data, self.contact_phase, self.contact_pairs, q_pin)
-        return np.array([k for k in self.contact_pairs.pair_indexes
-                         if pin.computeCollision(hand.geom_model, self.contact, int(k))], np.int64)
+        return np.array(
+            [k for k in self.contact_pairs.pair_indexes if pin.computeCollision(hand.geom_model, self.contact, int(k))],
+            np.int64,
+        )
 
     def distances(self, q_pin) -> tuple[np.ndarray, np.ndarray]:
         """(pair indices, their signed distances) of every pair within the range (and some
@@ -125,7 +127,7 @@ def _labeller(hand) -> _Labeller:
     return held[1]
 
 
-def label_batch(hand, qs: np.ndarray, with_distance: bool = False):
+def label_batch(hand, qs: np.ndarray, with_distance: bool = False) -> tuple:
     """Per-link labels, per-group labels (N, groups, slots; see ``structure.pair_groups``), and
     with ``with_distance`` the smallest signed distance, overall, per link and per group: exact
     below ``DISTANCE_RANGE_M``, that value (a lower bound) beyond it."""
@@ -133,7 +135,7 @@ def label_batch(hand, qs: np.ndarray, with_distance: bool = False):
     return _labels_from_pairs(hand, qs, with_distance, lab.colliding, lab.distances)
 
 
-def label_batch_all_pairs(hand, qs: np.ndarray, with_distance: bool = False):
+def label_batch_all_pairs(hand, qs: np.ndarray, with_distance: bool = False) -> tuple:
     """``label_batch`` by the narrow phase on every checked pair (pinocchio's computeCollisions and
     computeDistances): the reference the broad-phase labeller must match, and the labeller this
     generator used before it (``collect bench labels`` times both). Distances clipped to the same
@@ -159,8 +161,9 @@ def _labels_from_pairs(hand, qs: np.ndarray, with_distance: bool, colliding, dis
     distances) of every pair within ``DISTANCE_RANGE_M``; the pairs left out are farther)."""
     links = hand_links(hand)
     groups, slots = pair_groups(hand, links)
-    link_of_geom = np.array([links.index(hand.model.frames[g.parentFrame].name)
-                             for g in hand.geom_model.geometryObjects])
+    link_of_geom = np.array(
+        [links.index(hand.model.frames[g.parentFrame].name) for g in hand.geom_model.geometryObjects]
+    )
     pair_links = link_of_geom[np.array([(cp.first, cp.second) for cp in hand.geom_model.collisionPairs])]  # (P, 2)
     labels = np.zeros((len(qs), len(links)), bool)
     glabels = np.zeros((len(qs), len(groups), max(len(g.links) for g in groups)), bool)
@@ -210,9 +213,14 @@ def twin_groups(hand, n: int = 300, tolerance_m: float = 2.5e-4, seed: int = 0) 
     for a in range(len(groups)):
         for b in range(a + 1, len(groups)):
             A, B = list(groups[a].joints), list(groups[b].joints)
-            if a in twins or b in twins or len(A) != len(B) or groups[a].branches != groups[b].branches \
-                    or len(groups[a].links) != len(groups[b].links) \
-                    or not (np.allclose(lower[A], lower[B]) and np.allclose(upper[A], upper[B])):
+            if (
+                a in twins
+                or b in twins
+                or len(A) != len(B)
+                or groups[a].branches != groups[b].branches
+                or len(groups[a].links) != len(groups[b].links)
+                or not (np.allclose(lower[A], lower[B]) and np.allclose(upper[A], upper[B]))
+            ):
                 continue
             qa = np.tile(open_q, (n, 1))
             qa[:, A] = rng.uniform(lower[A], upper[A], (n, len(A)))
@@ -237,7 +245,7 @@ def bisect_to_boundary(hand, q_free: np.ndarray, q_col: np.ndarray, steps: int =
     return q_free + (a + b) / 2 * d
 
 
-def boundary_chunk(args):
+def boundary_chunk(args) -> np.ndarray:
     """Bisect free -> colliding segments to the boundary, then jitter."""
     seed, n, sigma = args
     hand = _WORKER["hand"]
@@ -256,7 +264,7 @@ def boundary_chunk(args):
     return np.array(out)
 
 
-def group_boundary_chunk(args):
+def group_boundary_chunk(args) -> np.ndarray:
     """Near one pair group's boundary: that group's joints bisected between a colliding and a free
     setting (the other joints open), then jittered; the other joints then set as a glove would.
     A group's label depends on its own joints only, so each group gets near-boundary samples in
@@ -326,11 +334,19 @@ class Dataset:
             extra["group_distance"] = self.group_distance
         if np.isfinite(self.distance_range):
             extra["distance_range_m"] = self.distance_range
-        np.savez_compressed(path, q=self.q, labels=self.labels, kind=self.kind, distance=self.distance,
-                            links=np.array(self.links), seed=self.seed, **extra)
+        np.savez_compressed(
+            path,
+            q=self.q,
+            labels=self.labels,
+            kind=self.kind,
+            distance=self.distance,
+            links=np.array(self.links),
+            seed=self.seed,
+            **extra,
+        )
 
     @classmethod
-    def load(cls, path, link_distance: bool = True) -> "Dataset":
+    def load(cls, path, link_distance: bool = True) -> Dataset:
         """``link_distance=False``: leave the per-link distances in the file (the trainer reads the
         groups' labels and distances; per link they are 136 of a sample's 457 bytes)."""
         with np.load(path, allow_pickle=False) as z:
@@ -338,8 +354,18 @@ class Dataset:
             gl = z["group_labels"] if "group_labels" in z.files else None
             gd = z["group_distance"] if "group_distance" in z.files else None
             rng = float(z["distance_range_m"]) if "distance_range_m" in z.files else float("inf")
-            return cls(z["q"], z["labels"], z["kind"], z["distance"], [str(s) for s in z["links"]], int(z["seed"]),
-                       ld, gl, gd, distance_range=rng)
+            return cls(
+                z["q"],
+                z["labels"],
+                z["kind"],
+                z["distance"],
+                [str(s) for s in z["links"]],
+                int(z["seed"]),
+                ld,
+                gl,
+                gd,
+                distance_range=rng,
+            )
 
     def digest(self) -> str:
         # The arrays' bytes fed in place (the same hash as of their joined copies, without the copies:
@@ -350,7 +376,7 @@ class Dataset:
         return h.hexdigest()[:16]
 
     @classmethod
-    def join(cls, parts: list["Dataset"], consume: bool = False) -> "Dataset":
+    def join(cls, parts: list[Dataset], consume: bool = False) -> Dataset:
         """One training set from several files (say, the default set and more made with another
         seed). They must label the same links; per-group labels and distances are kept only when
         every part has them. ``seed``: the first part's; ``sources``: each part's seed, size, digest.
@@ -363,12 +389,19 @@ class Dataset:
             return parts[0]
         for k, p in enumerate(parts[1:], 1):
             if p.links != parts[0].links:
-                raise ValueError(f"part {k + 1} labels other links than part 1 ({len(p.links)} vs "
-                                 f"{len(parts[0].links)}): made for another hand model")
-            if p.group_labels is not None and parts[0].group_labels is not None \
-                    and p.group_labels.shape[1:] != parts[0].group_labels.shape[1:]:
-                raise ValueError(f"part {k + 1}'s group labels {p.group_labels.shape[1:]} differ from part 1's "
-                                 f"{parts[0].group_labels.shape[1:]}")
+                raise ValueError(
+                    f"part {k + 1} labels other links than part 1 ({len(p.links)} vs "
+                    f"{len(parts[0].links)}): made for another hand model"
+                )
+            if (
+                p.group_labels is not None
+                and parts[0].group_labels is not None
+                and p.group_labels.shape[1:] != parts[0].group_labels.shape[1:]
+            ):
+                raise ValueError(
+                    f"part {k + 1}'s group labels {p.group_labels.shape[1:]} differ from part 1's "
+                    f"{parts[0].group_labels.shape[1:]}"
+                )
 
         sources = [{"seed": p.seed, "samples": int(len(p.q)), "digest": p.digest()} for p in parts]
         with_distance = all(len(p.distance) == len(p.q) for p in parts)
@@ -380,12 +413,15 @@ class Dataset:
                     setattr(p, name, None)
             return None if any(a is None for a in arrays) else np.concatenate(arrays)
 
-        fields = {name: cat(name) for name in ("q", "labels", "kind", "distance", "link_distance", "group_labels",
-                                                "group_distance")}
+        fields = {
+            name: cat(name)
+            for name in ("q", "labels", "kind", "distance", "link_distance", "group_labels", "group_distance")
+        }
         if not with_distance:
             fields["distance"] = np.zeros(0)
-        joined = cls(**fields, links=parts[0].links, seed=parts[0].seed,
-                     distance_range=min(p.distance_range for p in parts))
+        joined = cls(
+            **fields, links=parts[0].links, seed=parts[0].seed, distance_range=min(p.distance_range for p in parts)
+        )
         joined.sources = sources
         return joined
 
@@ -393,7 +429,9 @@ class Dataset:
 def _sample_chunks(pool, sampler, n: int, seed0: int, sigmas, chunk: int, progress, extra: tuple = ()) -> np.ndarray:
     """``n`` samples from ``sampler`` in chunks over the pool: chunk i has seed ``seed0 + i`` and
     the i-th jitter of ``sigmas`` in turn (and ``extra``, appended to every job)."""
-    jobs = [(seed0 + i, min(chunk, n - i * chunk), sigmas[i % len(sigmas)], *extra) for i in range((n + chunk - 1) // chunk)]
+    jobs = [
+        (seed0 + i, min(chunk, n - i * chunk), sigmas[i % len(sigmas)], *extra) for i in range((n + chunk - 1) // chunk)
+    ]
     parts = []
     for part in pool.map(sampler, jobs):
         parts.append(part)
@@ -417,9 +455,19 @@ RECIPE_JITTERS = (0.02, 0.05, 0.1)
 KINDS = {"uniform": 0, "boundary": 1, "glove": 2, "group_boundary": 3}
 
 
-def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_path: str | None = None,
-             with_distance: bool = False, workers: int | None = None, boundary_sigma=0.04,
-             progress=None, n_group_boundary: int = 0, boundary_groups=None) -> Dataset:
+def generate(
+    n_uniform: int,
+    n_boundary: int,
+    n_glove: int,
+    seed: int = 0,
+    urdf_path: str | None = None,
+    with_distance: bool = False,
+    workers: int | None = None,
+    boundary_sigma=0.04,
+    progress=None,
+    n_group_boundary: int = 0,
+    boundary_groups=None,
+) -> Dataset:
     """Exact labels for a mix of sample kinds, on ``workers`` processes (default: all cores).
 
     ``boundary_sigma``: the jitter (rad) around boundary points; a tuple splits the boundary
@@ -441,15 +489,26 @@ def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_
     with ProcessPoolExecutor(workers, initializer=init_worker, initargs=(urdf_path,)) as pool:
         sigmas = tuple(boundary_sigma) if isinstance(boundary_sigma, (tuple, list)) else (boundary_sigma,)
         q_b = _sample_chunks(pool, boundary_chunk, n_boundary, seed * 1000, sigmas, chunk, progress)
-        q_gb = _sample_chunks(pool, group_boundary_chunk, n_group_boundary, seed * 1000 + 500, sigmas, chunk, progress,
-                              (tuple(int(g) for g in boundary_groups),) if boundary_groups else ())
+        q_gb = _sample_chunks(
+            pool,
+            group_boundary_chunk,
+            n_group_boundary,
+            seed * 1000 + 500,
+            sigmas,
+            chunk,
+            progress,
+            (tuple(int(g) for g in boundary_groups),) if boundary_groups else (),
+        )
         q_u = rng.uniform(hand.lower, hand.upper, (n_uniform, 16))
         q_g = glove_like(rng, n_glove, hand.lower, hand.upper)
         q = np.concatenate([q_u, q_b, q_g, q_gb])
-        kind = np.concatenate([np.zeros(n_uniform, int), np.ones(len(q_b), int), np.full(n_glove, 2),
-                               np.full(len(q_gb), 3)])
+        kind = np.concatenate(
+            [np.zeros(n_uniform, int), np.ones(len(q_b), int), np.full(n_glove, 2), np.full(len(q_gb), 3)]
+        )
         labels, dist, link_dist, group_labels, group_dist = [], [], [], [], []
-        for lab, d, ld, gl, gd in pool.map(_label_chunk, [(q[i:i + chunk], with_distance) for i in range(0, len(q), chunk)]):
+        for lab, d, ld, gl, gd in pool.map(
+            _label_chunk, [(q[i : i + chunk], with_distance) for i in range(0, len(q), chunk)]
+        ):
             labels.append(lab)
             dist.append(d)
             link_dist.append(ld)
@@ -458,10 +517,17 @@ def generate(n_uniform: int, n_boundary: int, n_glove: int, seed: int = 0, urdf_
             if progress:
                 progress(len(lab))
     groups, _ = pair_groups(hand, links)
-    return Dataset(q, np.concatenate(labels) if labels else np.zeros((0, len(links)), bool), kind,
-                   np.concatenate(dist) if dist else np.zeros(0), links, seed,
-                   (np.concatenate(link_dist) if link_dist else np.zeros((0, len(links)))) if with_distance else None,
-                   np.concatenate(group_labels) if group_labels
-                   else np.zeros((0, len(groups), max(len(g.links) for g in groups)), bool),
-                   (np.concatenate(group_dist) if group_dist else np.zeros((0, len(groups)))) if with_distance else None,
-                   distance_range=DISTANCE_RANGE_M if with_distance else float("inf"))
+    return Dataset(
+        q,
+        np.concatenate(labels) if labels else np.zeros((0, len(links)), bool),
+        kind,
+        np.concatenate(dist) if dist else np.zeros(0),
+        links,
+        seed,
+        (np.concatenate(link_dist) if link_dist else np.zeros((0, len(links)))) if with_distance else None,
+        np.concatenate(group_labels)
+        if group_labels
+        else np.zeros((0, len(groups), max(len(g.links) for g in groups)), bool),
+        (np.concatenate(group_dist) if group_dist else np.zeros((0, len(groups)))) if with_distance else None,
+        distance_range=DISTANCE_RANGE_M if with_distance else float("inf"),
+    )

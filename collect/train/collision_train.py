@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import torch
+
 import json
 import time
 from dataclasses import dataclass
@@ -9,22 +14,37 @@ from pathlib import Path
 
 import numpy as np
 
-from collect.train.collision_data import KINDS, Dataset, cpu_workers, generate, twin_groups, with_twins
 from collect.teleop.collision.nets import CollisionNets, Normaliser
-from collect.teleop.collision.structure import chain_angles, groups_to_meta, model_hash, pair_groups
 from collect.teleop.collision.runtime import CollisionCorrector, correction_check, manifest_hash
-
-
+from collect.teleop.collision.structure import chain_angles, groups_to_meta, model_hash, pair_groups
+from collect.train.collision_data import KINDS, Dataset, cpu_workers, generate, twin_groups, with_twins
 
 # The options of `collect train-collision train` that a TrainConfig field stands for (for messages).
-OPTION_OF = {"hidden": "--hidden", "layers": "--layers", "cpn_members": "--cpn-members", "cpn_epochs": "--cpn-epochs",
-             "cpn_pair_epochs": "--cpn-pair-epochs", "ccn_epochs": "--ccn-epochs", "ccn_lr": "--ccn-lr",
-             "cpn_lr": "--cpn-lr", "grid": "--beta", "ccn_penalty": "--ccn-penalty", "ccn_margin_logit": "--ccn-margin",
-             "ccn_cpn_inputs": "--ccn-cpn-inputs", "ccn_samples": "--ccn-samples",
-             "ccn_target_margin_mm": "--ccn-target-margin", "ccn_warm": "--ccn-warm", "distance_weight": "--distance-weight",
-             "cpn_far_keep": "--cpn-far-keep", "cpn_retrain": "--cpn-group", "cpn_warm": "--cpn-warm",
-             "threads": "--threads", "workers": "--workers", "cpn_group_hidden": "--cpn-group-hidden",
-             "ccn_hidden": "--ccn-hidden"}
+OPTION_OF = {
+    "hidden": "--hidden",
+    "layers": "--layers",
+    "cpn_members": "--cpn-members",
+    "cpn_epochs": "--cpn-epochs",
+    "cpn_pair_epochs": "--cpn-pair-epochs",
+    "ccn_epochs": "--ccn-epochs",
+    "ccn_lr": "--ccn-lr",
+    "cpn_lr": "--cpn-lr",
+    "grid": "--beta",
+    "ccn_penalty": "--ccn-penalty",
+    "ccn_margin_logit": "--ccn-margin",
+    "ccn_cpn_inputs": "--ccn-cpn-inputs",
+    "ccn_samples": "--ccn-samples",
+    "ccn_target_margin_mm": "--ccn-target-margin",
+    "ccn_warm": "--ccn-warm",
+    "distance_weight": "--distance-weight",
+    "cpn_far_keep": "--cpn-far-keep",
+    "cpn_retrain": "--cpn-group",
+    "cpn_warm": "--cpn-warm",
+    "threads": "--threads",
+    "workers": "--workers",
+    "cpn_group_hidden": "--cpn-group-hidden",
+    "ccn_hidden": "--ccn-hidden",
+}
 
 
 class TrainConfigError(ValueError):
@@ -109,21 +129,32 @@ class TrainConfig:
         if self.cpn_warm and not self.cpn_retrain:
             bad("cpn_warm", "goes on fitting the groups named by --cpn-group: name them")
         if keep_ccn and not (cpn_from and (self.cpn_retrain or self.cpn_members > 1)):
-            raise TrainConfigError("--keep-ccn keeps --cpn-from's CCN beside CPN groups or members trained here: "
-                                   "give --cpn-from with --cpn-group (or --cpn-members)")
+            raise TrainConfigError(
+                "--keep-ccn keeps --cpn-from's CCN beside CPN groups or members trained here: "
+                "give --cpn-from with --cpn-group (or --cpn-members)"
+            )
         if self.ccn_warm and (not cpn_from or keep_ccn):
-            bad("ccn_warm", "goes on fitting --cpn-from's CCN: give --cpn-from, and not --keep-ccn (which trains no CCN)")
+            bad(
+                "ccn_warm",
+                "goes on fitting --cpn-from's CCN: give --cpn-from, and not --keep-ccn (which trains no CCN)",
+            )
         groups = [g for g, _ in self.cpn_group_hidden]
         if len(set(groups)) != len(groups):
             bad("cpn_group_hidden", "names a group twice")
         if any(w < 1 for _, w in self.cpn_group_hidden):
             bad("cpn_group_hidden", "needs widths >= 1")
         if groups and cpn_from and not set(groups) <= set(self.cpn_retrain):
-            bad("cpn_group_hidden", "with --cpn-from: the groups made wider are trained again; name them with --cpn-group")
+            bad(
+                "cpn_group_hidden",
+                "with --cpn-from: the groups made wider are trained again; name them with --cpn-group",
+            )
         if n_groups is not None:
             for field, gs in (("cpn_group_hidden", groups), ("cpn_retrain", self.cpn_retrain)):
                 if any(not 0 <= g < n_groups for g in gs):
-                    bad(field, f"must be 1..{n_groups} (this hand's pair groups), got {', '.join(str(g + 1) for g in gs)}")
+                    bad(
+                        field,
+                        f"must be 1..{n_groups} (this hand's pair groups), got {', '.join(str(g + 1) for g in gs)}",
+                    )
 
 
 def binary_metrics(pred: np.ndarray, truth: np.ndarray) -> dict:
@@ -132,9 +163,14 @@ def binary_metrics(pred: np.ndarray, truth: np.ndarray) -> dict:
     fp, fn = np.sum(pred & ~truth), np.sum(~pred & truth)
     tpr = tp / max(1, tp + fn)
     tnr = tn / max(1, tn + fp)
-    return {"n": int(len(truth)), "accuracy": float((tp + tn) / max(1, len(truth))),
-            "balanced_accuracy": float((tpr + tnr) / 2), "precision": float(tp / max(1, tp + fp)),
-            "recall": float(tpr), "positive_frac": float(truth.mean()) if len(truth) else 0.0}
+    return {
+        "n": int(len(truth)),
+        "accuracy": float((tp + tn) / max(1, len(truth))),
+        "balanced_accuracy": float((tpr + tnr) / 2),
+        "precision": float(tp / max(1, tp + fp)),
+        "recall": float(tpr),
+        "positive_frac": float(truth.mean()) if len(truth) else 0.0,
+    }
 
 
 def _progress(desc: str, total: int, enabled: bool):
@@ -142,8 +178,13 @@ def _progress(desc: str, total: int, enabled: bool):
 
     if not enabled:
         return None
-    p = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                 TimeRemainingColumn(), transient=True)
+    p = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TimeRemainingColumn(),
+        transient=True,
+    )
     p.start()
     p.add_task(desc, total=total)
     return p
@@ -174,7 +215,7 @@ def _fit_loop(net, n, batch_loss, epochs, lr, batch, desc, show) -> list[float]:
         perm = torch.randperm(n)
         total = 0.0
         for i in range(0, n, batch):
-            idx = perm[i:i + batch]
+            idx = perm[i : i + batch]
             loss = batch_loss(idx)
             opt.zero_grad()
             loss.backward()
@@ -189,8 +230,18 @@ def _fit_loop(net, n, batch_loss, epochs, lr, batch, desc, show) -> list[float]:
     return losses
 
 
-def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: bool = True, log=print, chain=None,
-              keep=None, twins: dict[int, int] | None = None, retrain: tuple[int, ...] | None = None):
+def train_cpn(
+    train: Dataset,
+    cfg: TrainConfig,
+    norm: Normaliser,
+    groups,
+    show: bool = True,
+    log=print,
+    chain=None,
+    keep=None,
+    twins: dict[int, int] | None = None,
+    retrain: tuple[int, ...] | None = None,
+) -> tuple:
     """BCE on each group's link labels (``Dataset.group_labels``). ``chain``: the
     ``structure.chain_angles`` of the hand, for the features (None: each joint's own angle).
 
@@ -216,8 +267,10 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
     from collect.train.grouped_mlp import build_cpn, ensemble_members, widen
 
     if train.group_labels is None:
-        raise ValueError("the training data has no per-group labels (made by an older generator); "
-                         "run `collect train-collision generate` again")
+        raise ValueError(
+            "the training data has no per-group labels (made by an older generator); "
+            "run `collect train-collision generate` again"
+        )
     torch.manual_seed(cfg.seed)
     x = torch.from_numpy(norm.to_unit(train.q.astype(np.float32)))
     # The labels and distances stay in the data's own arrays (bool, float64) until a job takes its
@@ -238,8 +291,10 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         retrain = set().union(*(with_twins(g, twin_of) for g in retrain))
     if keep is not None:
         if keep.member_of.tolist() != member_of[:kept] or (kept >= len(member_of) and retrain is None):
-            raise ValueError(f"the kept CPN's MLPs (groups {keep.member_of.tolist()}) are not the first of "
-                             f"{cfg.cpn_members} members per two-finger group: nothing to add")
+            raise ValueError(
+                f"the kept CPN's MLPs (groups {keep.member_of.tolist()}) are not the first of "
+                f"{cfg.cpn_members} members per two-finger group: nothing to add"
+            )
         chain = keep.chain[:-1, :-1].numpy()
     # The MLPs taken from ``keep`` as they are: all of its own, or those of the groups not retrained.
     kept_mlps = {k for k in range(kept) if retrain is None or member_of[k] not in retrain}
@@ -252,23 +307,30 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         # Warm at a larger width: the kept MLP widened (its function unchanged), then fitted on.
         net.set_group(k, sub if sub.widths == [widths[k]] else widen(sub, widths[k], seed=cfg.seed * 1000 + k))
     if tuple(train.group_labels.shape[1:]) != (len(groups), net.valid.shape[1]):
-        raise ValueError(f"the training data's group labels {tuple(train.group_labels.shape[1:])} do not fit this "
-                         f"hand's groups {(len(groups), net.valid.shape[1])}: generate the data for this model")
+        raise ValueError(
+            f"the training data's group labels {tuple(train.group_labels.shape[1:])} do not fit this "
+            f"hand's groups {(len(groups), net.valid.shape[1])}: generate the data for this model"
+        )
     use_distance = cfg.distance_weight > 0
     if use_distance:
         if train.group_distance is None:
-            raise ValueError("the distance term (distance_weight > 0) needs the data's per-group distances: run "
-                             "`collect train-collision generate --distance`, or train with --distance-weight 0")
+            raise ValueError(
+                "the distance term (distance_weight > 0) needs the data's per-group distances: run "
+                "`collect train-collision generate --distance`, or train with --distance-weight 0"
+            )
         if cfg.distance_clip_mm > train.distance_range * 1e3:
-            raise ValueError(f"the distance term reads distances up to {cfg.distance_clip_mm} mm from contact, but "
-                             f"the data's are exact only to {train.distance_range * 1e3:g} mm")
+            raise ValueError(
+                f"the distance term reads distances up to {cfg.distance_clip_mm} mm from contact, but "
+                f"the data's are exact only to {train.distance_range * 1e3:g} mm"
+            )
+
     def label(k):  # "CPN group 5/10", and for a further member of it "CPN group 5/10 member 2"
-        g, member = member_of[k], member_of[:k + 1].count(member_of[k])
+        g, member = member_of[k], member_of[: k + 1].count(member_of[k])
         return f"CPN group {g + 1}/{len(groups)}" + (f" member {member}" if member > 1 else "")
 
     def job_data(g, k, n_slots):  # one group's samples for MLP k: rows, labels, distance targets, weights
         rows, weight = cpn_rows(train, g, cfg, k)
-        labels = train.group_labels[rows, g:g + 1, :n_slots].astype(np.float32)
+        labels = train.group_labels[rows, g : g + 1, :n_slots].astype(np.float32)
         target = near = None
         if use_distance:
             d_mm = train.group_distance[rows, g].astype(np.float32) * np.float32(1e3)
@@ -301,8 +363,10 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
         sub.load_state_dict(state)
         net.set_group(k, sub)
         first, last = first + losses[0] / len(jobs), last + losses[-1] / len(jobs)
-        log(f"{label(k)} (joints {list(groups[member_of[k]].joints)}): loss {losses[0]:.4f} -> {losses[-1]:.4f} "
-            f"over {len(losses)} epochs")
+        log(
+            f"{label(k)} (joints {list(groups[member_of[k]].joints)}): loss {losses[0]:.4f} -> {losses[-1]:.4f} "
+            f"over {len(losses)} epochs"
+        )
     for k, g in enumerate(member_of):  # a twin's MLPs: copies of its group's, member for member
         if k in kept_mlps or g not in twin_of:
             continue
@@ -313,16 +377,18 @@ def train_cpn(train: Dataset, cfg: TrainConfig, norm: Normaliser, groups, show: 
     return net, [first, last]
 
 
-def cpn_widths(cfg: TrainConfig, member_of: list[int], twin_of: dict[int, int], keep=None,
-               kept_mlps: set[int] = frozenset()) -> list[int]:
+def cpn_widths(
+    cfg: TrainConfig, member_of: list[int], twin_of: dict[int, int], keep=None, kept_mlps: set[int] = frozenset()
+) -> list[int]:
     """Each CPN MLP's width: ``cfg.cpn_group_hidden``'s for its group (or its twin's: one MLP), else
     the kept CPN's for an MLP it had, else ``cfg.hidden``. An MLP kept as it is keeps its width."""
     n_groups = max(member_of) + 1
     wide = {}
     for g, h in cfg.cpn_group_hidden:
         if not 0 <= g < n_groups or int(h) < 1:
-            raise ValueError(f"cpn_group_hidden: group {g + 1} at width {h}: the groups are 1..{n_groups}, "
-                             f"a width >= 1")
+            raise ValueError(
+                f"cpn_group_hidden: group {g + 1} at width {h}: the groups are 1..{n_groups}, a width >= 1"
+            )
         for same in with_twins(g, twin_of):
             wide[same] = int(h)
     kept = 0 if keep is None else len(keep.member_of)
@@ -330,13 +396,15 @@ def cpn_widths(cfg: TrainConfig, member_of: list[int], twin_of: dict[int, int], 
     for k, g in enumerate(member_of):
         h = wide.get(g, keep.widths[k] if k < kept else cfg.hidden)
         if k in kept_mlps and h != keep.widths[k]:
-            raise ValueError(f"CPN group {g + 1} is kept as it is, {keep.widths[k]} wide: retrain it "
-                             f"(cpn_retrain, --cpn-group {g + 1}) to make it {h} wide")
+            raise ValueError(
+                f"CPN group {g + 1} is kept as it is, {keep.widths[k]} wide: retrain it "
+                f"(cpn_retrain, --cpn-group {g + 1}) to make it {h} wide"
+            )
         widths.append(h)
     return widths
 
 
-def cpn_rows(train: Dataset, g: int, cfg: TrainConfig, k: int):
+def cpn_rows(train: Dataset, g: int, cfg: TrainConfig, k: int) -> tuple[np.ndarray, np.ndarray | None]:
     """The samples group ``g``'s MLP ``k`` trains on, and their loss weights (``cpn_far_keep``):
     (rows, weights), or (all rows, None) when every sample is used."""
     n = len(train.q)
@@ -345,8 +413,9 @@ def cpn_rows(train: Dataset, g: int, cfg: TrainConfig, k: int):
     if not 0.0 < cfg.cpn_far_keep:
         raise ValueError(f"cpn_far_keep must be in (0, 1], got {cfg.cpn_far_keep}")
     if cfg.cpn_far_mm > train.distance_range * 1e3:
-        raise ValueError(f"cpn_far_mm {cfg.cpn_far_mm} mm: the data's distances are exact only to "
-                         f"{train.distance_range * 1e3:g} mm")
+        raise ValueError(
+            f"cpn_far_mm {cfg.cpn_far_mm} mm: the data's distances are exact only to {train.distance_range * 1e3:g} mm"
+        )
     # (A sample at the data's range reads the range itself: far, even through float32 rounding.)
     far = np.abs(train.group_distance[:, g]) * 1e3 >= cfg.cpn_far_mm * (1 - 1e-6)
     rng = np.random.default_rng([cfg.seed, k])  # the MLP's own draw, whatever process runs it
@@ -384,8 +453,9 @@ def _map_jobs(fn, jobs: list[dict], shared: dict, cfg: TrainConfig, show: bool, 
 
     # spawn, not fork: a forked child of a process that has started torch's threads can deadlock.
     bar = _progress(f"{what}: {len(jobs)} on {workers} processes", len(jobs), show)
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker,
-                             initargs=(shared, cfg)) as pool:
+    with ProcessPoolExecutor(
+        workers, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker, initargs=(shared, cfg)
+    ) as pool:
         futures = [pool.submit(fn, {**job, "show": False}) for job in jobs]
         try:
             for fut in as_completed(futures):
@@ -439,15 +509,25 @@ def _train_cpn_group(job: dict):
 
 def _train_ccn_point(job: dict):
     """One point of the CCN grid (a worker's job): (index, CCN, losses)."""
-    ccn, losses = train_ccn(job["train"], job["cpn"], _WORKER["cfg"], job["norm"], job["groups"], job["alpha"],
-                            job["beta"], job["show"], job.get("target"), job.get("init"))
+    ccn, losses = train_ccn(
+        job["train"],
+        job["cpn"],
+        _WORKER["cfg"],
+        job["norm"],
+        job["groups"],
+        job["alpha"],
+        job["beta"],
+        job["show"],
+        job.get("target"),
+        job.get("init"),
+    )
     return job["i"], ccn, losses
 
 
 CCN_PENALTIES = ("softplus", "hinge")  # ccn_penalty's forms (TrainConfig.ccn_penalty, --ccn-penalty)
 
 
-def ccn_penalty(z, cfg: TrainConfig):
+def ccn_penalty(z, cfg: TrainConfig) -> torch.Tensor:
     """The CCN's penalty on the CPN's largest logit ``z`` at q_hat (torch, per sample).
 
     The paper's penalty is the CPN's collision probability of q_hat. Its sigmoid saturates deep
@@ -457,9 +537,8 @@ def ccn_penalty(z, cfg: TrainConfig):
     -d / distance_scale_mm, so the hinge is exactly zero once q_hat is margin * distance_scale_mm
     inside free space: beyond that only the MSE acts, and it pulls the output back toward that
     level set. Softplus never stops pushing, and its outputs settle wherever its tail and the MSE
-    balance: on the retarget benchmark the hinge (margin 1.6, with the CCN's CPN inputs) moved
-    1.72x the optimal projection where softplus (margin 1) moved 2.12x, as often collision-free
-    (numbers in TrainConfig; with 300000 CCN samples, 1.67x; on the CPN trained on 2.38M samples 1.63x at margin 1.6, 1.58x at 1.2; on 3.28M 1.53x at 1.2; on the shipped 4.18M 1.64x at 1.2)."""
+    balance: on the retarget benchmark the hinge moved less than softplus, as often collision-free
+    (docs/experiments/2026-12-hand-nets-training-options.md, ``ccn_penalty``)."""
     import torch
 
     z = z + cfg.ccn_margin_logit
@@ -470,8 +549,18 @@ def ccn_penalty(z, cfg: TrainConfig):
     raise ValueError(f"ccn_penalty must be one of {CCN_PENALTIES}, got {cfg.ccn_penalty!r}")
 
 
-def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, alpha: float, beta: float,
-              show: bool = True, target: np.ndarray | None = None, init: dict | None = None):
+def train_ccn(
+    train: Dataset,
+    cpn,
+    cfg: TrainConfig,
+    norm: Normaliser,
+    groups,
+    alpha: float,
+    beta: float,
+    show: bool = True,
+    target: np.ndarray | None = None,
+    init: dict | None = None,
+) -> tuple:
     """The CCN reads the same features as the CPN (its chain angles). ``target``: per row, the
     configuration its output is pulled toward by the MSE (``ccn_targets``: the exact nearest one
     clear of contact); None: the row itself, the paper's alpha * MSE(q_hat, q). ``init``: a trained
@@ -485,20 +574,32 @@ def train_ccn(train: Dataset, cpn, cfg: TrainConfig, norm: Normaliser, groups, a
         p.requires_grad_(False)
     x = torch.tensor(norm.to_unit(train.q.astype(np.float32)))
     with torch.no_grad():  # the CPN's logits at the inputs, once, for the gate and the CCN's inputs
-        z_in = torch.cat([cpn(x[i:i + 8192]) for i in range(0, len(x), 8192)])
+        z_in = torch.cat([cpn(x[i : i + 8192]) for i in range(0, len(x), 8192)])
     # Each group's gate: the CPN's collision probability at the input.
-    gate = (torch.ones(len(x), cpn.valid.shape[0]) if cfg.ccn_gate_offset is None
-            else torch.sigmoid(z_in.amax(dim=2) + cfg.ccn_gate_offset))
+    gate = (
+        torch.ones(len(x), cpn.valid.shape[0])
+        if cfg.ccn_gate_offset is None
+        else torch.sigmoid(z_in.amax(dim=2) + cfg.ccn_gate_offset)
+    )
     # Each group's CPN logits at the input, as the runtime has them.
     extra = None if cfg.ccn_cpn_inputs is None else cpn_input_features(z_in, cfg.ccn_cpn_inputs)
-    net = build_ccn(groups, cfg.ccn_hidden or cfg.hidden, cfg.layers, norm.lower, norm.upper, cpn.chain[:-1, :-1].numpy(),
-                    cpn_inputs=extra is not None)
+    net = build_ccn(
+        groups,
+        cfg.ccn_hidden or cfg.hidden,
+        cfg.layers,
+        norm.lower,
+        norm.upper,
+        cpn.chain[:-1, :-1].numpy(),
+        cpn_inputs=extra is not None,
+    )
     if init is not None:
         try:
             net.load_file_state(init)
         except (RuntimeError, KeyError, ValueError) as exc:  # load_state_dict's size mismatch is a RuntimeError
-            raise ValueError("the CCN to start from has another layout than this run's (its width, "
-                             f"its CPN inputs, the hand's groups): {str(exc).splitlines()[0]}") from exc
+            raise ValueError(
+                "the CCN to start from has another layout than this run's (its width, "
+                f"its CPN inputs, the hand's groups): {str(exc).splitlines()[0]}"
+            ) from exc
     elif cfg.standardise_features:
         net.fit_feature_scale(x, extra=extra)
     half = torch.tensor(norm.half)
@@ -523,12 +624,25 @@ def ccn_training_set(train: Dataset, cfg: TrainConfig) -> Dataset:
     keep = np.flatnonzero(train.any | (train.kind == KINDS["boundary"]))
     if len(keep) > cfg.ccn_samples:
         keep = np.sort(np.random.default_rng(cfg.seed).choice(keep, cfg.ccn_samples, replace=False))
-    return Dataset(train.q[keep], train.labels[keep], train.kind[keep],
-                   train.distance[keep] if len(train.distance) else train.distance, train.links, train.seed)
+    return Dataset(
+        train.q[keep],
+        train.labels[keep],
+        train.kind[keep],
+        train.distance[keep] if len(train.distance) else train.distance,
+        train.links,
+        train.seed,
+    )
 
 
-def ccn_targets(ds: Dataset, margin_m: float, urdf_path: str | None = None, workers: int | None = None,
-                cache: Path | None = None, show: bool = True, log=print) -> np.ndarray:
+def ccn_targets(
+    ds: Dataset,
+    margin_m: float,
+    urdf_path: str | None = None,
+    workers: int | None = None,
+    cache: Path | None = None,
+    show: bool = True,
+    log=print,
+) -> np.ndarray:
     """The exact nearest configuration at least ``margin_m`` from contact for every row of ``ds``
     (``projection.project_many``; the row itself where it already is). ``cache``: a file that keeps
     them (~20-40 ms a row on one core of this VM, ~0.15-0.4 s for the deepest): read when it was made from the same rows
@@ -577,9 +691,11 @@ VALIDATION_SIZE = 4000
 def validation_sets(seed: int = 0, urdf_path: str | None = None) -> dict[str, Dataset]:
     """Fresh near-boundary, uniform and glove-like hands, seeded apart from the training data's
     seeds, on which ``evaluate`` reports the manifest's metrics."""
-    return {"boundary": generate(0, VALIDATION_SIZE, 0, seed=seed + 101, urdf_path=urdf_path),
-            "uniform": generate(VALIDATION_SIZE, 0, 0, seed=seed + 102, urdf_path=urdf_path),
-            "glove": generate(0, 0, VALIDATION_SIZE, seed=seed + 103, urdf_path=urdf_path)}
+    return {
+        "boundary": generate(0, VALIDATION_SIZE, 0, seed=seed + 101, urdf_path=urdf_path),
+        "uniform": generate(VALIDATION_SIZE, 0, 0, seed=seed + 102, urdf_path=urdf_path),
+        "glove": generate(0, 0, VALIDATION_SIZE, seed=seed + 103, urdf_path=urdf_path),
+    }
 
 
 def evaluate(nets: CollisionNets, hand, sets: dict[str, Dataset], cpn: bool = True) -> dict:
@@ -610,11 +726,14 @@ def ccn_metrics(nets: CollisionNets, hand, colliding: np.ndarray) -> tuple[dict,
     corrector = CollisionCorrector(nets, correction_check(hand))
     sent = np.array([corrector.correct(q) for q in colliding])
     n = max(1, len(colliding))
-    metrics = {"n": int(len(colliding)), "collision_free_frac": float(free.mean()) if len(free) else 0.0,
-               "first_step_free_frac": float(first.mean()) if len(first) else 0.0,
-               "fast_path_frac": 1.0 - corrector.slow / n if len(colliding) else 0.0,  # as its neighbours
-               "mean_deviation_rad": float(dev.mean()) if len(dev) else 0.0,
-               "runtime_mean_deviation_rad": float(np.linalg.norm(sent - colliding, axis=1).mean()) if len(sent) else 0.0}
+    metrics = {
+        "n": int(len(colliding)),
+        "collision_free_frac": float(free.mean()) if len(free) else 0.0,
+        "first_step_free_frac": float(first.mean()) if len(first) else 0.0,
+        "fast_path_frac": 1.0 - corrector.slow / n if len(colliding) else 0.0,  # as its neighbours
+        "mean_deviation_rad": float(dev.mean()) if len(dev) else 0.0,
+        "runtime_mean_deviation_rad": float(np.linalg.norm(sent - colliding, axis=1).mean()) if len(sent) else 0.0,
+    }
     return metrics, fixed
 
 
@@ -626,6 +745,7 @@ def choose_grid_point(grid: list[dict], cfg: TrainConfig) -> int:
     result: the extra CCN steps cost two net calls each, so how often the runtime needs them sets
     the p99. An earlier beta 0.003 CCN was 99.2% free after 3 steps, 93.1% after one, and needed
     the extra steps on 45 of the 2200 benchmark frames, p99 0.59 ms; beta 0.01, 96.1%, on 1.)"""
+
     def key(i):
         ev = grid[i]
         ok = ev["first_step_free_frac"] >= cfg.min_free_frac
@@ -647,7 +767,6 @@ def retrain_record(cpn_record: dict, retrained: dict) -> dict:
     return {**record, **({"groups_retrained_earlier": earlier} if earlier else {}), "groups_retrained": retrained}
 
 
-
 def merge_cpn_groups(base: dict, takes: list[tuple[int, dict]]) -> tuple[dict, dict]:
     """One weights file from groups retrained side by side: ``base`` ({"payload", "manifest",
     "path"}, as the CLI's ``_load_cpn`` reads a file) with, for each ``(group, donor)`` of
@@ -664,8 +783,8 @@ def merge_cpn_groups(base: dict, takes: list[tuple[int, dict]]) -> tuple[dict, d
 
     import torch
 
-    from collect.train.grouped_mlp import build_cpn, cpn_from_payload
     from collect.teleop.collision.structure import groups_from_meta
+    from collect.train.grouped_mlp import build_cpn, cpn_from_payload
 
     meta = {k: v for k, v in base["payload"]["meta"].items() if k != "manifest_hash"}
     payload = copy.deepcopy(base["payload"])
@@ -683,27 +802,42 @@ def merge_cpn_groups(base: dict, takes: list[tuple[int, dict]]) -> tuple[dict, d
         if {k: v for k, v in donor["payload"]["meta"].items() if k != "manifest_hash"} == meta:
             donor_net = cpn_from_payload(donor["payload"])
         # The same MLPs reading the same features; a retrained group may have another width.
-        if donor_net is None or donor_net.member_of.tolist() != member_of \
-                or any(not torch.equal(getattr(donor_net, b), getattr(base_net, b)) for b in ("gather", "valid", "chain")) \
-                or len(donor_net.weights) != len(base_net.weights):
-            raise ValueError(f"{where}: another CPN layout than {base['path']} (groups, width, members or CCN settings)")
+        if (
+            donor_net is None
+            or donor_net.member_of.tolist() != member_of
+            or any(not torch.equal(getattr(donor_net, b), getattr(base_net, b)) for b in ("gather", "valid", "chain"))
+            or len(donor_net.weights) != len(base_net.weights)
+        ):
+            raise ValueError(
+                f"{where}: another CPN layout than {base['path']} (groups, width, members or CCN settings)"
+            )
         record = donor["manifest"]["cpn"].get("groups_retrained")
         if not record or group not in record.get("groups", []):
-            raise ValueError(f"{where}: group {group} was not retrained there (its manifest's groups_retrained: "
-                             f"{record.get('groups') if record else 'none'})")
+            raise ValueError(
+                f"{where}: group {group} was not retrained there (its manifest's groups_retrained: "
+                f"{record.get('groups') if record else 'none'})"
+            )
         g = group - 1
         group_set = with_twins(g, twins)
         if group_set & taken:
             raise ValueError(f"group {group} (or its twin) is taken twice")
         taken |= group_set
         source.update({k: donor_net for k, m in enumerate(member_of) if m in group_set})
-        records.append({**record, "groups": [group], "from": str(donor["manifest"]["cpn"].get("from")),
-                        "file": str(where)})
+        records.append(
+            {**record, "groups": [group], "from": str(donor["manifest"]["cpn"].get("from")), "file": str(where)}
+        )
     if not records:
         raise ValueError("nothing to merge: name at least one group and the file it was retrained in")
     widths = [source.get(k, base_net).widths[k] for k in range(len(member_of))]
-    merged = build_cpn(groups_from_meta(meta["groups"]), widths, len(base_net.weights) - 1, meta["lower"], meta["upper"],
-                       base_net.chain[:-1, :-1].numpy(), member_of=member_of)
+    merged = build_cpn(
+        groups_from_meta(meta["groups"]),
+        widths,
+        len(base_net.weights) - 1,
+        meta["lower"],
+        meta["upper"],
+        base_net.chain[:-1, :-1].numpy(),
+        member_of=member_of,
+    )
     for k in range(len(member_of)):  # each MLP bit for bit from its file (features' scaling too)
         merged.set_group(k, source.get(k, base_net).group(k))
     payload["cpn"] = merged.file_state()
@@ -712,19 +846,64 @@ def merge_cpn_groups(base: dict, takes: list[tuple[int, dict]]) -> tuple[dict, d
     m.pop("metrics", None)
     return payload, m
 
+
 # The TrainConfig fields a manifest's train_config records; the CCN's among them.
-TRAIN_CONFIG_KEYS = ("hidden", "cpn_group_hidden", "ccn_hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs", "cpn_lr",
-                     "ccn_epochs", "batch", "ccn_lr", "seed", "chain_angles", "distance_weight", "ccn_margin_logit",
-                     "ccn_penalty", "ccn_gate_offset", "ccn_cpn_inputs", "ccn_samples", "ccn_steps",
-                     "ccn_target_margin_mm", "ccn_warm", "cpn_far_keep", "cpn_far_mm", "cpn_twins", "standardise_features")
+TRAIN_CONFIG_KEYS = (
+    "hidden",
+    "cpn_group_hidden",
+    "ccn_hidden",
+    "layers",
+    "cpn_members",
+    "cpn_epochs",
+    "cpn_pair_epochs",
+    "cpn_lr",
+    "ccn_epochs",
+    "batch",
+    "ccn_lr",
+    "seed",
+    "chain_angles",
+    "distance_weight",
+    "ccn_margin_logit",
+    "ccn_penalty",
+    "ccn_gate_offset",
+    "ccn_cpn_inputs",
+    "ccn_samples",
+    "ccn_steps",
+    "ccn_target_margin_mm",
+    "ccn_warm",
+    "cpn_far_keep",
+    "cpn_far_mm",
+    "cpn_twins",
+    "standardise_features",
+)
 # What a record of CPN MLPs fitted on a given CPN (groups retrained, members added) says of the fit.
-CPN_FIT_KEYS = ("cpn_group_hidden", "cpn_pair_epochs", "cpn_epochs", "batch", "cpn_lr", "distance_weight", "cpn_far_keep", "cpn_far_mm",
-                "cpn_twins")
-CCN_CONFIG_KEYS = ("ccn_hidden", "ccn_epochs", "ccn_lr", "ccn_margin_logit", "ccn_penalty", "ccn_gate_offset",
-                   "ccn_cpn_inputs", "ccn_samples", "ccn_steps", "ccn_target_margin_mm", "ccn_warm")
+CPN_FIT_KEYS = (
+    "cpn_group_hidden",
+    "cpn_pair_epochs",
+    "cpn_epochs",
+    "batch",
+    "cpn_lr",
+    "distance_weight",
+    "cpn_far_keep",
+    "cpn_far_mm",
+    "cpn_twins",
+)
+CCN_CONFIG_KEYS = (
+    "ccn_hidden",
+    "ccn_epochs",
+    "ccn_lr",
+    "ccn_margin_logit",
+    "ccn_penalty",
+    "ccn_gate_offset",
+    "ccn_cpn_inputs",
+    "ccn_samples",
+    "ccn_steps",
+    "ccn_target_margin_mm",
+    "ccn_warm",
+)
 
 
-def config_value(cfg: TrainConfig, key: str):
+def config_value(cfg: TrainConfig, key: str) -> object:
     """A TrainConfig field as a manifest records it: groups 1-based, as the CLI and the logs name
     them (cpn_group_hidden: {"5": 256}), the rest as they are."""
     if key == "cpn_group_hidden":
@@ -734,8 +913,12 @@ def config_value(cfg: TrainConfig, key: str):
 
 def _data_record(train: Dataset) -> dict:
     """What a manifest says of the data a net was fitted on."""
-    return {"data_seed": train.seed, "train_samples": int(len(train.q)), "train_digest": train.digest(),
-            **({"train_sources": train.sources} if train.sources else {})}
+    return {
+        "data_seed": train.seed,
+        "train_samples": int(len(train.q)),
+        "train_digest": train.digest(),
+        **({"train_sources": train.sources} if train.sources else {}),
+    }
 
 
 def kept_ccn_record(path, manifest: dict) -> dict:
@@ -745,10 +928,13 @@ def kept_ccn_record(path, manifest: dict) -> dict:
     say nothing of the CCN's)."""
     if manifest.get("ccn_kept_from"):
         return dict(manifest["ccn_kept_from"])
-    return {"path": str(path), "train_digest": manifest.get("train_digest"),
-            "train_config": {k: manifest.get("train_config", {}).get(k) for k in CCN_CONFIG_KEYS},
-            # a CCN that went on from another file's (ccn_warm): that fit's record too
-            **({"ccn_warm_from": manifest["ccn_warm_from"]} if manifest.get("ccn_warm_from") else {})}
+    return {
+        "path": str(path),
+        "train_digest": manifest.get("train_digest"),
+        "train_config": {k: manifest.get("train_config", {}).get(k) for k in CCN_CONFIG_KEYS},
+        # a CCN that went on from another file's (ccn_warm): that fit's record too
+        **({"ccn_warm_from": manifest["ccn_warm_from"]} if manifest.get("ccn_warm_from") else {}),
+    }
 
 
 def _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept, t0) -> dict:
@@ -763,13 +949,17 @@ def _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept, t0) -
     metrics = evaluate(CollisionNets(payload), hand, val)
     km = kept["manifest"]
     manifest = {
-        "model_hash": model_hash(hand), **_data_record(train), "cpn": cpn_record,
+        "model_hash": model_hash(hand),
+        **_data_record(train),
+        "cpn": cpn_record,
         # Trained on another CPN's logits: a stage, whose CCN `train --cpn-from` this file trains again.
         "ccn_kept_from": kept_ccn_record(kept["path"], km),
-        "ccn_grid": [], "chosen": km.get("chosen", {"alpha": meta.get("alpha"), "beta": meta.get("beta")}),
+        "ccn_grid": [],
+        "chosen": km.get("chosen", {"alpha": meta.get("alpha"), "beta": meta.get("beta")}),
         "metrics": metrics,
         "train_config": {k: config_value(cfg, k) for k in TRAIN_CONFIG_KEYS if k not in CCN_CONFIG_KEYS},
-        "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
+        "train_seconds": round(time.time() - t0, 1),
+        "torch": torch.__version__,
     }
     return write_weights(payload, manifest, out)
 
@@ -788,14 +978,25 @@ def write_weights(payload: dict, manifest: dict, out: Path) -> dict:
     return manifest
 
 
-def weights_payload(cpn, ccn, meta):
+def weights_payload(cpn, ccn, meta) -> dict:
     return {"cpn": cpn.file_state(), "ccn": ccn.file_state(), "meta": meta}
 
 
-def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, out: Path, show: bool = True,
-              log=print, cpn=None, cpn_record: dict | None = None, urdf_path: str | None = None,
-              ccn_targets_cache: Path | None = None, kept_ccn: dict | None = None,
-              ccn_init: dict | None = None) -> dict:
+def train_all(
+    train: Dataset,
+    val: dict[str, Dataset],
+    hand,
+    cfg: TrainConfig,
+    out: Path,
+    show: bool = True,
+    log=print,
+    cpn=None,
+    cpn_record: dict | None = None,
+    urdf_path: str | None = None,
+    ccn_targets_cache: Path | None = None,
+    kept_ccn: dict | None = None,
+    ccn_init: dict | None = None,
+) -> dict:
     """Train the CPN (unless a trained one is given, with ``cpn_record``: how it was trained, for
     the manifest) and the CCN grid; save weights + manifest. ``urdf_path``: the hand's URDF (None:
     the project's model), for the processes that compute the CCN's targets; ``ccn_targets_cache``:
@@ -814,54 +1015,107 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         chain = chain_angles(hand) if cfg.chain_angles else None
         twins = twin_groups(hand) if cfg.cpn_twins else {}
         cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, chain=chain, twins=twins)
-        cpn_record = {"loss_first_last": [cpn_losses[0], cpn_losses[-1]], "trained_here": True,
-                      "twins": {str(b): a for b, a in twins.items()},
-                      **{k: config_value(cfg, k) for k in ("hidden", "cpn_group_hidden", "layers", "cpn_members", "cpn_epochs", "cpn_pair_epochs", "batch",
-                                                      "cpn_lr", "seed",
-                                                      "chain_angles", "distance_weight", "distance_scale_mm",
-                                                      "distance_clip_mm", "cpn_far_keep", "cpn_far_mm",
-                                                      "cpn_twins", "standardise_features")}}
+        cpn_record = {
+            "loss_first_last": [cpn_losses[0], cpn_losses[-1]],
+            "trained_here": True,
+            "twins": {str(b): a for b, a in twins.items()},
+            **{
+                k: config_value(cfg, k)
+                for k in (
+                    "hidden",
+                    "cpn_group_hidden",
+                    "layers",
+                    "cpn_members",
+                    "cpn_epochs",
+                    "cpn_pair_epochs",
+                    "batch",
+                    "cpn_lr",
+                    "seed",
+                    "chain_angles",
+                    "distance_weight",
+                    "distance_scale_mm",
+                    "distance_clip_mm",
+                    "cpn_far_keep",
+                    "cpn_far_mm",
+                    "cpn_twins",
+                    "standardise_features",
+                )
+            },
+        }
     elif cpn_record is None:
         raise ValueError("a given CPN needs its training record for the manifest")
     elif cfg.cpn_retrain:  # the given CPN, with these groups' MLPs trained again here
         twins = twin_groups(hand) if cfg.cpn_twins else {}
-        cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, keep=cpn, twins=twins,
-                                    retrain=tuple(cfg.cpn_retrain))
-        cpn_record = retrain_record(cpn_record, {
-            "groups": sorted(g + 1 for g in cfg.cpn_retrain), "loss_first_last": [cpn_losses[0], cpn_losses[-1]],
-            "twins": {str(b): a for b, a in twins.items()},
-            **{k: config_value(cfg, k) for k in CPN_FIT_KEYS + ("cpn_warm", "seed")},
-            # The data these groups were fitted on: a later CCN-only run's manifest names its own.
-            **_data_record(train)})
+        cpn, cpn_losses = train_cpn(
+            train, cfg, norm, groups, show, log, keep=cpn, twins=twins, retrain=tuple(cfg.cpn_retrain)
+        )
+        cpn_record = retrain_record(
+            cpn_record,
+            {
+                "groups": sorted(g + 1 for g in cfg.cpn_retrain),
+                "loss_first_last": [cpn_losses[0], cpn_losses[-1]],
+                "twins": {str(b): a for b, a in twins.items()},
+                **{k: config_value(cfg, k) for k in CPN_FIT_KEYS + ("cpn_warm", "seed")},
+                # The data these groups were fitted on: a later CCN-only run's manifest names its own.
+                **_data_record(train),
+            },
+        )
         cpn_record["cpn_members"] = cfg.cpn_members
     elif cfg.cpn_members > 1:  # the given CPN's MLPs kept as the first members; the others trained here
         twins = twin_groups(hand) if cfg.cpn_twins else {}  # a twin's new member: a copy of its group's
         cpn, cpn_losses = train_cpn(train, cfg, norm, groups, show, log, keep=cpn, twins=twins)
-        cpn_record = {**cpn_record, "cpn_members": cfg.cpn_members,
-                      "members_added": {"loss_first_last": [cpn_losses[0], cpn_losses[-1]], "seed": cfg.seed,
-                                        "twins": {str(b): a for b, a in twins.items()},
-                                        **{k: config_value(cfg, k) for k in CPN_FIT_KEYS}}}
+        cpn_record = {
+            **cpn_record,
+            "cpn_members": cfg.cpn_members,
+            "members_added": {
+                "loss_first_last": [cpn_losses[0], cpn_losses[-1]],
+                "seed": cfg.seed,
+                "twins": {str(b): a for b, a in twins.items()},
+                **{k: config_value(cfg, k) for k in CPN_FIT_KEYS},
+            },
+        }
     if kept_ccn is not None:
         return _save_with_kept_ccn(train, val, hand, cfg, out, cpn, cpn_record, kept_ccn, t0)
     # The CPN's decision threshold stays at p = 0.5 (logit 0): no other single or per-group threshold did better.
-    meta = {"links": train.links, "lower": [float(v) for v in hand.lower], "upper": [float(v) for v in hand.upper],
-            "threshold": 0.5, "hidden": cfg.hidden, "ccn_hidden": cfg.ccn_hidden or cfg.hidden,
-            "layers": cfg.layers, "ccn_steps": cfg.ccn_steps,
-            "ccn_gate_offset": cfg.ccn_gate_offset, "ccn_cpn_inputs": cfg.ccn_cpn_inputs,
-            "groups": groups_to_meta(groups)}
+    meta = {
+        "links": train.links,
+        "lower": [float(v) for v in hand.lower],
+        "upper": [float(v) for v in hand.upper],
+        "threshold": 0.5,
+        "hidden": cfg.hidden,
+        "ccn_hidden": cfg.ccn_hidden or cfg.hidden,
+        "layers": cfg.layers,
+        "ccn_steps": cfg.ccn_steps,
+        "ccn_gate_offset": cfg.ccn_gate_offset,
+        "ccn_cpn_inputs": cfg.ccn_cpn_inputs,
+        "groups": groups_to_meta(groups),
+    }
     # Grid over (alpha, beta), judged on validation by the exact collision-free rate of the CCN's
     # first step, then deviation (choose_grid_point).
     colliding_train = ccn_training_set(train, cfg)
     target = None
     if cfg.ccn_target_margin_mm is not None:
-        target = ccn_targets(colliding_train, cfg.ccn_target_margin_mm * 1e-3, urdf_path, cfg.workers, ccn_targets_cache,
-                             show, log)
+        target = ccn_targets(
+            colliding_train, cfg.ccn_target_margin_mm * 1e-3, urdf_path, cfg.workers, ccn_targets_cache, show, log
+        )
     # The grid's points are independent (each seeds its own generator): trained side by side.
     if cfg.ccn_warm and ccn_init is None:
         raise ValueError("ccn_warm goes on fitting a trained CCN: give the file it is in (ccn_init)")
     init = ccn_init["payload"]["ccn"] if cfg.ccn_warm else None
-    jobs = [{"i": i, "alpha": a, "beta": b, "train": colliding_train, "cpn": cpn, "norm": norm, "groups": groups,
-             "target": target, "init": init} for i, (a, b) in enumerate(cfg.grid)]
+    jobs = [
+        {
+            "i": i,
+            "alpha": a,
+            "beta": b,
+            "train": colliding_train,
+            "cpn": cpn,
+            "norm": norm,
+            "groups": groups,
+            "target": target,
+            "init": init,
+        }
+        for i, (a, b) in enumerate(cfg.grid)
+    ]
     done = dict((i, (ccn, losses)) for i, ccn, losses in _map_jobs(_train_ccn_point, jobs, {}, cfg, show, "CCN grid"))
     grid, trained = [], []
     for i, (alpha, beta) in enumerate(cfg.grid):
@@ -869,9 +1123,11 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
         nets = CollisionNets(weights_payload(cpn, ccn, meta))
         ev = evaluate(nets, hand, val, cpn=False)["ccn"]
         grid.append({"alpha": alpha, "beta": beta, **ev, "final_loss": losses[-1]})
-        log(f"CCN alpha={alpha} beta={beta}: collision-free {ev['collision_free_frac']:.4f} "
+        log(
+            f"CCN alpha={alpha} beta={beta}: collision-free {ev['collision_free_frac']:.4f} "
             f"(after the first step {ev['first_step_free_frac']:.4f}; the runtime without extra steps "
-            f"{ev['fast_path_frac']:.4f}), mean deviation {ev['mean_deviation_rad']:.4f} rad")
+            f"{ev['fast_path_frac']:.4f}), mean deviation {ev['mean_deviation_rad']:.4f} rad"
+        )
         trained.append((ccn, alpha, beta))
     ccn, alpha, beta = trained[choose_grid_point(grid, cfg)]
     meta.update(alpha=alpha, beta=beta)
@@ -879,11 +1135,16 @@ def train_all(train: Dataset, val: dict[str, Dataset], hand, cfg: TrainConfig, o
     nets = CollisionNets(payload)
     metrics = evaluate(nets, hand, val)
     manifest = {
-        "model_hash": model_hash(hand), **_data_record(train), "cpn": cpn_record,
-        "ccn_grid": grid, "chosen": {"alpha": alpha, "beta": beta}, "metrics": metrics,
+        "model_hash": model_hash(hand),
+        **_data_record(train),
+        "cpn": cpn_record,
+        "ccn_grid": grid,
+        "chosen": {"alpha": alpha, "beta": beta},
+        "metrics": metrics,
         # A warm CCN's earlier fit: the file that trained the CCN it started from.
         **({"ccn_warm_from": kept_ccn_record(ccn_init["path"], ccn_init["manifest"])} if cfg.ccn_warm else {}),
         "train_config": {k: config_value(cfg, k) for k in TRAIN_CONFIG_KEYS},
-        "train_seconds": round(time.time() - t0, 1), "torch": torch.__version__,
+        "train_seconds": round(time.time() - t0, 1),
+        "torch": torch.__version__,
     }
     return write_weights(payload, manifest, out)

@@ -23,8 +23,19 @@ from collect.teleop.collision.nets import member_average, mlp_layers
 
 
 class GroupedMLP(nn.Module):
-    def __init__(self, gather: list[list[int]], n_out: list[int], hidden, layers: int, lower, upper,
-                 pad_value: float, chain=None, n_extra: int = 0, member_of: list[int] | None = None):
+    def __init__(
+        self,
+        gather: list[list[int]],
+        n_out: list[int],
+        hidden,
+        layers: int,
+        lower,
+        upper,
+        pad_value: float,
+        chain=None,
+        n_extra: int = 0,
+        member_of: list[int] | None = None,
+    ):
         """``gather``: per group, the joint indices it reads; ``n_out``: per group, its outputs;
         ``hidden``: the hidden layers' width, one for every MLP or a list (per MLP). MLPs of several
         widths are held padded to the widest (the padding zero, never read: ``forward`` runs one
@@ -55,8 +66,10 @@ class GroupedMLP(nn.Module):
         self.register_buffer("chain", torch.tensor(C))
         member_of = list(range(len(gather))) if member_of is None else [int(m) for m in member_of]
         if len(member_of) != len(gather) or sorted(set(member_of)) != list(range(max(member_of) + 1)):
-            raise ValueError(f"member_of {member_of} must name, for each of the {len(gather)} MLPs, one of "
-                             f"groups 0..n-1, every group at least once")
+            raise ValueError(
+                f"member_of {member_of} must name, for each of the {len(gather)} MLPs, one of "
+                f"groups 0..n-1, every group at least once"
+            )
         for k, m in enumerate(member_of):
             if list(gather[k]) != list(gather[member_of.index(m)]) or n_out[k] != n_out[member_of.index(m)]:
                 raise ValueError(f"MLP {k} is a member of group {m} but reads other joints or gives other outputs")
@@ -71,7 +84,7 @@ class GroupedMLP(nn.Module):
         self._set_widths(widths)
         dims = [3 * n_in + self.n_extra] + [self.hidden] * layers + [n_slots]
         self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
-        for k, (a, b) in enumerate(zip(dims[:-1], dims[1:])):  # nn.Linear's default initialisation, per group
+        for a, b in zip(dims[:-1], dims[1:]):  # nn.Linear's default initialisation, per group
             if self.width_classes is None:
                 bound = 1.0 / np.sqrt(a)
                 self.weights.append(nn.Parameter(torch.empty(len(gather), a, b).uniform_(-bound, bound)))
@@ -98,8 +111,9 @@ class GroupedMLP(nn.Module):
             self._buffers.pop("width", None)
             return
         self.register_buffer("width", torch.tensor(widths))
-        self.width_classes = [(torch.tensor([m for m, w in enumerate(widths) if w == h]), h)
-                              for h in sorted(set(widths))]
+        self.width_classes = [
+            (torch.tensor([m for m, w in enumerate(widths) if w == h]), h) for h in sorted(set(widths))
+        ]
         self._class_order = torch.argsort(torch.cat([idx for idx, _ in self.width_classes]))
 
     @staticmethod
@@ -108,8 +122,13 @@ class GroupedMLP(nn.Module):
         padding: per layer (weights, biases). The first layer reads every feature, the last gives
         every slot; the hidden units are the first ``h``."""
         last = len(weights) - 1
-        return [(W[index, :(W.shape[1] if k == 0 else h), :(h if k < last else W.shape[2])],
-                 b[index, :(h if k < last else b.shape[1])]) for k, (W, b) in enumerate(zip(weights, biases))]
+        return [
+            (
+                W[index, : (W.shape[1] if k == 0 else h), : (h if k < last else W.shape[2])],
+                b[index, : (h if k < last else b.shape[1])],
+            )
+            for k, (W, b) in enumerate(zip(weights, biases))
+        ]
 
     def layer_blocks(self, m: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """MLP ``m``'s layers without the padding: per layer (weights (in, out), biases (out,)), views."""
@@ -151,14 +170,17 @@ class GroupedMLP(nn.Module):
         parts = [x[:, self.gather], torch.sin(a)[:, self.gather], torch.cos(a)[:, self.gather]]
         if self.n_extra:
             if extra is None or extra.shape[1:] != (self.gather.shape[0], self.n_extra):
-                raise ValueError(f"this net reads {self.n_extra} extra inputs per group, got "
-                                 f"{None if extra is None else tuple(extra.shape)}")
+                raise ValueError(
+                    f"this net reads {self.n_extra} extra inputs per group, got "
+                    f"{None if extra is None else tuple(extra.shape)}"
+                )
             parts.append(extra)
         return torch.cat(parts, dim=2)
 
     @torch.no_grad()
-    def fit_feature_scale(self, u: torch.Tensor, min_std: float = 1e-3, extra: torch.Tensor | None = None,
-                          chunk: int = 1 << 16) -> None:
+    def fit_feature_scale(
+        self, u: torch.Tensor, min_std: float = 1e-3, extra: torch.Tensor | None = None, chunk: int = 1 << 16
+    ) -> None:
         """Set each group's feature standardisation from sample inputs ``u`` (B, joints) (and their
         ``extra`` inputs), before training. A feature that hardly varies (a padding column, a
         constant) keeps scale 1. The features are summed ``chunk`` rows at a time (in float64): all
@@ -169,7 +191,7 @@ class GroupedMLP(nn.Module):
             raise ValueError(f"the feature scale needs at least 2 samples, got {n}")
         total = sq = None
         for i in range(0, n, chunk):
-            f = self.features(u[i:i + chunk], None if extra is None else extra[i:i + chunk]).double()
+            f = self.features(u[i : i + chunk], None if extra is None else extra[i : i + chunk]).double()
             s, s2 = f.sum(dim=0), (f * f).sum(dim=0)
             total, sq = (s, s2) if total is None else (total + s, sq + s2)
         mean = total / n
@@ -207,14 +229,14 @@ class GroupedMLP(nn.Module):
         A = member_average(self.member_of.tolist())
         self.register_buffer("average", None if A is None else torch.from_numpy(A), persistent=False)
 
-    def group(self, g: int) -> "GroupedMLP":
+    def group(self, g: int) -> GroupedMLP:
         """A copy of group ``g``'s MLP alone (a one-group ``GroupedMLP`` with the same padding), to
         train on its own: the groups share no weights and the loss is a sum over groups, so each
         can be fitted separately, with the epochs its boundary needs (``train_cpn``). ``g`` indexes
         the MLPs (an ensemble's members each on their own), not the output groups."""
         sub = copy.deepcopy(self)
         for name in ("gather", "valid", "feature_mean", "feature_std"):
-            setattr(sub, name, getattr(self, name)[g:g + 1].clone())
+            setattr(sub, name, getattr(self, name)[g : g + 1].clone())
         sub.member_of = torch.zeros(1, dtype=self.member_of.dtype)
         sub._set_average()
         sub._set_widths([self.widths[g]])
@@ -223,7 +245,7 @@ class GroupedMLP(nn.Module):
             sub.biases[k] = nn.Parameter(b.detach()[None].clone())
         return sub
 
-    def set_group(self, g: int, sub: "GroupedMLP") -> None:
+    def set_group(self, g: int, sub: GroupedMLP) -> None:
         """Write a one-group MLP (from ``group``, of MLP ``g``'s width) back as group ``g``."""
         if sub.widths != [self.widths[g]]:
             raise ValueError(f"MLP {g} is {self.widths[g]} wide, the one given {sub.widths}")
@@ -282,8 +304,17 @@ def build_cpn(groups, hidden, layers: int, lower, upper, chain=None, member_of: 
     """``hidden``: one width, or one per MLP; ``member_of``: see ``GroupedMLP`` (``ensemble_members``
     for the trainer's)."""
     order = range(len(groups)) if member_of is None else member_of
-    return GroupedMLP([groups[g].joints for g in order], [len(groups[g].links) for g in order], hidden, layers, lower,
-                      upper, -30.0, chain, member_of=member_of)
+    return GroupedMLP(
+        [groups[g].joints for g in order],
+        [len(groups[g].links) for g in order],
+        hidden,
+        layers,
+        lower,
+        upper,
+        -30.0,
+        chain,
+        member_of=member_of,
+    )
 
 
 def cpn_from_payload(payload: dict) -> GroupedMLP:
@@ -294,8 +325,9 @@ def cpn_from_payload(payload: dict) -> GroupedMLP:
     state = dict(payload["cpn"])
     member_of = state["member_of"].tolist() if "member_of" in state else None  # older files: one MLP per group
     hidden = state["width"].tolist() if "width" in state else meta["hidden"]  # MLPs of several widths
-    net = build_cpn(groups_from_meta(meta["groups"]), hidden, meta["layers"], meta["lower"], meta["upper"],
-                    member_of=member_of)
+    net = build_cpn(
+        groups_from_meta(meta["groups"]), hidden, meta["layers"], meta["lower"], meta["upper"], member_of=member_of
+    )
     state.setdefault("member_of", net.member_of)
     state.setdefault("chain", net.chain)  # weights written before chain angles: each joint's own
     for name in ("feature_mean", "feature_std"):  # weights written before standardised features
@@ -336,8 +368,9 @@ def build_ccn(groups, hidden: int, layers: int, lower, upper, chain=None, cpn_in
     """``cpn_inputs``: each group's MLP also reads its group's CPN logits at the input (clipped,
     ``cpn_input_features``), one per link slot of the CPN's group."""
     n_extra = max(len(g.links) for g in groups) if cpn_inputs else 0
-    net = GroupedMLP([g.joints for g in groups], [len(g.joints) for g in groups], hidden, layers, lower, upper, 0.0,
-                     chain, n_extra)
+    net = GroupedMLP(
+        [g.joints for g in groups], [len(g.joints) for g in groups], hidden, layers, lower, upper, 0.0, chain, n_extra
+    )
     net.zero_output()
     return net
 
@@ -348,7 +381,9 @@ def cpn_input_features(logits: torch.Tensor, clip: float) -> torch.Tensor:
     return torch.clamp(logits, -clip, clip)
 
 
-def apply_correction(ccn: GroupedMLP, u: torch.Tensor, gate: torch.Tensor, extra: torch.Tensor | None = None) -> torch.Tensor:
+def apply_correction(
+    ccn: GroupedMLP, u: torch.Tensor, gate: torch.Tensor, extra: torch.Tensor | None = None
+) -> torch.Tensor:
     """u_hat = clip(u + sum over groups of gate_g * correction_g on the group's joints), (B, joints).
     ``gate`` (B, groups): the CPN's collision probability of each group at u, so that a group the
     CPN calls free moves nothing; ``extra``: the CCN's extra inputs (its groups' CPN logits), if any."""

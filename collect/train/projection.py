@@ -24,8 +24,14 @@ import numpy as np
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross products of (K, 3) arrays (np.cross costs ~80 us a call on small arrays)."""
-    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+    return np.stack(
+        [
+            a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+            a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0],
+        ],
+        axis=1,
+    )
 
 
 class ExactProjector:
@@ -74,7 +80,9 @@ class ExactProjector:
         their distance: the others are certainly farther)."""
         self._place(q_named)
         c = np.array([M.act(x) for M, x in zip(self.gdata.oMg, self.centre)])
-        gap = np.linalg.norm(c[self.first] - c[self.second], axis=1) - self.radius[self.first] - self.radius[self.second]
+        gap = (
+            np.linalg.norm(c[self.first] - c[self.second], axis=1) - self.radius[self.first] - self.radius[self.second]
+        )
         return np.flatnonzero(gap < window)
 
     def distances(self, q_named: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -96,8 +104,9 @@ class ExactProjector:
         jac = self.data.J[None] * self.support[:, None, :]
         a1 = np.concatenate([n, _cross(p1, n)], axis=1)
         a2 = np.concatenate([n, _cross(p2, n)], axis=1)
-        grad = (np.einsum("ki,kij->kj", a2, jac[self.joint_second[pairs]])
-                - np.einsum("ki,kij->kj", a1, jac[self.joint_first[pairs]]))
+        grad = np.einsum("ki,kij->kj", a2, jac[self.joint_second[pairs]]) - np.einsum(
+            "ki,kij->kj", a1, jac[self.joint_first[pairs]]
+        )
         return d, grad[:, self.hand.index]
 
     def min_distance(self, q_named: np.ndarray, window: float) -> float:
@@ -119,8 +128,7 @@ class ExactProjector:
         if self.min_distance(q_open, window) < margin:
             return q_open  # the model's open hand is itself in contact: nothing better to offer
         toward_open = q_open - q_raw  # clear at fraction 1, in contact at 0
-        clear, _ = bisect_segment(lambda q: self.min_distance(q, window) < margin, q_raw, toward_open, 1.0, 0.0,
-                                  steps)
+        clear, _ = bisect_segment(lambda q: self.min_distance(q, window) < margin, q_raw, toward_open, 1.0, 0.0, steps)
         return q_raw + clear * toward_open
 
     def project(self, q_raw: np.ndarray, margin: float) -> np.ndarray:
@@ -168,8 +176,9 @@ class ExactProjector:
         q, d_min = self._solve(q_raw, q_start, margin, pairs)
         return q if d_min >= margin - 1e-5 else None
 
-    def _solve(self, q_raw: np.ndarray, q_start: np.ndarray, margin: float,
-               pairs: np.ndarray) -> tuple[np.ndarray, float]:
+    def _solve(
+        self, q_raw: np.ndarray, q_start: np.ndarray, margin: float, pairs: np.ndarray
+    ) -> tuple[np.ndarray, float]:
         """SLSQP from ``q_start`` with ``pairs`` as constraints; solved again with more pairs where
         its answer brings others within the margin. Returns the answer and its ``min_distance``
         (computed here to decide whether to solve again)."""
@@ -187,11 +196,17 @@ class ExactProjector:
                     cache[key] = self.distances(x, pairs)
                 return cache[key]
 
-            res = minimize(lambda x: float(np.sum((x - q_raw) ** 2)), q, jac=lambda x: 2.0 * (x - q_raw),
-                           method="SLSQP", bounds=bounds,
-                           constraints=[{"type": "ineq", "fun": lambda x: evaluate(x)[0] - margin,
-                                         "jac": lambda x: evaluate(x)[1]}],
-                           options={"maxiter": self.max_iter, "ftol": 1e-10})
+            res = minimize(
+                lambda x: float(np.sum((x - q_raw) ** 2)),
+                q,
+                jac=lambda x: 2.0 * (x - q_raw),
+                method="SLSQP",
+                bounds=bounds,
+                constraints=[
+                    {"type": "ineq", "fun": lambda x: evaluate(x)[0] - margin, "jac": lambda x: evaluate(x)[1]}
+                ],
+                options={"maxiter": self.max_iter, "ftol": 1e-10},
+            )
             q = np.clip(res.x, self.hand.lower, self.hand.upper)
             cand = self.candidate_pairs(q, window)
             if not len(cand):
@@ -218,8 +233,14 @@ def _project_chunk(qs: np.ndarray) -> np.ndarray:
     return np.array([p.project(q, _WORKER["margin"]) for q in qs]).reshape(len(qs), -1)
 
 
-def project_many(qs: np.ndarray, margin: float, urdf_path: str | None = None, workers: int | None = None,
-                 progress=None, chunk: int = 500) -> np.ndarray:
+def project_many(
+    qs: np.ndarray,
+    margin: float,
+    urdf_path: str | None = None,
+    workers: int | None = None,
+    progress=None,
+    chunk: int = 500,
+) -> np.ndarray:
     """``ExactProjector.project`` of every row, on ``workers`` processes (default: all cores);
     ``progress(done, total)`` after each chunk."""
     from concurrent.futures import ProcessPoolExecutor
@@ -229,11 +250,12 @@ def project_many(qs: np.ndarray, margin: float, urdf_path: str | None = None, wo
     qs = np.asarray(qs, float)
     out = np.empty_like(qs)
     starts = list(range(0, len(qs), chunk))
-    with ProcessPoolExecutor(cpu_workers(workers or None), initializer=_init_worker,
-                             initargs=(urdf_path, margin)) as pool:
+    with ProcessPoolExecutor(
+        cpu_workers(workers or None), initializer=_init_worker, initargs=(urdf_path, margin)
+    ) as pool:
         done = 0
-        for s, res in zip(starts, pool.map(_project_chunk, [qs[s:s + chunk] for s in starts])):
-            out[s:s + len(res)] = res
+        for s, res in zip(starts, pool.map(_project_chunk, [qs[s : s + chunk] for s in starts])):
+            out[s : s + len(res)] = res
             done += len(res)
             if progress is not None:
                 progress(done, len(qs))

@@ -26,10 +26,10 @@ class Normaliser:
         self.mid = (self.lower + self.upper) / 2
         self.half = (self.upper - self.lower) / 2
 
-    def to_unit(self, q):
+    def to_unit(self, q) -> np.ndarray:
         return (q - self.mid) / self.half
 
-    def from_unit(self, u):
+    def from_unit(self, u) -> np.ndarray:
         return u * self.half + self.mid
 
 
@@ -38,7 +38,7 @@ _EXP_CLIP = np.float32(80.0)
 _ONE = np.float32(1.0)
 
 
-def sigmoid(x):
+def sigmoid(x) -> np.ndarray:
     # The tanh form: no overflow to guard against, one numpy call fewer than 1 / (1 + exp(-x)).
     return 0.5 + 0.5 * np.tanh(0.5 * x)
 
@@ -66,37 +66,52 @@ def mlp_layers(state: dict) -> list[tuple[list[int], list[np.ndarray], list[np.n
     to its width in the file."""
     n = len([k for k in state if k.startswith("weights.")])
     if "width" not in state:
-        return [(list(range(len(state["weights.0"]))), [state[f"weights.{k}"] for k in range(n)],
-                 [state[f"biases.{k}"] for k in range(n)])]
+        return [
+            (
+                list(range(len(state["weights.0"]))),
+                [state[f"weights.{k}"] for k in range(n)],
+                [state[f"biases.{k}"] for k in range(n)],
+            )
+        ]
     width = [int(h) for h in np.asarray(state["width"]).ravel()]
     n_mlps = len(width)
     if n < 2 or n_mlps == 0 or min(width) < 1:
-        raise ValueError(f"a packed grouped MLP needs at least 2 layers and a width >= 1 per MLP, got "
-                         f"{n} layers, widths {width}")
+        raise ValueError(
+            f"a packed grouped MLP needs at least 2 layers and a width >= 1 per MLP, got {n} layers, widths {width}"
+        )
     flat_w = [np.asarray(state[f"weights.{k}"]).ravel() for k in range(n)]
     flat_b = [np.asarray(state[f"biases.{k}"]).ravel() for k in range(n)]
     n_in, rem_in = divmod(len(flat_w[0]), sum(width))
     n_slots, rem_slots = divmod(len(flat_b[-1]), n_mlps)
     if rem_in or rem_slots:
-        raise ValueError(f"packed grouped MLP: {len(flat_w[0])} first-layer weights and {len(flat_b[-1])} output "
-                         f"biases do not fit the widths {width}")
+        raise ValueError(
+            f"packed grouped MLP: {len(flat_w[0])} first-layer weights and {len(flat_b[-1])} output "
+            f"biases do not fit the widths {width}"
+        )
     blocks_w, blocks_b = [[] for _ in range(n)], [[] for _ in range(n)]
     for k in range(n):
         dims = [(n_in if k == 0 else h, h if k < n - 1 else n_slots) for h in width]
         need_w, need_b = sum(a * c for a, c in dims), sum(c for _, c in dims)
         if len(flat_w[k]) != need_w or len(flat_b[k]) != need_b:
-            raise ValueError(f"packed grouped MLP, layer {k}: {len(flat_w[k])} weights and {len(flat_b[k])} biases, "
-                             f"the widths {width} need {need_w} and {need_b}")
+            raise ValueError(
+                f"packed grouped MLP, layer {k}: {len(flat_w[k])} weights and {len(flat_b[k])} biases, "
+                f"the widths {width} need {need_w} and {need_b}"
+            )
         i = j = 0
         for a, c in dims:
-            blocks_w[k].append(flat_w[k][i:i + a * c].reshape(a, c))
-            blocks_b[k].append(flat_b[k][j:j + c])
+            blocks_w[k].append(flat_w[k][i : i + a * c].reshape(a, c))
+            blocks_b[k].append(flat_b[k][j : j + c])
             i, j = i + a * c, j + c
     out = []
     for h in sorted(set(width)):
         idx = [m for m, w in enumerate(width) if w == h]
-        out.append((idx, [np.stack([blocks_w[k][m] for m in idx]) for k in range(n)],
-                    [np.stack([blocks_b[k][m] for m in idx]) for k in range(n)]))
+        out.append(
+            (
+                idx,
+                [np.stack([blocks_w[k][m] for m in idx]) for k in range(n)],
+                [np.stack([blocks_b[k][m] for m in idx]) for k in range(n)],
+            )
+        )
     return out
 
 
@@ -161,8 +176,11 @@ class NumpyGroupedMLP:
         m = len(self.mid)  # joints + the padding column
         # The angles whose sin/cos are features (structure.chain_angles; older files: the joints').
         chain = state_dict.get("chain")
-        self.chain_T = None if chain is None or np.array_equal(chain, np.eye(m)) else np.ascontiguousarray(
-            np.asarray(chain, np.float32).T)
+        self.chain_T = (
+            None
+            if chain is None or np.array_equal(chain, np.eye(m))
+            else np.ascontiguousarray(np.asarray(chain, np.float32).T)
+        )
         # Features of every group from one vector [u, sin(q), cos(q)] (3 m) by one gather.
         self._feature_index = np.concatenate([self.gather, self.gather + m, self.gather + 2 * m], axis=1)
         self.n_extra = self.W[0].shape[1] - self._feature_index.shape[1]  # inputs beside the angles
@@ -185,10 +203,12 @@ class NumpyGroupedMLP:
     def feature_layout(self) -> tuple:
         return (self.gather, self.mid, self.half, self.chain_T)
 
-    def share_features_with(self, other: "NumpyGroupedMLP") -> None:
+    def share_features_with(self, other: NumpyGroupedMLP) -> None:
         """Read ``other``'s features (and its one-entry cache) when both nets build the same ones."""
-        if all(a is b or (a is not None and b is not None and np.array_equal(a, b))
-               for a, b in zip(self.feature_layout(), other.feature_layout())):
+        if all(
+            a is b or (a is not None and b is not None and np.array_equal(a, b))
+            for a, b in zip(self.feature_layout(), other.feature_layout())
+        ):
             self._feature_source = other
 
     def features(self, u: np.ndarray, key: bytes) -> np.ndarray:
@@ -211,8 +231,10 @@ class NumpyGroupedMLP:
         key = u.tobytes()  # the cache's key: bytes compare in ~0.1 us, np.array_equal takes ~3 us
         if self.n_extra:
             if extra is None or extra.shape != (len(self.gather), self.n_extra):
-                raise ValueError(f"this net reads {self.n_extra} extra inputs per group, got "
-                                 f"{None if extra is None else extra.shape}")
+                raise ValueError(
+                    f"this net reads {self.n_extra} extra inputs per group, got "
+                    f"{None if extra is None else extra.shape}"
+                )
             extra = np.asarray(extra, np.float32)
             key += extra.tobytes()
         if key == self._last_key:
@@ -244,8 +266,12 @@ class NumpyGroupedMLP:
             sizes = [W[k].size // W[k].shape[1] for _, W, _ in self._classes]  # n * out per width
             flat = np.empty(sum(sizes), np.float32)
             offsets = np.cumsum([0] + sizes)
-            self._views.append([flat[a:b].reshape(len(W[k]), 1, W[k].shape[2])
-                                for (_, W, _), a, b in zip(self._classes, offsets[:-1], offsets[1:])])
+            self._views.append(
+                [
+                    flat[a:b].reshape(len(W[k]), 1, W[k].shape[2])
+                    for (_, W, _), a, b in zip(self._classes, offsets[:-1], offsets[1:])
+                ]
+            )
             self._flat.append(flat)
             self._flat_t.append(np.empty_like(flat))
             self._flat_b.append(np.concatenate([b[k].ravel() for _, _, b in self._classes]))
@@ -306,13 +332,17 @@ class CollisionNets:
         self.logit_threshold = float(np.log(self.threshold / (1.0 - self.threshold)))
         self.max_steps = int(self.meta.get("ccn_steps", 1))
         if not restep_logit <= self.logit_threshold:
-            raise ValueError(f"restep_logit {restep_logit} is above the CPN's decision threshold "
-                             f"{self.logit_threshold}: the CCN would stop on hands the CPN calls colliding")
+            raise ValueError(
+                f"restep_logit {restep_logit} is above the CPN's decision threshold "
+                f"{self.logit_threshold}: the CCN would stop on hands the CPN calls colliding"
+            )
         self.restep_logit = float(restep_logit)
         self.links = list(self.meta["links"])
         # (link, group, slot) of every group output, for the per-link view.
-        self._link_slots = [[(g, grp["links"].index(lk)) for g, grp in enumerate(self.meta["groups"]) if lk in grp["links"]]
-                            for lk in self.links]
+        self._link_slots = [
+            [(g, grp["links"].index(lk)) for g, grp in enumerate(self.meta["groups"]) if lk in grp["links"]]
+            for lk in self.links
+        ]
         # The groups' corrections summed onto the joints: one (G * n_in, joints + 1) matmul.
         self._scatter = np.zeros((self.ccn.gather.size, len(self.norm.mid) + 1), np.float32)
         self._scatter[np.arange(self.ccn.gather.size), self.ccn.gather.ravel()] = 1.0
@@ -322,11 +352,13 @@ class CollisionNets:
         # (sin/cos of the same joints), computed once (~6 us of the step).
         self.ccn.share_features_with(self.cpn)
         if (self.cpn_input_clip is None) != (self.ccn.n_extra == 0):
-            raise ValueError(f"the CCN reads {self.ccn.n_extra} extra inputs per group but the meta's "
-                             f"ccn_cpn_inputs is {self.cpn_input_clip}")
+            raise ValueError(
+                f"the CCN reads {self.ccn.n_extra} extra inputs per group but the meta's "
+                f"ccn_cpn_inputs is {self.cpn_input_clip}"
+            )
 
     @classmethod
-    def load(cls, path) -> "CollisionNets":
+    def load(cls, path) -> CollisionNets:
         import torch
 
         return cls(torch.load(path, map_location="cpu", weights_only=True))
@@ -357,7 +389,7 @@ class CollisionNets:
         if self.cpn_input_clip is not None:
             extra = np.minimum(np.maximum(z, -self.cpn_input_clip), self.cpn_input_clip)
         delta = (gate * self.ccn(u, extra)).ravel() @ self._scatter
-        u_new = u + delta[:len(u)]
+        u_new = u + delta[: len(u)]
         np.maximum(u_new, -_ONE, out=u_new)  # np.clip costs ~2 us more at this size
         return np.minimum(u_new, _ONE, out=u_new)
 

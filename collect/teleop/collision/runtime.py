@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +37,7 @@ TEMPORAL_WALK = 2
 CLEARANCE_M = 1e-4
 
 
-def correction_check(hand, clearance_m: float = CLEARANCE_M):
+def correction_check(hand, clearance_m: float = CLEARANCE_M) -> Callable[[np.ndarray], bool]:
     """The exact check the corrector runs: ``hand``'s grown by ``clearance_m``, or ``hand``'s own where
     its geometry cannot be grown (``HandModel.with_clearance``)."""
     clear = hand.with_clearance(clearance_m) if clearance_m > 0 else None
@@ -64,13 +65,16 @@ def check_weights_fit(path: str | Path, meta: dict, hand) -> None:
     try:
         manifest = json.loads(manifest_path.read_text())
     except FileNotFoundError:
-        raise ValueError(f"no manifest {manifest_path.name} beside it (collect train-collision train writes the "
-                         "weights file and its manifest together)") from None
+        raise ValueError(
+            f"no manifest {manifest_path.name} beside it (collect train-collision train writes the "
+            "weights file and its manifest together)"
+        ) from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"its manifest {manifest_path.name} is unreadable ({type(exc).__name__}: {exc})") from None
     if "manifest_hash" not in meta:
-        raise ValueError("written before weights files held their manifest's hash: train it again with "
-                         "collect train-collision train")
+        raise ValueError(
+            "written before weights files held their manifest's hash: train it again with collect train-collision train"
+        )
     if not isinstance(manifest, dict) or manifest_hash(manifest) != meta["manifest_hash"]:
         raise ValueError(f"the manifest {manifest_path.name} beside it belongs to another weights file")
     reason = hand_mismatch(manifest, meta, hand, list(meta["links"]))
@@ -84,8 +88,10 @@ def hand_mismatch(manifest: dict, meta: dict, hand, links: list[str]) -> str | N
     not the ones this code finds on ``hand`` for ``links``."""
     mine = model_hash(hand)
     if manifest.get("model_hash") != mine:
-        return (f"trained for another hand model (model hash {manifest.get('model_hash')}, this hand's "
-                f"{mine}): train its own with collect train-collision")
+        return (
+            f"trained for another hand model (model hash {manifest.get('model_hash')}, this hand's "
+            f"{mine}): train its own with collect train-collision"
+        )
     if meta.get("groups") != groups_to_meta(pair_groups(hand, links)[0]):
         return "its link-pair groups are not this hand's"
     return None
@@ -110,9 +116,15 @@ class CollisionCorrector:
     stays in collision and close (``from_previous``): a held collision costs two or three exact checks
     instead of a CCN step and its bisection. ``correct`` is the same correction of one hand, with no memory."""
 
-    def __init__(self, nets: CollisionNets, in_collision=None, refine_steps: int = 3,
-                 temporal_radius: float = TEMPORAL_RADIUS, temporal_frames: int = TEMPORAL_FRAMES,
-                 deep_logit: float | None = DEEP_LOGIT):
+    def __init__(
+        self,
+        nets: CollisionNets,
+        in_collision=None,
+        refine_steps: int = 3,
+        temporal_radius: float = TEMPORAL_RADIUS,
+        temporal_frames: int = TEMPORAL_FRAMES,
+        deep_logit: float | None = DEEP_LOGIT,
+    ):
         self.nets = nets
         self.deep_logit = deep_logit
         self.in_collision = in_collision
@@ -134,9 +146,16 @@ class CollisionCorrector:
         self.upper = np.asarray(nets.meta["upper"], float)
 
     @classmethod
-    def load(cls, path: str | Path, in_collision=None, refine_steps: int = 3,
-             temporal_radius: float = TEMPORAL_RADIUS, temporal_frames: int = TEMPORAL_FRAMES,
-             deep_logit: float | None = DEEP_LOGIT, hand=None) -> "CollisionCorrector":
+    def load(
+        cls,
+        path: str | Path,
+        in_collision=None,
+        refine_steps: int = 3,
+        temporal_radius: float = TEMPORAL_RADIUS,
+        temporal_frames: int = TEMPORAL_FRAMES,
+        deep_logit: float | None = DEEP_LOGIT,
+        hand=None,
+    ) -> CollisionCorrector:
         """``hand``: the hand model the nets will run for; given, the file must have been trained
         for it (``check_weights_fit``)."""
         nets = CollisionNets.load(path)

@@ -24,7 +24,7 @@ import numpy as np
 @dataclass(frozen=True)
 class PairGroup:
     joints: tuple[int, ...]  # named joint indices (q order), sorted
-    links: tuple[str, ...]   # the links that occur in this group's pairs, in the hand's link order
+    links: tuple[str, ...]  # the links that occur in this group's pairs, in the hand's link order
     # How many branches (fingers) move it: 1 for a finger against the palm or itself, 2 for two
     # fingers. Training only (the two-finger boundaries need longer fitting); not in the weights file.
     branches: int = field(default=1, compare=False)
@@ -38,7 +38,7 @@ def _ancestors(model, joint_id: int) -> frozenset[int]:
     return frozenset(out)
 
 
-def pair_groups(hand, links: list[str]):
+def pair_groups(hand, links: list[str]) -> tuple[list, list]:
     """The hand's checked geometry pairs grouped by the joints that move them.
 
     Returns ``(groups, pair_slots)``: ``groups`` a list of ``PairGroup``; ``pair_slots`` (P, 3) int,
@@ -64,10 +64,17 @@ def pair_groups(hand, links: list[str]):
     members = [set() for _ in keys]
     for cp, g in zip(geom.collisionPairs, group_of):
         members[g].update((link_of[cp.first], link_of[cp.second]))
-    groups = [PairGroup(tuple(joints_of[g]), tuple(lk for lk in links if lk in members[g]), len(keys[g]))
-              for g in range(len(keys))]
-    slots = np.array([(g, groups[g].links.index(link_of[cp.first]), groups[g].links.index(link_of[cp.second]))
-                      for cp, g in zip(geom.collisionPairs, group_of)], dtype=np.int64).reshape(-1, 3)
+    groups = [
+        PairGroup(tuple(joints_of[g]), tuple(lk for lk in links if lk in members[g]), len(keys[g]))
+        for g in range(len(keys))
+    ]
+    slots = np.array(
+        [
+            (g, groups[g].links.index(link_of[cp.first]), groups[g].links.index(link_of[cp.second]))
+            for cp, g in zip(geom.collisionPairs, group_of)
+        ],
+        dtype=np.int64,
+    ).reshape(-1, 3)
     return groups, slots
 
 
