@@ -5,7 +5,8 @@ Baseline in the same run: the backbone's straight joint-space interpolation (no 
 whose path length is the straight distance by construction. Reports planning time p50/p99, the
 fraction of problems solved (and of baseline paths that would have collided), and the executed
 path length over the straight joint-space distance. Last line: one JSON object with
-``plan_p50_ms``, ``plan_p99_ms``, ``success_frac``, ``path_ratio``.
+``plan_p50_ms``, ``plan_p99_ms``, ``success_frac``, ``path_ratio``, and against the straight joint
+interpolation of the same problems ``baseline_collision_frac``, ``plan_p50_vs_baseline``.
 """
 
 from __future__ import annotations

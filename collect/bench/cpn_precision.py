@@ -2,7 +2,7 @@
 batch-1 kernels for it cost on this machine.
 
 Why: the runtime's CPN call reads 3.1 MB of float32 weights per frame (more than a core's L2), and
-its time is mostly that read (README, "Where a corrected frame's time goes"). Fewer bytes per
+its time is mostly that read (the retarget benchmark's anatomy pass). Fewer bytes per
 weight would cut it only if (a) the rounded weights keep the CPN's decisions and (b) a kernel reads
 them at batch 1 faster than numpy reads float32. This measures both, so the question is answered
 by numbers on the machine at hand, not assumed.

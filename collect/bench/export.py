@@ -7,7 +7,8 @@ lerobot's default path, frames written as PNG files and encoded at save time (ou
 to the encoder threads, in h264 by default; the libsvtav1 streaming export is shown too).
 ``ready_after_episode_s``: from the end of an episode (its outcome) to
 its file being complete on disk (summary written, fsynced), from the session manifest; the
-export reads it then. Last line: one JSON object with realtime_factor, ready_after_episode_s.
+export reads it then. Last line: one JSON object with realtime_factor, speedup_vs_lerobot_default
+(lerobot's default path's time / ours, same run), lerobot_default_realtime_factor, ready_after_episode_s.
 """
 
 from __future__ import annotations

@@ -5,7 +5,8 @@ limit ends it) with both sim cameras and the MCAP writer running, and, as the ba
 the same run, the same control loop for a few seconds with no cameras and no disk (a log that
 discards). Prints a table with ratios and, as its last line, one JSON object with ``rate_hz``,
 ``period_err_p50_ms``, ``period_err_p99_ms``, ``missed_cycles``, ``dropped_frames``,
-``mcap_bytes_per_s``.
+``mcap_bytes_per_s``, ``machine_sleep_err_p99_ms`` (a bare sleep schedule, no work) and the ratios
+``period_err_p99_vs_bare_sleep``, ``period_err_p99_vs_no_camera_loop``, ``rate_vs_nominal``.
 """
 
 from __future__ import annotations

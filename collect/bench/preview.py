@@ -11,7 +11,8 @@ Steps, all on the default sim rig:
 Baselines in the same run: the robot as one pyrender node per part (pyrender's usual use; our
 renderer moves one merged mesh), and a full-frame float alpha blend (ours: uint16 in the robot's
 bounding box). Last line: one JSON object with fps_2views_640x480, render_ms_per_view,
-composite_ms, calib_trans_err_mm, calib_rot_err_deg, overlay_iou_min.
+composite_ms, calib_trans_err_mm, calib_rot_err_deg, overlay_iou_min, and the ratios against the
+baselines render_speedup_vs_node_per_part, composite_speedup_vs_float.
 """
 
 from __future__ import annotations

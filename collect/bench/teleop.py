@@ -5,7 +5,7 @@ Streams every task's scripted operator (SMPL-X body frames and UDCAP glove frame
 acceleration, and the exact self-collision check of the hand), and reports p50/p99 per frame.
 The ratio column is against the control cycle's budget (10 ms at 100 Hz) measured in the same run.
 Last line: one JSON object with ``arm_p50_ms``, ``arm_p99_ms``, ``hand_p50_ms``, ``hand_p99_ms``,
-``ik_fail_frac``.
+``ik_fail_frac``, and the p99s against the control period, ``arm_p99_vs_budget``, ``hand_p99_vs_budget``.
 """
 
 from __future__ import annotations

@@ -69,14 +69,11 @@ DISTANCE_RANGE_M = 0.01
 class _Labeller:
     """A hand's exact labels and distances through coal's broad phase, pair by pair.
 
-    Of the LEAP model's 2007 checked box pairs, a near-boundary hand has ~8 within 5 mm and ~30
-    within 10 mm, so most of the all-pairs narrow phase (and most of reading its 2007 results
-    back into Python) was spent on pairs far apart: 2.8 ms a hand with distances, 1.2 ms without.
-    Here the broad phase (pinocchio's, whose boxes it inflates by each pair's security margin)
-    names the pairs whose bounding boxes meet, within ``DISTANCE_RANGE_M`` for the distances, and
-    only those go through the narrow phase: 0.36 ms a hand with distances, 0.08 ms without
-    (``collect bench labels``, on the generator's mix). The answers are the narrow phase's own,
-    pair by pair (checked against the all-pairs computation in the tests)."""
+    A near-boundary hand has only a few of the LEAP model's 2007 checked box pairs within 10 mm, so the
+    broad phase (pinocchio's, whose boxes it inflates by each pair's security margin) names the pairs
+    whose bounding boxes meet, within ``DISTANCE_RANGE_M`` for the distances, and only those go through
+    the narrow phase (``collect bench labels`` measures it against all pairs). The answers are the
+    narrow phase's own, pair by pair (checked against the all-pairs computation in the tests)."""
 
     def __init__(self, hand):
         import pinocchio as pin

@@ -743,8 +743,7 @@ def choose_grid_point(grid: list[dict], cfg: TrainConfig) -> int:
     collision-free at least ``cfg.min_free_frac`` of the time, the least ``mean_deviation_rad``;
     if none is, the most often free after one step. (The first step, not the up-to-ccn_steps
     result: the extra CCN steps cost two net calls each, so how often the runtime needs them sets
-    the p99. An earlier beta 0.003 CCN was 99.2% free after 3 steps, 93.1% after one, and needed
-    the extra steps on 45 of the 2200 benchmark frames, p99 0.59 ms; beta 0.01, 96.1%, on 1.)"""
+    the p99.)"""
 
     def key(i):
         ev = grid[i]

@@ -264,36 +264,9 @@ class GroupedMLP(nn.Module):
 
 def ensemble_members(groups, members: int) -> list[int]:
     """``member_of`` for a CPN with ``members`` MLPs for each two-finger group (one for the others):
-    the groups first, in order, then the further members. The two-finger groups hold ~95% of the
-    CPN's errors, and their errors are as much the fit's variance as the data's reach: on the
-    retarget benchmark's 20000 near-boundary hands, thumb-index group, two 128-wide MLPs trained
-    alike, logits averaged, 324 and 316 errors alone -> 269 (580000 samples), 256 and 265 -> 222
-    (1480000); on the earlier CPN's 3280000 samples, thumb-index 253 -> 215 and index-middle
-    170 -> 143 with a second member each (balanced accuracy 0.9681 -> 0.9703 from those two
-    groups alone). Per error, members beat size: one 256-wide MLP 281, five layers 316 (580000).
-    The price is the runtime's: a numpy CPN call (batch 1, one core of this VM) takes 47 us with
-    10 MLPs of 128, 74 us with 14, 95 us with 16 (the weights outgrow the core's cache). Two
-    members 96 wide cost what one 128 does (16 MLPs of 96: 52 us; 14: 42 us) and still gain:
-    thumb-index, 580000 samples, 337 and 327 errors alone -> 288 together (128 wide, alone: ~320).
-    But on the whole hand at 3280000 samples (the README's recipe, --hidden 96 --cpn-members 2,
-    ~100 min of training) it only matched one 128-wide MLP: two-finger errors 693 -> 660 (-5%),
-    balanced accuracy 0.9681 -> 0.9697 on the 20000 hands (0.966 -> 0.971 on the benchmark's 3000,
-    0.970 -> 0.967 on the trainer's 4000), while the CCN trained on it did worse (1.53x -> 1.56x the
-    optimal projection, 99.63 -> 99.42% free; p99 0.43 -> 0.45 ms in the same run), so it is not
-    shipped. Its logits averaged with the shipped CPN's (three members, two widths): 0.9728.
-    A second 128-wide member for each of the six two-finger groups of the 4.18M-sample CPN
-    (`--cpn-from` it, `--cpn-members 2`, same data): 0.9756 -> 0.9776 on the 20000 hands, its CCN
-    1.62x -> 1.56x the optimal projection, but the numpy CPN call 156 -> 252 us and the per-frame
-    p99 1.15 -> 1.29 ms in the same run (on a VM running ~2.5x slow): not shipped either.
-    On the shipped CPN (0.9793 on the benchmark's 20000 hands), a second member for the thumb-index
-    group alone, the group with the most errors, fitted afresh on 6.58M samples (the default set
-    and two 3M whole-hand boundary sets, seeds 12 and 13; `--cpn-group 5 --seed 7 --keep-ccn`,
-    17.5 min, 19.3 GB peak): thumb-index errors 129 / 140 / 137 on three 20000-hand sets (seeds
-    779, 4242, 4243), alone 154 / 151 / 127, the two averaged 123 / 143 / 126; balanced accuracy
-    0.9793 / 0.9786 / 0.9777 -> 0.9797 / 0.9784 / 0.9784, +0.0003 on average, for one MLP more in
-    every CPN call: not used. The errors are spread over four groups (thumb-index, index-middle,
-    its twin middle-ring, middle-thumb: 79-143 each), and one group's member moves the whole
-    hand's rate little."""
+    the groups first, in order, then the further members. The two-finger groups hold most of the
+    CPN's errors, and part of them is the fit's variance, which averaged members reduce; each member
+    costs the runtime its share of the CPN call again, so the shipped CPN has one."""
     if members < 1:
         raise ValueError(f"members must be >= 1, got {members}")
     extra = [g for g, grp in enumerate(groups) if grp.branches > 1]

@@ -5,17 +5,8 @@ every checked pair's exact signed distance (coal, through pinocchio) being at le
 Each nearby pair is its own constraint, with its analytic gradient: the pair's witness points
 move with their links (pinocchio's joint Jacobians), and the distance changes at the rate the
 points approach along the contact normal, d' = n . (v_2(p_2) - v_1(p_1)). SLSQP (scipy) solves it.
-
-The retarget benchmark's reference optimizer (``optimal_projection``) has one constraint, the
-smallest distance over all pairs, with finite-difference gradients: ~880 distance calls and
-~0.5 s a hand. This one, on the benchmark's colliding inputs, took ~8 ms a hand and found the
-same answer on 39 of 40 (1.6x farther on the other, a different local minimum), collision-free on
-all 40 where the reference was on 39. On the CCN's training rows, deeper in contact (median
-13 mm), solving from the hand itself ended within the margin on 5.2% of 100000 (15-30 mm deep: the
-pairs' linearised constraints contradict each other); those are solved again from a clear point on the
-way to the open hand (``feasible_start``), which cleared 40 of 40 such hands in a check
-(~0.15-0.4 s each on this VM).
-"""
+Deep in contact, where the pairs' linearised constraints contradict each other and a solve from the
+hand itself stalls, it starts again from a clear point on the way to the open hand (``feasible_start``)."""
 
 from __future__ import annotations
 

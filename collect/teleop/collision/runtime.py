@@ -101,16 +101,8 @@ class CollisionCorrector:
     """``in_collision``: the exact check. With it, a CCN output that the check calls free is pulled
     back toward the operator's hand along the CCN's own direction, by ``refine_steps`` bisection
     steps on the exact check: the CCN finds a way out, the exact geometry says how far is enough.
-    Each step is one exact check (~30 us), about a tenth of a corrected frame, so the steps are few.
-    On the retarget benchmark's 235 colliding inputs the CCN alone moved 1.63x the optimal
-    projection's distance (the weights before 2026-12-18's retrain, on which the step counts were
-    chosen); refined by 3 steps 1.01x (1.23x held to the optimizer's 0.5 mm margin: the line search
-    stops at the collision surface), by 4 steps 0.95x (1.17x), by 5 0.92x (1.13x), by 2 1.11x
-    (1.36x). The CCN before moved 1.50x, refined by 3 steps 0.96x (1.17x); the next one (150 epochs,
-    margin 0.8) 1.30x, refined 0.92x (1.23x); the shipped one (margin 0.7) 1.28x, refined 0.92x
-    (1.21x). 3, not 4: one exact check fewer on every corrected frame (their median
-    0.372 -> 0.339 ms on the benchmark's stream, medians of 5 alternating processes on one core),
-    and still within the 1.3x the issue asks of the CCN itself.
+    Each step is one exact check, about a tenth of a corrected frame, so the steps are few (3: a
+    fourth moved the hand little less and cost a check on every corrected frame).
 
     Called frame by frame (``__call__``) it remembers the last frame's correction while the hand
     stays in collision and close (``from_previous``): a held collision costs two or three exact checks
