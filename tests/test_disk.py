@@ -28,11 +28,20 @@ from collect.episode.reader import read_episode, recover
 
 
 class FailingDisk:
-    """os.write for episode files that fails after ``budget`` bytes, as a full or broken disk does."""
+    """os.write for episode files that fails after ``budget`` bytes (or, with ``after_syncs``, once the
+    file has been fsynced that many times), as a full or broken disk does."""
 
-    def __init__(self, monkeypatch, budget: int, err: int = errno.ENOSPC):
-        self.budget, self.err, self.written = budget, err, 0
+    def __init__(self, monkeypatch, budget: int = 1 << 40, err: int = errno.ENOSPC, after_syncs: int | None = None):
+        self.budget, self.err, self.written, self.syncs = budget, err, 0, 0
         real = os.write
+        real_fsync = os.fsync
+
+        def fsync(fd):
+            real_fsync(fd)
+            if fd in self.fds:
+                self.syncs += 1
+                if after_syncs is not None and self.syncs >= after_syncs:
+                    self.budget = min(self.budget, self.written)  # nothing more fits from here
 
         def write(fd, data):
             if fd in self.fds:
@@ -60,6 +69,7 @@ class FailingDisk:
 
         self.freed = 0
         monkeypatch.setattr(L.os, "write", write)
+        monkeypatch.setattr(L.os, "fsync", fsync)
         monkeypatch.setattr(L.EpisodeFile, "__init__", init)
         monkeypatch.setattr(L.EpisodeFile, "_drop_reserve", drop)
 
@@ -132,7 +142,8 @@ def test_the_manager_says_aborted_in_the_manifest_and_stops_the_run(tmp_path, mo
     from collect.clock import make_clock
     from collect.rig import build_rig
 
-    FailingDisk(monkeypatch, budget=90_000, err=errno.EIO)  # about half an episode
+    # The disk dies after the first chunk is on it: whatever the machine's pace, one chunk is recoverable.
+    FailingDisk(monkeypatch, err=errno.EIO, after_syncs=2)
     cfg = dataclasses.replace(
         load_rig(SMALL_RIG), preview=dataclasses.replace(load_rig(SMALL_RIG).preview, viewer=False)
     )

@@ -234,10 +234,29 @@ class ViewerRequestHandler(BaseHTTPRequestHandler):
             pass
         self.close_connection = True
 
+    def _drain_chunked(self) -> None:
+        """Read a chunked body that is refused (up to DRAIN_BYTES), so the client sees the answer."""
+        if "chunked" not in (self.headers.get("Transfer-Encoding") or "").lower():
+            return
+        seen = 0
+        while seen < DRAIN_BYTES:
+            line = self.rfile.readline(DRAIN_BYTES)
+            seen += len(line)
+            if not line or line.strip() == b"0":
+                self.rfile.readline(DRAIN_BYTES)  # the blank line after the last chunk
+                return
+            try:
+                n = int(line.split(b";")[0].strip(), 16)
+            except ValueError:
+                return
+            self.rfile.read(n + 2)
+            seen += n + 2
+
     def _body(self) -> dict | None:
         """The request's JSON object, or None after answering the error."""
         length = self.headers.get("Content-Length")
         if length is None or "Transfer-Encoding" in self.headers:
+            self._drain_chunked()
             self.close_connection = True
             self._error(411, "a Content-Length is required")
             return None
