@@ -240,6 +240,17 @@ class PreviewConfig:
 
 
 @dataclass(frozen=True)
+class SimConfig:
+    """The simulated rig's world (arm.kind = "sim")."""
+
+    # MuJoCo physics: the arm and end effector servoed, objects that move through contact. False:
+    # kinematic joints that follow the commands and a world that never moves.
+    physics: bool = spec(True)
+    # Every episode's object start poses are drawn from this seed, the session and the episode index.
+    seed: int = spec(0, min=0)
+
+
+@dataclass(frozen=True)
 class RigConfig:
     name: str = spec("sim")
     control_rate_hz: float = spec(
@@ -259,6 +270,7 @@ class RigConfig:
     cameras: tuple[CameraConfig, ...] = spec(default_factory=tuple)
     calibration: CalibrationConfig = spec(default_factory=CalibrationConfig)
     preview: PreviewConfig = spec(default_factory=PreviewConfig)
+    sim: SimConfig = spec(default_factory=SimConfig)
     source_file: str = spec("")
 
 
@@ -276,6 +288,9 @@ class Keyframe:
         default_factory=lambda: (180.0, 0.0, 0.0), length=3, expected="the tool orientation [roll, pitch, yaw] in deg"
     )
     grip: float = spec(0.0, min=0.0, max=1.0, expected="hand closure 0 (open) .. 1 (closed)")
+    # On the physics sim rig: the keyframe moves with this scene object's drawn start pose (its
+    # offset from the task's nominal position), so scripted demos follow the objects.
+    relative_to: str = spec("", expected="the name of a [[scene]] object, or empty")
 
 
 @dataclass(frozen=True)
@@ -284,12 +299,38 @@ class PedalAction:
     action: str = spec(choices=("press", "release", "success", "failure"))
 
 
+SHAPES = ("box", "cylinder", "sphere", "mug", "cup", "bowl", "pitcher", "rack", "area")
+SUCCESS_KINDS = ("none", "hang", "pick_place", "pour", "box_rotation", "cup_stacking")
+
+
+@dataclass(frozen=True)
+class SuccessConfig:
+    """What success means in the physics world, computed from the object poses and contacts."""
+
+    kind: str = spec("none", choices=SUCCESS_KINDS)
+    object: str = spec("", expected="the [[scene]] object the task moves")
+    target: str = spec("", expected="the [[scene]] object it must end on, in or at")
+    hold_s: float = spec(1.0, min=0.0, max=30.0, expected="seconds the condition must hold")
+    min_balls: int = spec(3, min=1, max=100, expected="balls that must end in the target (pour)")
+    min_turn_deg: float = spec(80.0, min=1.0, max=180.0, expected="the box's turn about the vertical (box_rotation)")
+    max_tilt_deg: float = spec(15.0, min=1.0, max=90.0, expected="how far from upright the object may end")
+
+
 @dataclass(frozen=True)
 class SceneObject:
     name: str = spec()
-    size_m: tuple[float, ...] = spec(length=3)
-    position_m: tuple[float, ...] = spec(length=3)
+    size_m: tuple[float, ...] = spec(
+        length=3, expected="[x, y, z] extent in m (cylindrical shapes: diameter, -, height)"
+    )
+    position_m: tuple[float, ...] = spec(length=3, expected="its centre in the base frame, m (z: half its height)")
     color: tuple[int, ...] = spec(default_factory=lambda: (200, 120, 60), length=3)
+    shape: str = spec("box", choices=SHAPES)
+    # 0: fixed to the table (scenery); > 0: a free body on the physics sim rig.
+    mass_kg: float = spec(0.0, min=0.0, max=20.0)
+    yaw_deg: float = spec(0.0, min=-360.0, max=360.0)
+    # Each episode draws the start pose uniformly within +- these of the nominal one (seeded).
+    randomize_xy_m: tuple[float, ...] = spec(default_factory=lambda: (0.0, 0.0), length=2, min=0.0, max=0.5)
+    randomize_yaw_deg: float = spec(0.0, min=0.0, max=180.0)
 
 
 @dataclass(frozen=True)
@@ -306,6 +347,9 @@ class TaskConfig:
     operator: OperatorScript = spec(expected="a scripted operator table [operator]")
     episodes_per_condition: int = spec(10, min=1, max=1000)
     scene: tuple[SceneObject, ...] = spec(default_factory=tuple)
+    success: SuccessConfig = spec(default_factory=SuccessConfig)
+    balls: int = spec(0, min=0, max=40, expected="small balls in the [[scene]] object named by balls_in (pour)")
+    balls_in: str = spec("")
     source_file: str = spec("")
 
 
@@ -461,6 +505,25 @@ def load_task(name_or_path: str) -> TaskConfig:
             raise ConfigError(
                 path, f"operator.keyframes[{i}].t", kfs[i].t, f"a time after the previous keyframe's {kfs[i - 1].t}"
             )
+    names = [o.name for o in task.scene]
+    if len(set(names)) != len(names):
+        raise ConfigError(path, "scene.name", names, "unique scene object names")
+    for i, k in enumerate(kfs):
+        if k.relative_to and k.relative_to not in names:
+            raise ConfigError(
+                path,
+                f"operator.keyframes[{i}].relative_to",
+                k.relative_to,
+                "the name of a [[scene]] object: " + ", ".join(names),
+            )
+    for key in ("object", "target"):
+        v = getattr(task.success, key)
+        if v and v not in names:
+            raise ConfigError(path, f"success.{key}", v, "the name of a [[scene]] object: " + ", ".join(names))
+    if task.success.kind != "none" and not task.success.object:
+        raise ConfigError(path, "success.object", "", f"the object that {task.success.kind} moves")
+    if task.balls and task.balls_in not in names:
+        raise ConfigError(path, "balls_in", task.balls_in, "the [[scene]] object the balls start in")
     for i, p in enumerate(task.operator.pedal):
         if p.t > task.time_limit_s:
             raise ConfigError(

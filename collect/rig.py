@@ -28,9 +28,12 @@ from collect.preview.render import RobotGeometry, robot_geometry
 from collect.robots.base import Arm, EndEffector
 from collect.robots.leap import PROJECT_MODEL, HandModel
 from collect.robots.models import LEAP_LOWER, LEAP_UPPER, LEAP_VELOCITY, ArmCollision, ArmKinematics
-from collect.robots.sim import SimArm, SimEndEffector
+from collect.robots.sim import PhysicsArm, PhysicsEndEffector, SimArm, SimEndEffector
 from collect.sim.operator import ScriptedBodySource, ScriptedHandSource, ScriptedOperator
+from collect.sim.physics import PhysicsWorld
 from collect.sim.scene import WorldProcesses, intrinsics_of, look_at
+from collect.sim.success import TaskMonitor
+from collect.sim.variation import draw_placements, object_offsets
 from collect.teleop.calibrate import operator_map_path
 from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector, correction_check
 from collect.teleop.hand import EndEffectorAdapter, make_adapter
@@ -69,7 +72,12 @@ class Rig:
     # metadata: the nets' file and its manifest's hash, or why there are none ("" without a hand model).
     hand_collision: str = ""
     world: WorldProcesses | None = None  # the sim rig's rendered world (None on a real rig)
+    task: TaskConfig | None = None
+    physics: PhysicsWorld | None = None  # the sim rig's MuJoCo world (None on a real rig or the kinematic sim)
+    episode_sim: dict = field(default_factory=dict)  # this episode's seed and drawn object poses
+    monitor: TaskMonitor | None = None  # the task's success predicate on the physics world
     geometry: RobotGeometry | None = None  # the robot's meshes, for the preview
+    scene_message: object = None  # the Foxglove SceneUpdate of the rig and task, built once (~40 ms)
     preview: PreviewService | None = None  # when the preview runs
     viewer: Viewer | None = None
 
@@ -78,12 +86,22 @@ class Rig:
             Skeleton(), WristMapper(self.cfg.mapping), self.kin, self.adapter, self.cfg.hand_input.side, self.corrector
         )
 
-    def reset_episode(self) -> None:
-        """Reset to home before a new episode (the sim rig places its joints there)."""
+    def reset_episode(self, seed: int | None = None) -> dict:
+        """Reset to home before a new episode: the sim rig places its joints there and, with physics,
+        draws the objects' start poses from ``seed`` (the scripted operator follows them). Returns the
+        episode's seed and drawn poses (empty on a real rig)."""
         home = np.asarray(self.cfg.arm.home_q, float)
-        if isinstance(self.arm, SimArm):
+        self.episode_sim = {}
+        if self.physics is not None:
+            placed = draw_placements(self.task.scene, seed if seed is not None else self.cfg.sim.seed)
+            self.physics.reset(home, self.adapter.open_q, placed)
+            if self.operator is not None:
+                self.operator.follow(object_offsets(self.task.scene, placed))
+            self.episode_sim = {"seed": seed, "placed": {n: [*p.position_m, p.yaw_deg] for n, p in placed.items()}}
+        elif isinstance(self.arm, SimArm):
             self.arm.teleport(home)
             self.ee.teleport(self.adapter.open_q)
+        return self.episode_sim
 
     def start_script(self, t0_ns: int) -> None:
         """The scripted operator (sim) starts its motion and pedal actions at the episode start."""
@@ -175,7 +193,8 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
     hand_model, corrector, hand_collision = hand_guard(cfg)
     adapter, glove_map = end_effector_adapter(cfg, hand_model, operator)
     ee_vmax = LEAP_VELOCITY if adapter.kind == "leap" else 2.0
-    arm, ee = arm_and_end_effector(cfg, kin, adapter, ee_vmax, clock)
+    physics = physics_world(cfg, task, clock)
+    arm, ee = arm_and_end_effector(cfg, kin, adapter, ee_vmax, clock, physics)
     try:
         script, body, hand = input_sources(cfg, task, clock)
         pedal, scripted_pedal = build_pedal(cfg, task, clock, keyboard)
@@ -202,6 +221,9 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
         corrector,
         align_planner(cfg, kin, ee_vmax),
         hand_collision=hand_collision,
+        task=task,
+        physics=physics,
+        monitor=TaskMonitor(task, physics) if physics is not None and task.success.kind != "none" else None,
     )
     rig.geometry = RobotGeometry(
         kin,
@@ -347,7 +369,8 @@ def add_cameras(rig: Rig, task: TaskConfig) -> None:
     cfg, src = rig.cfg, rig.cfg.source_file or "<rig>"
     sim_cams = [c for c in cfg.cameras if c.kind == "sim"]
     if sim_cams:
-        rig.world = WorldProcesses(cfg, task.scene, rig.arm.read_q, rig.ee.read_q)
+        poses = rig.physics.object_matrices if rig.physics is not None else None
+        rig.world = WorldProcesses(cfg, task.scene, rig.arm.read_q, rig.ee.read_q, poses, task.balls if poses else 0)
         try:
             for cam_cfg in sim_cams:
                 rig.world.add_camera(cam_cfg.name, cam_cfg.width, cam_cfg.height)
@@ -365,8 +388,23 @@ def add_cameras(rig: Rig, task: TaskConfig) -> None:
         cam.grab()  # the first frame (a sim camera builds its GL scene, about a second): not in an episode
 
 
-def arm_and_end_effector(cfg: RigConfig, kin, adapter, ee_vmax: float, clock) -> tuple[Arm, EndEffector]:
+def physics_world(cfg: RigConfig, task: TaskConfig, clock) -> PhysicsWorld | None:
+    """The sim rig's MuJoCo world (``[sim] physics``), or None (a real arm, or the kinematic sim)."""
+    if cfg.arm.kind != "sim" or not cfg.sim.physics or cfg.end_effector.driver != "sim":
+        return None
+    world = PhysicsWorld(cfg, task.scene, clock, n_balls=task.balls, balls_in=task.balls_in)
+    world.reset(np.asarray(cfg.arm.home_q, float), np.zeros(16 if cfg.end_effector.kind == "leap" else 1))
+    return world
+
+
+def arm_and_end_effector(
+    cfg: RigConfig, kin, adapter, ee_vmax: float, clock, physics: PhysicsWorld | None = None
+) -> tuple[Arm, EndEffector]:
     src = cfg.source_file or "<rig>"
+    if physics is not None:
+        arm = PhysicsArm(physics, kin.joint_names, kin.lower, kin.upper)
+        ee = PhysicsEndEffector(physics, adapter.kind, adapter.dof, adapter.lower, adapter.upper)
+        return arm, ee
     if cfg.arm.kind == "sim":
         arm = SimArm(kin.joint_names, cfg.arm.home_q, kin.lower, kin.upper, cfg.arm.velocity_limit_rad_s, clock)
     else:

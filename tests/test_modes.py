@@ -101,13 +101,17 @@ class NullLog:
     error = error_ns = None  # a log that never fails
 
     def __init__(self):
-        self.records = []
+        self.records = []  # dict payloads, as the JSON topics carry them
+        self.protos = []  # foxglove protobuf messages (/scene, /tf)
 
     def log_time(self, t):
         return t
 
     def write(self, topic, t, payload):
         self.records.append((topic, t, payload))
+
+    def write_proto(self, topic, t, message):
+        self.protos.append((topic, t, message))
 
 
 def make_loop(clock, condition="preview"):
@@ -266,3 +270,24 @@ def test_the_loops_safety_chains_are_the_ones_the_benchmarks_measure():
     assert [g.bisect_steps for g in bench.guards] == [SELF_COLLISION_BISECT_STEPS]
     assert np.array_equal(bench.joint_filter.vmax, loop.ee_safety.joint_filter.vmax)
     assert np.array_equal(bench.joint_filter.amax, loop.ee_safety.joint_filter.amax)
+
+
+def test_a_sped_up_sim_clock_waits_for_the_loop_instead_of_running_ahead():
+    """Rig time stops at what the loop released (a slow machine slows the world, the loop misses
+    no cycle); released to None it runs freely again, and it never goes back."""
+    import time
+
+    from collect.clock import ScaledClock
+
+    clock = ScaledClock(1000.0)
+    t0 = clock.now_ns()
+    clock.release_until(t0 + 10_000_000)
+    time.sleep(0.2)  # 200 s of rig time at x1000, were it free
+    held = clock.now_ns()
+    assert t0 < held <= t0 + 10_000_000
+    clock.sleep_until(t0 + 5_000_000)  # inside the horizon: returns
+    clock.release_until(None)
+    time.sleep(0.002)
+    free = clock.now_ns()
+    assert free > held + 100_000_000  # x1000 from where it stopped, no jump back or ahead
+    assert free < held + 100_000_000_000  # not the 200 s it spent held (100 ms of wall slack)

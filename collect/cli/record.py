@@ -195,6 +195,24 @@ def inspect(path: Path = typer.Argument(..., help="An episode .mcap file.")) -> 
         f"  outcome [bold]{o.get('outcome', '?')}[/] ({o.get('reason', '')}); "
         f"wall {secs('wall_time_s')}, included {secs('included_time_s')}"
     )
+    if o.get("sim_success") is not None:  # the physics sim rig's own verdict, beside the mark
+        when = o.get("sim_success_t_s")
+        agree = (o.get("outcome") == "success") == bool(o.get("sim_success"))
+        console.print(
+            f"  sim world ({o.get('sim_task')}): [bold]{'success' if o['sim_success'] else 'failure'}[/]"
+            + (f" from {when:.2f} s" if when is not None else "")
+            + ("" if agree else " [yellow](disagrees with the mark)[/]"),
+            highlight=False,
+        )
+        console.print(Text(f"    at the end: {o.get('sim_detail', '')}"))
+    sim = md.get("episode", {}).get("sim")
+    if sim:
+        console.print(
+            Text(
+                f"  start drawn from seed {sim.get('seed')}: "
+                + ", ".join(f"{n} at ({v[0]:.3f}, {v[1]:.3f}) yaw {v[3]:.0f}" for n, v in sim["placed"].items())
+            )
+        )
     loop = md.get("loop", {})
     if loop:
         console.print(

@@ -129,6 +129,11 @@ def export_cmd(
         help="Encoder speed preset: x264 names (default ultrafast; slower presets give smaller files) "
         "or 0-13 for libsvtav1 (default 12).",
     ),
+    with_sim_state: bool = typer.Option(
+        False,
+        "--with-sim-state",
+        help="Also observation.environment_state: the physics sim rig's object poses (sim episodes only).",
+    ),
 ) -> None:
     """Sessions -> a LeRobot v3.0 dataset of the included segments, with success labels and timings."""
     import time
@@ -164,6 +169,7 @@ def export_cmd(
                 progress,
                 vcodec=vcodec,
                 video_preset=video_preset,
+                with_sim_state=with_sim_state,
             )
     except ExportError as exc:
         fail(str(exc))

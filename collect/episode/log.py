@@ -48,6 +48,9 @@ T_SEGMENT = "/episode/segments"
 T_EVENT = "/episode/events"
 T_LOOP = "/loop/stats"
 T_LOG = "/log"
+T_SIM_TASK = "/sim/task"  # the physics sim rig's success predicate and object poses
+T_SCENE = "/scene"  # foxglove.SceneUpdate: the robot's and the objects' shapes, once per episode
+T_TF = "/tf"  # foxglove.FrameTransforms: where those shapes' frames are
 
 
 def image_topic(camera: str) -> str:
@@ -152,6 +155,16 @@ JSON_SCHEMAS: dict[str, dict] = {
         "title": "collect.EpisodeEvent",
         "type": "object",
         "properties": {"t_ns": {"type": "integer"}, "event": {"type": "string"}},
+    },
+    T_SIM_TASK: {
+        "title": "collect.SimTask",
+        "type": "object",
+        "properties": {
+            "t_ns": {"type": "integer"},
+            "success": {"type": "boolean"},
+            "holding": {"type": "boolean"},
+            "detail": {"type": "string"},
+        },
     },
     T_LOOP: {
         "title": "collect.LoopStats",

@@ -16,11 +16,15 @@ from scipy.spatial.transform import Rotation
 
 from collect.devices.pedal import DISCARD, PREVIEW, STOP, Mark, OutcomeDecoder
 from collect.episode import log as L
+from collect.episode import scene3d
 from collect.preview.align import JointInterpolationPlanner, PlanningError
 from collect.preview.modes import SEGMENT_KIND, Mode, ModeMachine, Transition
 from collect.teleop.safety import end_effector_chain, guarded_chain, workspace_checker
 
 ALIGN_TOL_RAD = 0.01
+ALIGN_SETTLE_S = 1.0  # the longest an align waits after its path for the measured arm to settle
+MONITOR_EVERY = 5  # cycles between checks of the sim task's predicate (20 Hz at 100 Hz)
+TF_EVERY = 10  # cycles between the 3D frames logged for Foxglove (10 Hz at 100 Hz)
 
 
 @dataclass
@@ -71,8 +75,37 @@ class LoopTimer:
         }
 
 
+class _InlineExecutor:
+    """A ThreadPoolExecutor's submit / shutdown that runs the call at once (a done future)."""
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        f = Future()
+        try:
+            f.set_result(fn(*args))
+        except Exception as exc:
+            f.set_exception(exc)
+        return f
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        pass
+
+
 class EpisodeLoop:
-    def __init__(self, rig, pipeline, task, condition: str, log: L.EpisodeLog, status: dict | None = None):
+    def __init__(
+        self,
+        rig,
+        pipeline,
+        task,
+        condition: str,
+        log: L.EpisodeLog,
+        status: dict | None = None,
+        synchronous_planning: bool = False,
+    ):
+        """``synchronous_planning``: plan an align inside the cycle instead of beside the loop. Only
+        for runs on a stepped clock (headless benchmarks), where a plan's wall time must not decide
+        which cycle the align starts in; a real-time loop never waits on a plan."""
         self.rig, self.pipeline, self.task, self.log = rig, pipeline, task, log
         cfg = rig.cfg
         self.dt = 1.0 / cfg.control_rate_hz
@@ -98,7 +131,9 @@ class EpisodeLoop:
             cfg.arm.velocity_limit_rad_s, cfg.arm.acceleration_limit_rad_s2, rig.ee_velocity_limit, kin.lower, kin.upper
         )
         # Planning runs beside the loop: the loop never waits on it (the robot holds meanwhile).
-        self._plan_pool = ThreadPoolExecutor(1, thread_name_prefix="align-plan")
+        self._plan_pool = (
+            _InlineExecutor() if synchronous_planning else ThreadPoolExecutor(1, thread_name_prefix="align-plan")
+        )
         self.plan_future = None
         self.body_stall_ns = int(cfg.body.stall_timeout_ms * 1e6)
         self.glove_stall_ns = int(cfg.hand_input.stall_timeout_ms * 1e6)
@@ -133,6 +168,15 @@ class EpisodeLoop:
         self.traj = None
         self.seg_start = now_ns
         self._input_base = {"body": rig.body.stats.snapshot(), "hand": rig.hand.stats.snapshot()}
+        self._cycle = 0
+        if rig.monitor is not None:
+            rig.monitor.reset()
+        if rig.geometry is not None:  # the 3D scene for Foxglove: shapes once, their frames at 10 Hz
+            if rig.scene_message is None:
+                task = rig.task if rig.physics is not None else None
+                scene = (task.scene, task.balls) if task else ((), 0)
+                rig.scene_message = scene3d.scene_update(0, rig.geometry, *scene)
+            self.log.write_proto(L.T_SCENE, now_ns, scene3d.stamped(rig.scene_message, self.log.log_time(now_ns)))
         self.log.write(L.T_EVENT, now_ns, {"t_ns": now_ns, "event": "start"})
         self._log_mode(Transition(now_ns, Mode.TELEOP, Mode.TELEOP, "episode start"))
 
@@ -340,12 +384,24 @@ class EpisodeLoop:
             t = (now_ns - self.align_start) / 1e9
             qa, qe = self.traj.sample(t)
             self._send(now_ns, qa, qe, mode)
-            if t >= self.traj.duration_s and np.max(np.abs(self.cmd_arm - self.traj.arm_to)) < ALIGN_TOL_RAD:
+            # Arrived when the command is at the goal and the measured arm has settled there (a servo
+            # lags its command), or a settle time after the path's end at the latest.
+            commanded = t >= self.traj.duration_s and np.max(np.abs(self.cmd_arm - self.traj.arm_to)) < ALIGN_TOL_RAD
+            settled = np.max(np.abs(rig.arm.read_q() - self.traj.arm_to)) < ALIGN_TOL_RAD
+            if commanded and (settled or t >= self.traj.duration_s + ALIGN_SETTLE_S):
                 self._transition(self.modes.align_arrived(now_ns))
 
         arm_q, ee_q = rig.arm.read_q(), rig.ee.read_q()
         pos, _ = rig.kin.fk(arm_q)
         log.write(L.T_STATE, now_ns, {"arm_q": arm_q, "ee_q": ee_q, "ee_pos": pos})
+        self._cycle += 1
+        if rig.monitor is not None and self._cycle % MONITOR_EVERY == 0:
+            self._watch_task(now_ns)
+        if rig.geometry is not None and self._cycle % TF_EVERY == 0:
+            frames = scene3d.robot_frames(rig.geometry, arm_q, ee_q)
+            if rig.physics is not None:
+                frames.update(scene3d.object_frames(rig.physics.poses()))
+            log.write_proto(L.T_TF, now_ns, scene3d.frame_transforms(log.log_time(now_ns), frames))
         self.status.update(mode=self.modes.mode.value, elapsed_s=(now_ns - self.start_ns) / 1e9, stalled=stalled)
         preview = rig.preview
         if preview is not None:  # a tuple swap: the preview thread renders it when it can
@@ -388,6 +444,36 @@ class EpisodeLoop:
                 "mode": mode.value,
             },
         )
+
+    def _watch_task(self, now_ns: int) -> None:
+        """The sim task's predicate, and the objects' poses, to the log (/sim/task)."""
+        mon = self.rig.monitor
+        success = mon.update(now_ns)
+        poses = self.rig.physics.poses()
+        self.log.write(
+            L.T_SIM_TASK,
+            now_ns,
+            {
+                "t_ns": now_ns,
+                "success": success,
+                "holding": mon.since_ns is not None,
+                "detail": mon.detail,
+                "objects": {n: [*p.tolist(), *q.tolist()] for n, (p, q) in poses.items()},
+            },
+        )
+        self.status["sim"] = ("sim success" if success else "") if mon.first_ns is None else "sim success"
+
+    def sim_outcome(self) -> dict:
+        """The sim predicate's verdict over the episode (empty without one)."""
+        mon = self.rig.monitor
+        if mon is None:
+            return {}
+        return {
+            "sim_success": mon.first_ns is not None,
+            "sim_task": self.task.success.kind,
+            "sim_success_t_s": (mon.first_ns - self.start_ns) / 1e9 if mon.first_ns is not None else None,
+            "sim_detail": mon.detail,
+        }
 
     def input_health(self) -> dict:
         """Each input source's counters over this episode (packets, frames, malformed by reason,
@@ -456,26 +542,35 @@ def run_fixed_rate(loop: EpisodeLoop, clock, rate_hz: float, timer: LoopTimer, o
     """Run ``loop.step`` on a fixed schedule until the episode ends."""
     period = int(1e9 / rate_hz)
     t_next = clock.now_ns()
+    pace = getattr(clock, "release_until", None)  # a sped-up sim clock waits for the loop
+    if pace is not None:
+        pace(t_next + period)  # the script starts in begin(): its first cycle must not be late
     loop.begin(t_next)
     next_report = t_next + 1_000_000_000
-    while True:
-        try:
-            clock.sleep_until(t_next)
-            now = clock.now_ns()
-            timer.record(t_next, now)
-            result = loop.step(now)
-        except KeyboardInterrupt:
-            # Ctrl+C ends the episode cleanly: segments closed, outcome written, file finished.
-            return loop.finish(clock.now_ns(), "stopped", "interrupted (Ctrl+C)")
-        if result is not None:
-            return result
-        t_next += period
-        after = clock.now_ns()
-        if after > t_next + period:
-            # Overran by more than a period: skip the slots that are already gone.
-            skipped = (after - t_next) // period
-            timer.missed += int(skipped)
-            t_next += int(skipped) * period
-        if on_second is not None and now >= next_report:
-            on_second(now)
-            next_report += 1_000_000_000
+    try:
+        while True:
+            if pace is not None:
+                pace(t_next + period)  # the world may run one cycle ahead of the loop, no further
+            try:
+                clock.sleep_until(t_next)
+                now = clock.now_ns()
+                timer.record(t_next, now)
+                result = loop.step(now)
+            except KeyboardInterrupt:
+                # Ctrl+C ends the episode cleanly: segments closed, outcome written, file finished.
+                return loop.finish(clock.now_ns(), "stopped", "interrupted (Ctrl+C)")
+            if result is not None:
+                return result
+            t_next += period
+            after = clock.now_ns()
+            if after > t_next + period:
+                # Overran by more than a period: skip the slots that are already gone.
+                skipped = (after - t_next) // period
+                timer.missed += int(skipped)
+                t_next += int(skipped) * period
+            if on_second is not None and now >= next_report:
+                on_second(now)
+                next_report += 1_000_000_000
+    finally:
+        if pace is not None:
+            pace(None)  # between episodes rig time runs freely

@@ -23,6 +23,7 @@ from collect.clock import wall_ns
 from collect.config import to_dict
 from collect.episode import log as L
 from collect.episode.loop import EpisodeLoop, EpisodeResult, LoopTimer, run_fixed_rate
+from collect.sim.variation import episode_seed
 
 EPISODE_RE = re.compile(r"^episode_(\d{3,})\.mcap$")
 MANIFEST = "session.json"
@@ -254,7 +255,7 @@ class EpisodeManager:
 
         self.status.update(task=task.name, episode=index, mode="RESET", elapsed_s=0.0, outcome="")
         t0 = clock.now_ns()
-        rig.reset_episode()
+        sim = rig.reset_episode(episode_seed(rig.cfg.sim.seed, session.name, task.name, index))
         rate, _ = estimated_bytes_per_s(rig.cfg, session.manifest)
         # Room for what the writer holds when the disk fills (a flush interval's data), the footer
         # and the manifest: 2 s of data, at least 4 MiB.
@@ -277,6 +278,8 @@ class EpisodeManager:
                 "hand_source": rig.hand.description,
                 "glove_map": rig.glove_map,
                 "hand_collision": rig.hand_collision,
+                "world": "mujoco physics" if rig.physics is not None else ("kinematic sim" if rig.world else "real"),
+                **({"sim": sim} if sim else {}),
             },
         )
         for cam in rig.cameras:
@@ -332,6 +335,7 @@ class EpisodeManager:
             "included_time_s": result.included_s,
             "segments": len(result.segments),
             "excluded_segments": sum(s["excluded"] for s in result.segments),
+            **loop.sim_outcome(),
         }
         log.metadata("outcome", outcome)
         self.status["outcome"] = result.outcome
@@ -351,6 +355,7 @@ class EpisodeManager:
             missed_cycles=summary["missed_cycles"],
             dropped_frames=summary["dropped_frames"],
             bytes=log.bytes_written,
+            **loop.sim_outcome(),
         )
         if log.error is not None:
             return self._write_failed(entry, path, log, complete, result)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from collect.episode.log import T_COMMAND, T_SEGMENT, T_STATE, camera_of, image_topic
+from collect.episode.log import T_COMMAND, T_SEGMENT, T_SIM_TASK, T_STATE, camera_of, image_topic
 from collect.episode.reader import EpisodeFileError, read_episode
 from collect.export import lerobot_compat
 
@@ -134,7 +134,8 @@ class EpisodeData:
         offset = None
         state_t, state, cmd_t, cmd_arm, cmd_ee = [], [], [], [], []
         self.images: dict[str, tuple[list, list]] = {c: ([], []) for c in cameras}
-        topics = [T_STATE, T_COMMAND, T_SEGMENT] + [image_topic(c) for c in cameras]
+        topics = [T_STATE, T_COMMAND, T_SEGMENT, T_SIM_TASK] + [image_topic(c) for c in cameras]
+        sim_t, sim_rows = [], []
         with open(path, "rb") as fh:
             reader = make_reader(fh)
             for topic, m in _stream(reader, topics):
@@ -151,6 +152,9 @@ class EpisodeData:
                     cmd_t.append(m.log_time)
                     cmd_arm.append(rec.get("arm_q"))
                     cmd_ee.append(rec.get("ee_q"))
+                elif topic == T_SIM_TASK:
+                    sim_t.append(m.log_time)
+                    sim_rows.append(json.loads(m.data).get("objects", {}))
                 else:
                     cam = camera_of(topic)
                     img = CompressedImage.FromString(m.data)
@@ -163,6 +167,14 @@ class EpisodeData:
             raise EpisodeFileError(f"{path}: no {T_STATE} messages")
         self.offset = offset
         self.state_t, self.state = np.array(state_t), np.array(state, np.float32)
+        # The physics sim rig's object poses (x, y, z, qw, qx, qy, qz each), in the first record's order.
+        self.sim_names = list(sim_rows[0]) if sim_rows else []
+        self.sim_t = np.array(sim_t)
+        self.sim_state = (
+            np.array([[v for n in self.sim_names for v in row.get(n, [np.nan] * 7)] for row in sim_rows], np.float32)
+            if sim_rows
+            else np.zeros((0, 0), np.float32)
+        )
         self.n_arm = len(_rig_of(self.ep).get("arm", {}).get("home_q", [])) or 6
         # Commands: arm and hand may be sent separately (one of them held by safety): keep each
         # part's newest value, starting from the measured state.
@@ -176,6 +188,10 @@ class EpisodeData:
             actions.append(np.concatenate([arm, ee]))
         self.cmd_t = np.array(cmd_t)
         self.actions = np.array(actions, np.float32) if actions else np.zeros((0, self.state.shape[1]), np.float32)
+
+    def environment_state(self, t: float) -> np.ndarray:
+        """The objects' poses at log time ``t`` (the newest /sim/task record before it)."""
+        return self.sim_state[self._latest(self.sim_t, np.array([t]))[0]]
 
     def sample_times(self, fps: int) -> list[np.ndarray]:
         """Per included segment, its sample times (log ns): start + k / fps while before the end."""
@@ -352,8 +368,9 @@ class DatasetLayout:
         return len(self.names)
 
 
-def dataset_layout(probe: EpisodeData, fps: int | None = None) -> DatasetLayout:
-    """The dataset's shape from its first episode."""
+def dataset_layout(probe: EpisodeData, fps: int | None = None, with_sim_state: bool = False) -> DatasetLayout:
+    """The dataset's shape from its first episode. ``with_sim_state``: LeRobot's
+    ``observation.environment_state``, the physics sim rig's object poses."""
     import cv2
 
     first = probe.ep
@@ -382,6 +399,14 @@ def dataset_layout(probe: EpisodeData, fps: int | None = None) -> DatasetLayout:
         # clock), so any frame can be traced back to its segment.
         "source_time_s": {"dtype": "float32", "shape": (1,), "names": None},
     }
+    if with_sim_state:
+        if not probe.sim_names:
+            raise ExportError(f"{first.path}: --with-sim-state needs episodes from the physics sim rig (no /sim/task)")
+        features["observation.environment_state"] = {
+            "dtype": "float32",
+            "shape": (7 * len(probe.sim_names),),
+            "names": [f"{n}.{c}" for n in probe.sim_names for c in ("x", "y", "z", "qw", "qx", "qy", "qz")],
+        }
     for cam in cameras:
         features[f"observation.images.{cam}"] = {
             "dtype": "video",
@@ -417,6 +442,11 @@ def write_episode(ds, c: Candidate, data: EpisodeData, layout: DatasetLayout, fa
     for k, (t, state, action, imgs) in enumerate(data.frames(fps, cameras)):
         last = k == n - 1
         frame = {
+            **(
+                {"observation.environment_state": data.environment_state(t)}
+                if "observation.environment_state" in layout.features
+                else {}
+            ),
             "observation.state": state,
             "action": action,
             "next.success": np.array([success and last]),
@@ -474,6 +504,7 @@ def export_lerobot(
     vcodec: str = DEFAULT_VCODEC,
     fast_encoder: bool = True,
     video_preset: str | None = None,
+    with_sim_state: bool = False,
 ) -> ExportReport:
     """``streaming``: frames go straight to video encoder threads (no PNG files on the way; the
     benchmark compares both). ``fast_encoder``: those threads are ``video.FastVideoEncoder``
@@ -503,7 +534,7 @@ def export_lerobot(
     first = read[chosen[0].path]
     cameras = sorted(c for c in map(camera_of, first.counts) if c is not None)
     probe = EpisodeData(chosen[0].path, cameras, first)
-    layout = dataset_layout(probe, fps)
+    layout = dataset_layout(probe, fps, with_sim_state)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset.create(
@@ -544,6 +575,9 @@ def export_lerobot(
                 data = probe if c is chosen[0] else pending.pop(c.path).result()
             except EpisodeFileError as exc:
                 c.included, c.reason = False, f"unreadable: {exc}"
+                continue
+            if with_sim_state and data.sim_names != probe.sim_names:
+                c.included, c.reason = False, "its sim objects differ from the dataset's"
                 continue
             if data.state.shape[1] != layout.dim or any(not data.images[cam][0] for cam in cameras):
                 c.included, c.reason = False, "features differ from the dataset's (robot or cameras changed)"

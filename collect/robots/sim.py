@@ -1,6 +1,10 @@
-"""Simulated twins of the arm and the end effector: kinematic joints that follow the newest
-command under per-joint velocity limits, integrated on the rig clock (so a ``--speed`` run moves
-the same as a real-time one)."""
+"""Simulated twins of the arm and the end effector.
+
+``PhysicsArm`` / ``PhysicsEndEffector`` (the default sim rig): the joints of the MuJoCo world
+(collect/sim/physics.py), servoed by its position actuators, so the measured state lags the
+command as a real servo's does. ``SimArm`` / ``SimEndEffector`` (``[sim] physics = false``):
+kinematic joints that follow the newest command under per-joint velocity limits. Both run on the
+rig clock, so a ``--speed`` run moves the same as a real-time one."""
 
 from __future__ import annotations
 
@@ -69,3 +73,63 @@ class SimEndEffector(SimJoints):
     def __init__(self, kind, dof, q0, lower, upper, velocity_limit, clock):
         super().__init__([str(i) for i in range(dof)], q0, lower, upper, velocity_limit, clock)
         self.kind, self.dof = kind, dof
+
+
+class PhysicsArm:
+    """The arm of the physics world: commands set its servos' targets, reads are the simulated joints."""
+
+    def __init__(self, world, names, lower, upper):
+        self.world, self.joint_names = world, tuple(names)
+        self.lower, self.upper = np.asarray(lower, float), np.asarray(upper, float)
+        self.commands_received = 0
+        self.fault, self.error_code = "", None
+
+    def connect(self) -> None:
+        pass
+
+    def read_q(self) -> np.ndarray:
+        return self.world.arm_q()
+
+    def send_q(self, q) -> np.ndarray:
+        q = np.clip(np.asarray(q, float), self.lower, self.upper)
+        self.world.command(arm_q=q)
+        self.commands_received += 1
+        return q
+
+    def hold(self) -> None:
+        self.world.command(arm_q=self.world.arm_q())
+
+    def close(self) -> None:
+        pass
+
+
+class PhysicsEndEffector:
+    """The hand, gripper or vacuum cup of the physics world (q as the adapters give it)."""
+
+    def __init__(self, world, kind: str, dof: int, lower, upper):
+        self.world, self.kind, self.dof = world, kind, dof
+        self.joint_names = tuple(str(i) for i in range(dof))
+        self.lower, self.upper = np.asarray(lower, float), np.asarray(upper, float)
+        self.commands_received = 0
+        self.fault, self.error_code = "", None
+        self._last = np.zeros(dof)
+
+    def connect(self) -> None:
+        pass
+
+    def read_q(self) -> np.ndarray:
+        return self.world.ee_q()
+
+    def send_q(self, q) -> np.ndarray:
+        q = np.clip(np.asarray(q, float).reshape(self.dof), self.lower, self.upper)
+        self.world.command(ee_q=q)
+        self._last = q
+        self.commands_received += 1
+        return q
+
+    def hold(self) -> None:
+        if self.kind == "leap":  # the fingers stay where they are (a vacuum keeps its suction)
+            self.world.command(ee_q=self.world.ee_q())
+
+    def close(self) -> None:
+        pass

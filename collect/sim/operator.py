@@ -87,10 +87,28 @@ class ScriptedOperator:
         self.skeleton, self.mapper = skeleton, mapper
         self.body_period_ns = int(1e9 / body_rate_hz)
         self.glove_period_ns = int(1e9 / glove_rate_hz)
+        self.keyframes = tuple(keyframes)
         self.times = np.array([k.t for k in keyframes])
         self.grips = np.array([k.grip for k in keyframes])
         self._solve(keyframes)
+        self._offsets: dict = {}
         self.t0_ns = 0
+
+    def follow(self, offsets: dict) -> None:
+        """The objects' drawn displacements this episode: keyframes ``relative_to`` an object move with it."""
+        import dataclasses
+
+        key = {k: tuple(np.round(v, 9)) for k, v in offsets.items()}
+        if key == self._offsets:
+            return
+        self._offsets = key
+        moved = tuple(
+            dataclasses.replace(k, pos=tuple(np.asarray(k.pos) + np.asarray(offsets.get(k.relative_to, np.zeros(3)))))
+            if k.relative_to
+            else k
+            for k in self.keyframes
+        )
+        self._solve(moved)
 
     def _wrist_of(self, x, root):
         rv = np.zeros((55, 3))

@@ -1,6 +1,9 @@
 """The simulated world seen by the sim cameras: the table, the task's objects, the robot and the
 calibration AprilTags, rendered with pyrender (color + aligned depth, like a RealSense).
 
+On the physics rig the objects that move (mass > 0, and the pour task's balls) are drawn each
+frame where the physics world has them (``object_poses``); the scenery is drawn once per camera pose.
+
 Each camera is placed by the rig config (a known pose, the ground truth that calibration is
 checked against). The robot is drawn with the same meshes the preview uses, in grey; so with a
 correct calibration the preview's virtual robot at the real robot's q lies exactly on it.
@@ -18,6 +21,7 @@ from collect.messages import CameraIntrinsics
 from collect.preview.calibration import tool_tag_pose
 from collect.preview.render import Rendered, RobotGeometry, ViewRenderer, textured_quad
 from collect.preview.tags import CELLS, tag_image
+from collect.sim.objects import ball_mesh, object_mesh
 
 ROBOT_GREY = (0.78, 0.78, 0.80)
 TABLE_COLOR = (0.59, 0.53, 0.43)
@@ -64,11 +68,12 @@ class SimWorld:
         table_top_m: float = 0.0,
         table_xy_m=(-0.3, -0.8, 1.0, 0.8),
         robot_only_color=None,
+        n_balls: int = 0,
     ):
         """``robot_only_color``: draw nothing but the robot, in that color (the preview's virtual
         robot, rendered out of the control process)."""
         self.robot_only_color = robot_only_color
-        self.geometry, self.objects = geometry, objects
+        self.geometry, self.objects, self.n_balls = geometry, objects, n_balls
         self.calib = calib
         self.table_top_m, self.table_xy_m = table_top_m, table_xy_m
         self._views: dict[tuple, tuple] = {}
@@ -86,19 +91,22 @@ class SimWorld:
         view = ViewRenderer(width, height)
         if self.robot_only_color is not None:
             robot = view.add_posed([p.mesh for p in self.geometry.parts], self.robot_only_color)
-            return {"view": view, "static": [], "robot": robot, "ee_tag": None, "background": None}
+            return {"view": view, "static": [], "robot": robot, "ee_tag": None, "background": None, "movers": {}}
         static = []
         x0, y0, x1, y1 = self.table_xy_m
         table = trimesh.creation.box(extents=(x1 - x0, y1 - y0, 0.04))
         T = np.eye(4)
         T[:3, 3] = ((x0 + x1) / 2, (y0 + y1) / 2, self.table_top_m - 0.02)
         static.append(view.add_static(table, T, TABLE_COLOR))
+        movers = {}
         for ob in self.objects:
-            T = np.eye(4)
-            T[:3, 3] = ob.position_m
-            static.append(
-                view.add_static(trimesh.creation.box(extents=ob.size_m), T, tuple(c / 255.0 for c in ob.color))
-            )
+            node = view.add_static(object_mesh(ob), object_pose(ob), tuple(c / 255.0 for c in ob.color))
+            if ob.mass_kg > 0:
+                movers[ob.name] = node
+            else:
+                static.append(node)
+        for k in range(self.n_balls):
+            movers[f"ball{k}"] = view.add_static(ball_mesh(), np.eye(4), (0.9, 0.3, 0.2))
         cal = self.calib
         static.append(
             view.add_static(
@@ -107,7 +115,7 @@ class SimWorld:
         )
         ee_tag = view.add_static(textured_quad(tag_image(cal.ee_tag_id), cal.tag_size_m * CELLS / 8.0))
         robot = view.add_posed([p.mesh for p in self.geometry.parts], ROBOT_GREY)
-        return {"view": view, "static": static, "robot": robot, "ee_tag": ee_tag, "background": None}
+        return {"view": view, "static": static, "robot": robot, "ee_tag": ee_tag, "background": None, "movers": movers}
 
     @staticmethod
     def _show(nodes, visible: bool) -> None:
@@ -115,7 +123,14 @@ class SimWorld:
             n.mesh.is_visible = visible
 
     def render(
-        self, key, T_base_camera: np.ndarray, K: CameraIntrinsics, arm_q, ee_q, ee_tag_mounted: bool = False
+        self,
+        key,
+        T_base_camera: np.ndarray,
+        K: CameraIntrinsics,
+        arm_q,
+        ee_q,
+        ee_tag_mounted: bool = False,
+        object_poses: dict | None = None,
     ) -> Rendered:
         """The world from one camera. What never moves (table, objects, table tag) is drawn once per
         camera pose and kept; each frame draws the robot (and the tool's tag) alone and merges it
@@ -129,14 +144,19 @@ class SimWorld:
             view.set_camera(T_base_camera, K)
             return view.render([(robot, self.geometry.poses(arm_q, ee_q))])
         cam_key = (np.asarray(T_base_camera, float).tobytes(), K)
+        movers = e["movers"]
         if e["background"] is None or e["background"][0] != cam_key:
             view.set_camera(T_base_camera, K)
             self._show(e["static"], True)
-            self._show([ee_tag], False)
+            self._show([ee_tag, *movers.values()], False)
             robot.mesh.is_visible = False
             e["background"] = (cam_key, view.render())
         bg = e["background"][1]
         self._show(e["static"], False)
+        self._show(movers.values(), True)
+        for name, T in (object_poses or {}).items():
+            if name in movers:
+                view.scene.set_pose(movers[name], T)
         robot.mesh.is_visible = True
         ee_tag.mesh.is_visible = ee_tag_mounted
         if ee_tag_mounted:
@@ -157,6 +177,26 @@ class SimWorld:
         self._views.clear()
 
 
+def object_pose(ob, placed=None) -> np.ndarray:
+    """An object's frame (its footprint's centre on the table, z up) in the base frame."""
+    p = placed.position_m if placed is not None else ob.position_m
+    yaw = placed.yaw_deg if placed is not None else ob.yaw_deg
+    T = np.eye(4)
+    T[:3, :3] = rpy_matrix((0.0, 0.0, yaw))
+    T[:3, 3] = (p[0], p[1], 0.0 if ob.shape == "area" else p[2] - ob.size_m[2] / 2)
+    return T
+
+
+def pose_matrix(pos, quat_wxyz) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    w, x, y, z = quat_wxyz
+    T[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
+    T[:3, 3] = pos
+    return T
+
+
 def table_tag_pose(calib: CalibrationConfig, table_top_m: float) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = rpy_matrix((0.0, 0.0, calib.sim_table_tag_yaw_deg))
@@ -175,7 +215,15 @@ def _attach(name: str):
 
 
 def _serve_world(
-    conn, rig_cfg, objects, width: int, height: int, color_name: str, depth_name: str, robot_only_color=None
+    conn,
+    rig_cfg,
+    objects,
+    width: int,
+    height: int,
+    color_name: str,
+    depth_name: str,
+    robot_only_color=None,
+    n_balls: int = 0,
 ):
     """Child process: build the world, then render on request into the shared buffers."""
     from collect.preview.render import robot_geometry
@@ -192,6 +240,7 @@ def _serve_world(
             rig_cfg.table_top_m,
             rig_cfg.table_xy_m,
             robot_only_color,
+            n_balls,
         )
         conn.send("ready")
         while True:
@@ -201,9 +250,9 @@ def _serve_world(
                 break
             if req is None:
                 break
-            T, K, arm_q, ee_q, mounted = req
+            T, K, arm_q, ee_q, mounted, poses = req
             try:
-                out = world.render("view", T, K, arm_q, ee_q, mounted)
+                out = world.render("view", T, K, arm_q, ee_q, mounted, poses)
                 color[:] = out.color
                 depth[:] = out.depth
                 conn.send("ok")
@@ -232,7 +281,16 @@ class WorldProcess:
     shared memory, and the thread waits for it without holding the GIL.
     """
 
-    def __init__(self, rig_cfg, objects, width: int, height: int, timeout_s: float = 60.0, robot_only_color=None):
+    def __init__(
+        self,
+        rig_cfg,
+        objects,
+        width: int,
+        height: int,
+        timeout_s: float = 60.0,
+        robot_only_color=None,
+        n_balls: int = 0,
+    ):
         import socket
         import subprocess
         import sys
@@ -251,7 +309,7 @@ class WorldProcess:
         )
         theirs.close()
         self.conn = Connection(mine.detach())
-        self.conn.send((rig_cfg, objects, width, height, self._color.name, self._depth.name, robot_only_color))
+        self.conn.send((rig_cfg, objects, width, height, self._color.name, self._depth.name, robot_only_color, n_balls))
         self._lock = threading.Lock()
         self.timeout_s = timeout_s
         self._ready = False
@@ -270,7 +328,9 @@ class WorldProcess:
             raise RuntimeError(f"sim camera process: {msg}")
         self._ready = True
 
-    def render(self, T_base_camera, K, arm_q, ee_q, ee_tag_mounted=False, timeout_s: float = 5.0) -> Rendered:
+    def render(
+        self, T_base_camera, K, arm_q, ee_q, ee_tag_mounted=False, object_poses=None, timeout_s: float = 5.0
+    ) -> Rendered:
         with self._lock:
             self.conn.send(
                 (
@@ -279,6 +339,7 @@ class WorldProcess:
                     np.asarray(arm_q, float),
                     np.asarray(ee_q, float),
                     bool(ee_tag_mounted),
+                    object_poses,
                 )
             )
             if not self.conn.poll(timeout_s):
@@ -333,9 +394,10 @@ class WorldProcesses:
     q read from the sim arm and hand at each frame. ``ee_tag_mounted`` puts the calibration tag on
     the tool (only while calibrating)."""
 
-    def __init__(self, rig_cfg, objects, arm_q_fn, ee_q_fn):
-        self.rig_cfg, self.objects = rig_cfg, objects
-        self.arm_q_fn, self.ee_q_fn = arm_q_fn, ee_q_fn
+    def __init__(self, rig_cfg, objects, arm_q_fn, ee_q_fn, poses_fn=None, n_balls: int = 0):
+        """``poses_fn``: the moving objects' poses now ({name: 4x4}), from the physics world."""
+        self.rig_cfg, self.objects, self.n_balls = rig_cfg, objects, n_balls
+        self.arm_q_fn, self.ee_q_fn, self.poses_fn = arm_q_fn, ee_q_fn, poses_fn
         self.calib = rig_cfg.calibration
         self.ee_tag_mounted = False
         self._procs: dict[str, WorldProcess] = {}
@@ -348,7 +410,7 @@ class WorldProcesses:
 
     def add_camera(self, name: str, width: int, height: int) -> None:
         """Start the camera's process (returns at once; ``wait_ready`` waits for all of them)."""
-        self._procs[name] = WorldProcess(self.rig_cfg, self.objects, width, height)
+        self._procs[name] = WorldProcess(self.rig_cfg, self.objects, width, height, n_balls=self.n_balls)
 
     def wait_ready(self) -> None:
         for p in self._procs.values():
@@ -356,7 +418,9 @@ class WorldProcesses:
 
     def camera_renderer(self, name: str) -> Callable:
         proc = self._procs[name]
-        return lambda T, K: proc.render(T, K, self.arm_q_fn(), self.ee_q_fn(), self.ee_tag_mounted)
+        return lambda T, K: proc.render(
+            T, K, self.arm_q_fn(), self.ee_q_fn(), self.ee_tag_mounted, self.poses_fn() if self.poses_fn else None
+        )
 
     def close(self) -> None:
         for p in self._procs.values():

@@ -61,6 +61,8 @@ def episode_table(sessions) -> tuple[pd.DataFrame, list[str]]:
                     outcome=o.get("outcome", ""),
                     wall_time_s=float(o.get("wall_time_s", np.nan)),
                     included_time_s=float(o.get("included_time_s", np.nan)),
+                    # the physics sim rig's own verdict, beside the operator's mark (None: no predicate)
+                    sim_success=o.get("sim_success"),
                 )
                 ee_kind_file = ep.metadata.get("rig", {}).get("end_effector", {}).get("kind")
                 if ee_kind_file:
@@ -85,8 +87,32 @@ def episode_table(sessions) -> tuple[pd.DataFrame, list[str]]:
         "success",
         "wall_time_s",
         "included_time_s",
+        "sim_success",
     ]
     return pd.DataFrame(rows, columns=cols), notes
+
+
+def sim_agreement(df: pd.DataFrame) -> pd.DataFrame:
+    """Per task and condition, on the physics sim rig: the operator's mark against the world's
+    predicate (both success, both failure, marked success but not so in the world, the reverse)."""
+    sim = df[df["sim_success"].notna()] if "sim_success" in df else df.iloc[0:0]
+    rows = []
+    for (task, cond), g in sim.groupby(["task", "condition"]):
+        mark, world = g["success"].astype(bool), g["sim_success"].astype(bool)
+        rows.append(
+            {
+                "task": task,
+                "condition": cond,
+                "episodes": len(g),
+                "sim_success_rate": float(world.mean()),
+                "marked_success_rate": float(mark.mean()),
+                "agree": int((mark == world).sum()),
+                "marked_success_sim_failure": int((mark & ~world).sum()),
+                "marked_failure_sim_success": int((~mark & world).sum()),
+                "agreement": float((mark == world).mean()),
+            }
+        )
+    return pd.DataFrame(rows)
 
 
 def questionnaire_table(sessions) -> pd.DataFrame:
@@ -272,6 +298,15 @@ def report(sessions: list[Path], out: Path, min_pairs: int = 5) -> dict:
         diff = condition_difference(t2)
         if len(diff):
             _save(diff, out, "table_ii_difference", lines, "Difference, no-preview minus preview")
+    agree = sim_agreement(df) if len(df) else pd.DataFrame()
+    if len(agree):
+        _save(
+            agree,
+            out,
+            "sim_agreement",
+            lines,
+            "Sim rig: the operator's mark against the world's success predicate (their agreement)",
+        )
     if len(df) and df["end_effector"].nunique() > 1:
         t3 = table_ii(df, by=("end_effector", "task"))
         disp = t3.assign(
