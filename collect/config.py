@@ -248,6 +248,11 @@ class SimConfig:
     physics: bool = spec(True)
     # Every episode's object start poses are drawn from this seed, the session and the episode index.
     seed: int = spec(0, min=0)
+    # The scripted operator's error in judging where an object is (m, standard deviation, drawn per
+    # episode): with the preview they see the virtual robot reach and correct; without it they judge
+    # the real robot's camera views alone, so they miss by more, and physics decides what follows.
+    operator_error_preview_m: float = spec(0.0, min=0.0, max=0.1)
+    operator_error_no_preview_m: float = spec(0.01, min=0.0, max=0.1)
 
 
 @dataclass(frozen=True)
@@ -296,7 +301,8 @@ class Keyframe:
 @dataclass(frozen=True)
 class PedalAction:
     t: float = spec(min=0.0)
-    action: str = spec(choices=("press", "release", "success", "failure"))
+    # judge: the scripted operator marks what the sim world shows (success if the task's predicate holds).
+    action: str = spec(choices=("press", "release", "success", "failure", "judge"))
 
 
 SHAPES = ("box", "cylinder", "sphere", "mug", "cup", "bowl", "pitcher", "rack", "area")

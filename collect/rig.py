@@ -33,7 +33,7 @@ from collect.sim.operator import ScriptedBodySource, ScriptedHandSource, Scripte
 from collect.sim.physics import PhysicsWorld
 from collect.sim.scene import WorldProcesses, intrinsics_of, look_at
 from collect.sim.success import TaskMonitor
-from collect.sim.variation import draw_placements, object_offsets
+from collect.sim.variation import draw_placements, object_offsets, operator_errors
 from collect.teleop.calibrate import operator_map_path
 from collect.teleop.collision.runtime import DEFAULT_WEIGHTS, CollisionCorrector, correction_check
 from collect.teleop.hand import EndEffectorAdapter, make_adapter
@@ -86,18 +86,25 @@ class Rig:
             Skeleton(), WristMapper(self.cfg.mapping), self.kin, self.adapter, self.cfg.hand_input.side, self.corrector
         )
 
-    def reset_episode(self, seed: int | None = None) -> dict:
+    def reset_episode(self, seed: int | None = None, condition: str = "preview") -> dict:
         """Reset to home before a new episode: the sim rig places its joints there and, with physics,
-        draws the objects' start poses from ``seed`` (the scripted operator follows them). Returns the
-        episode's seed and drawn poses (empty on a real rig)."""
+        draws the objects' start poses from ``seed`` (the scripted operator follows them, with the
+        condition's error in judging where they are). Returns the episode's seed, drawn poses and
+        operator errors (empty on a real rig)."""
         home = np.asarray(self.cfg.arm.home_q, float)
         self.episode_sim = {}
         if self.physics is not None:
-            placed = draw_placements(self.task.scene, seed if seed is not None else self.cfg.sim.seed)
+            seed = seed if seed is not None else self.cfg.sim.seed
+            placed = draw_placements(self.task.scene, seed)
             self.physics.reset(home, self.adapter.open_q, placed)
-            if self.operator is not None:
-                self.operator.follow(object_offsets(self.task.scene, placed))
             self.episode_sim = {"seed": seed, "placed": {n: [*p.position_m, p.yaw_deg] for n, p in placed.items()}}
+            if self.operator is not None:
+                sim = self.cfg.sim
+                sigma = sim.operator_error_preview_m if condition == "preview" else sim.operator_error_no_preview_m
+                errors = operator_errors(self.task.scene, seed, sigma)
+                offsets = object_offsets(self.task.scene, placed)
+                self.operator.follow({n: offsets[n] + errors[n] for n in offsets})
+                self.episode_sim["operator_error_m"] = {n: np.round(e, 4).tolist() for n, e in errors.items()}
         elif isinstance(self.arm, SimArm):
             self.arm.teleport(home)
             self.ee.teleport(self.adapter.open_q)
@@ -225,6 +232,8 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
         physics=physics,
         monitor=TaskMonitor(task, physics) if physics is not None and task.success.kind != "none" else None,
     )
+    if scripted_pedal is not None and rig.monitor is not None:
+        scripted_pedal.judge = lambda: rig.monitor.value  # the operator marks what they see
     rig.geometry = RobotGeometry(
         kin,
         hand_model if adapter.kind == "leap" else None,

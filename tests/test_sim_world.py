@@ -177,6 +177,54 @@ def test_start_poses_differ_per_episode_and_repeat_per_seed():
     assert a["target"].position_m == tuple(next(o for o in task.scene if o.name == "target").position_m)
 
 
+def test_the_operator_misjudges_object_positions_more_without_the_preview_and_the_same_way_per_seed():
+    from collect.bench.sim import headless_rig
+
+    rig, task, clock = headless_rig("pick_place")
+    try:
+        pre = rig.reset_episode(5, "preview")
+        nop = rig.reset_episode(5, "no-preview")
+        again = rig.reset_episode(5, "no-preview")
+        other = rig.reset_episode(6, "no-preview")
+    finally:
+        rig.close()
+    assert pre["placed"] == nop["placed"]  # the error does not move the objects
+    assert np.allclose(pre["operator_error_m"]["block"], 0.0)  # default: no error with the preview
+    err = np.array(nop["operator_error_m"]["block"])
+    assert 0.0 < np.linalg.norm(err) < 0.06 and nop["operator_error_m"] == again["operator_error_m"]
+    assert other["operator_error_m"] != nop["operator_error_m"]
+
+
+def test_the_scripted_judge_marks_what_the_world_shows_in_either_pedal_layout():
+    from collect.config import PedalAction
+    from collect.devices.pedal import FAILURE, PREVIEW, SUCCESS, OutcomeDecoder, ScriptedPedal
+
+    for layout, verdict, switch in (("three_switch", True, SUCCESS), ("three_switch", False, FAILURE)):
+        clock = FakeClock()
+        seen = {"v": not verdict}  # what the world shows changes before the mark comes due
+        pedal = ScriptedPedal([PedalAction(1.0, "judge")], layout, clock, judge=lambda seen=seen: seen["v"])
+        pedal.restart()
+        clock.advance(500_000_000)
+        seen["v"] = verdict
+        assert pedal.poll() == []
+        clock.advance(1_000_000_000)
+        events = pedal.poll()
+        assert [(e.switch, e.pressed) for e in events] == [(switch, True), (switch, False)]
+    for verdict, expected in ((True, "success"), (False, "failure")):
+        clock = FakeClock()
+        pedal = ScriptedPedal([PedalAction(1.0, "judge")], "single", clock, judge=lambda v=verdict: v)
+        pedal.restart()
+        decoder = OutcomeDecoder("single")
+        marks = []
+        for _ in range(300):  # 3 s: the gesture and the decoder's window after it
+            clock.advance(10_000_000)
+            for ev in pedal.poll():
+                assert ev.switch == PREVIEW
+                marks.append(decoder.feed(ev))
+            marks.append(decoder.tick(clock.now_ns()))
+        assert [m.outcome for m in marks if m is not None] == [expected]
+
+
 @pytest.mark.slow
 def test_the_same_seed_and_script_give_the_same_episode_and_the_scripted_demo_succeeds():
     from collect.bench.sim import headless_rig, run_episode
@@ -231,6 +279,7 @@ def test_record_hang_detects_success_and_stats_report_a_mark_the_world_disagrees
     text = (ROOT / "collect" / "tasks" / "hang.toml").read_text()
     text = text.replace("position_m = [0.46, 0.12, 0.045]", "position_m = [0.46, 0.24, 0.045]")
     text = text.replace(', relative_to = "mug"', "")
+    text = text.replace('action = "judge"', 'action = "success"')  # an operator who marks success regardless
     moved = tmp_path / "hang_moved.toml"
     moved.write_text(text.replace('name = "hang"', 'name = "hang_moved"', 1))
     r = run_cli(

@@ -1,10 +1,13 @@
 #!/usr/bin/env python
-"""A synthetic user study on the sim rig: operators x conditions x tasks, recorded for real.
+"""A synthetic user study on the physics sim rig: operators x conditions x tasks, recorded for real.
 
-Each operator gets a skill factor (their motion takes that much longer) and, per condition, a
-failure pattern; every episode is recorded with `collect record` on the simulated rig (small
-cameras, sim clock sped up), then each session gets its questionnaire and a practice time. The
-whole path (record -> export -> stats) can then be shown end to end:
+Each operator gets a skill factor (their motion takes that much longer) and an error in judging
+where objects are without the preview (the rig's ``[sim] operator_error_no_preview_m``: it grows
+with the operator's index); every episode is recorded with `collect record` on the simulated rig
+(small cameras, sim clock sped up), its objects' start drawn per episode, and its outcome is what
+the physics world shows at the end (the scripted operator marks what it sees: nothing is scripted
+to fail). Then each session gets its questionnaire and a practice time. The whole path (record ->
+export -> stats) can then be shown end to end:
 
     .venv/bin/python tools/make_study_fixture.py --out /tmp/study
     .venv/bin/collect export --format lerobot --out /tmp/study-lerobot /tmp/study/*/
@@ -16,6 +19,7 @@ Options: --operators 3 --tasks hang,pick_place --episodes 2 --speed 10 --seed 0.
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 import tempfile
@@ -42,27 +46,35 @@ def _toml_value(v) -> str:
     raise TypeError(v)
 
 
-def task_variant(task_name: str, slow: float, fail: bool, folder: Path) -> Path:
-    """The task with its operator script slowed by ``slow`` and its success mark made a failure."""
-    data = tomllib.loads((ROOT / "tasks" / f"{task_name}.toml").read_text())
+def task_variant(task_name: str, slow: float, folder: Path) -> Path:
+    """The task with its operator script slowed by ``slow`` (everything else as shipped)."""
+    data = tomllib.loads((ROOT / "collect" / "tasks" / f"{task_name}.toml").read_text())
     op = data["operator"]
     for kf in op["keyframes"]:
         kf["t"] = round(kf["t"] * slow, 3)
     for p in op.get("pedal", []):
         p["t"] = round(p["t"] * slow, 3)
-        if fail and p["action"] == "success":
-            p["action"] = "failure"
     data["task"]["time_limit_s"] = max(data["task"]["time_limit_s"], 2 * op["keyframes"][-1]["t"])
     lines = ["[task]"] + [f"{k} = {_toml_value(v)}" for k, v in data["task"].items()]
     for ob in data.get("scene", []):
         lines += ["[[scene]]"] + [f"{k} = {_toml_value(v)}" for k, v in ob.items()]
+    if "success" in data:
+        lines += ["[success]"] + [f"{k} = {_toml_value(v)}" for k, v in data["success"].items()]
     lines += [
         "[operator]",
         "keyframes = " + _toml_value(op["keyframes"]),
         "pedal = " + _toml_value(op.get("pedal", [])),
     ]
-    path = folder / f"{task_name}-{slow:.2f}-{'fail' if fail else 'ok'}.toml"
+    path = folder / f"{task_name}-{slow:.2f}.toml"
     path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def operator_rig(error_m: float, seed: int, folder: Path) -> Path:
+    """The small-camera sim rig with this operator's no-preview error and the study's seed."""
+    text = SMALL_RIG.read_text() + f"\n[sim]\nseed = {seed}\noperator_error_no_preview_m = {error_m}\n"
+    path = folder / f"rig-{error_m:.4f}.toml"
+    path.write_text(text)
     return path
 
 
@@ -85,14 +97,13 @@ def main() -> None:
     for k in range(args.operators):
         op = f"u{k + 1:02d}"
         skill = 1.0 + 0.15 * k  # later operators are slower
+        rig = operator_rig(round(0.008 + 0.004 * k, 4), args.seed, tmp)  # and misjudge more without the preview
         for condition in ("preview", "no-preview"):
             session = f"{op}_{condition}"
-            # Without the preview operators are slower and the last take of the first task fails.
-            slow = skill * (1.0 if condition == "preview" else 1.2)
-            for t_i, task in enumerate(tasks):
+            slow = skill * (1.0 if condition == "preview" else 1.2)  # without the preview they go slower
+            for task in tasks:
                 for e in range(args.episodes):
-                    fail = condition == "no-preview" and t_i == 0 and e == args.episodes - 1
-                    variant = task_variant(task, slow, fail, tmp)
+                    variant = task_variant(task, slow, tmp)
                     cmd = [
                         sys.executable,
                         "-m",
@@ -109,7 +120,7 @@ def main() -> None:
                         "--condition",
                         condition,
                         "--rig",
-                        str(SMALL_RIG),
+                        str(rig),
                         "--speed",
                         str(args.speed),
                         "--no-viewer",
@@ -117,9 +128,8 @@ def main() -> None:
                     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
                     if r.returncode != 0:
                         sys.exit(f"recording failed: {' '.join(cmd)}\n{r.stdout}\n{r.stderr}")
-                    print(
-                        f"{session}: {task} episode {e} ({'failure' if fail else 'success'}, x{slow:.2f})", flush=True
-                    )
+                    ep = json.loads((args.out / session / "session.json").read_text())["episodes"][-1]
+                    print(f"{session}: {task} episode {e}: {ep.get('outcome')} (x{slow:.2f})", flush=True)
             s = Session.load(args.out / session)
             base = np.array([2, 2, 1, 2, 4]) if condition == "preview" else np.array([3, 3, 2, 3, 3])
             answers = np.clip(base + rng.integers(-1, 2, 5), 1, 5)

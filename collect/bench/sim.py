@@ -69,7 +69,7 @@ def run_episode(rig, task, clock, seed: int, condition: str = "preview", cycle_t
     """One scripted episode to its end (the pedal's mark or the time limit), headless."""
     from collect.episode.loop import EpisodeLoop
 
-    sim = rig.reset_episode(seed)
+    sim = rig.reset_episode(seed, condition)
     loop = EpisodeLoop(rig, rig.new_pipeline(), task, condition, _DiscardLog(), synchronous_planning=True)
     period = int(1e9 / rig.cfg.control_rate_hz)
     loop.begin(clock.now_ns())
@@ -89,7 +89,7 @@ def run_episode(rig, task, clock, seed: int, condition: str = "preview", cycle_t
     return {
         "seed": seed,
         "outcome": result.outcome,
-        "sim_success": mon.first_ns is not None or mon.value,
+        "sim_success": bool(mon.value),  # the world as the episode leaves it, settled
         "detail": mon.detail,
         "final": final,
         "placed": sim.get("placed"),
@@ -111,42 +111,75 @@ def task_success(task_name: str, seeds, condition: str = "preview", rig_cfg=None
     return out
 
 
-def main(seeds: int = 20, tasks: list[str] | None = None) -> dict:
+class _TimedSteps:
+    """The mujoco module with ``mj_step`` timed (the bench's view of the physics inside the loop)."""
+
+    def __init__(self, module, out: list):
+        self.module, self.out = module, out
+
+    def __getattr__(self, name):
+        return getattr(self.module, name)
+
+    def mj_step(self, model, data):
+        t = time.perf_counter()
+        self.module.mj_step(model, data)
+        self.out.append((time.perf_counter() - t) * 1e6)
+
+
+def _success_job(args) -> list[dict]:
+    name, condition, seeds = args
+    return task_success(name, range(seeds), condition)
+
+
+def main(seeds: int = 20, tasks: list[str] | None = None, jobs_n: int | None = None) -> dict:
     tasks = tasks or known_tasks()
     figures: dict = {}
     # Physics step cost and the headless real-time factor, on the first task.
     rig, task, clock = headless_rig(tasks[0])
     try:
+        run_episode(rig, task, clock, 0, "preview")  # warm-up: first-call costs are not the figures
+        step_us: list[float] = []
+        rig.physics.mujoco = _TimedSteps(rig.physics.mujoco, step_us)  # every step of the episode, timed
         t0 = time.perf_counter()
-        steps0 = rig.physics.steps
         cycles: list[float] = []
-        r = run_episode(rig, task, clock, 0, "preview", cycles)
+        r = run_episode(rig, task, clock, 1, "preview", cycles)
         wall = time.perf_counter() - t0
-        step_us = []
-        for _ in range(500):
-            t = time.perf_counter()
-            rig.physics.mujoco.mj_step(rig.physics.model, rig.physics.data)
-            step_us.append((time.perf_counter() - t) * 1e6)
+        rig.physics.mujoco = rig.physics.mujoco.module
         figures["physics_step_us_p50"] = round(float(np.median(step_us)), 1)
-        figures["realtime_factor_headless"] = round(r["sim_s"] / wall, 2)
+        # Rig time the control loop covered per wall second of its cycles (physics inside them).
+        period_s = 1.0 / rig.cfg.control_rate_hz
+        figures["realtime_factor_headless"] = round(len(cycles) * period_s / float(np.sum(cycles)), 2)
         figures["cycle_ms_p99"] = round(float(np.percentile(cycles, 99)) * 1e3, 3)
         print(
-            f"sim benchmark: {tasks[0]}: {r['sim_s']:.1f} s simulated in {wall:.1f} s "
-            f"({rig.physics.steps - steps0} physics steps); step p50 {figures['physics_step_us_p50']} us; "
-            f"a control cycle with physics p50 {np.median(cycles) * 1e3:.2f} ms, p99 {figures['cycle_ms_p99']} ms"
+            f"sim benchmark: {tasks[0]}: {r['sim_s']:.1f} s simulated in {wall:.1f} s ({len(step_us)} physics "
+            f"steps, p50 {figures['physics_step_us_p50']} us, p99 {np.percentile(step_us, 99):.1f} us); "
+            f"a control cycle with physics p50 {np.median(cycles) * 1e3:.2f} ms, p99 {figures['cycle_ms_p99']} ms; "
+            f"real-time factor {figures['realtime_factor_headless']}"
         )
         a = run_episode(rig, task, clock, 7)
         b = run_episode(rig, task, clock, 7)
         figures["deterministic"] = a["final"] == b["final"] and a["placed"] == b["placed"]
     finally:
         rig.close()
-    print(f"{'task':<14}{'preview':>10}{'no-preview':>12}")
+    # The success rates: one job per task and condition, over worker processes (each its own rig).
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    jobs = [(name, cond) for name in tasks for cond in ("preview", "no-preview")]
+    workers = max(1, min(jobs_n or os.cpu_count() or 1, len(jobs)))
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        done = dict(zip(jobs, pool.map(_success_job, [(n, c, seeds) for n, c in jobs])))
+    print(f"{'task':<14}{'preview':>10}{'no-preview':>12}  failed seeds (preview | no-preview)")
     for name in tasks:
-        pre = task_success(name, range(seeds), "preview")
-        nop = task_success(name, range(seeds), "no-preview")
+        pre, nop = done[(name, "preview")], done[(name, "no-preview")]
         figures[f"success_frac_{name}"] = round(float(np.mean([r["sim_success"] for r in pre])), 3)
         figures[f"success_frac_no_preview_{name}"] = round(float(np.mean([r["sim_success"] for r in nop])), 3)
-        print(f"{name:<14}{figures[f'success_frac_{name}']:>10.2f}{figures[f'success_frac_no_preview_{name}']:>12.2f}")
+        failed = [[r["seed"] for r in rs if not r["sim_success"]] for rs in (pre, nop)]
+        print(
+            f"{name:<14}{figures[f'success_frac_{name}']:>10.2f}{figures[f'success_frac_no_preview_{name}']:>12.2f}"
+            f"  {failed[0]} | {failed[1]}"
+        )
     print(json.dumps(figures))
     return figures
 

@@ -109,8 +109,9 @@ def bench_teleop(frames: int = typer.Option(1500, "--frames", help="Frames per t
 def bench_sim(
     seeds: int = typer.Option(20, "--seeds", min=1, help="Scripted episodes per task and condition."),
     task: list[str] | None = typer.Option(None, "--task", help="Only these tasks (repeatable)."),
+    jobs: int | None = typer.Option(None, "--jobs", min=1, help="Worker processes for the episodes (default: cores)."),
 ) -> None:
     """The physics sim rig: step cost, headless real-time factor, each task's success over seeds, determinism."""
     from collect.bench.sim import main as bench_main
 
-    bench_main(seeds, task or None)
+    bench_main(seeds, task or None, jobs)

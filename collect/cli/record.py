@@ -201,6 +201,11 @@ def inspect(path: Path = typer.Argument(..., help="An episode .mcap file.")) -> 
         console.print(
             f"  sim world ({o.get('sim_task')}): [bold]{'success' if o['sim_success'] else 'failure'}[/]"
             + (f" from {when:.2f} s" if when is not None else "")
+            + (
+                f" (it held from {o['sim_first_held_t_s']:.2f} s, then broke)"
+                if not o["sim_success"] and o.get("sim_first_held_t_s") is not None
+                else ""
+            )
             + ("" if agree else " [yellow](disagrees with the mark)[/]"),
             highlight=False,
         )

@@ -79,41 +79,47 @@ class OutcomeDecoder:
 
 
 class ScriptedPedal:
-    """Plays the task's scripted pedal actions against the rig clock, in the rig's layout."""
+    """Plays the task's scripted pedal actions against the rig clock, in the rig's layout. A
+    ``judge`` action marks what the operator sees: ``judge()`` (the physics world's task predicate)
+    picks success or failure when it comes due; without a judge it marks success."""
 
     description = "scripted pedal (sim operator)"
 
-    def __init__(self, actions, layout: str, clock, tap_s: float = 0.08, gap_s: float = 0.15):
-        self.clock, self.layout = clock, layout
-        self._events: list[tuple[float, int, bool]] = []
-        for a in actions:
-            if a.action in ("press", "release"):
-                self._events.append((a.t, PREVIEW, a.action == "press"))
-            elif layout == "three_switch":
-                sw = SUCCESS if a.action == "success" else FAILURE
-                self._events += [(a.t, sw, True), (a.t + tap_s, sw, False)]
-            else:
-                n = 2 if a.action == "success" else 3
-                for k in range(n):
-                    t = a.t + k * (tap_s + gap_s)
-                    self._events += [(t, PREVIEW, True), (t + tap_s, PREVIEW, False)]
-        self._events.sort(key=lambda e: e[0])
+    def __init__(self, actions, layout: str, clock, tap_s: float = 0.08, gap_s: float = 0.15, judge=None):
+        self.clock, self.layout, self.judge = clock, layout, judge
+        self.tap_s, self.gap_s = tap_s, gap_s
+        self._actions = sorted(((a.t, a.action) for a in actions), key=lambda a: a[0])
         self.restart()
+
+    def _events_of(self, t: float, action: str) -> list[tuple[float, int, bool]]:
+        if action in ("press", "release"):
+            return [(t, PREVIEW, action == "press")]
+        if action == "judge":
+            action = "success" if self.judge is None or self.judge() else "failure"
+        if self.layout == "three_switch":
+            sw = SUCCESS if action == "success" else FAILURE
+            return [(t, sw, True), (t + self.tap_s, sw, False)]
+        out = []
+        for k in range(2 if action == "success" else 3):
+            tk = t + k * (self.tap_s + self.gap_s)
+            out += [(tk, PREVIEW, True), (tk + self.tap_s, PREVIEW, False)]
+        return out
 
     def restart(self, t0_ns: int | None = None) -> None:
         self._t0 = self.clock.now_ns() if t0_ns is None else t0_ns
         self._next = 0
+        self._pending: list[tuple[float, int, bool]] = []
 
     def poll(self) -> list[PedalEvent]:
-        now = self.clock.now_ns()
-        out = []
-        while self._next < len(self._events):
-            t, sw, pressed = self._events[self._next]
-            t_ns = self._t0 + int(t * 1e9)
-            if t_ns > now:
-                break
-            out.append(PedalEvent(t_ns, sw, pressed))
+        now_s = (self.clock.now_ns() - self._t0) / 1e9
+        while self._next < len(self._actions) and self._actions[self._next][0] <= now_s:
+            self._pending += self._events_of(*self._actions[self._next])  # a judge decides as it comes due
             self._next += 1
+        self._pending.sort(key=lambda e: e[0])
+        out = []
+        while self._pending and self._t0 + int(self._pending[0][0] * 1e9) <= self.clock.now_ns():
+            t, sw, pressed = self._pending.pop(0)
+            out.append(PedalEvent(self._t0 + int(t * 1e9), sw, pressed))
         return out
 
     def close(self) -> None:

@@ -468,10 +468,14 @@ class EpisodeLoop:
         mon = self.rig.monitor
         if mon is None:
             return {}
+        # Success is the world as the episode leaves it (a mug hung and then knocked off is a
+        # failure); when it first held is kept beside it.
+        rel = lambda t: (t - self.start_ns) / 1e9 if t is not None else None  # noqa: E731
         return {
-            "sim_success": mon.first_ns is not None,
+            "sim_success": bool(mon.value),
             "sim_task": self.task.success.kind,
-            "sim_success_t_s": (mon.first_ns - self.start_ns) / 1e9 if mon.first_ns is not None else None,
+            "sim_success_t_s": rel(mon.since_ns) if mon.value else None,
+            "sim_first_held_t_s": rel(mon.first_ns),
             "sim_detail": mon.detail,
         }
 

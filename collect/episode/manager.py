@@ -255,7 +255,7 @@ class EpisodeManager:
 
         self.status.update(task=task.name, episode=index, mode="RESET", elapsed_s=0.0, outcome="")
         t0 = clock.now_ns()
-        sim = rig.reset_episode(episode_seed(rig.cfg.sim.seed, session.name, task.name, index))
+        sim = rig.reset_episode(episode_seed(rig.cfg.sim.seed, session.name, task.name, index), self.condition)
         rate, _ = estimated_bytes_per_s(rig.cfg, session.manifest)
         # Room for what the writer holds when the disk fills (a flush interval's data), the footer
         # and the manifest: 2 s of data, at least 4 MiB.

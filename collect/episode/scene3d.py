@@ -107,22 +107,27 @@ def frame_transforms(t_log_ns: int, frames: dict[str, np.ndarray]) -> object:
     from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 
     msg = FrameTransforms()
-    for child, T in frames.items():
+    if not frames:
+        return msg
+    Ts = np.stack(list(frames.values()))
+    quats = Rotation.from_matrix(Ts[:, :3, :3]).as_quat().tolist()  # one call for all the frames
+    for child, T, q in zip(frames, Ts.tolist(), quats):
         tf = msg.transforms.add(parent_frame_id=BASE, child_frame_id=child)
         tf.timestamp.FromNanoseconds(t_log_ns)
-        tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in T[:3, 3])
-        q = Rotation.from_matrix(T[:3, :3]).as_quat()
-        tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = (float(v) for v in q)
+        tf.translation.x, tf.translation.y, tf.translation.z = T[0][3], T[1][3], T[2][3]
+        tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = q
     return msg
 
 
 def object_frames(poses: dict) -> dict[str, np.ndarray]:
     """The physics world's object (and ball) poses as ``object/<name>`` frames."""
+    if not poses:
+        return {}
+    quats = np.array([q for _, q in poses.values()])
+    Rs = Rotation.from_quat(quats[:, [1, 2, 3, 0]]).as_matrix()
     out = {}
-    for name, (pos, quat) in poses.items():
+    for (name, (pos, _)), R in zip(poses.items(), Rs):
         T = np.eye(4)
-        w, x, y, z = quat
-        T[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
-        T[:3, 3] = pos
+        T[:3, :3], T[:3, 3] = R, pos
         out[f"object/{name}"] = T
     return out

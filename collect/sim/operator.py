@@ -144,6 +144,25 @@ class ScriptedOperator:
             roots.append(root)
         self._slerps = [Slerp(self.times, Rotation.from_rotvec(np.array(v))) for v in (shoulders, elbows, wrists)]
         self.roots = np.array(roots)
+        self._tabulate()
+
+    def _tabulate(self) -> None:
+        """Every body frame the suit delivers (one per body period to the last keyframe), computed in
+        one vectorised pass: a frame is then a lookup, not three slerps in the control loop."""
+        n = int(self.times[-1] * 1e9 // self.body_period_ns) + 2
+        t = np.clip(np.arange(n) * self.body_period_ns / 1e9, self.times[0], self.times[-1])
+        i = np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 2)
+        t_a, t_b = self.times[i], self.times[i + 1]
+        tp = np.clip(t_a + (t_b - t_a) * _min_jerk((t - t_a) / (t_b - t_a)), t_a, t_b)
+        self._table_rv = np.zeros((n, 55, 3))
+        for j, sl in zip((SHOULDER, ELBOW, WRIST), self._slerps):
+            self._table_rv[:, j] = sl(tp).as_rotvec()
+        u = (tp - t_a) / (t_b - t_a)
+        self._table_root = self.roots[i] + u[:, None] * (self.roots[i + 1] - self.roots[i])
+        n = int(self.times[-1] * 1e9 // self.glove_period_ns) + 2
+        self._table_grip = np.array(
+            [self.grip_at(k * self.glove_period_ns / 1e9) for k in range(n)]
+        )  # once per script, not per frame
 
     def _phase(self, t_s: float) -> float:
         """Keyframe time with minimum-jerk easing inside each interval."""
@@ -173,13 +192,14 @@ class ScriptedOperator:
         """The newest body frame a 60 fps suit would have delivered by ``now_ns``."""
         k = max(0, (now_ns - self.t0_ns) // self.body_period_ns)
         t_ns = self.t0_ns + k * self.body_period_ns
-        rv, root = self.body_at((t_ns - self.t0_ns) / 1e9)
-        return BodyFrame(t_ns, rv, root, seq=int(k))
+        j = min(int(k), len(self._table_rv) - 1)  # past the last keyframe the operator holds still
+        return BodyFrame(t_ns, self._table_rv[j].copy(), self._table_root[j].copy(), seq=int(k))
 
     def glove_frame(self, now_ns: int, side: str = "right") -> GloveFrame:
         k = max(0, (now_ns - self.t0_ns) // self.glove_period_ns)
         t_ns = self.t0_ns + k * self.glove_period_ns
-        return GloveFrame(t_ns, glove_values(self.grip_at((t_ns - self.t0_ns) / 1e9)), side, seq=int(k))
+        grip = float(self._table_grip[min(int(k), len(self._table_grip) - 1)])
+        return GloveFrame(t_ns, glove_values(grip), side, seq=int(k))
 
 
 class ScriptedBodySource:
@@ -216,7 +236,11 @@ class ScriptedHandSource:
         frame = self.operator.glove_frame(self.clock.now_ns(), self.side)
         if self._last is None or frame.seq != self._last.seq:
             self.stats.packets += 1
-            frame.values_deg = udcap.decode(udcap.encode(frame.values_deg, self.side), self.side)
+            if self._last is not None and np.array_equal(frame.values_deg, self._sent):
+                frame.values_deg = self._last.values_deg  # the same packet as the last: the same decode
+            else:
+                self._sent = frame.values_deg
+                frame.values_deg = udcap.decode(udcap.encode(frame.values_deg, self.side), self.side)
             self.stats.frames += 1
             self._last = frame
         return self._last

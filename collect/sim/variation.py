@@ -36,3 +36,12 @@ def object_offsets(objects, placed: dict[str, Placed]) -> dict[str, np.ndarray]:
         if ob.name in placed:
             out[ob.name] = np.asarray(placed[ob.name].position_m) - np.asarray(ob.position_m)
     return out
+
+
+def operator_errors(objects, seed: int, sigma_m: float) -> dict[str, np.ndarray]:
+    """The scripted operator's misjudgement of where each object is this episode (m): normal, ``sigma_m``
+    across the table and half that in height (the table is a reference). Its own random stream: the
+    same seed places the objects the same way whatever the error."""
+    rng = np.random.default_rng([seed, 1])
+    scale = np.array([sigma_m, sigma_m, sigma_m / 2])
+    return {ob.name: rng.normal(0.0, 1.0, 3) * scale if sigma_m > 0 else np.zeros(3) for ob in objects}
