@@ -16,11 +16,12 @@ def test_default_rig_is_simulated():
 
 
 @pytest.mark.parametrize("name", TASKS)
-def test_every_task_loads_with_a_preview_cycle_and_a_success_mark(name):
+def test_every_task_loads_with_a_preview_cycle_and_an_outcome_mark(name):
     task = load_task(name)
     actions = [p.action for p in task.operator.pedal]
-    assert "press" in actions and "release" in actions and "success" in actions
-    assert actions.index("press") < actions.index("release") < actions.index("success")
+    # The scripted operator ends by judging the world (success or failure by what it sees).
+    assert "press" in actions and "release" in actions and "judge" in actions
+    assert actions.index("press") < actions.index("release") < actions.index("judge")
     assert 20 <= max(p.t for p in task.operator.pedal) <= 40  # episodes of 20-40 s
     assert task.instruction and task.time_limit_s > max(p.t for p in task.operator.pedal)
 

@@ -11,6 +11,7 @@ correct calibration the preview's virtual robot at the real robot's q lies exact
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Callable
 
@@ -433,6 +434,8 @@ if __name__ == "__main__":  # a sim camera's render process (WorldProcess starts
     from multiprocessing.connection import Connection
 
     _conn = Connection(int(sys.argv[1]))
+    # Rendering (sim cameras, preview robot) yields to the control loop on a machine short of cores.
+    os.nice(10)
     try:
         _args = _conn.recv()
     except EOFError:
