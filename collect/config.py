@@ -119,7 +119,9 @@ class EndEffectorConfig:
 
 @dataclass(frozen=True)
 class BodyInputConfig:
-    source: str = spec("scripted", choices=("scripted", "rebocap", "vmc", "replay"))
+    # web: the viewer page's keys, mouse and gamepad; webxr: a VR controller; gamepad: a USB pad on
+    # this machine (evdev). Their settings: [virtual_input].
+    source: str = spec("scripted", choices=("scripted", "rebocap", "vmc", "replay", "web", "webxr", "gamepad"))
     address: str = spec("127.0.0.1")
     port: int = spec(39539, min=1, max=65535)
     stall_timeout_ms: float = spec(100.0, min=1.0, max=10_000.0)
@@ -131,7 +133,8 @@ class BodyInputConfig:
 
 @dataclass(frozen=True)
 class HandInputConfig:
-    source: str = spec("scripted", choices=("scripted", "udcap", "replay"))
+    # web / webxr / gamepad: a hand closure from keys, the mouse wheel or a trigger ([virtual_input]).
+    source: str = spec("scripted", choices=("scripted", "udcap", "replay", "web", "webxr", "gamepad"))
     address: str = spec("127.0.0.1")
     port: int = spec(5555, min=1, max=65535)
     side: str = spec("right", choices=("left", "right"))
@@ -256,6 +259,30 @@ class SimConfig:
 
 
 @dataclass(frozen=True)
+class VirtualInputConfig:
+    """Keys, gamepads and VR controllers ([body] / [hand_input] source = web, webxr or gamepad)."""
+
+    speed_m_s: float = spec(0.10, min=0.005, max=1.0, expected="the tool's speed at a full key or stick (m/s)")
+    rot_speed_deg_s: float = spec(45.0, min=1.0, max=360.0)
+    speed_levels: tuple[float, ...] = spec(
+        default_factory=lambda: (0.3, 1.0, 2.0), min=0.05, max=5.0, expected="speed multipliers (keys 1, 2, 3)"
+    )
+    closure_per_s: float = spec(1.5, min=0.1, max=20.0, expected="how fast a held key closes the hand (1/s)")
+    wheel_step: float = spec(0.1, min=0.01, max=1.0, expected="the closure one mouse-wheel notch adds")
+    dead_zone: float = spec(0.12, min=0.0, max=0.9, expected="stick values read as 0 below this")
+    max_message_hz: float = spec(200.0, min=10.0, max=2000.0, expected="messages a second a source accepts")
+    reach_m: float = spec(0.8, min=0.05, max=2.0, expected="how far the keys' target may go from its start (m)")
+    # The camera whose view aligns the keys and sticks (right / forward on the table); "" = the first.
+    view: str = spec("")
+    xr_max_jump_m: float = spec(0.15, min=0.01, max=2.0, expected="the largest controller move between two messages")
+    xr_grip_to_wrist_rpy_deg: tuple[float, ...] = spec(default_factory=lambda: (0.0, 0.0, 0.0), length=3)
+    grasp_map: str = spec("leap_grasp", expected="a grasp synergy map name or a path to one (LEAP closure)")
+    gamepad_device: str = spec("", expected="the pad's evdev path or vendor:product (source = 'gamepad')")
+    # The pad's buttons that act as pedal switches (standard layout): preview (hold), success, failure.
+    pad_pedal_buttons: tuple[int, ...] = spec(default_factory=lambda: (0, 9, 8), length=3, min=0, max=15)
+
+
+@dataclass(frozen=True)
 class RigConfig:
     name: str = spec("sim")
     control_rate_hz: float = spec(
@@ -276,6 +303,7 @@ class RigConfig:
     calibration: CalibrationConfig = spec(default_factory=CalibrationConfig)
     preview: PreviewConfig = spec(default_factory=PreviewConfig)
     sim: SimConfig = spec(default_factory=SimConfig)
+    virtual_input: VirtualInputConfig = spec(default_factory=VirtualInputConfig)
     source_file: str = spec("")
 
 
@@ -465,7 +493,11 @@ def _read_toml(path: Path) -> dict:
 
 
 def load_rig(path: str | Path | None = None) -> RigConfig:
+    """A rig file, or the name of one shipped in collect/rigs/ (``sim``, ``sim_keyboard``)."""
     path = Path(path) if path else DEFAULT_RIG
+    shipped = DEFAULT_RIG.parent / f"{path}.toml"
+    if not path.suffix and not path.exists() and shipped.exists():
+        path = shipped
     table = _read_toml(path)
     if "rig" in table:
         # Top-level [rig] holds the scalar settings; the device sections stand beside it.

@@ -22,6 +22,9 @@ class BodyFrame:
     local_rotvec: np.ndarray  # (55, 3), relative to the parent joint
     root_trans: np.ndarray  # (3,), model space (y up)
     seq: int = 0
+    # A tracked wrist instead of a skeleton (keys, gamepad, VR controller): its 4x4 pose in model
+    # space. None: the wrist comes from the joint rotations by forward kinematics.
+    wrist: np.ndarray | None = None
 
 
 @dataclass
@@ -32,6 +35,7 @@ class GloveFrame:
     values_deg: np.ndarray  # (28,)
     side: str = "right"
     seq: int = 0
+    closure: float | None = None  # a hand closure 0..1 (keys, triggers) instead of glove angles
 
 
 @dataclass(frozen=True)

@@ -72,6 +72,10 @@ class Rig:
     # metadata: the nets' file and its manifest's hash, or why there are none ("" without a hand model).
     hand_collision: str = ""
     world: WorldProcesses | None = None  # the sim rig's rendered world (None on a real rig)
+    # The preview's robot renderers, started with the rig (camera name -> RobotRenderProcess).
+    robot_renderers: dict = field(default_factory=dict)
+    # Keys / gamepad / VR controller sources by kind (web, webxr, gamepad): the viewer feeds the web ones.
+    virtual_inputs: dict = field(default_factory=dict)
     task: TaskConfig | None = None
     physics: PhysicsWorld | None = None  # the sim rig's MuJoCo world (None on a real rig or the kinematic sim)
     episode_sim: dict = field(default_factory=dict)  # this episode's seed and drawn object poses
@@ -137,16 +141,26 @@ class Rig:
         from collect.sim.scene import RobotRenderProcess
 
         pc = self.cfg.preview
+        poses = {}
         if pc.enabled and self.cameras:
             poses = camera_poses(self, log)
             # The virtual robot renders in child processes: no GL in the control loop's process
             # (OSMesa beside toppra in one process corrupted its heap).
-            procs = {}
+            procs, started = {}, self.robot_renderers
+            self.robot_renderers = {}
             try:
                 for name, vp in poses.items():
+                    p = started.pop(name, None)
+                    if p is not None and (p.proc.width, p.proc.height) == (vp.K.width, vp.K.height):
+                        procs[name] = p
+                        continue
+                    if p is not None:
+                        p.close()
                     procs[name] = RobotRenderProcess(
                         self.cfg, vp.K.width, vp.K.height, tuple(c / 255 for c in pc.tint_rgb)
                     )
+                for p in started.values():  # cameras without a pose get no virtual robot
+                    p.close()
                 for p in procs.values():
                     p.wait_ready()
             except RuntimeError as exc:
@@ -157,6 +171,12 @@ class Rig:
             if procs is not None:
                 self.preview = PreviewService(self.geometry, self.cameras, poses, pc, status, procs)
                 self.preview.start()
+        self._aim_virtual_inputs(poses, log)
+        web = {k: v for k, v in self.virtual_inputs.items() if k in ("web", "webxr")}
+        if web:
+            extra_routes = {**(extra_routes or {}), "/input": self._input_route(web)}
+            status["virtual_input"] = "+".join(web)
+            status["pad_buttons"] = ",".join(str(b) for b in self.cfg.virtual_input.pad_pedal_buttons)
         if pc.viewer if viewer is None else viewer:
             from collect.preview.viewer import start_viewer
 
@@ -174,6 +194,35 @@ class Rig:
             self.pedal.pedals.append(web)
             self.pedal.description += f"; {web.description}"
 
+    def _aim_virtual_inputs(self, poses: dict, log) -> None:
+        """Keys and sticks move the target as seen through ``[virtual_input] view`` (default: the first camera)."""
+        from collect.teleop.virtual_wrist import view_axes
+
+        if not self.virtual_inputs:
+            return
+        name = self.cfg.virtual_input.view or next(iter(poses), "")
+        if self.cfg.virtual_input.view and name not in poses:
+            log(f"warning: virtual_input.view {name!r} is not a calibrated camera; keys move along the base axes")
+        axes = view_axes(poses[name].T_base_camera if name in poses else None)
+        for v in self.virtual_inputs.values():
+            v.wrist.axes = axes
+
+    @staticmethod
+    def _input_route(sources: dict):
+        """POST /input: a message from the viewer page to the source of its kind."""
+        from collect.devices.streams import PacketError
+
+        by_kind = {kind: src for src in sources.values() for kind in src.kinds}
+
+        def route(body: dict):
+            src = by_kind.get(body.get("kind")) or next(iter(sources.values()))  # which refuses and counts it
+            try:
+                return 200, src.feed(body)
+            except PacketError as exc:
+                return 400, {"error": str(exc)}
+
+        return route
+
     def close(self) -> None:
         if self.viewer is not None:
             self.viewer.close()
@@ -183,6 +232,9 @@ class Rig:
             cam.stop()
         if self.world is not None:
             self.world.close()
+        for p in self.robot_renderers.values():
+            p.close()
+        self.robot_renderers = {}
         for dev in (self.pedal, self.body, self.hand, self.arm, self.ee):
             try:
                 dev.close()
@@ -190,8 +242,55 @@ class Rig:
                 pass
 
 
-def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, operator: str | None = None) -> Rig:
-    """Every device of the rig, started; ``operator`` picks their own glove calibration if there is one."""
+def build_rig(
+    cfg: RigConfig,
+    task: TaskConfig,
+    clock,
+    keyboard: bool = True,
+    operator: str | None = None,
+    with_preview: bool = False,
+) -> Rig:
+    """Every device of the rig, started; ``operator`` picks their own glove calibration if there is
+    one; ``with_preview``: also start the preview's robot renderers (``Rig.start_preview`` uses them)."""
+    # The render processes start first: each takes a second or two to build its scene, in
+    # parallel with the rest of the rig's start-up instead of after it.
+    world, renderers = start_render_processes(cfg, task, with_preview)
+    try:
+        rig = _build_devices(cfg, task, clock, keyboard, operator)
+    except BaseException:
+        for p in renderers.values():
+            p.close()
+        if world is not None:
+            world.close()
+        raise
+    rig.robot_renderers = renderers
+    add_cameras(rig, task, world)
+    return rig
+
+
+def uses_physics(cfg: RigConfig) -> bool:
+    """Whether the rig runs the MuJoCo world (a sim arm and end effector with ``[sim] physics``)."""
+    return cfg.arm.kind == "sim" and cfg.sim.physics and cfg.end_effector.driver == "sim"
+
+
+def start_render_processes(cfg: RigConfig, task: TaskConfig, with_preview: bool) -> tuple[WorldProcesses | None, dict]:
+    """The sim cameras' world renderers and the preview's robot renderers, started, not waited for."""
+    from collect.sim.scene import RobotRenderProcess
+
+    world, renderers = None, {}
+    sim_cams = [c for c in cfg.cameras if c.kind == "sim"]
+    if sim_cams:
+        world = WorldProcesses(cfg, task.scene, None, None, None, task.balls if uses_physics(cfg) else 0)
+        for cam_cfg in sim_cams:
+            world.add_camera(cam_cfg.name, cam_cfg.width, cam_cfg.height)
+    if with_preview and cfg.preview.enabled:
+        tint = tuple(c / 255 for c in cfg.preview.tint_rgb)
+        for cam_cfg in cfg.cameras:
+            renderers[cam_cfg.name] = RobotRenderProcess(cfg, cam_cfg.width, cam_cfg.height, tint)
+    return world, renderers
+
+
+def _build_devices(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool, operator: str | None) -> Rig:
     src = cfg.source_file or "<rig>"
     try:
         kin = ArmKinematics.from_config(cfg.arm.model, cfg.arm.tool_offset_m)
@@ -203,12 +302,17 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
     physics = physics_world(cfg, task, clock)
     arm, ee = arm_and_end_effector(cfg, kin, adapter, ee_vmax, clock, physics)
     try:
-        script, body, hand = input_sources(cfg, task, clock)
+        virtual = virtual_inputs(cfg, clock, kin)
+        script, body, hand = input_sources(cfg, task, clock, virtual)
         pedal, scripted_pedal = build_pedal(cfg, task, clock, keyboard)
     except ConfigError:
         arm.close()
         ee.close()
         raise
+    for v in virtual.values():  # a gamepad's pedal buttons
+        if getattr(v, "pedal", None) is not None:
+            pedal.pedals.append(v.pedal)
+            pedal.description += f"; {v.pedal.description}"
     rig = Rig(
         cfg,
         clock,
@@ -231,6 +335,7 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
         task=task,
         physics=physics,
         monitor=TaskMonitor(task, physics) if physics is not None and task.success.kind != "none" else None,
+        virtual_inputs=virtual,
     )
     if scripted_pedal is not None and rig.monitor is not None:
         scripted_pedal.judge = lambda: rig.monitor.value  # the operator marks what they see
@@ -240,7 +345,6 @@ def build_rig(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool = True, op
         cfg.end_effector.collision_box_m,
         hand_urdf_path=None if cfg.end_effector.model == PROJECT_MODEL else cfg.end_effector.model,
     )
-    add_cameras(rig, task)
     return rig
 
 
@@ -302,15 +406,54 @@ def end_effector_adapter(
         if own.exists():
             glove_map = str(own)
     try:
-        return make_adapter(cfg.end_effector.kind, glove_map, lower, upper), glove_map
+        return make_adapter(cfg.end_effector.kind, glove_map, lower, upper, cfg.virtual_input.grasp_map), glove_map
     except ValueError as exc:
-        raise ConfigError(
-            cfg.source_file or "<rig>", "end_effector.glove_map", cfg.end_effector.glove_map, str(exc)
-        ) from None
+        key, value = "end_effector.glove_map", cfg.end_effector.glove_map
+        if "grasp map" in str(exc) or "open and closed" in str(exc):
+            key, value = "virtual_input.grasp_map", cfg.virtual_input.grasp_map
+        raise ConfigError(cfg.source_file or "<rig>", key, value, str(exc)) from None
 
 
-def input_sources(cfg: RigConfig, task: TaskConfig, clock) -> tuple[ScriptedOperator | None, BodySource, HandSource]:
-    """The body and glove streams (the task's scripted operator behind the sim ones)."""
+VIRTUAL_SOURCES = ("web", "webxr", "gamepad")
+
+
+def virtual_inputs(cfg: RigConfig, clock, kin: ArmKinematics) -> dict:
+    """The keys / gamepad / VR controller sources the rig's [body] and [hand_input] name, one per
+    kind (a body and a hand of one kind share it). Their target starts at the home tool pose."""
+    from collect.devices.virtual_input import WebInput, WebXRInput
+
+    kinds = [k for k in VIRTUAL_SOURCES if k in (cfg.body.source, cfg.hand_input.source)]
+    stall_ms = max(cfg.body.stall_timeout_ms, cfg.hand_input.stall_timeout_ms)
+    _, R_home = kin.fk(np.asarray(cfg.arm.home_q, float))
+    out = {}
+    for kind in kinds:
+        mapper = WristMapper(cfg.mapping)
+        if kind == "gamepad":
+            from collect.devices.gamepad import EvdevGamepad
+            from collect.devices.pedal import PedalDeviceError, find_evdev_device
+
+            try:
+                dev = find_evdev_device(cfg.virtual_input.gamepad_device)
+                out[kind] = EvdevGamepad(dev, clock, cfg.virtual_input, mapper, R_home, stall_ms)
+            except (PedalDeviceError, ImportError, OSError) as exc:
+                for v in out.values():
+                    v.close()
+                raise ConfigError(
+                    cfg.source_file or "<rig>",
+                    "virtual_input.gamepad_device",
+                    cfg.virtual_input.gamepad_device,
+                    f"a readable gamepad ({exc})",
+                ) from None
+        else:
+            out[kind] = (WebInput if kind == "web" else WebXRInput)(clock, cfg.virtual_input, mapper, R_home, stall_ms)
+    return out
+
+
+def input_sources(
+    cfg: RigConfig, task: TaskConfig, clock, virtual: dict | None = None
+) -> tuple[ScriptedOperator | None, BodySource, HandSource]:
+    """The body and glove streams (the task's scripted operator behind the sim ones; ``virtual``:
+    the keys / gamepad / VR controller sources by kind)."""
     src = cfg.source_file or "<rig>"
     script = None
     if cfg.body.source == "scripted" or cfg.hand_input.source == "scripted":
@@ -318,11 +461,11 @@ def input_sources(cfg: RigConfig, task: TaskConfig, clock) -> tuple[ScriptedOper
             task.operator.keyframes, Skeleton(), WristMapper(cfg.mapping), cfg.body.rate_hz, cfg.hand_input.rate_hz
         )
     try:
-        body = body_source(cfg, clock, script)
+        body = body_source(cfg, clock, script, virtual)
     except (OSError, RuntimeError, ValueError) as exc:
         raise ConfigError(src, "body.source", cfg.body.source, f"a body source that starts ({exc})") from None
     try:
-        hand = hand_source(cfg, clock, script)
+        hand = hand_source(cfg, clock, script, virtual)
     except (OSError, RuntimeError, ValueError) as exc:
         body.close()
         raise ConfigError(
@@ -373,20 +516,19 @@ def align_planner(cfg: RigConfig, kin: ArmKinematics, ee_vmax: float) -> Planner
     return planner
 
 
-def add_cameras(rig: Rig, task: TaskConfig) -> None:
-    """The rig's cameras, each with its first frame taken; the sim ones render the task's world."""
+def add_cameras(rig: Rig, task: TaskConfig, world: WorldProcesses | None) -> None:
+    """The rig's cameras, each with its first frame taken; the sim ones render the task's world
+    (``world``: their render processes, started by ``start_render_processes``)."""
     cfg, src = rig.cfg, rig.cfg.source_file or "<rig>"
-    sim_cams = [c for c in cfg.cameras if c.kind == "sim"]
-    if sim_cams:
-        poses = rig.physics.object_matrices if rig.physics is not None else None
-        rig.world = WorldProcesses(cfg, task.scene, rig.arm.read_q, rig.ee.read_q, poses, task.balls if poses else 0)
+    if world is not None:
+        rig.world = world
+        world.arm_q_fn, world.ee_q_fn = rig.arm.read_q, rig.ee.read_q
+        world.poses_fn = rig.physics.object_matrices if rig.physics is not None else None
         try:
-            for cam_cfg in sim_cams:
-                rig.world.add_camera(cam_cfg.name, cam_cfg.width, cam_cfg.height)
-            rig.world.wait_ready()
+            world.wait_ready()
         except RuntimeError as exc:
             rig.close()
-            raise ConfigError(src, "cameras", cam_cfg.name, f"sim cameras that start ({exc})") from None
+            raise ConfigError(src, "cameras", "sim", f"sim cameras that start ({exc})") from None
     for cam_cfg in cfg.cameras:
         try:
             cam = _camera(cfg, cam_cfg, rig, rig.clock)
@@ -394,12 +536,17 @@ def add_cameras(rig: Rig, task: TaskConfig) -> None:
             rig.close()
             raise ConfigError(src, f"cameras.{cam_cfg.name}", cam_cfg.kind, f"a camera that starts ({exc})") from None
         rig.cameras.append(cam)
-        cam.grab()  # the first frame (a sim camera builds its GL scene, about a second): not in an episode
+        try:
+            cam.grab()  # the first frame (a sim camera builds its GL scene, about a second): not in an episode
+        except (OSError, RuntimeError) as exc:
+            rig.close()
+            why = f"a camera that gives a frame ({exc})"
+            raise ConfigError(src, f"cameras.{cam_cfg.name}", cam_cfg.kind, why) from None
 
 
 def physics_world(cfg: RigConfig, task: TaskConfig, clock) -> PhysicsWorld | None:
     """The sim rig's MuJoCo world (``[sim] physics``), or None (a real arm, or the kinematic sim)."""
-    if cfg.arm.kind != "sim" or not cfg.sim.physics or cfg.end_effector.driver != "sim":
+    if not uses_physics(cfg):
         return None
     world = PhysicsWorld(cfg, task.scene, clock, n_balls=task.balls, balls_in=task.balls_in)
     world.reset(np.asarray(cfg.arm.home_q, float), np.zeros(16 if cfg.end_effector.kind == "leap" else 1))
@@ -508,9 +655,14 @@ def load_intrinsics(path: str, width: int, height: int) -> CameraIntrinsics:
         ) from None
 
 
-def body_source(cfg: RigConfig, clock, operator: ScriptedOperator | None) -> BodySource:
-    """The configured mocap suit stream (or the scripted operator's, or a replay)."""
+def body_source(cfg: RigConfig, clock, operator: ScriptedOperator | None, virtual: dict | None = None) -> BodySource:
+    """The configured mocap suit stream (or the scripted operator's, a replay, keys, a gamepad or a
+    VR controller)."""
     b = cfg.body
+    if b.source in VIRTUAL_SOURCES:
+        if not virtual or b.source not in virtual:
+            raise ValueError(f"body.source = {b.source!r} needs its virtual input (virtual_inputs)")
+        return virtual[b.source].body
     if b.source == "scripted":
         return ScriptedBodySource(operator, clock)
     if b.source == "vmc":
@@ -524,9 +676,14 @@ def body_source(cfg: RigConfig, clock, operator: ScriptedOperator | None) -> Bod
     return mcap_replay(b.file, clock, T_BODY)
 
 
-def hand_source(cfg: RigConfig, clock, operator: ScriptedOperator | None) -> HandSource:
-    """The configured glove stream (or the scripted operator's, or a replay)."""
+def hand_source(cfg: RigConfig, clock, operator: ScriptedOperator | None, virtual: dict | None = None) -> HandSource:
+    """The configured glove stream (or the scripted operator's, a replay, or a closure from keys, a
+    trigger or a VR controller)."""
     h = cfg.hand_input
+    if h.source in VIRTUAL_SOURCES:
+        if not virtual or h.source not in virtual:
+            raise ValueError(f"hand_input.source = {h.source!r} needs its virtual input (virtual_inputs)")
+        return virtual[h.source].hand
     if h.source == "scripted":
         return ScriptedHandSource(operator, clock, h.side)
     if h.source == "udcap":

@@ -96,13 +96,18 @@ class Browser:
             self.events.append(m)
 
     def open(self, url: str) -> None:
-        target = self.send("Target.createTarget", {"url": "about:blank"}, session=False)["targetId"]
+        target = self.target = self.send("Target.createTarget", {"url": "about:blank"}, session=False)["targetId"]
         self.session = self.send("Target.attachToTarget", {"targetId": target, "flatten": True}, session=False)[
             "sessionId"
         ]
         self.send("Page.enable")
         self.send("Runtime.enable")
         self.send("Page.navigate", {"url": url})
+
+    def close_page(self) -> None:
+        """Close the page's tab (what a person closing it does: its timers and requests stop)."""
+        self.send("Target.closeTarget", {"targetId": self.target}, session=False)
+        self.session = None
 
     def eval(self, expression: str):
         r = self.send("Runtime.evaluate", {"expression": expression, "returnByValue": True, "awaitPromise": True})
@@ -124,6 +129,22 @@ class Browser:
 
     def mouse(self, kind: str, x: float, y: float) -> None:
         self.send("Input.dispatchMouseEvent", {"type": kind, "x": x, "y": y, "button": "left", "clickCount": 1})
+
+    # KeyboardEvent.key -> (code, Windows virtual key code), for the keys the tests press.
+    KEYS = {
+        "ArrowUp": ("ArrowUp", 38),
+        "ArrowDown": ("ArrowDown", 40),
+        "ArrowLeft": ("ArrowLeft", 37),
+        "ArrowRight": ("ArrowRight", 39),
+        "PageUp": ("PageUp", 33),
+        "PageDown": ("PageDown", 34),
+        " ": ("Space", 32),
+    }
+
+    def key(self, kind: str, key: str) -> None:
+        """A real key event (``kind``: keyDown / keyUp) as the page's document receives it."""
+        code, vk = self.KEYS[key] if key in self.KEYS else (f"Key{key.upper()}", ord(key.upper()))
+        self.send("Input.dispatchKeyEvent", {"type": kind, "key": key, "code": code, "windowsVirtualKeyCode": vk})
 
     def center_of(self, element_id: str) -> tuple[float, float]:
         r = self.eval(f"JSON.stringify(document.getElementById('{element_id}').getBoundingClientRect())")

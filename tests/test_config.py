@@ -42,6 +42,10 @@ BAD_RIGS = [
     ('[[cameras]]\nname = "a"\n[[cameras]]\nname = "a"\n', "cameras.name", "unique"),
     ("[mapping]\nscale = true\n", "mapping.scale", "True"),
     ("[rig\n", "<syntax>", "valid TOML"),
+    ('[body]\nsource = "keyboard"\n', "body.source", "'web'"),
+    ("[virtual_input]\ndead_zone = 2\n", "virtual_input.dead_zone", "2"),
+    ("[virtual_input]\npad_pedal_buttons = [0, 1]\n", "virtual_input.pad_pedal_buttons", "[0, 1]"),
+    ("[virtual_input]\nspeed_m_s = -0.1\n", "virtual_input.speed_m_s", "-0.1"),
 ]
 
 

@@ -102,33 +102,36 @@ def main() -> None:
             session = f"{op}_{condition}"
             slow = skill * (1.0 if condition == "preview" else 1.2)  # without the preview they go slower
             for task in tasks:
-                for e in range(args.episodes):
-                    variant = task_variant(task, slow, tmp)
-                    cmd = [
-                        sys.executable,
-                        "-m",
-                        "collect",
-                        "record",
-                        "--task",
-                        str(variant),
-                        "--out",
-                        str(args.out),
-                        "--session",
-                        session,
-                        "--operator",
-                        op,
-                        "--condition",
-                        condition,
-                        "--rig",
-                        str(rig),
-                        "--speed",
-                        str(args.speed),
-                        "--no-viewer",
-                    ]
-                    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-                    if r.returncode != 0:
-                        sys.exit(f"recording failed: {' '.join(cmd)}\n{r.stdout}\n{r.stderr}")
-                    ep = json.loads((args.out / session / "session.json").read_text())["episodes"][-1]
+                # One `collect record` per task and session: its episodes share one start-up.
+                variant = task_variant(task, slow, tmp)
+                cmd = [
+                    sys.executable,
+                    "-m",
+                    "collect",
+                    "record",
+                    "--task",
+                    str(variant),
+                    "--out",
+                    str(args.out),
+                    "--session",
+                    session,
+                    "--operator",
+                    op,
+                    "--condition",
+                    condition,
+                    "--rig",
+                    str(rig),
+                    "--speed",
+                    str(args.speed),
+                    "--episodes",
+                    str(args.episodes),
+                    "--no-viewer",
+                ]
+                r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+                if r.returncode != 0:
+                    sys.exit(f"recording failed: {' '.join(cmd)}\n{r.stdout}\n{r.stderr}")
+                eps = json.loads((args.out / session / "session.json").read_text())["episodes"]
+                for e, ep in enumerate(eps[-args.episodes :]):
                     print(f"{session}: {task} episode {e}: {ep.get('outcome')} (x{slow:.2f})", flush=True)
             s = Session.load(args.out / session)
             base = np.array([2, 2, 1, 2, 4]) if condition == "preview" else np.array([3, 3, 2, 3, 3])

@@ -84,7 +84,7 @@ def main(seconds: float = 60.0, out: Path | None = None, task: str = "hang") -> 
     rig_cfg = load_rig()
     task_cfg = _task_without_mark(task, seconds)
     session = Session.open(out, None, "bench", "preview", rig_cfg)
-    rig = build_rig(rig_cfg, task_cfg, clock, keyboard=False)
+    rig = build_rig(rig_cfg, task_cfg, clock, keyboard=False, with_preview=True)
     status: dict = {}
     rig.start_preview(status, log=lambda m: None, viewer=False)  # the preview renders beside the loop, as in record
     rig.start_cameras()

@@ -74,11 +74,14 @@ def record(
         task_cfg = load_task(task)
         if speed != 1.0 and rig_cfg.arm.kind != "sim":
             fail("--speed works on the simulated rig only")
+        web = sorted({rig_cfg.body.source, rig_cfg.hand_input.source} & {"web", "webxr"})
+        if web and not (rig_cfg.preview.viewer if viewer is None else viewer):
+            fail(f"input source {'/'.join(web)} comes from the viewer page: record with the viewer on")
         clock = make_clock(speed)
         out_root = out if out is not None else Path(rig_cfg.output_root)
         check_free_space(out_root, rig_cfg, task_cfg)  # before anything is created
         sess = Session.open(out_root, session, operator, condition, rig_cfg)
-        the_rig = build_rig(rig_cfg, task_cfg, clock, operator=operator)
+        the_rig = build_rig(rig_cfg, task_cfg, clock, operator=operator, with_preview=True)
     except (ConfigError, OutputError) as exc:
         fail(str(exc))
     status: dict = {}
@@ -108,7 +111,12 @@ def record(
     console.print(f"  session {sess.root}  operator {operator}  condition {condition}  rig {rig_cfg.name}")
     console.print(f"  pedal: {the_rig.pedal.description}")
     console.print(
-        f"  body: {the_rig.body.description}; glove: {the_rig.hand.description}; glove map: {the_rig.glove_map}",
+        f"  body: {the_rig.body.description}; glove: {the_rig.hand.description}; "
+        + (
+            f"grasp map: {rig_cfg.virtual_input.grasp_map}"
+            if rig_cfg.hand_input.source in ("web", "webxr", "gamepad") and the_rig.adapter.kind == "leap"
+            else f"glove map: {the_rig.glove_map}"
+        ),
         highlight=False,
     )
     if the_rig.hand_collision:

@@ -38,6 +38,7 @@ from collect.clock import wall_ns
 T_BODY = "/input/body"
 T_GLOVE = "/input/glove"
 T_PEDAL = "/input/pedal"
+T_WRIST = "/input/wrist"  # a tracked wrist's pose (keys, gamepad, VR controller), SMPL-X model space
 T_TARGET = "/teleop/target"
 T_COMMAND = "/robot/command"
 T_STATE = "/robot/state"
@@ -87,6 +88,17 @@ JSON_SCHEMAS: dict[str, dict] = {
             "seq": {"type": "integer"},
             "side": {"type": "string"},
             "values_deg": _NUM_ARRAY,
+            "closure": {"type": "number"},
+        },
+    },
+    T_WRIST: {
+        "title": "collect.WristPose",
+        "type": "object",
+        "properties": {
+            "t_ns": {"type": "integer"},
+            "seq": {"type": "integer"},
+            "position": _NUM_ARRAY,
+            "quat_xyzw": _NUM_ARRAY,
         },
     },
     T_PEDAL: {

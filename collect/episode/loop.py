@@ -164,6 +164,7 @@ class EpisodeLoop:
         self.ee_safety.reset(self.cmd_ee)
         self.preview_arm, self.preview_ee = self.cmd_arm.copy(), self.cmd_ee.copy()
         self.need_anchor = True
+        self._target = None  # the virtual wrist's tool target (base frame), drawn over the views
         self.pipeline.reset()  # the pipeline lives across episodes; its anchors and hand memory do not
         self.traj = None
         self.seg_start = now_ns
@@ -366,11 +367,13 @@ class EpisodeLoop:
                 tg = self.pipeline.step(body, glove, self.cmd_arm)
                 self._log_target(now_ns, tg, mode)
                 self._send(now_ns, tg.arm_q, tg.ee_q, mode)
+                self._target = tg.ee_pos if body.wrist is not None else None
             elif mode is Mode.PREVIEW:
                 if not self.pipeline.mapper.anchored:  # pedal pressed before the first teleop cycle
                     self.pipeline.anchor(body, self.preview_arm)
                 tg = self.pipeline.step(body, glove, self.preview_arm)
                 self._log_target(now_ns, tg, mode)
+                self._target = tg.ee_pos if body.wrist is not None else None
                 qa, qe = self.preview_arm_safety(tg.arm_q), self.preview_ee_safety(tg.ee_q)
                 self.preview_arm = self.preview_arm if qa is None else qa
                 self.preview_ee = self.preview_ee if qe is None else qe
@@ -410,6 +413,8 @@ class EpisodeLoop:
                 preview.show(m.value, self.preview_arm, self.preview_ee)
             else:
                 preview.show(m.value, self.cmd_arm, self.cmd_ee)
+            if self._target is not None and glove is not None:  # what the keys / pad / controller ask for
+                preview.show_target(self._target, glove.closure)
         return None
 
     def _send(self, now_ns, arm_q, ee_q, mode: Mode):
@@ -519,27 +524,43 @@ class EpisodeLoop:
         return health
 
     def _log_inputs(self, body, glove):
+        for src in {id(s): s for s in (self.rig.body, self.rig.hand)}.values():
+            drain = getattr(src, "drain_raw", None)  # keys, gamepad, VR controller: their raw messages
+            if drain is not None:
+                for t_ns, msg in drain():
+                    self.log.write(src.raw_topic, t_ns, msg)
         if body is not None and body.seq != self._last_body_seq:
             self.frames_used["body"] += 1
             self._last_body_seq = body.seq
-            self.log.write(
-                L.T_BODY,
-                body.t_ns,
-                {
-                    "t_ns": body.t_ns,
-                    "seq": body.seq,
-                    "local_rotvec": body.local_rotvec.ravel(),
-                    "root_trans": body.root_trans,
-                },
-            )
+            if body.wrist is not None:
+                self.log.write(
+                    L.T_WRIST,
+                    body.t_ns,
+                    {
+                        "t_ns": body.t_ns,
+                        "seq": body.seq,
+                        "position": body.wrist[:3, 3],
+                        "quat_xyzw": Rotation.from_matrix(body.wrist[:3, :3]).as_quat(),
+                    },
+                )
+            else:
+                self.log.write(
+                    L.T_BODY,
+                    body.t_ns,
+                    {
+                        "t_ns": body.t_ns,
+                        "seq": body.seq,
+                        "local_rotvec": body.local_rotvec.ravel(),
+                        "root_trans": body.root_trans,
+                    },
+                )
         if glove is not None and glove.seq != self._last_glove_seq:
             self.frames_used["hand"] += 1
             self._last_glove_seq = glove.seq
-            self.log.write(
-                L.T_GLOVE,
-                glove.t_ns,
-                {"t_ns": glove.t_ns, "seq": glove.seq, "side": glove.side, "values_deg": glove.values_deg},
-            )
+            record = {"t_ns": glove.t_ns, "seq": glove.seq, "side": glove.side, "values_deg": glove.values_deg}
+            if glove.closure is not None:
+                record = {"t_ns": glove.t_ns, "seq": glove.seq, "side": glove.side, "closure": glove.closure}
+            self.log.write(L.T_GLOVE, glove.t_ns, record)
 
 
 def run_fixed_rate(loop: EpisodeLoop, clock, rate_hz: float, timer: LoopTimer, on_second=None) -> EpisodeResult:

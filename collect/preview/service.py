@@ -100,6 +100,26 @@ def draw_path(
     return out
 
 
+def draw_target(img: np.ndarray, pos_base, closure, T_base_camera, K, color=(80, 255, 120)) -> np.ndarray:
+    """A cross at the tool target (base frame) and a bar of the hand's closure, over a view."""
+    from collect.preview.calibration import inv
+    from collect.preview.tags import project
+
+    T = inv(np.asarray(T_base_camera, float))
+    pc = T[:3, :3] @ np.asarray(pos_base, float) + T[:3, 3]
+    out = img.copy()
+    if pc[2] > 0.05:
+        u, v = np.round(project(K, np.eye(4), pc[None])[0]).astype(int)
+        cv2.drawMarker(out, (int(u), int(v)), color, cv2.MARKER_CROSS, 18, 2, cv2.LINE_AA)
+        cv2.circle(out, (int(u), int(v)), 10, color, 1, cv2.LINE_AA)
+    if closure is not None:
+        h = out.shape[0]
+        cv2.rectangle(out, (8, h - 18), (108, h - 8), (90, 90, 90), 1)
+        cv2.rectangle(out, (8, h - 18), (8 + int(100 * float(closure)), h - 8), color, -1)
+        cv2.putText(out, "hand", (112, h - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4, color, 1, cv2.LINE_AA)
+    return out
+
+
 class PreviewService:
     def __init__(
         self,
@@ -116,6 +136,7 @@ class PreviewService:
         self.status = status if status is not None else {}
         self._state: tuple | None = None  # (mode, arm_q, ee_q)
         self._path: np.ndarray | None = None  # the align plan's tool path (N, 3), base frame
+        self._target: tuple | None = None  # (tool target (3,), closure) from a virtual input
         self._renderers: dict = dict(renderers or {})
         self._last_frame_count: dict[str, int] = {}
         self.stats = PreviewStats()
@@ -128,6 +149,10 @@ class PreviewService:
     # The loop's side: cheap, never blocks.
     def show(self, mode: str, arm_q, ee_q) -> None:
         self._state = (mode, np.array(arm_q, float), np.array(ee_q, float))
+
+    def show_target(self, pos_base, closure: float | None) -> None:
+        """The tool target that keys, a pad or a VR controller ask for, and the hand's closure."""
+        self._target = (np.array(pos_base, float), closure)
 
     def set_path(self, points_base: np.ndarray | None) -> None:
         """The planned tool path of the coming align, drawn over every view during ALIGN."""
@@ -169,6 +194,8 @@ class PreviewService:
                 t2 = time.perf_counter()
                 self.stats.render_ms = (self.stats.render_ms + [(t1 - t0) * 1e3])[-100:]
                 self.stats.composite_ms = (self.stats.composite_ms + [(t2 - t1) * 1e3])[-100:]
+            if vp is not None and self._target is not None and mode in ("PREVIEW", "TELEOP"):
+                img = draw_target(img, *self._target, vp.T_base_camera, vp.K)
             views.append((cam.name, img))
         s = self.status
         header = f"{mode}   {s.get('task', '')}   episode {s.get('episode', '-')}   {s.get('elapsed_s', 0.0):6.1f} s"

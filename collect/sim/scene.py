@@ -313,7 +313,7 @@ class WorldProcess:
         self.conn.send((rig_cfg, objects, width, height, self._color.name, self._depth.name, robot_only_color, n_balls))
         self._lock = threading.Lock()
         self.timeout_s = timeout_s
-        self._ready = False
+        self._ready = self._rendered = False
 
     def wait_ready(self) -> None:
         """Block until the child has built its world (processes start in parallel, then wait)."""
@@ -343,8 +343,11 @@ class WorldProcess:
                     object_poses,
                 )
             )
+            if not self._rendered:  # the first render builds the GL context: the start-up's limit
+                timeout_s = max(timeout_s, self.timeout_s)
             if not self.conn.poll(timeout_s):
                 raise RuntimeError(f"sim camera render took over {timeout_s:g} s")
+            self._rendered = True
             msg = self.conn.recv()
             if msg != "ok":
                 raise RuntimeError(msg)
@@ -434,10 +437,11 @@ if __name__ == "__main__":  # a sim camera's render process (WorldProcess starts
     from multiprocessing.connection import Connection
 
     _conn = Connection(int(sys.argv[1]))
-    # Rendering (sim cameras, preview robot) yields to the control loop on a machine short of cores.
-    os.nice(10)
     try:
         _args = _conn.recv()
     except EOFError:
         sys.exit(0)
+    # On a machine short of cores the control loop goes first, then the cameras (recorded data),
+    # then the preview's robot (a display that may skip a frame).
+    os.nice(15 if _args[6] is not None else 5)
     _serve_world(_conn, *_args)

@@ -111,18 +111,51 @@ class EndEffectorAdapter(Protocol):
 
     def __call__(self, glove_deg: np.ndarray) -> np.ndarray: ...
 
+    def from_closure(self, closure: float) -> np.ndarray:
+        """One closure value 0 (open) .. 1 (closed), from keys, a trigger or a VR controller."""
+
+
+def load_grasp_synergy(name_or_path: str, lower, upper) -> tuple[np.ndarray, np.ndarray]:
+    """(open q, closed q) of a grasp synergy map (collect/teleop/maps/, [[joint]] open / closed, rad),
+    each clipped to the joint limits."""
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = MAPS_DIR / f"{name_or_path}.toml"
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: grasp map not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: <syntax> = {exc}: expected valid TOML") from None
+    joints = data.get("joint")
+    if not isinstance(joints, list) or len(joints) != len(lower):
+        raise ValueError(f"{path}: joint: expected {len(lower)} [[joint]] tables with open and closed (rad)")
+    try:
+        q = np.array([[float(j["open"]), float(j["closed"])] for j in joints])
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"{path}: joint: expected open and closed (rad) in every [[joint]]") from None
+    if not np.all(np.isfinite(q)):
+        raise ValueError(f"{path}: joint: open and closed must be finite")
+    lo, hi = np.asarray(lower, float), np.asarray(upper, float)
+    return np.clip(q[:, 0], lo, hi), np.clip(q[:, 1], lo, hi)
+
 
 class LeapAdapter:
     kind = "leap"
     dof = 16
 
-    def __init__(self, glove_map: str, lower, upper):
+    def __init__(self, glove_map: str, lower, upper, grasp_map: str = "leap_grasp"):
         self.map = JointMap.load(glove_map, lower, upper)
         self.lower, self.upper = self.map.lower, self.map.upper
         self.open_q = np.clip(np.zeros(16), self.lower, self.upper)
+        self.grasp_open, self.grasp_closed = load_grasp_synergy(grasp_map, self.lower, self.upper)
 
     def __call__(self, glove_deg: np.ndarray) -> np.ndarray:
         return self.map(glove_deg)
+
+    def from_closure(self, closure: float) -> np.ndarray:
+        c = float(np.clip(closure, 0.0, 1.0))
+        return self.grasp_open + c * (self.grasp_closed - self.grasp_open)
 
 
 class GripperAdapter:
@@ -140,6 +173,9 @@ class GripperAdapter:
         v = (glove_deg[self.glove_index] - self.open_deg) / (self.closed_deg - self.open_deg)
         return np.clip(np.array([v]), 0.0, 1.0)
 
+    def from_closure(self, closure: float) -> np.ndarray:
+        return np.clip(np.array([float(closure)]), 0.0, 1.0)
+
 
 class VacuumAdapter:
     """On above ``on_deg``, off below ``off_deg``: the band between keeps the state (no chatter)."""
@@ -156,18 +192,26 @@ class VacuumAdapter:
         self.open_q = np.zeros(1)
 
     def __call__(self, glove_deg: np.ndarray) -> np.ndarray:
-        v = glove_deg[self.glove_index]
-        if self.state and v < self.off_deg:
+        return self._switch(glove_deg[self.glove_index], self.on_deg, self.off_deg)
+
+    def from_closure(self, closure: float) -> np.ndarray:
+        """On above 0.6, off below 0.4 (the same hysteresis on the closure)."""
+        return self._switch(float(closure), 0.6, 0.4)
+
+    def _switch(self, v: float, on: float, off: float) -> np.ndarray:
+        if self.state and v < off:
             self.state = False
-        elif not self.state and v > self.on_deg:
+        elif not self.state and v > on:
             self.state = True
         return np.array([1.0 if self.state else 0.0])
 
 
-def make_adapter(kind: str, glove_map: str, hand_lower=None, hand_upper=None) -> EndEffectorAdapter:
+def make_adapter(
+    kind: str, glove_map: str, hand_lower=None, hand_upper=None, grasp_map: str = "leap_grasp"
+) -> EndEffectorAdapter:
     """The end-effector adapter for a rig; the hand's joint limits come from its robot model."""
     if kind == "leap":
-        return LeapAdapter(glove_map, hand_lower, hand_upper)
+        return LeapAdapter(glove_map, hand_lower, hand_upper, grasp_map)
     if kind == "gripper":
         return GripperAdapter()
     if kind == "vacuum":

@@ -46,6 +46,8 @@ class TeleopPipeline:
             self.corrector.forget()
 
     def wrist_pose(self, body: BodyFrame) -> tuple[np.ndarray, np.ndarray]:
+        if body.wrist is not None:  # a tracked wrist (keys, gamepad, VR controller)
+            return body.wrist[:3, 3], body.wrist[:3, :3]
         return self.skeleton.joint_pose(body.local_rotvec, body.root_trans, self.wrist_joint)
 
     def anchor(self, body: BodyFrame, arm_q: np.ndarray) -> None:
@@ -63,6 +65,9 @@ class TeleopPipeline:
             self.ik_failures += 1
             q = np.asarray(q_seed, float).copy()
         if glove is not None:
-            q_hand = self.adapter(glove.values_deg)
+            if glove.closure is not None:
+                q_hand = self.adapter.from_closure(glove.closure)
+            else:
+                q_hand = self.adapter(glove.values_deg)
             self.last_ee_q = self.corrector(q_hand) if self.corrector is not None else q_hand
         return Targets(q, self.last_ee_q.copy(), p_e, R_e, p_w, ok, err)
