@@ -8,6 +8,7 @@ never half-way through a session. ``Rig`` holds them typed by the interfaces the
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -264,7 +265,15 @@ def build_rig(
             world.close()
         raise
     rig.robot_renderers = renderers
-    add_cameras(rig, task, world)
+    # The planner warms up while this thread waits for the render processes' first frames.
+    warm = threading.Thread(target=rig.planner.warm_up, name="planner-warm-up") if rig.planner else None
+    if warm is not None:
+        warm.start()
+    try:
+        add_cameras(rig, task, world)
+    finally:
+        if warm is not None:
+            warm.join()
     return rig
 
 
@@ -496,8 +505,8 @@ def build_pedal(cfg: RigConfig, task: TaskConfig, clock, keyboard: bool) -> tupl
 
 
 def align_planner(cfg: RigConfig, kin: ArmKinematics, ee_vmax: float) -> Planner | None:
-    """OMPL over the exact collision check (warmed up here, not in the first align), or None for the
-    loop's joint interpolation (``[arm] planner = "joint"``)."""
+    """OMPL over the exact collision check, or None for the loop's joint interpolation
+    (``[arm] planner = "joint"``)."""
     if cfg.arm.planner != "ompl":
         return None
     collision = ArmCollision(kin, cfg.end_effector.collision_box_m, cfg.table_top_m, cfg.table_xy_m)
@@ -512,8 +521,7 @@ def align_planner(cfg: RigConfig, kin: ArmKinematics, ee_vmax: float) -> Planner
         timeout_s=cfg.arm.planning_timeout_s,
         check_dt=1.0 / cfg.control_rate_hz,
     )
-    planner.warm_up()
-    return planner
+    return planner  # build_rig warms it up (so that the first align does not pay for it)
 
 
 def add_cameras(rig: Rig, task: TaskConfig, world: WorldProcesses | None) -> None:

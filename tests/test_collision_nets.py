@@ -803,6 +803,41 @@ def test_shipped_weights_load_and_meet_a_loose_floor():
     assert DEFAULT_WEIGHTS.stat().st_size < 5e6
 
 
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped weights in this checkout")
+def test_the_runtime_reads_the_weights_copy_without_torch_and_ignores_a_stale_copy(tmp_path):
+    import json
+    import shutil
+    import subprocess
+    import sys
+
+    import torch
+
+    from collect.teleop.collision.nets import _runtime_copy_of
+
+    code = (
+        "import sys; from collect.teleop.collision.nets import CollisionNets; "
+        "from collect.teleop.collision.runtime import DEFAULT_WEIGHTS; CollisionNets.load(DEFAULT_WEIGHTS); "
+        "print('torch' in sys.modules)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.stdout.strip() == "False", r.stdout + r.stderr
+    fast = CollisionNets.load(DEFAULT_WEIGHTS)
+    slow = CollisionNets(torch.load(DEFAULT_WEIGHTS, map_location="cpu", weights_only=True))
+    assert fast.meta == slow.meta
+    rng = np.random.default_rng(3)
+    for q in rng.uniform(fast.norm.lower, fast.norm.upper, (50, 16)):
+        assert np.array_equal(fast.group_logits(q), slow.group_logits(q))
+        assert np.array_equal(fast.correct(q), slow.correct(q))
+    # A .pt retrained beside an old copy: the copy names another manifest and is not used.
+    for suffix in (".pt", ".json", ".safetensors"):
+        shutil.copy(DEFAULT_WEIGHTS.with_suffix(suffix), tmp_path / f"w{suffix}")
+    assert _runtime_copy_of(tmp_path / "w.pt") == tmp_path / "w.safetensors"
+    manifest = json.loads((tmp_path / "w.json").read_text())
+    manifest["retrained"] = True
+    (tmp_path / "w.json").write_text(json.dumps(manifest))
+    assert _runtime_copy_of(tmp_path / "w.pt") is None
+
+
 def test_runtime_never_returns_a_colliding_hand_on_adversarial_targets():
     corrector = None
     if DEFAULT_WEIGHTS.exists():

@@ -301,3 +301,41 @@ def test_floating_camera_is_placed_from_the_table_tag(tmp_path):
     assert e_t < 5.0 and e_r < 1.0, (e_t, e_r)  # the fixed camera placed the table tag
     c = f["cameras"]["third_person"]
     assert c["trans_err_mm"] < 10.0 and c["rot_err_deg"] < 0.5, c  # one 15 cm tag, 1.3 m away, at a slant
+
+
+def test_render_processes_come_from_the_zygote_and_go_when_their_process_is_killed():
+    """Render children are forked by the zygote (no fresh interpreter each); a recorder killed with
+    SIGKILL leaves neither the zygote nor a child behind."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = (
+        "import sys; from collect.config import load_rig; from collect.sim.scene import RobotRenderProcess; "
+        "from collect.sim import zygote; p = RobotRenderProcess(load_rig(), 64, 48, (1, 0, 0)); p.wait_ready(); "
+        "print(zygote.RenderZygote.get().proc.pid, p.proc.pid, flush=True); sys.stdin.read()"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        zygote_pid, child_pid = map(int, proc.stdout.readline().split())
+        with open(f"/proc/{child_pid}/stat") as fh:
+            assert int(fh.read().rsplit(")", 1)[1].split()[1]) == zygote_pid  # its parent is the zygote
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    deadline = time.monotonic() + 10
+    alive = {zygote_pid, child_pid}
+    while alive and time.monotonic() < deadline:
+        alive = {p for p in alive if os.path.exists(f"/proc/{p}") and _state(p) != "Z"}
+        time.sleep(0.05)
+    assert not alive, f"left behind: {alive}"
+
+
+def _state(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return "gone"

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The shipped LEAP hand nets (collect/teleop/collision/weights/leap_right.pt and its manifest),
+# The shipped LEAP hand nets (collect/teleop/collision/weights/leap_right.pt, its manifest and its
+# .safetensors copy),
 # made again from nothing by the recipe that made them: exact labels, then the CPN and CCN in
 # rounds. Each `train` without --out writes the shipped file (the next step reads it).
 # Cost on a 2-core machine, from the rounds' own timings: about 3.5 h of generating, 7 h of training.

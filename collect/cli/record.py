@@ -59,10 +59,6 @@ def record(
     viewer_port: int | None = typer.Option(None, "--viewer-port", help="Viewer port (0: any free one)."),
 ) -> None:
     """Record episodes of a task on a rig (default: the simulated rig, no hardware)."""
-    from collect.clock import make_clock
-    from collect.episode.manager import EpisodeManager, OutputError, Session, check_free_space
-    from collect.rig import build_rig
-
     if condition not in ("preview", "no-preview"):
         fail(f"--condition {condition!r}: expected 'preview' or 'no-preview'")
     if not speed > 0 or speed > 100:
@@ -71,6 +67,17 @@ def record(
         fail(f"--operator {operator!r}: expected letters, digits, '_' or '-'")
     try:
         rig_cfg = load_rig(rig)
+    except ConfigError as exc:
+        fail(str(exc))
+    if rig_cfg.preview.enabled or any(c.kind == "sim" for c in rig_cfg.cameras):
+        from collect.sim import zygote
+
+        zygote.prestart()  # the render stack imports while the rest of the rig does
+    from collect.clock import make_clock
+    from collect.episode.manager import EpisodeManager, OutputError, Session, check_free_space
+    from collect.rig import build_rig
+
+    try:
         task_cfg = load_task(task)
         if speed != 1.0 and rig_cfg.arm.kind != "sim":
             fail("--speed works on the simulated rig only")

@@ -22,6 +22,7 @@ from collect.messages import CameraIntrinsics
 from collect.preview.calibration import tool_tag_pose
 from collect.preview.render import Rendered, RobotGeometry, ViewRenderer, textured_quad
 from collect.preview.tags import CELLS, tag_image
+from collect.sim import zygote
 from collect.sim.objects import ball_mesh, object_mesh
 
 ROBOT_GREY = (0.78, 0.78, 0.80)
@@ -301,13 +302,18 @@ class WorldProcess:
         self.width, self.height = width, height
         self._color = shared_memory.SharedMemory(create=True, size=width * height * 3)
         self._depth = shared_memory.SharedMemory(create=True, size=width * height * 4)
-        # A fresh interpreter (`python -m collect.sim.scene FD`), not multiprocessing's spawn: that
-        # re-imports the caller's main script, which breaks any user script without a main guard.
-        # Never fork: this process runs threads.
+        # Never fork this process (it runs threads), nor use multiprocessing's spawn (it re-imports
+        # the caller's main script, which breaks a user script without a main guard): the child is
+        # forked by the render zygote, a fresh interpreter that has the render stack imported, or
+        # (where there is no fork) is a fresh interpreter of its own.
         mine, theirs = socket.socketpair()
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "collect.sim.scene", str(theirs.fileno())], pass_fds=[theirs.fileno()]
-        )
+        self.proc = self.pid = None
+        if zygote.usable():
+            zygote.RenderZygote.get().spawn(theirs)
+        else:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "collect.sim.scene", str(theirs.fileno())], pass_fds=[theirs.fileno()]
+            )
         theirs.close()
         self.conn = Connection(mine.detach())
         self.conn.send((rig_cfg, objects, width, height, self._color.name, self._depth.name, robot_only_color, n_balls))
@@ -320,10 +326,10 @@ class WorldProcess:
         if self._ready:
             return
         timeout_s = self.timeout_s
-        if not self.conn.poll(timeout_s):
+        msg = self._recv(timeout_s)
+        if msg is None:
             self.close()
             raise RuntimeError(f"the sim camera process did not start within {timeout_s:g} s")
-        msg = self.conn.recv()
         if msg != "ready":
             self.close()
             raise RuntimeError(f"sim camera process: {msg}")
@@ -345,26 +351,46 @@ class WorldProcess:
             )
             if not self._rendered:  # the first render builds the GL context: the start-up's limit
                 timeout_s = max(timeout_s, self.timeout_s)
-            if not self.conn.poll(timeout_s):
+            msg = self._recv(timeout_s)
+            if msg is None:
                 raise RuntimeError(f"sim camera render took over {timeout_s:g} s")
             self._rendered = True
-            msg = self.conn.recv()
             if msg != "ok":
                 raise RuntimeError(msg)
             color = np.ndarray((self.height, self.width, 3), np.uint8, buffer=self._color.buf).copy()
             depth = np.ndarray((self.height, self.width), np.float32, buffer=self._depth.buf).copy()
         return Rendered(color, depth)
 
+    def _recv(self, timeout_s: float):
+        """The child's next message (None: none within the timeout); a forked child first says its pid."""
+        while True:
+            if not self.conn.poll(timeout_s):
+                return None
+            msg = self.conn.recv()
+            if isinstance(msg, tuple) and msg and msg[0] == "pid":
+                self.pid = msg[1]
+                continue
+            return msg
+
     def close(self) -> None:
         try:
             self.conn.send(None)
         except (OSError, ValueError):
             pass
-        try:
-            self.proc.wait(timeout=3)
-        except Exception:
-            self.proc.kill()
-            self.proc.wait(timeout=1)
+        if self.proc is not None:
+            try:
+                self.proc.wait(timeout=3)
+            except Exception:
+                self.proc.kill()
+                self.proc.wait(timeout=1)
+        else:
+            if self.pid is None:
+                try:
+                    self._recv(3.0)  # a child still starting: its pid comes first
+                except (EOFError, OSError):
+                    pass
+            if self.pid is not None:
+                zygote.wait_gone(self.pid, 3.0)
         self.conn.close()
         for shm in (self._color, self._depth):
             shm.close()
@@ -432,16 +458,22 @@ class WorldProcesses:
         self._procs.clear()
 
 
-if __name__ == "__main__":  # a sim camera's render process (WorldProcess starts it)
-    import sys
+def _render_child(fd: int) -> None:
     from multiprocessing.connection import Connection
 
-    _conn = Connection(int(sys.argv[1]))
+    conn = Connection(fd)
+    conn.send(("pid", os.getpid()))
     try:
-        _args = _conn.recv()
-    except EOFError:
-        sys.exit(0)
+        args = conn.recv()
+    except (EOFError, OSError):
+        return
     # On a machine short of cores the control loop goes first, then the cameras (recorded data),
     # then the preview's robot (a display that may skip a frame).
-    os.nice(15 if _args[6] is not None else 5)
-    _serve_world(_conn, *_args)
+    os.nice(15 if args[6] is not None else 5)
+    _serve_world(conn, *args)
+
+
+if __name__ == "__main__":  # a render child of its own, where there is no zygote (WorldProcess starts it)
+    import sys
+
+    _render_child(int(sys.argv[1]))

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from collect.teleop.collision.nets import CollisionNets, Normaliser
+from collect.teleop.collision.nets import CollisionNets, Normaliser, write_runtime_copy
 from collect.teleop.collision.runtime import CollisionCorrector, correction_check, manifest_hash
 from collect.teleop.collision.structure import chain_angles, groups_to_meta, model_hash, pair_groups
 from collect.train.collision_data import KINDS, Dataset, cpu_workers, generate, twin_groups, with_twins
@@ -974,6 +974,7 @@ def write_weights(payload: dict, manifest: dict, out: Path) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(payload, out)
     out.with_suffix(".json").write_text(text)
+    write_runtime_copy(payload, out)  # what the control loop loads, without torch
     return manifest
 
 

@@ -17,6 +17,9 @@ times faster than a torch call (measured by the retarget benchmark).
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 
 
@@ -319,6 +322,40 @@ class NumpyGroupedMLP:
 RESTEP_LOGIT = -0.5
 
 
+def _array(v) -> np.ndarray:
+    return v if isinstance(v, np.ndarray) else v.numpy()  # a torch tensor from a .pt file
+
+
+def write_runtime_copy(payload: dict, weights_path) -> Path:
+    """The weights of a trainer's ``.pt`` file again as ``.safetensors`` beside it, which numpy reads
+    without torch (loading torch to read 3.5 MB took ~1.5 s of every start-up)."""
+    from safetensors.numpy import save_file
+
+    out = Path(weights_path).with_suffix(".safetensors")
+    tensors = {f"{net}.{k}": np.ascontiguousarray(_array(v)) for net in ("cpn", "ccn") for k, v in payload[net].items()}
+    save_file(tensors, str(out), metadata={"meta": json.dumps(payload["meta"])})
+    return out
+
+
+def _runtime_copy_of(path: Path) -> Path | None:
+    """The ``.safetensors`` copy beside a ``.pt`` file when it holds the same weights: its meta names
+    the manifest beside the ``.pt`` (the trainer writes all three together)."""
+    copy, manifest = path.with_suffix(".safetensors"), path.with_suffix(".json")
+    if path.suffix != ".pt" or not copy.exists() or not manifest.exists():
+        return None
+    from safetensors import safe_open
+
+    from collect.teleop.collision.runtime import manifest_hash
+
+    try:
+        with safe_open(str(copy), "np") as f:
+            meta = json.loads((f.metadata() or {}).get("meta", "{}"))
+        fits = meta.get("manifest_hash") == manifest_hash(json.loads(manifest.read_text()))
+    except (OSError, ValueError):
+        return None
+    return copy if fits else None
+
+
 class CollisionNets:
     """CPN + CCN at runtime (numpy), from a weights file written by the trainer. ``restep_logit``:
     the CPN logit above which ``correct`` applies the CCN again (``RESTEP_LOGIT``)."""
@@ -326,8 +363,8 @@ class CollisionNets:
     def __init__(self, payload: dict, restep_logit: float = RESTEP_LOGIT):
         self.meta = payload["meta"]
         self.norm = Normaliser(self.meta["lower"], self.meta["upper"])
-        self.cpn = NumpyGroupedMLP({k: v.numpy() for k, v in payload["cpn"].items()}, -30.0)
-        self.ccn = NumpyGroupedMLP({k: v.numpy() for k, v in payload["ccn"].items()}, 0.0)
+        self.cpn = NumpyGroupedMLP({k: _array(v) for k, v in payload["cpn"].items()}, -30.0)
+        self.ccn = NumpyGroupedMLP({k: _array(v) for k, v in payload["ccn"].items()}, 0.0)
         self.threshold = float(self.meta.get("threshold", 0.5))
         self.logit_threshold = float(np.log(self.threshold / (1.0 - self.threshold)))
         self.max_steps = int(self.meta.get("ccn_steps", 1))
@@ -359,6 +396,21 @@ class CollisionNets:
 
     @classmethod
     def load(cls, path) -> CollisionNets:
+        """A trainer's ``.pt`` file (read from its ``.safetensors`` copy when one sits beside it) or
+        a ``.safetensors`` file."""
+        path = Path(path)
+        copy = path if path.suffix == ".safetensors" else _runtime_copy_of(path)
+        if copy is not None:
+            from safetensors import safe_open
+            from safetensors.numpy import load_file
+
+            with safe_open(str(copy), "np") as f:
+                meta = json.loads((f.metadata() or {})["meta"])
+            payload: dict = {"meta": meta, "cpn": {}, "ccn": {}}
+            for key, value in load_file(str(copy)).items():
+                net, name = key.split(".", 1)
+                payload[net][name] = value
+            return cls(payload)
         import torch
 
         return cls(torch.load(path, map_location="cpu", weights_only=True))
