@@ -90,6 +90,8 @@ def test_keys_and_a_gamepad_on_the_viewer_page_drive_the_robot(tmp_path):
         browser.eval("navigator.getGamepads = () => []; true")
         time.sleep(0.5)
         # The tab goes away: no more messages, the loop stalls and the robot holds.
+        errors = [e for e in browser.events if e.get("method") == "Runtime.exceptionThrown"]
+        assert not errors, errors  # the page's keys, pad and XR code ran without a JS error
         browser.close_page()
         time.sleep(1.5)
         mark = urllib.request.Request(
@@ -154,3 +156,81 @@ def test_keys_and_a_gamepad_on_the_viewer_page_drive_the_robot(tmp_path):
     assert ep.outcome["outcome"] == "success"
     health = [s for s in ep.loop_stats if s.get("final")][-1]["inputs"]["body"]
     assert health["source"].startswith("viewer page") and health["stalls"] >= 1, health
+
+
+def test_a_person_at_the_keys_does_pick_place_in_the_physics_world(tmp_path):
+    """The page's key messages, as a person would send them, pick the block and place it: the
+    world's predicate holds at the end (start poses fixed, so that the key timings are known)."""
+    from scipy.spatial.transform import Rotation
+
+    task = (ROOT / "collect" / "tasks" / "pick_place.toml").read_text()
+    task = task.replace("randomize_xy_m = [0.03, 0.03]", "randomize_xy_m = [0.0, 0.0]")
+    (tmp_path / "pick.toml").write_text(task.replace("randomize_yaw_deg = 10", "randomize_yaw_deg = 0"))
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "COLUMNS": "200"}
+    cmd = [sys.executable, "-m", "collect", "record", "--task", tmp_path / "pick.toml", "--rig", RIG]
+    proc = subprocess.Popen(
+        [*cmd, "--out", tmp_path / "out", "--viewer-port", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=ROOT,
+        env=env,
+    )
+    cfg = load_rig(RIG)
+    kin = ArmKinematics.from_config(cfg.arm.model, cfg.arm.tool_offset_m)
+    _, R_home = kin.fk(np.asarray(cfg.arm.home_q))
+    A = view_axes(look_at((1.4, -0.9, 0.8), (0.35, 0.0, 0.15)))  # [virtual_input] view = "third_person"
+    try:
+        url, token = _wait_for_url(proc)
+
+        def post(path, body):
+            req = urllib.request.Request(
+                url + path,
+                method="POST",
+                headers={"Content-Type": "application/json", "X-Collect-Token": token},
+                data=json.dumps(body).encode(),
+            )
+            return json.loads(urllib.request.urlopen(req, timeout=10).read())
+
+        def hold(keys, seconds):
+            t = time.monotonic()
+            while time.monotonic() - t < seconds:
+                out = post("input", {"kind": "keys", "held": keys})
+                time.sleep(0.02)
+            return out
+
+        def move(d_base):  # one axis of the view at a time, at 0.1 m/s
+            d = A.T @ np.asarray(d_base, float)
+            for axis, (pos, neg) in enumerate((("ArrowRight", "ArrowLeft"), ("ArrowUp", "ArrowDown"), ("e", "d"))):
+                if abs(d[axis]) > 1e-4:
+                    hold([pos if d[axis] > 0 else neg], abs(d[axis]) / 0.1)
+            return hold([], 0.3)
+
+        hold([], 1.0)
+        move([0, 0, 0.08])
+        # Palm down, fingers forward: about the view's right, forward and up in turn (45 deg/s).
+        R_grasp = Rotation.from_euler("xyz", [0, 90, 0], degrees=True).as_matrix()
+        angles = Rotation.from_matrix(A.T @ R_grasp @ R_home.T @ A).as_euler("xyz", degrees=True)
+        for angle, (pos, neg) in zip(angles, (("i", "k"), ("o", "u"), ("j", "l"))):
+            if abs(angle) > 0.5:
+                hold([pos if angle > 0 else neg], abs(angle) / 45.0)
+        move([0.013, 0.095, -0.13])  # over the block (the scripted operator's grasp point)
+        move([0, 0, -0.12])
+        assert hold(["g"], 0.8)["closure"] == 1.0
+        hold([], 1.0)
+        move([0, 0, 0.12])
+        move([0.054, -0.259, 0])  # over the target area
+        move([0, 0, -0.118])
+        assert hold(["h"], 0.8)["closure"] == 0.0
+        move([0, 0, 0.138])
+        hold([], 2.0)
+        post("pedal", {"switch": 1, "pressed": True})
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, out
+    (mcap,) = list((tmp_path / "out").glob("*/pick_place/episode_000.mcap"))
+    ep = read_episode(mcap)
+    assert ep.outcome["sim_success"] is True, ep.outcome

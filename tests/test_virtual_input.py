@@ -92,8 +92,9 @@ def test_a_held_key_moves_the_tool_by_the_configured_speed_along_the_view():
     assert np.allclose(tg.ee_rot, R_home, atol=1e-9)
     _hold(src, clock, {"kind": "keys", "held": ["j"]}, 1.0)  # yaw at 45 deg/s for 1 s
     tg = pipe.step(src.frames()[0], None, HOME)
-    angle = np.degrees(np.linalg.norm(Rotation.from_matrix(tg.ee_rot @ R_home.T).as_rotvec()))
-    assert angle == pytest.approx(45.0, abs=1.5)
+    rotvec = Rotation.from_matrix(tg.ee_rot @ R_home.T).as_rotvec()
+    assert np.degrees(np.linalg.norm(rotvec)) == pytest.approx(45.0, abs=1.5)
+    assert abs(rotvec[2]) / np.linalg.norm(rotvec) > 0.999  # yaw: about the vertical
     # Speed keys: 1 = x0.3.
     before = src.wrist.dp.copy()
     _hold(src, clock, {"kind": "keys", "held": ["1", "ArrowRight"]}, 1.0)

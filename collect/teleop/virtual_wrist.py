@@ -104,13 +104,14 @@ class VirtualWrist:
         self.closure = 0.0
 
     def integrate(self, move, turn, dt_s: float, speed_m_s: float, rot_speed_rad_s: float) -> None:
-        """``move``/``turn`` in -1..1 along the view axes, held for ``dt_s``."""
+        """``move`` (right, forward, up) and ``turn`` (pitch, yaw, roll) in -1..1, held for ``dt_s``."""
         if dt_s <= 0:
             return
         dp = self.dp + self.axes @ (np.asarray(move, float) * speed_m_s * dt_s)
         n = np.linalg.norm(dp)
         self.dp = dp if n <= self.reach_m else dp * (self.reach_m / n)
-        w = self.axes @ (np.asarray(turn, float) * rot_speed_rad_s * dt_s)
+        # turn = (pitch, yaw, roll): about the view's right, the up axis and the view's forward.
+        w = self.axes[:, [0, 2, 1]] @ (np.asarray(turn, float) * rot_speed_rad_s * dt_s)
         if np.any(w):
             self.R_tool = Rotation.from_rotvec(w).as_matrix() @ self.R_tool  # about base-frame axes
 
