@@ -477,3 +477,59 @@ def test_export_refuses_a_bad_codec_or_preset_before_touching_anything(tmp_path)
         with pytest.raises(ExportError, match=match):
             export_lerobot([tmp_path / "no-session"], tmp_path / "out", **kw)
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_export_actions_lead_the_state_and_the_options_policies_need(recorded, tmp_path):
+    """The action of frame t is the command in force over the next frame interval: on the physics
+    rig, where the servoed arm lags its command, it is closer to the next state than to this one.
+    The output root is taken as every session under it; images resized, views chosen; the ee action
+    space is the FK of the commanded joints; the conventions are in meta/info.json."""
+    os.environ["HF_HUB_OFFLINE"] = "1"
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from collect.export.lerobot_export import EpisodeData
+    from collect.robots.models import ArmKinematics
+
+    joint, ee = tmp_path / "joint", tmp_path / "ee"
+    opts = ["--fps", "10", "--image-size", "96x96", "--cameras", "top_down", "--format", "lerobot"]
+    for out, space in ((joint, "joint"), (ee, "ee")):
+        r = run_cli("export", "--out", out, recorded, *opts, "--action-space", space, timeout=900)
+        assert r.returncode == 0, r.stdout + r.stderr
+    info = json.loads((ee / "meta" / "info.json").read_text())
+    assert info["collect"]["action_space"] == "ee"
+    assert "next frame interval" in info["features"]["action"]["description"]
+    assert info["features"]["action"]["names"][:3] == ["tool.x", "tool.y", "tool.z"]
+    assert "observation.images.third_person" not in info["features"]
+    dj, de = LeRobotDataset("local/joint", root=joint), LeRobotDataset("local/ee", root=ee)
+    assert dj.num_episodes == 4 and dj[0]["observation.images.top_down"].shape == (3, 96, 96)
+    a = np.stack([np.asarray(v, float) for v in dj.hf_dataset.to_pandas()["action"]])
+    s = np.stack([np.asarray(v, float) for v in dj.hf_dataset.to_pandas()["observation.state"]])
+    epi = dj.hf_dataset.to_pandas()["episode_index"].to_numpy()
+    same = epi[:-1] == epi[1:]
+    moving = same & (np.abs(s[1:, :6] - s[:-1, :6]).max(axis=1) > 1e-3)
+    assert moving.sum() > 20
+    to_next = np.abs(a[:-1, :6] - s[1:, :6])[moving].mean()
+    to_now = np.abs(a[:-1, :6] - s[:-1, :6])[moving].mean()
+    assert to_next < to_now, (to_next, to_now)
+    # The ee actions are the FK of the joint actions, frame for frame.
+    kin = ArmKinematics.from_config("xarm6", (0.0, 0.0, 0.0))
+    e = np.stack([np.asarray(v, float) for v in de.hf_dataset.to_pandas()["action"]])
+    for k in range(0, len(a), 17):
+        pos, R = kin.fk(a[k, :6])
+        assert np.allclose(e[k, :3], pos, atol=1e-5) and np.allclose(e[k, 3:9], np.r_[R[:, 0], R[:, 1]], atol=1e-5)
+        assert np.allclose(e[k, 9:], a[k, 6:], atol=1e-6)
+    # Every frame's action is a command of its own segment (or the state before its first one).
+    for path in sorted(recorded.glob("*/short/episode_*.mcap")):
+        data = EpisodeData(path, [])
+        for times, start, end in data.segment_samples(10):
+            idx = data.action_indices(times, start, end, 10)
+            sent = data.cmd_t[idx[idx >= 0]]
+            assert ((sent >= start) & (sent <= end)).all()
+            assert (sent <= times[idx >= 0] + 1e8).all()  # never more than one frame ahead
+    r = run_cli("stats", recorded, "--out", tmp_path / "report")
+    assert r.returncode == 0 and "u1_no-preview" in r.stdout and "u1_preview" in r.stdout, r.stdout + r.stderr
+    r = run_cli("export", "--format", "lerobot", "--out", tmp_path / "x", tmp_path, timeout=120)
+    assert r.returncode != 0 and "neither a session folder" in r.stdout + r.stderr
+    r = run_cli("export", "--format", "lerobot", "--out", tmp_path / "y", recorded, "--cameras", "wrist")
+    assert r.returncode != 0 and "--cameras wrist: not recorded" in r.stdout + r.stderr

@@ -108,7 +108,9 @@ def practice(
 
 @app.command("export")
 def export_cmd(
-    sessions: list[Path] = typer.Argument(..., help="Session folders (datasets/<session>)."),
+    sessions: list[Path] = typer.Argument(
+        ..., help="Session folders (datasets/<session>), or a folder of them (datasets/: every session)."
+    ),
     fmt: str = typer.Option("lerobot", "--format", help="lerobot (v3.0)"),
     out: Path = typer.Option(..., "--out", help="Dataset folder to create."),
     repo_id: str | None = typer.Option(None, "--repo-id", help="Dataset id (default: local/<out name>)."),
@@ -134,6 +136,13 @@ def export_cmd(
         "--with-sim-state",
         help="Also observation.environment_state: the physics sim rig's object poses (sim episodes only).",
     ),
+    image_size: str | None = typer.Option(
+        None, "--image-size", help="Resize every image to WxH (e.g. 128x96; policies train at 96-256 px)."
+    ),
+    cameras: str | None = typer.Option(None, "--cameras", help="Only these views, comma-separated (default: all)."),
+    action_space: str = typer.Option(
+        "joint", "--action-space", help="joint (the commanded joints) or ee (tool position + 6D rotation, hand joints)."
+    ),
 ) -> None:
     """Sessions -> a LeRobot v3.0 dataset of the included segments, with success labels and timings."""
     import time
@@ -146,6 +155,17 @@ def export_cmd(
         fail(f"--format {fmt!r}: expected 'lerobot'")
     if fps is not None and not 1 <= fps <= 120:
         fail(f"--fps {fps}: expected 1..120")
+    size = None
+    if image_size is not None:
+        try:
+            w, h = (int(v) for v in image_size.lower().split("x"))
+        except ValueError:
+            fail(f"--image-size {image_size!r}: expected WxH, e.g. 128x96")
+        if not (8 <= w <= 4096 and 8 <= h <= 4096):
+            fail(f"--image-size {image_size!r}: expected 8..4096 pixels a side")
+        size = (w, h)
+    if action_space not in ("joint", "ee"):
+        fail(f"--action-space {action_space!r}: expected 'joint' or 'ee'")
     t0 = time.perf_counter()
     try:
         with Progress(
@@ -170,6 +190,9 @@ def export_cmd(
                 vcodec=vcodec,
                 video_preset=video_preset,
                 with_sim_state=with_sim_state,
+                image_size=size,
+                cameras=[c for c in cameras.split(",") if c] if cameras else None,
+                action_space=action_space,
             )
     except ExportError as exc:
         fail(str(exc))
@@ -197,7 +220,9 @@ def export_cmd(
 
 @app.command()
 def stats(
-    sessions: list[Path] = typer.Argument(..., help="Session folders (datasets/<session>)."),
+    sessions: list[Path] = typer.Argument(
+        ..., help="Session folders (datasets/<session>), or a folder of them (datasets/: every session)."
+    ),
     out: Path = typer.Option(Path("reports/study"), "--out", help="Report folder (index.md, CSV, LaTeX, PNG)."),
     min_pairs: int = typer.Option(
         5, "--min-pairs", min=2, help="Operators with both conditions needed for a paired test."

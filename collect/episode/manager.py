@@ -144,6 +144,21 @@ class Session:
         s.save()
         return s
 
+    @staticmethod
+    def folders(paths) -> list[Path]:
+        """Session folders from what a user names: a session folder itself, or a folder of them
+        (the output root, ``datasets/``), whose sessions are taken in name order."""
+        out = []
+        for p in map(Path, paths):
+            if (p / MANIFEST).is_file() or not p.is_dir():
+                out.append(p)  # a session, or what Session.load refuses in one line
+                continue
+            inner = sorted(q for q in p.iterdir() if (q / MANIFEST).is_file())
+            if not inner:
+                raise OutputError(f"{p}: neither a session folder (no {MANIFEST}) nor a folder of sessions")
+            out += inner
+        return out
+
     @classmethod
     def load(cls, root: Path) -> Session:
         """An existing session folder (questionnaires, practice, export, stats)."""

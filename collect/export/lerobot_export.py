@@ -3,9 +3,11 @@
 Per recorded episode, one LeRobot episode made only of the included segments (aligned and
 continuous teleop; preview segments are cut out), sampled at the dataset fps on each segment's own
 clock and laid end to end, so the LeRobot episode is continuous (its timestamps are frame_index /
-fps, set by the writer). Each frame holds, at its sample time, the newest
+fps, set by the writer). Each frame holds, at its sample time t,
 - ``observation.state``: the measured arm + end-effector joints (``/robot/state``);
-- ``action``: the command actually sent (``/robot/command``; the state before the first one);
+- ``action``: what the robot was told to do over the next frame interval: the newest command sent
+  (``/robot/command``) before t + 1/fps, within the segment (the last frame of a segment takes the
+  segment's last command; before the segment's first command, the state: the robot holds);
 - ``observation.images.<camera>``: the camera's JPEG, decoded;
 plus ``next.success`` and ``next.done`` (true on the last frame; success only if the episode's
 outcome is success). The task instruction is the LeRobot task. Episode-level columns (outcome,
@@ -97,6 +99,10 @@ def discover(sessions: list[Path]) -> tuple[list[Candidate], list[dict]]:
     from collect.episode.manager import OutputError, Session
 
     out, manifests = [], []
+    try:
+        sessions = Session.folders(sessions)
+    except OutputError as exc:
+        raise ExportError(str(exc)) from None
     for root in sessions:
         try:
             s = Session.load(root)
@@ -193,25 +199,43 @@ class EpisodeData:
         """The objects' poses at log time ``t`` (the newest /sim/task record before it)."""
         return self.sim_state[self._latest(self.sim_t, np.array([t]))[0]]
 
-    def sample_times(self, fps: int) -> list[np.ndarray]:
-        """Per included segment, its sample times (log ns): start + k / fps while before the end."""
+    def segment_samples(self, fps: int) -> list[tuple[np.ndarray, float, float]]:
+        """Per included segment: its sample times (log ns, start + k / fps while before the end),
+        its start and its end."""
         out = []
         step = 1e9 / fps
         for seg in self.ep.included_segments():
             s, e = seg["start_ns"] + self.offset, seg["end_ns"] + self.offset
             n = int(np.ceil((e - s) / step))
             if n > 0:
-                out.append(s + np.arange(n) * step)
+                out.append((s + np.arange(n) * step, s, e))
         return out
+
+    def sample_times(self, fps: int) -> list[np.ndarray]:
+        return [times for times, _, _ in self.segment_samples(fps)]
+
+    def action_indices(self, times: np.ndarray, start: float, end: float, fps: int) -> np.ndarray:
+        """The action of the frame at ``t``: the newest command sent before t + 1/fps (what the
+        robot is told to do over the next frame interval, as LeRobot's recorder pairs them), never
+        past the segment's end and never from before its start. -1: none sent in the segment yet
+        (the robot holds where it is)."""
+        if not len(self.cmd_t):
+            return np.full(len(times), -1)
+        upper = np.minimum(times + 1e9 / fps - 1, end)
+        idx = np.searchsorted(self.cmd_t, upper, side="right") - 1
+        ok = (idx >= 0) & (self.cmd_t[np.clip(idx, 0, None)] >= start)
+        return np.where(ok, idx, -1)
 
     @staticmethod
     def _latest(ts: np.ndarray, t: np.ndarray) -> np.ndarray:
         return np.clip(np.searchsorted(ts, t, side="right") - 1, 0, max(len(ts) - 1, 0))
 
-    def frames(self, fps: int, cameras: list[str], lookahead: int = 12) -> Iterator[tuple]:
+    def frames(
+        self, fps: int, cameras: list[str], lookahead: int = 12, image_size: tuple[int, int] | None = None
+    ) -> Iterator[tuple]:
         """Yield (t_log_ns, state, action, {camera: rgb}) per sample time of every included segment.
-        The JPEGs are decoded ``lookahead`` frames ahead on a thread pool (OpenCV's decoder releases
-        the GIL, so decoding overlaps the encoders)."""
+        The JPEGs are decoded (and resized to ``image_size``, width x height) ``lookahead`` frames
+        ahead on a thread pool (OpenCV releases the GIL, so this overlaps the encoders)."""
         from collections import deque
         from concurrent.futures import ThreadPoolExecutor
 
@@ -221,19 +245,18 @@ class EpisodeData:
             bgr = cv2.imdecode(np.frombuffer(self.images[c][1][j], np.uint8), cv2.IMREAD_COLOR)
             if bgr is None:
                 raise EpisodeFileError(f"{self.ep.path}: camera {c} frame {j} is not a decodable image")
+            if image_size is not None and (bgr.shape[1], bgr.shape[0]) != tuple(image_size):
+                bgr = cv2.resize(bgr, tuple(image_size), interpolation=cv2.INTER_AREA)  # area: no aliasing
             return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
         def samples():
-            for times in self.sample_times(fps):
+            for times, start, end in self.segment_samples(fps):
                 si = self._latest(self.state_t, times)
-                ai = self._latest(self.cmd_t, times) if len(self.cmd_t) else None
+                ai = self.action_indices(times, start, end, fps)
                 cam_idx = {c: self._latest(np.array(self.images[c][0]), times) for c in cameras}
                 for k, t in enumerate(times):
                     state = self.state[si[k]]
-                    if ai is None or self.cmd_t[ai[k]] > t:
-                        action = state  # nothing sent yet: the robot holds where it is
-                    else:
-                        action = self.actions[ai[k]]
+                    action = state if ai[k] < 0 else self.actions[ai[k]]  # none yet: the robot holds
                     yield t, state, action, {c: int(cam_idx[c][k]) for c in cameras}
 
         with ThreadPoolExecutor(max(1, min(4, os.cpu_count() or 1))) as pool:
@@ -362,15 +385,49 @@ class DatasetLayout:
     names: list[str]
     robot_type: str
     features: dict
+    action_space: str = "joint"
+    image_size: tuple[int, int] | None = None  # (width, height) the images are resized to
+    kin: object = None  # the arm's kinematics, for action_space = "ee"
+    n_arm: int = 6
 
     @property
     def dim(self) -> int:
         return len(self.names)
 
 
-def dataset_layout(probe: EpisodeData, fps: int | None = None, with_sim_state: bool = False) -> DatasetLayout:
+ACTION_SPACES = ("joint", "ee")
+# The tool pose as a policy reads it: position (m, robot base frame) and the 6D rotation of Zhou et
+# al. (2019): the first two columns of R_base_tool, continuous where Euler angles and quaternions are not.
+EE_ACTION_NAMES = ["tool.x", "tool.y", "tool.z", "tool.r00", "tool.r10", "tool.r20", "tool.r01", "tool.r11", "tool.r21"]
+ACTION_SEMANTICS = (
+    "what the robot was told to do over the next frame interval: the newest command sent before "
+    "t + 1/fps, within the frame's segment (the segment's last command on its last frame; the "
+    "measured state before its first command)"
+)
+ACTION_CONVENTIONS = {
+    "joint": "arm joint targets (rad) then end-effector joint targets, as commanded",
+    "ee": "tool position (m, robot base frame), tool rotation as 6D (first two columns of R_base_tool, "
+    "column-major: r00 r10 r20 r01 r11 r21; Zhou et al. 2019), then end-effector joint targets; the "
+    "pose is the forward kinematics of the commanded arm joints",
+}
+
+
+def ee_action(kin, joint_action: np.ndarray, n_arm: int) -> np.ndarray:
+    """A joint-space action as the tool pose (position + 6D rotation) and the end-effector joints."""
+    pos, R = kin.fk(np.asarray(joint_action[:n_arm], float))
+    return np.concatenate([pos, R[:, 0], R[:, 1], joint_action[n_arm:]]).astype(np.float32)
+
+
+def dataset_layout(
+    probe: EpisodeData,
+    fps: int | None = None,
+    with_sim_state: bool = False,
+    image_size: tuple[int, int] | None = None,
+    action_space: str = "joint",
+) -> DatasetLayout:
     """The dataset's shape from its first episode. ``with_sim_state``: LeRobot's
-    ``observation.environment_state``, the physics sim rig's object poses."""
+    ``observation.environment_state``, the physics sim rig's object poses; ``image_size``: (width,
+    height) every image is resized to; ``action_space``: ``joint`` or ``ee`` (ACTION_CONVENTIONS)."""
     import cv2
 
     first = probe.ep
@@ -389,10 +446,21 @@ def dataset_layout(probe: EpisodeData, fps: int | None = None, with_sim_state: b
         if not data:
             raise ExportError(f"{first.path}: camera {cam} has no frames")
         h, w = cv2.imdecode(np.frombuffer(data[0], np.uint8), cv2.IMREAD_COLOR).shape[:2]
-        shapes[cam] = (h, w, 3)
+        shapes[cam] = (h, w, 3) if image_size is None else (image_size[1], image_size[0], 3)
+    if action_space not in ACTION_SPACES:
+        raise ExportError(f"--action-space {action_space!r}: expected one of {', '.join(ACTION_SPACES)}")
+    n_arm = len(arm_names)
+    kin = None
+    action_names = names
+    if action_space == "ee":
+        from collect.robots.models import ArmKinematics
+
+        arm = rig.get("arm", {})
+        kin = ArmKinematics.from_config(arm.get("model", "xarm6"), tuple(arm.get("tool_offset_m", (0.0, 0.0, 0.0))))
+        action_names = EE_ACTION_NAMES + ee_names
     features = {
         "observation.state": {"dtype": "float32", "shape": (dim,), "names": names},
-        "action": {"dtype": "float32", "shape": (dim,), "names": names},
+        "action": {"dtype": "float32", "shape": (len(action_names),), "names": action_names},
         "next.success": {"dtype": "bool", "shape": (1,), "names": None},
         "next.done": {"dtype": "bool", "shape": (1,), "names": None},
         # Where each frame comes from: seconds since the start of its recording (the MCAP's
@@ -414,7 +482,7 @@ def dataset_layout(probe: EpisodeData, fps: int | None = None, with_sim_state: b
             "names": ["height", "width", "channels"],
         }
     robot_type = f"{rig.get('arm', {}).get('model', 'xarm6')}_{rig.get('end_effector', {}).get('kind', 'leap')}"
-    return DatasetLayout(fps, cameras, shapes, names, robot_type, features)
+    return DatasetLayout(fps, cameras, shapes, names, robot_type, features, action_space, image_size, kin, n_arm)
 
 
 def check_no_frames_dropped(ds, path: Path) -> None:
@@ -439,8 +507,10 @@ def write_episode(ds, c: Candidate, data: EpisodeData, layout: DatasetLayout, fa
     if fast is not None:
         fast.episode_length = n  # image statistics on lerobot's sample of the episode's frames
     t0 = data.ep.outcome.get("start_ns", data.ep.segments[0]["start_ns"]) + data.offset
-    for k, (t, state, action, imgs) in enumerate(data.frames(fps, cameras)):
+    for k, (t, state, action, imgs) in enumerate(data.frames(fps, cameras, image_size=layout.image_size)):
         last = k == n - 1
+        if layout.action_space == "ee":
+            action = ee_action(layout.kin, action, layout.n_arm)
         frame = {
             **(
                 {"observation.environment_state": data.environment_state(t)}
@@ -505,6 +575,9 @@ def export_lerobot(
     fast_encoder: bool = True,
     video_preset: str | None = None,
     with_sim_state: bool = False,
+    image_size: tuple[int, int] | None = None,
+    cameras: list[str] | None = None,
+    action_space: str = "joint",
 ) -> ExportReport:
     """``streaming``: frames go straight to video encoder threads (no PNG files on the way; the
     benchmark compares both). ``fast_encoder``: those threads are ``video.FastVideoEncoder``
@@ -532,9 +605,16 @@ def export_lerobot(
         raise ExportError("nothing to export:\n" + "\n".join(f"  {c.path}: {c.reason}" for c in candidates))
 
     first = read[chosen[0].path]
-    cameras = sorted(c for c in map(camera_of, first.counts) if c is not None)
+    recorded = sorted(c for c in map(camera_of, first.counts) if c is not None)
+    if cameras:
+        missing = [c for c in cameras if c not in recorded]
+        if missing:
+            raise ExportError(f"--cameras {','.join(missing)}: not recorded; the episodes have {', '.join(recorded)}")
+        cameras = list(dict.fromkeys(cameras))
+    else:
+        cameras = recorded
     probe = EpisodeData(chosen[0].path, cameras, first)
-    layout = dataset_layout(probe, fps, with_sim_state)
+    layout = dataset_layout(probe, fps, with_sim_state, image_size, action_space)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset.create(
@@ -594,9 +674,25 @@ def export_lerobot(
         reader.shutdown(wait=True)
         ds.finalize()
     _add_episode_columns(out, episode_rows)
+    _describe_conventions(out, layout)
     _write_study_tables(out, manifests)
     (out / "meta" / "collect_export.json").write_text(json.dumps(report.to_dict(), indent=1))
     return report
+
+
+def _describe_conventions(root: Path, layout: DatasetLayout) -> None:
+    """The action's meaning, its space and the image size, in meta/info.json beside LeRobot's keys."""
+    path = root / "meta" / "info.json"
+    info = json.loads(path.read_text())
+    info["features"]["action"]["description"] = f"{ACTION_SEMANTICS}; {ACTION_CONVENTIONS[layout.action_space]}"
+    info["collect"] = {
+        "action_semantics": ACTION_SEMANTICS,
+        "action_space": layout.action_space,
+        "action_convention": ACTION_CONVENTIONS[layout.action_space],
+        "image_size": list(layout.image_size) if layout.image_size else None,
+        "cameras": layout.cameras,
+    }
+    path.write_text(json.dumps(info, indent=4))
 
 
 def _add_episode_columns(root: Path, rows: list[dict]) -> None:

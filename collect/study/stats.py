@@ -28,7 +28,7 @@ CONDITIONS = ("preview", "no-preview")
 def load_sessions(sessions: list[Path]) -> list:
     from collect.episode.manager import Session
 
-    return [Session.load(Path(s)) for s in sessions]
+    return [Session.load(s) for s in Session.folders(sessions)]
 
 
 def episode_table(sessions) -> tuple[pd.DataFrame, list[str]]:
