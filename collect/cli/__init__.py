@@ -10,7 +10,7 @@ import sys
 from collect.cli.common import app, err_console
 
 # Each module registers its commands; `collect --help` lists them in the order a lab works.
-for _module in ("record", "calibrate", "doctor", "study", "train", "bench"):
+for _module in ("record", "calibrate", "doctor", "study", "eval", "train", "bench"):
     importlib.import_module(f"collect.cli.{_module}")
 
 __all__ = ["app", "main"]

@@ -102,14 +102,18 @@ class EpisodeLoop:
         log: L.EpisodeLog,
         status: dict | None = None,
         synchronous_planning: bool = False,
+        end_on_success: bool = False,
     ):
         """``synchronous_planning``: plan an align inside the cycle instead of beside the loop. Only
         for runs on a stepped clock (headless benchmarks), where a plan's wall time must not decide
-        which cycle the align starts in; a real-time loop never waits on a plan."""
+        which cycle the align starts in; a real-time loop never waits on a plan. ``end_on_success``:
+        the episode ends as a success when the sim task's predicate holds (a policy's evaluation)."""
         self.rig, self.pipeline, self.task, self.log = rig, pipeline, task, log
         cfg = rig.cfg
         self.dt = 1.0 / cfg.control_rate_hz
-        self.modes = ModeMachine(preview_enabled=(condition == "preview"))
+        self.end_on_success = end_on_success
+        # A policy's episode keeps the preview: the operator who takes over goes through it.
+        self.modes = ModeMachine(preview_enabled=(condition in ("preview", "policy")))
         self.decoder = OutcomeDecoder(cfg.pedal.layout, cfg.pedal.tap_max_s, cfg.pedal.gesture_window_s)
         kin = rig.kin
         arm_lim = dict(
@@ -308,6 +312,10 @@ class EpisodeLoop:
                 return self.finish(now_ns, "discarded", "operator discarded the take")
             mark = mark or self.decoder.feed(ev)
             if ev.switch == PREVIEW:
+                on_pedal = getattr(self.pipeline, "on_pedal", None)  # a policy hands the robot back
+                if ev.pressed and on_pedal is not None:
+                    on_pedal(ev.t_ns)
+                    self.log.write(L.T_EVENT, ev.t_ns, {"t_ns": ev.t_ns, "event": "intervened"})
                 self._transition(self.modes.pedal(ev.pressed, ev.t_ns))
         mark = mark or self.decoder.tick(now_ns)
         for dev in (rig.arm, rig.ee):  # a driver that gave up (robot error, e-stop, bus failure)
@@ -326,6 +334,9 @@ class EpisodeLoop:
                 )
                 rig.arm.hold()
                 return self.finish(now_ns, "aborted", fault)
+        fault = getattr(self.pipeline, "fault", "")  # a policy that outputs nonsense
+        if fault:
+            return self._abort(now_ns, {"event": "policy_fault", "reason": fault}, fault)
         if mark is not None:
             return self.finish(now_ns, mark.outcome, f"marked by {mark.via}", mark.t_ns)
         if now_ns - self.start_ns >= self.time_limit_ns:
@@ -400,6 +411,8 @@ class EpisodeLoop:
         self._cycle += 1
         if rig.monitor is not None and self._cycle % MONITOR_EVERY == 0:
             self._watch_task(now_ns)
+            if self.end_on_success and rig.monitor.value:
+                return self.finish(now_ns, "success", "the task's success predicate held (sim world)")
         if rig.geometry is not None and self._cycle % TF_EVERY == 0:
             frames = scene3d.robot_frames(rig.geometry, arm_q, ee_q)
             if rig.physics is not None:

@@ -245,10 +245,25 @@ def _image_sink(log: L.EpisodeLog, camera: str):
 
 
 class EpisodeManager:
-    def __init__(self, session: Session, rig, task, condition: str, status: dict | None = None):
+    def __init__(
+        self,
+        session: Session,
+        rig,
+        task,
+        condition: str,
+        status: dict | None = None,
+        pipeline=None,
+        episode_metadata: dict | None = None,
+        end_on_success: bool = False,
+    ):
+        """``pipeline``: what turns input into targets (default: the rig's teleop pipeline; a
+        policy's for ``collect eval``); ``episode_metadata``: more of the episode's metadata (the
+        policy); ``end_on_success``: end when the sim task's predicate holds."""
         self.session, self.rig, self.task, self.condition = session, rig, task, condition
         self.status = status if status is not None else {}
-        self.pipeline = rig.new_pipeline()
+        self.pipeline = pipeline if pipeline is not None else rig.new_pipeline()
+        self.episode_metadata = episode_metadata or {}
+        self.end_on_success = end_on_success
 
     def record_one(self) -> tuple[EpisodeResult, Path, dict]:
         rig, task, session = self.rig, self.task, self.session
@@ -295,6 +310,7 @@ class EpisodeManager:
                 "hand_collision": rig.hand_collision,
                 "world": "mujoco physics" if rig.physics is not None else ("kinematic sim" if rig.world else "real"),
                 **({"sim": sim} if sim else {}),
+                **self.episode_metadata,
             },
         )
         for cam in rig.cameras:
@@ -303,7 +319,9 @@ class EpisodeManager:
             cam.set_sink(_image_sink(log, cam.name))
         log.write(L.T_EVENT, t0, {"t_ns": t0, "event": "reset", "home_q": list(rig.cfg.arm.home_q)})
 
-        loop = EpisodeLoop(rig, self.pipeline, task, self.condition, log, self.status)
+        loop = EpisodeLoop(
+            rig, self.pipeline, task, self.condition, log, self.status, end_on_success=self.end_on_success
+        )
         timer = LoopTimer(int(1e9 / rig.cfg.control_rate_hz))
         last = {"i": 0}
 
@@ -351,7 +369,10 @@ class EpisodeManager:
             "segments": len(result.segments),
             "excluded_segments": sum(s["excluded"] for s in result.segments),
             **loop.sim_outcome(),
+            **({"policy": self.pipeline.summary()} if hasattr(self.pipeline, "summary") else {}),
         }
+        if getattr(self.pipeline, "intervened", False):
+            outcome["intervened"] = True
         log.metadata("outcome", outcome)
         self.status["outcome"] = result.outcome
         if rig.preview is not None:
@@ -371,6 +392,7 @@ class EpisodeManager:
             dropped_frames=summary["dropped_frames"],
             bytes=log.bytes_written,
             **loop.sim_outcome(),
+            **({"intervened": True} if outcome.get("intervened") else {}),
         )
         if log.error is not None:
             return self._write_failed(entry, path, log, complete, result)

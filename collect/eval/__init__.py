@@ -1,0 +1,1 @@
+"""Running trained policies on a rig (collect eval)."""
