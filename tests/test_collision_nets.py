@@ -805,7 +805,6 @@ def test_shipped_weights_load_and_meet_a_loose_floor():
 
 @pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="no shipped weights in this checkout")
 def test_the_runtime_reads_the_weights_copy_without_torch_and_ignores_a_stale_copy(tmp_path):
-    import json
     import shutil
     import subprocess
     import sys
@@ -828,14 +827,15 @@ def test_the_runtime_reads_the_weights_copy_without_torch_and_ignores_a_stale_co
     for q in rng.uniform(fast.norm.lower, fast.norm.upper, (50, 16)):
         assert np.array_equal(fast.group_logits(q), slow.group_logits(q))
         assert np.array_equal(fast.correct(q), slow.correct(q))
-    # A .pt retrained beside an old copy: the copy names another manifest and is not used.
+    # A .pt saved again beside its old copy (other weights): the copy was made from another file.
     for suffix in (".pt", ".json", ".safetensors"):
         shutil.copy(DEFAULT_WEIGHTS.with_suffix(suffix), tmp_path / f"w{suffix}")
     assert _runtime_copy_of(tmp_path / "w.pt") == tmp_path / "w.safetensors"
-    manifest = json.loads((tmp_path / "w.json").read_text())
-    manifest["retrained"] = True
-    (tmp_path / "w.json").write_text(json.dumps(manifest))
+    payload = torch.load(tmp_path / "w.pt", map_location="cpu", weights_only=True)
+    payload["meta"]["groups"] = payload["meta"]["groups"][:-1]
+    torch.save(payload, tmp_path / "w.pt")
     assert _runtime_copy_of(tmp_path / "w.pt") is None
+    assert CollisionNets.load(tmp_path / "w.pt").meta["groups"] == payload["meta"]["groups"]
 
 
 def test_runtime_never_returns_a_colliding_hand_on_adversarial_targets():

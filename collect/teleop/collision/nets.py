@@ -326,34 +326,39 @@ def _array(v) -> np.ndarray:
     return v if isinstance(v, np.ndarray) else v.numpy()  # a torch tensor from a .pt file
 
 
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def write_runtime_copy(payload: dict, weights_path) -> Path:
-    """The weights of a trainer's ``.pt`` file again as ``.safetensors`` beside it, which numpy reads
-    without torch (loading torch to read 3.5 MB took ~1.5 s of every start-up)."""
+    """The weights of a trainer's ``.pt`` file (written already) again as ``.safetensors`` beside it,
+    which numpy reads without torch (loading torch to read 3.5 MB took ~1.5 s of every start-up).
+    The copy holds the ``.pt`` file's hash: it stands for that file only."""
     from safetensors.numpy import save_file
 
     out = Path(weights_path).with_suffix(".safetensors")
     tensors = {f"{net}.{k}": np.ascontiguousarray(_array(v)) for net in ("cpn", "ccn") for k, v in payload[net].items()}
-    save_file(tensors, str(out), metadata={"meta": json.dumps(payload["meta"])})
+    meta = {"meta": json.dumps(payload["meta"]), "source_sha256": _sha256(weights_path)}
+    save_file(tensors, str(out), metadata=meta)
     return out
 
 
 def _runtime_copy_of(path: Path) -> Path | None:
-    """The ``.safetensors`` copy beside a ``.pt`` file when it holds the same weights: its meta names
-    the manifest beside the ``.pt`` (the trainer writes all three together)."""
-    copy, manifest = path.with_suffix(".safetensors"), path.with_suffix(".json")
-    if path.suffix != ".pt" or not copy.exists() or not manifest.exists():
+    """The ``.safetensors`` copy beside a ``.pt`` file when it was made from that very file (its
+    hash, ~4 ms to check); a ``.pt`` saved again or replaced makes its old copy count for nothing."""
+    copy = path.with_suffix(".safetensors")
+    if path.suffix != ".pt" or not copy.exists() or not path.exists():
         return None
     from safetensors import safe_open
 
-    from collect.teleop.collision.runtime import manifest_hash
-
     try:
         with safe_open(str(copy), "np") as f:
-            meta = json.loads((f.metadata() or {}).get("meta", "{}"))
-        fits = meta.get("manifest_hash") == manifest_hash(json.loads(manifest.read_text()))
+            source = (f.metadata() or {}).get("source_sha256")
+        return copy if source == _sha256(path) else None
     except (OSError, ValueError):
         return None
-    return copy if fits else None
 
 
 class CollisionNets:
