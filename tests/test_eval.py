@@ -101,6 +101,9 @@ def test_a_policy_far_from_the_robot_or_outputting_nan_ends_the_episode_aborted(
     assert r.returncode == 0, r.stdout + r.stderr
     _, ep = _one_episode(tmp_path / "far")
     assert ep.outcome["outcome"] == "aborted" and "stayed far from the robot" in ep.outcome["reason"]
+    r = run_cli("stats", tmp_path / "far" / "eval", "--out", tmp_path / "far" / "report")
+    assert r.returncode == 0 and "counted as the policy's failure" in r.stdout, r.stdout + r.stderr
+    assert "0/1" in (tmp_path / "far" / "report" / "index.md").read_text()
     # A policy whose weights are NaN: its actions are NaN, nothing of it is sent.
     from safetensors.torch import load_file, save_file
 

@@ -70,6 +70,9 @@ def episode_table(sessions) -> tuple[pd.DataFrame, list[str]]:
             except EpisodeFileError as exc:
                 notes.append(f"{path}: unreadable ({exc}); not counted. Try: collect recover {path}")
                 continue
+            if row["condition"] == "policy" and row["outcome"] == "aborted" and "policy" in o.get("reason", ""):
+                row["outcome"] = "failure"  # the policy's own fault (NaN, far-away actions) is its failure
+                notes.append(f"{path}: aborted ({o.get('reason')}); counted as the policy's failure")
             if row["outcome"] not in ("success", "failure"):
                 notes.append(f"{path}: outcome {row['outcome'] or 'missing'}; not counted")
                 continue

@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# The worked example end to end on the physics sim rig: scripted demos -> LeRobot dataset ->
+# lerobot-train -> collect eval -> collect stats. On a 2-core CPU the training is hours; where a
+# GPU exists, DEVICE=cuda. Every figure the closing note reports comes out of this run's files:
+# the eval sessions' outcomes (collect stats) and lerobot-train's own log.
+#
+#   bash tools/closed_loop.sh                                   # 50 demos, 96x96, ACT, 20 eval episodes
+#   DEMOS=2 STEPS=4 EVAL=1 bash tools/closed_loop.sh            # the whole path in a few minutes
+set -euo pipefail
+cd "$(dirname "$0")/.."
+COLLECT=${COLLECT:-.venv/bin/collect}
+TRAIN=${TRAIN:-.venv/bin/lerobot-train}
+TASK=${TASK:-pick_place}
+DEMOS=${DEMOS:-50}
+STEPS=${STEPS:-20000}
+EVAL=${EVAL:-20}
+DEVICE=${DEVICE:-cpu}
+SPEED=${SPEED:-5}
+BATCH=${BATCH:-8}
+OUT=${OUT:-outputs/closed_loop}
+export HF_HUB_OFFLINE=1
+rm -rf "$OUT"
+mkdir -p "$OUT"
+
+t0=$(date +%s)
+"$COLLECT" record --task "$TASK" --episodes "$DEMOS" --speed "$SPEED" --out "$OUT/demos" \
+    --rig tests/data/small_cameras.toml --no-viewer
+"$COLLECT" export --format lerobot --out "$OUT/dataset" "$OUT/demos" --task "$TASK" --only-success \
+    --image-size 96x96 --cameras top_down,third_person --fps 15
+t1=$(date +%s)
+"$TRAIN" --dataset.repo_id=local/closed_loop --dataset.root="$OUT/dataset" --policy.type=act \
+    --policy.device="$DEVICE" --policy.push_to_hub=false --output_dir="$OUT/train" --steps="$STEPS" \
+    --batch_size="$BATCH" --save_freq="$STEPS" --wandb.enable=false --num_workers=2 \
+    --policy.pretrained_backbone_weights=null
+t2=$(date +%s)
+"$COLLECT" eval --policy "$OUT/train" --task "$TASK" --episodes "$EVAL" --device "$DEVICE" \
+    --rig tests/data/small_cameras.toml --out "$OUT/demos" --speed 1 --no-viewer
+t3=$(date +%s)
+"$COLLECT" stats "$OUT/demos" --out "$OUT/report"
+echo "closed loop: $DEMOS demos, $STEPS steps on $DEVICE; record+export $((t1 - t0)) s, train $((t2 - t1)) s, eval $((t3 - t2)) s; report $OUT/report/index.md"
