@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from conftest import FakeClock, wait_until
 from scipy.spatial.transform import Rotation
+from test_drivers import _uinput_available
 
 from collect.config import VirtualInputConfig, load_rig
 from collect.devices.streams import PacketError
@@ -286,16 +287,6 @@ def test_the_evdev_gamepad_maps_sticks_trigger_and_pedal_button_and_an_unplugged
         assert "gamepad gone" in pad.stats.last_error
     finally:
         pad.close()
-
-
-def _uinput_available():
-    try:
-        import evdev
-
-        evdev.UInput().close()
-        return True, ""
-    except Exception as exc:
-        return False, f"no virtual input devices here ({type(exc).__name__}: {exc}); /dev/uinput needs uinput"
 
 
 @pytest.mark.skipif(not _uinput_available()[0], reason=_uinput_available()[1])

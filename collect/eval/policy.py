@@ -208,7 +208,7 @@ class PolicyPipeline:
                     f"{', '.join(c.name for c in rig.cameras) or 'no cameras'}"
                 )
             self.cameras[name] = (cam, (w, h))
-        n = rig.kin.n if hasattr(rig.kin, "n") else len(rig.kin.lower)
+        n = len(rig.kin.lower)
         if runner.info.state_dim != n + rig.adapter.dof:
             raise PolicyError(
                 f"{runner.info.path}: the policy's state has {runner.info.state_dim} values; this rig's arm and "

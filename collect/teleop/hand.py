@@ -18,6 +18,19 @@ import numpy as np
 MAPS_DIR = Path(__file__).resolve().parent / "maps"
 
 
+def read_map(name_or_path: str, what: str) -> tuple[Path, dict]:
+    """A map file by name (collect/teleop/maps/NAME.toml) or path, parsed; ValueError naming it."""
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = MAPS_DIR / f"{name_or_path}.toml"
+    try:
+        return path, tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{path}: {what} not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: <syntax> = {exc}: expected valid TOML") from None
+
+
 @dataclass
 class JointMap:
     source: np.ndarray  # k_i: glove value index
@@ -30,15 +43,7 @@ class JointMap:
 
     @classmethod
     def load(cls, name_or_path: str, lower, upper) -> JointMap:
-        path = Path(name_or_path)
-        if not path.suffix:
-            path = MAPS_DIR / f"{name_or_path}.toml"
-        try:
-            data = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise ValueError(f"{path}: glove map not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{path}: <syntax> = {exc}: expected valid TOML") from None
+        path, data = read_map(name_or_path, "glove map")
         joints = data.get("joint")
         if not isinstance(joints, list) or len(joints) != len(lower):
             raise ValueError(
@@ -118,15 +123,7 @@ class EndEffectorAdapter(Protocol):
 def load_grasp_synergy(name_or_path: str, lower, upper) -> tuple[np.ndarray, np.ndarray]:
     """(open q, closed q) of a grasp synergy map (collect/teleop/maps/, [[joint]] open / closed, rad),
     each clipped to the joint limits."""
-    path = Path(name_or_path)
-    if not path.suffix:
-        path = MAPS_DIR / f"{name_or_path}.toml"
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ValueError(f"{path}: grasp map not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: <syntax> = {exc}: expected valid TOML") from None
+    path, data = read_map(name_or_path, "grasp map")
     joints = data.get("joint")
     if not isinstance(joints, list) or len(joints) != len(lower):
         raise ValueError(f"{path}: joint: expected {len(lower)} [[joint]] tables with open and closed (rad)")
