@@ -520,8 +520,9 @@ def test_export_actions_lead_the_state_and_the_options_policies_need(recorded, t
         assert np.allclose(e[k, :3], pos, atol=1e-5) and np.allclose(e[k, 3:9], np.r_[R[:, 0], R[:, 1]], atol=1e-5)
         assert np.allclose(e[k, 9:], a[k, 6:], atol=1e-6)
     # Every frame's action is a command of its own segment (or the state before its first one).
-    for path in sorted(recorded.glob("*/short/episode_*.mcap")):
-        data = EpisodeData(path, [])
+    report = json.loads((joint / "meta" / "collect_export.json").read_text())
+    for e in (e for e in report["episodes"] if e["included"]):  # (a test above leaves a broken file beside them)
+        data = EpisodeData(Path(e["file"]), [])
         for times, start, end in data.segment_samples(10):
             idx = data.action_indices(times, start, end, 10)
             sent = data.cmd_t[idx[idx >= 0]]
