@@ -218,10 +218,31 @@ def check_udp(item: str, expected: str, address: str, port: int, listen_s: float
     return Check(item, expected, OK, rate)
 
 
+def check_virtual_input(item: str, source: str, cfg) -> Check:
+    """Keys / gamepad / VR controller: the viewer page they come from, or the host's pad."""
+    if source in ("web", "webxr"):
+        what = "viewer page keys, wheel and gamepad" if source == "web" else "VR controller (WebXR, viewer page)"
+        if not cfg.preview.viewer:
+            return Check(item, what, FAIL, "[preview] viewer = false: nothing serves the page it comes from")
+        return Check(item, what, OK, f"from the viewer page on {cfg.preview.host}:{cfg.preview.port}")
+    from collect.devices.pedal import PedalDeviceError, find_evdev_device
+
+    spec = cfg.virtual_input.gamepad_device
+    try:
+        dev = find_evdev_device(spec)
+    except (PedalDeviceError, ImportError) as exc:
+        return Check(item, f"evdev gamepad {spec or '(virtual_input.gamepad_device)'}", FAIL, str(exc))
+    name = f"{dev.path} ({dev.name})"
+    dev.close()
+    return Check(item, f"evdev gamepad {spec}", OK, name)
+
+
 def check_inputs(cfg, listen_s: float) -> list[Check]:
     out = []
     b, h = cfg.body, cfg.hand_input
-    if b.source == "scripted":
+    if b.source in ("web", "webxr", "gamepad"):
+        out.append(check_virtual_input("body input", b.source, cfg))
+    elif b.source == "scripted":
         out.append(Check("body input", "scripted (sim operator)", OK, ""))
     elif b.source == "vmc":
         from collect.devices.body import VmcDecoder
@@ -242,7 +263,9 @@ def check_inputs(cfg, listen_s: float) -> list[Check]:
     else:
         ok = bool(b.file) and Path(b.file).exists()
         out.append(Check("body input", f"replay {b.file}", OK if ok else FAIL, "" if ok else "file missing"))
-    if h.source == "scripted":
+    if h.source in ("web", "webxr", "gamepad"):
+        out.append(check_virtual_input("glove input", h.source, cfg))
+    elif h.source == "scripted":
         out.append(Check("glove input", "scripted (sim operator)", OK, ""))
     elif h.source == "udcap":
         from collect.devices import udcap

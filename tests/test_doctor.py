@@ -124,3 +124,18 @@ def test_doctor_warns_about_a_glove_sending_malformed_packets():
     )
     c = verdict([b"{not json"])
     assert c.verdict == doctor.FAIL and "not JSON" in c.detail
+
+
+def test_doctor_checks_keys_gamepads_and_vr_controllers_where_they_come_from():
+    cfg = load_rig("sim_keyboard")
+    body, glove = doctor.check_inputs(cfg, 0.1)
+    assert body.verdict == glove.verdict == "ok" and "viewer page" in body.detail
+    no_page = dataclasses.replace(cfg, preview=dataclasses.replace(cfg.preview, viewer=False))
+    assert doctor.check_inputs(no_page, 0.1)[0].verdict == "fail"
+    pad = dataclasses.replace(
+        cfg,
+        body=dataclasses.replace(cfg.body, source="gamepad"),
+        virtual_input=dataclasses.replace(cfg.virtual_input, gamepad_device="/dev/input/event99"),
+    )
+    check = doctor.check_inputs(pad, 0.1)[0]
+    assert check.verdict == "fail" and "event99" in check.detail
