@@ -196,7 +196,9 @@ def test_pedal_contract(make):
         p.close()
 
 
-@pytest.mark.parametrize("make", ["scripted-body", "scripted-glove", "vmc", "udcap", "rebocap", "replay"])
+@pytest.mark.parametrize(
+    "make", ["scripted-body", "scripted-glove", "vmc", "udcap", "rebocap", "replay", "web-body", "webxr-hand"]
+)
 def test_input_source_contract(make, tmp_path):
     """Every input source has the members the loop relies on: latest, restart, close, description
     and its stream counters."""
@@ -231,6 +233,21 @@ def test_input_source_contract(make, tmp_path):
             ),
             HandSource,
         )
+    elif make in ("web-body", "webxr-hand"):
+        from collect.rig import virtual_inputs
+        from collect.robots.models import ArmKinematics
+
+        kind = make.split("-")[0]
+        vcfg = dataclasses.replace(
+            cfg,
+            body=dataclasses.replace(cfg.body, source=kind),
+            hand_input=dataclasses.replace(cfg.hand_input, source=kind),
+        )
+        virtual = virtual_inputs(vcfg, clock, ArmKinematics.from_config(cfg.arm.model, cfg.arm.tool_offset_m))
+        if make == "web-body":
+            src, proto = body_source(vcfg, clock, None, virtual), BodySource
+        else:
+            src, proto = hand_source(vcfg, clock, None, virtual), HandSource
     elif make == "rebocap":
         from collect.devices.body import RebocapSource
 
