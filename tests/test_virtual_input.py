@@ -366,3 +366,35 @@ def test_the_target_and_the_hand_closure_are_drawn_over_the_views():
     assert (patch[..., 1] > 200).any(), "no target cross at the projected point"
     bar = img[header + 120 - 17 : header + 120 - 9, 9:58]  # the closure bar, half full
     assert (bar[..., 1] > 200).mean() > 0.8 and (img[header + 120 - 15, 60:105, 1] < 200).all()
+
+
+def test_the_input_route_sits_behind_the_viewers_token_and_origin_checks():
+    import json
+    import urllib.error
+    import urllib.request
+
+    from collect.preview.viewer import Viewer
+    from collect.rig import Rig
+
+    src, _ = _source()
+    viewer = Viewer({}, None, None, "127.0.0.1", 0, {"/input": Rig._input_route({"web": src})}).start()
+    try:
+
+        def post(headers, body=b'{"kind": "keys", "held": ["ArrowUp"]}'):
+            req = urllib.request.Request(viewer.base_url + "input", data=body, method="POST", headers=headers)
+            try:
+                return urllib.request.urlopen(req, timeout=5).status
+            except urllib.error.HTTPError as e:
+                return e.code
+
+        js = {"Content-Type": "application/json"}
+        token = {"X-Collect-Token": viewer.token}
+        assert post(js) == 403  # no token
+        assert post({**js, **token, "Origin": "http://evil.example"}) == 403
+        assert post({"Content-Type": "text/plain", **token}) == 415
+        assert src.stats.packets == 0  # none of them reached the source
+        assert post({**js, **token}) == 200 and src.stats.frames == 1
+        assert post({**js, **token}, json.dumps({"kind": "gamepad", "axes": [9, 9]}).encode()) == 400
+        assert src.stats.errors == {"out of range": 1}
+    finally:
+        viewer.close()
