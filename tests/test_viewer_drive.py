@@ -199,21 +199,41 @@ def test_a_person_at_the_keys_does_pick_place_in_the_physics_world(tmp_path):
                 time.sleep(0.02)
             return out
 
-        def move(d_base):  # one axis of the view at a time, at 0.1 m/s
-            d = A.T @ np.asarray(d_base, float)
+        state = {"target": np.zeros(3), "rot": R_home}
+
+        def send(keys):
+            out = post("input", {"kind": "keys", "held": keys})
+            state["target"] = np.asarray(out["target_m"])
+            state["rot"] = Rotation.from_rotvec(out["tool_rotvec"]).as_matrix()
+            time.sleep(0.02)
+            return out
+
+        def move(d_base):
+            """As a person watching the page's readout: each axis of the view in turn, the key
+            held until the target is there (within 2 mm)."""
+            goal = state["target"] + np.asarray(d_base, float)
             for axis, (pos, neg) in enumerate((("ArrowRight", "ArrowLeft"), ("ArrowUp", "ArrowDown"), ("e", "d"))):
-                if abs(d[axis]) > 1e-4:
-                    hold([pos if d[axis] > 0 else neg], abs(d[axis]) / 0.1)
+                deadline = time.monotonic() + 10
+                while abs(err := A[:, axis] @ (goal - state["target"])) > 0.002 and time.monotonic() < deadline:
+                    send([pos if err > 0 else neg])
+                send([])
             return hold([], 0.3)
 
         hold([], 1.0)
         move([0, 0, 0.08])
-        # Palm down, fingers forward: about the view's right, forward and up in turn (45 deg/s).
+        # Palm down, fingers forward: about the view's right, forward and up in turn, each key held
+        # until the tool's rotation about that axis is there (within 1.5 deg).
         R_grasp = Rotation.from_euler("xyz", [0, 90, 0], degrees=True).as_matrix()
-        angles = Rotation.from_matrix(A.T @ R_grasp @ R_home.T @ A).as_euler("xyz", degrees=True)
-        for angle, (pos, neg) in zip(angles, (("i", "k"), ("o", "u"), ("j", "l"))):
-            if abs(angle) > 0.5:
-                hold([pos if angle > 0 else neg], abs(angle) / 45.0)
+        for k, (pos, neg) in enumerate((("i", "k"), ("o", "u"), ("j", "l"))):
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
+                # The rotation still to do, as the same right / forward / up angles, this axis first.
+                left = Rotation.from_matrix(A.T @ R_grasp @ state["rot"].T @ A).as_euler("xyz", degrees=True)
+                if abs(left[k]) <= 1.5:
+                    break
+                send([pos if left[k] > 0 else neg])
+            send([])
+        assert np.degrees(np.linalg.norm(Rotation.from_matrix(R_grasp @ state["rot"].T).as_rotvec())) < 5
         move([0.013, 0.095, -0.13])  # over the block (the scripted operator's grasp point)
         move([0, 0, -0.12])
         assert hold(["g"], 0.8)["closure"] == 1.0

@@ -103,10 +103,23 @@ class VirtualWristSource:
                 self.seq += 1
                 self.stats.frames += 1
                 self._raw.append((t_ns, {"t_ns": t_ns, **_loggable(msg)}))
-                return {"ok": True, "target_m": [round(float(x), 4) for x in self.wrist.dp], "closure": self.closure}
+                return self._reply()
         except PacketError as exc:
             self.stats.reject(str(exc))
             raise
+
+    def _reply(self) -> dict:
+        """What the page shows: the target's displacement (m, base frame), the tool's rotation
+        (a rotation vector, base frame) and the hand's closure."""
+        from scipy.spatial.transform import Rotation
+
+        rotvec = Rotation.from_matrix(self.wrist.R_tool).as_rotvec()
+        return {
+            "ok": True,
+            "target_m": [round(float(x), 4) for x in self.wrist.dp],
+            "tool_rotvec": [round(float(x), 4) for x in rotvec],
+            "closure": self.closure,
+        }
 
     def _apply(self, kind: str, msg: dict, t_ns: int) -> None:
         raise NotImplementedError
