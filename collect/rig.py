@@ -197,7 +197,7 @@ class Rig:
 
     def _aim_virtual_inputs(self, poses: dict, log) -> None:
         """Keys and sticks move the target as seen through ``[virtual_input] view`` (default: the first camera)."""
-        from collect.teleop.virtual_wrist import view_axes
+        from collect.devices.virtual_wrist import view_axes
 
         if not self.virtual_inputs:
             return

@@ -19,10 +19,10 @@ from mcap.reader import make_reader
 from test_viewer import _wait_for_url
 
 from collect.config import load_rig
+from collect.devices.virtual_wrist import view_axes
 from collect.episode.reader import read_episode
 from collect.robots.models import ArmKinematics
 from collect.sim.scene import look_at
-from collect.teleop.virtual_wrist import view_axes
 
 pytestmark = pytest.mark.slow
 RIG = DATA / "web_drive.toml"

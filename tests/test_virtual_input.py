@@ -13,12 +13,12 @@ from test_drivers import _uinput_available
 from collect.config import VirtualInputConfig, load_rig
 from collect.devices.streams import PacketError
 from collect.devices.virtual_input import WebInput, WebXRInput
+from collect.devices.virtual_wrist import dead_zone, key_axes, pad_axes, view_axes, xr_to_smplx
 from collect.robots.models import LEAP_LOWER, LEAP_UPPER, ArmKinematics
 from collect.sim.scene import look_at
 from collect.teleop.hand import GripperAdapter, LeapAdapter, VacuumAdapter, load_grasp_synergy
 from collect.teleop.pipeline import TeleopPipeline
 from collect.teleop.skeleton import Skeleton
-from collect.teleop.virtual_wrist import dead_zone, key_axes, pad_axes, view_axes, xr_to_smplx
 from collect.teleop.wrist import WristMapper
 
 RIG = load_rig()

@@ -1,7 +1,7 @@
 """A USB gamepad on the host, read with evdev (``[body] source = "gamepad"``).
 
 Its sticks, triggers and buttons are mapped onto the browser Gamepad API's "standard" layout, so
-that the evdev pad and the viewer page's pad drive the robot the same way (collect/teleop/
+that the evdev pad and the viewer page's pad drive the robot the same way (collect/devices/
 virtual_wrist.py ``pad_axes``); the configured buttons are pedal switches. A pad held still sends
 no events, so the reader sends its state 50 times a second while the device is there; an unplugged
 pad stops that, and the loop holds on the stall.
@@ -15,8 +15,8 @@ import threading
 from collect.devices.pedal import QueuedPedal
 from collect.devices.streams import PacketError
 from collect.devices.virtual_input import VirtualWristSource
+from collect.devices.virtual_wrist import pad_axes
 from collect.messages import PedalEvent
-from collect.teleop.virtual_wrist import pad_axes
 
 HEARTBEAT_S = 0.02
 # evdev codes -> the standard layout's indices (Linux's xpad / hid-generic names).

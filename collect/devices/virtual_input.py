@@ -17,8 +17,8 @@ from collections import deque
 import numpy as np
 
 from collect.devices.streams import PacketError, StreamStats
+from collect.devices.virtual_wrist import SPEED_KEYS, VirtualWrist, key_axes, pad_axes, xr_to_smplx
 from collect.messages import UDCAP_NUM_VALUES, BodyFrame, GloveFrame
-from collect.teleop.virtual_wrist import SPEED_KEYS, VirtualWrist, key_axes, pad_axes, xr_to_smplx
 
 HOLD_MS = 60.0
 RAW_KEEP = 4096  # raw messages kept between two drains by the loop (about 40 s at 100/s)

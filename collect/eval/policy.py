@@ -215,6 +215,9 @@ class PolicyPipeline:
                 f"end effector have {n} + {rig.adapter.dof}"
             )
         self.n_arm = n
+        from collect.teleop.ik import DlsIk
+
+        self.ik = DlsIk(rig.kin) if runner.info.action_space == "ee" else None
         self.reset()
 
     @property
@@ -298,15 +301,13 @@ class PolicyPipeline:
         return self._targets(arm, ee, ok=True)
 
     def _joint_targets(self, action: np.ndarray, q_seed) -> tuple[np.ndarray | None, np.ndarray]:
-        if self.runner.info.action_space == "ee":
-            from collect.teleop.ik import DlsIk
-
+        if self.ik is not None:
             pos, c0, c1 = action[:3], action[3:6], action[6:9]
             x = c0 / max(np.linalg.norm(c0), 1e-9)  # the 6D rotation back to a rotation matrix
             y = c1 - x * (x @ c1)
             y /= max(np.linalg.norm(y), 1e-9)
             R = np.stack([x, y, np.cross(x, y)], axis=1)
-            q, ok, _err = DlsIk(self.rig.kin).solve(pos, R, q_seed)
+            q, ok, _err = self.ik.solve(pos, R, q_seed)
             if not ok:
                 self._ik_failures += 1
                 return None, action[9:]
@@ -324,4 +325,5 @@ class PolicyPipeline:
             "actions_used": self.actions_used,
             "inferences": self.runner.inferences,
             "holds": self.holds,
+            "fault": self.fault,  # why the policy's episode was aborted ("": it was not)
         }

@@ -70,7 +70,7 @@ def episode_table(sessions) -> tuple[pd.DataFrame, list[str]]:
             except EpisodeFileError as exc:
                 notes.append(f"{path}: unreadable ({exc}); not counted. Try: collect recover {path}")
                 continue
-            if row["condition"] == "policy" and row["outcome"] == "aborted" and "policy" in o.get("reason", ""):
+            if row["outcome"] == "aborted" and o.get("policy", {}).get("fault"):
                 row["outcome"] = "failure"  # the policy's own fault (NaN, far-away actions) is its failure
                 notes.append(f"{path}: aborted ({o.get('reason')}); counted as the policy's failure")
             if row["outcome"] not in ("success", "failure"):

@@ -13,8 +13,6 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from collect.teleop.wrist import WristMapper, rpy_deg_to_matrix
-
 # Where the virtual wrist starts, SMPL-X model space (m): only differences of it reach the robot.
 WRIST_START = np.array([-0.25, 1.05, 0.30])
 # WebXR's reference space: x right, y up, z toward the user (facing -z). SMPL-X model space: x to
@@ -91,7 +89,9 @@ def view_axes(T_base_camera: np.ndarray | None) -> np.ndarray:
 class VirtualWrist:
     """Integrates velocity commands into a tool target and gives the wrist pose that maps to it."""
 
-    def __init__(self, mapper: WristMapper, tool_rotation: np.ndarray, reach_m: float = 0.8):
+    def __init__(self, mapper, tool_rotation: np.ndarray, reach_m: float = 0.8):
+        """``mapper``: the rig's wrist mapping (its ``human_rotation_for`` and
+        ``human_displacement_for`` invert it), handed in so that devices never import teleop."""
         self.mapper, self.reach_m = mapper, reach_m
         self.R_start = np.asarray(tool_rotation, float).copy()
         self.axes = np.eye(3)
@@ -129,6 +129,7 @@ def xr_to_smplx(position, quat_xyzw, grip_to_wrist_rpy_deg=(0.0, 0.0, 0.0)) -> n
     grip frame to the operator's wrist frame."""
     R_xr = Rotation.from_quat(np.asarray(quat_xyzw, float)).as_matrix()
     T = np.eye(4)
-    T[:3, :3] = XR_TO_SMPLX @ R_xr @ XR_TO_SMPLX.T @ rpy_deg_to_matrix(grip_to_wrist_rpy_deg)
+    R_grip_wrist = Rotation.from_euler("xyz", grip_to_wrist_rpy_deg, degrees=True).as_matrix()
+    T[:3, :3] = XR_TO_SMPLX @ R_xr @ XR_TO_SMPLX.T @ R_grip_wrist
     T[:3, 3] = XR_TO_SMPLX @ np.asarray(position, float)
     return T
