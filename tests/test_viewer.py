@@ -197,8 +197,12 @@ def test_viewer_page_buttons_drive_the_pedal(tmp_path):
     assert ep.outcome["outcome"] == "success" and "switch 1" in ep.outcome["reason"]
     with open(mcap, "rb") as fh:
         pedal = [json.loads(m.data) for _, _, m in make_reader(fh).iter_messages(topics=["/input/pedal"])]
-    # Only the viewer page's own presses: preview held and released, then success.
-    assert [(p["switch"], p["pressed"]) for p in pedal] == [(0, True), (0, False), (1, True)], pedal
+    # Only the viewer page's own presses: preview held and released, then success. The success
+    # button's release may land before the episode closes (a race of a few ms), so it may follow.
+    events = [(p["switch"], p["pressed"]) for p in pedal]
+    if events[-1:] == [(1, False)]:
+        events = events[:-1]
+    assert events == [(0, True), (0, False), (1, True)], pedal
     assert any(m["mode"] == "PREVIEW" for m in ep.modes), ep.modes
     assert ep.metadata["loop"]["preview"]["composited"] > 0
     (manifest,) = list(tmp_path.glob("*/session.json"))
