@@ -171,3 +171,45 @@ def test_the_pedal_hands_the_robot_to_the_operator_and_stats_report_the_policy(t
     assert r.returncode == 0, r.stdout + r.stderr
     table = (tmp_path / "report" / "table_ii.csv").read_text()
     assert "policy" in table and "preview" in table, table
+
+
+def test_a_state_only_policy_reads_the_sim_worlds_object_poses(trained, tmp_path):
+    """--cameras none --with-sim-state: a low-dim dataset (joints + the objects' poses); eval feeds
+    the policy the world's poses in the dataset's layout."""
+    demos = [p for p in (trained / "rec").iterdir() if p.is_dir() and "policy" not in p.name]
+    r = run_cli("export", "--format", "lerobot", "--out", tmp_path / "ds", *demos, "--fps", "15",
+                "--cameras", "none", "--with-sim-state", timeout=600)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    info = json.loads((tmp_path / "ds" / "meta" / "info.json").read_text())
+    assert not [k for k in info["features"] if k.startswith("observation.images")], info["features"]
+    env = info["features"]["observation.environment_state"]
+    objects = [n.removesuffix(".x") for n in env["names"][::7]]
+    assert "block" in objects and env["shape"] == [7 * len(objects)], env
+    assert env["names"][:7] == [f"{objects[0]}.{c}" for c in ("x", "y", "z", "qw", "qx", "qy", "qz")], env
+    train = shutil.which("lerobot-train", path=os.path.dirname(sys.executable))
+    args = [
+        train, "--dataset.repo_id=local/state", f"--dataset.root={tmp_path / 'ds'}", "--policy.type=act",
+        "--policy.device=cpu", "--steps=2", "--batch_size=2", f"--output_dir={tmp_path / 'train'}",
+        "--policy.push_to_hub=false", "--save_freq=2", "--wandb.enable=false", "--policy.dim_model=32",
+        "--policy.n_heads=2", "--policy.dim_feedforward=64", "--policy.n_encoder_layers=1",
+        "--policy.n_decoder_layers=1", "--policy.chunk_size=10", "--policy.n_action_steps=10",
+        "--num_workers=0",
+    ]  # fmt: skip
+    r = subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=tmp_path, env=os.environ)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    r = run_cli("eval", "--policy", tmp_path / "train", "--task", _short_task(tmp_path), "--rig",
+                SMALL_RIG, "--out", tmp_path / "eval", "--speed", "5", "--no-viewer", "--max-action-jump", "100",
+                timeout=600)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    _, ep = _one_episode(tmp_path)
+    policy = ep.metadata["episode"]["policy"]
+    assert policy["env_objects"] == objects and policy["cameras"] == {}, policy
+    assert ep.outcome["policy"]["inferences"] > 10, ep.outcome
+    # A dataset that does not name the objects: the policy is refused with the reason, nothing recorded.
+    meta = tmp_path / "ds" / "meta" / "info.json"
+    info["features"]["observation.environment_state"].pop("names")
+    meta.write_text(json.dumps(info))
+    r = run_cli("eval", "--policy", tmp_path / "train", "--task", "pick_place", "--rig", SMALL_RIG,
+                "--out", tmp_path / "eval2", "--no-viewer", timeout=600)  # fmt: skip
+    assert r.returncode != 0 and "does not name the objects" in r.stdout + r.stderr, r.stdout + r.stderr
+    assert not list((tmp_path / "eval2").glob("**/*.mcap"))

@@ -6,6 +6,8 @@
 #
 #   bash tools/closed_loop.sh                                   # 50 demos, 96x96, ACT, 20 eval episodes
 #   DEMOS=2 STEPS=4 EVAL=1 bash tools/closed_loop.sh            # the whole path in a few minutes
+#   OBS=state bash tools/closed_loop.sh                         # joints + the objects' poses, no images:
+#                                                               # the low-dim recipe that trains on a CPU
 set -euo pipefail
 cd "$(dirname "$0")/.."
 COLLECT=${COLLECT:-.venv/bin/collect}
@@ -18,6 +20,17 @@ DEVICE=${DEVICE:-cpu}
 SPEED=${SPEED:-5}
 BATCH=${BATCH:-8}
 OUT=${OUT:-outputs/closed_loop}
+OBS=${OBS:-images}
+EVAL_SPEED=${EVAL_SPEED:-1}
+if [ "$OBS" = state ]; then
+    VIEWS=(--cameras none --with-sim-state)
+    # A small ACT: three input tokens (latent, joints, object poses) need no ResNet or 512-wide model.
+    POLICY=(--policy.dim_model=256 --policy.n_heads=8 --policy.dim_feedforward=1024 --policy.chunk_size=20
+        --policy.n_action_steps=10)
+else
+    VIEWS=(--image-size 96x96 --cameras top_down,third_person)
+    POLICY=(--policy.pretrained_backbone_weights=null)
+fi
 export HF_HUB_OFFLINE=1
 rm -rf "$OUT"
 mkdir -p "$OUT"
@@ -26,15 +39,14 @@ t0=$(date +%s)
 "$COLLECT" record --task "$TASK" --episodes "$DEMOS" --speed "$SPEED" --out "$OUT/demos" \
     --rig tests/data/small_cameras.toml --no-viewer
 "$COLLECT" export --format lerobot --out "$OUT/dataset" "$OUT/demos" --task "$TASK" --only-success \
-    --image-size 96x96 --cameras top_down,third_person --fps 15
+    "${VIEWS[@]}" --fps 15
 t1=$(date +%s)
 "$TRAIN" --dataset.repo_id=local/closed_loop --dataset.root="$OUT/dataset" --policy.type=act \
     --policy.device="$DEVICE" --policy.push_to_hub=false --output_dir="$OUT/train" --steps="$STEPS" \
-    --batch_size="$BATCH" --save_freq="$STEPS" --wandb.enable=false --num_workers=2 \
-    --policy.pretrained_backbone_weights=null
+    --batch_size="$BATCH" --save_freq="$STEPS" --wandb.enable=false --num_workers=2 "${POLICY[@]}"
 t2=$(date +%s)
 "$COLLECT" eval --policy "$OUT/train" --task "$TASK" --episodes "$EVAL" --device "$DEVICE" \
-    --rig tests/data/small_cameras.toml --out "$OUT/demos" --speed 1 --no-viewer
+    --rig tests/data/small_cameras.toml --out "$OUT/demos" --speed "$EVAL_SPEED" --no-viewer
 t3=$(date +%s)
 "$COLLECT" stats "$OUT/demos" --out "$OUT/report"
-echo "closed loop: $DEMOS demos, $STEPS steps on $DEVICE; record+export $((t1 - t0)) s, train $((t2 - t1)) s, eval $((t3 - t2)) s; report $OUT/report/index.md"
+echo "closed loop ($OBS): $DEMOS demos, $STEPS steps on $DEVICE; record+export $((t1 - t0)) s, train $((t2 - t1)) s, eval $((t3 - t2)) s; report $OUT/report/index.md"

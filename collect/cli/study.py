@@ -11,6 +11,15 @@ from rich.table import Table
 from collect.cli.common import app, console, fail
 
 
+def _camera_list(cameras: str | None) -> list[str] | None:
+    """``--cameras``: None for every recorded view, [] for none, else the named views."""
+    if cameras is None:
+        return None
+    if cameras.strip().lower() == "none":
+        return []
+    return [c.strip() for c in cameras.split(",") if c.strip()] or None
+
+
 @app.command()
 def questionnaire(
     session: Path = typer.Option(..., "--session", help="The session folder (datasets/<session>)."),
@@ -139,7 +148,9 @@ def export_cmd(
     image_size: str | None = typer.Option(
         None, "--image-size", help="Resize every image to WxH (e.g. 128x96; policies train at 96-256 px)."
     ),
-    cameras: str | None = typer.Option(None, "--cameras", help="Only these views, comma-separated (default: all)."),
+    cameras: str | None = typer.Option(
+        None, "--cameras", help="Only these views, comma-separated (default: all; none: a state-only dataset)."
+    ),
     action_space: str = typer.Option(
         "joint", "--action-space", help="joint (the commanded joints) or ee (tool position + 6D rotation, hand joints)."
     ),
@@ -191,7 +202,7 @@ def export_cmd(
                 video_preset=video_preset,
                 with_sim_state=with_sim_state,
                 image_size=size,
-                cameras=[c for c in cameras.split(",") if c] if cameras else None,
+                cameras=_camera_list(cameras),
                 action_space=action_space,
             )
     except ExportError as exc:

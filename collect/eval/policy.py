@@ -45,6 +45,8 @@ class PolicyInfo:
     state_dim: int
     action_dim: int
     cameras: dict = field(default_factory=dict)  # camera name -> (height, width)
+    # observation.environment_state's objects, in the dataset's order (empty: the policy takes none)
+    env_objects: list = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return {
@@ -55,6 +57,7 @@ class PolicyInfo:
             "fps": self.fps,
             "action_space": self.action_space,
             "cameras": {k: list(v) for k, v in self.cameras.items()},
+            "env_objects": list(self.env_objects),
         }
 
 
@@ -72,7 +75,7 @@ def policy_info(path: Path, cfg) -> PolicyInfo:
     from lerobot.configs.types import FeatureType
 
     config_bytes = (path / "config.json").read_bytes()
-    dataset, fps, action_space = {}, None, None
+    dataset, fps, action_space, env_names = {}, None, None, None
     train = path / "train_config.json"
     if train.is_file():
         d = json.loads(train.read_text()).get("dataset", {})
@@ -82,6 +85,7 @@ def policy_info(path: Path, cfg) -> PolicyInfo:
             meta = json.loads(info.read_text())
             fps = meta.get("fps")
             action_space = meta.get("collect", {}).get("action_space")
+            env_names = meta.get("features", {}).get("observation.environment_state", {}).get("names")
     cameras, state_dim = {}, None
     for name, feat in cfg.input_features.items():
         if feat.type is FeatureType.VISUAL and name.startswith("observation.images."):
@@ -91,6 +95,16 @@ def policy_info(path: Path, cfg) -> PolicyInfo:
     if state_dim is None:
         raise PolicyError(f"{path}: the policy takes no observation.state; collect gives it the robot's joints")
     action_dim = int(cfg.output_features["action"].shape[0])
+    env_objects = []
+    if "observation.environment_state" in cfg.input_features:
+        # The export names it <object>.<x|y|z|qw|qx|qy|qz>: the objects, in order, every 7 values.
+        env_dim = int(cfg.input_features["observation.environment_state"].shape[0])
+        if not env_names or len(env_names) != env_dim or env_dim % 7:
+            raise PolicyError(
+                f"{path}: the policy takes observation.environment_state, but its dataset's meta/info.json "
+                "does not name the objects (export it with collect export --with-sim-state)"
+            )
+        env_objects = [n.rsplit(".", 1)[0] for n in env_names[::7]]
     if action_space is None:  # no dataset metadata: the action's size tells
         action_space = "joint" if action_dim == state_dim else "ee"
     return PolicyInfo(
@@ -103,6 +117,7 @@ def policy_info(path: Path, cfg) -> PolicyInfo:
         state_dim,
         action_dim,
         cameras,
+        env_objects,
     )
 
 
@@ -208,6 +223,13 @@ class PolicyPipeline:
                     f"{', '.join(c.name for c in rig.cameras) or 'no cameras'}"
                 )
             self.cameras[name] = (cam, (w, h))
+        if runner.info.env_objects:
+            physics = getattr(rig, "physics", None)
+            have = set(physics.poses()) if physics is not None else set()
+            missing = [o for o in runner.info.env_objects if o not in have]
+            if missing:
+                world = f"this rig's world has {', '.join(sorted(have)) or 'no objects'}" if physics else "no sim world"
+                raise PolicyError(f"{runner.info.path}: the policy reads the poses of {', '.join(missing)}; {world}")
         n = len(rig.kin.lower)
         if runner.info.state_dim != n + rig.adapter.dof:
             raise PolicyError(
@@ -248,6 +270,11 @@ class PolicyPipeline:
 
         state = np.concatenate([self.rig.arm.read_q(), self.rig.ee.read_q()]).astype(np.float32)
         obs = {"observation.state": state}
+        if self.runner.info.env_objects:  # the sim world's object poses, laid out as the export did
+            poses = self.rig.physics.poses()
+            obs["observation.environment_state"] = np.array(
+                [v for o in self.runner.info.env_objects for v in (*poses[o][0], *poses[o][1])], np.float32
+            )
         for name, (cam, size) in self.cameras.items():
             frame = cam.latest
             if frame is None or frame.color is None:

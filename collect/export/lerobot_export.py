@@ -584,7 +584,8 @@ def export_lerobot(
     rather than lerobot's own ``StreamingVideoEncoder`` (same interface and output; see there).
     ``vcodec``: one of lerobot's codecs (``VCODECS``); see ``DEFAULT_VCODEC`` for why h264 is the
     default. ``video_preset``: the encoder's speed preset (x264's names for h264/hevc, 0-13 for
-    libsvtav1; default ``video.H264_PRESET`` / 12), with ``fast_encoder`` only."""
+    libsvtav1; default ``video.H264_PRESET`` / 12), with ``fast_encoder`` only. ``cameras``: the
+    views to export (None: every recorded one; []: none, a state-only dataset)."""
     from concurrent.futures import ThreadPoolExecutor
 
     _check_encoding_options(vcodec, video_preset, fast_encoder)
@@ -606,7 +607,9 @@ def export_lerobot(
 
     first = read[chosen[0].path]
     recorded = sorted(c for c in map(camera_of, first.counts) if c is not None)
-    if cameras:
+    if cameras == []:  # --cameras none: a state-only dataset
+        pass
+    elif cameras:
         missing = [c for c in cameras if c not in recorded]
         if missing:
             raise ExportError(f"--cameras {','.join(missing)}: not recorded; the episodes have {', '.join(recorded)}")
