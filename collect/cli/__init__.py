@@ -17,8 +17,14 @@ __all__ = ["app", "main"]
 
 
 def main() -> None:
+    from collect.interrupt import Terminated, install
+
+    install()
     try:
         app()
+    except Terminated as exc:
+        err_console.print(f"terminated ({exc})")
+        sys.exit(143)
     except KeyboardInterrupt:
         err_console.print("interrupted")
         sys.exit(130)

@@ -17,6 +17,7 @@ from scipy.spatial.transform import Rotation
 from collect.devices.pedal import DISCARD, PREVIEW, STOP, Mark, OutcomeDecoder
 from collect.episode import log as L
 from collect.episode import scene3d
+from collect.interrupt import Terminated
 from collect.preview.align import JointInterpolationPlanner, PlanningError
 from collect.preview.modes import SEGMENT_KIND, Mode, ModeMachine, Transition
 from collect.teleop.safety import end_effector_chain, guarded_chain, workspace_checker
@@ -594,9 +595,11 @@ def run_fixed_rate(loop: EpisodeLoop, clock, rate_hz: float, timer: LoopTimer, o
                 now = clock.now_ns()
                 timer.record(t_next, now)
                 result = loop.step(now)
-            except KeyboardInterrupt:
-                # Ctrl+C ends the episode cleanly: segments closed, outcome written, file finished.
-                return loop.finish(clock.now_ns(), "stopped", "interrupted (Ctrl+C)")
+            except KeyboardInterrupt as exc:
+                # Ctrl+C (or SIGTERM/SIGHUP, collect.interrupt) ends the episode cleanly: segments
+                # closed, outcome written, file finished.
+                how = f"terminated ({exc})" if isinstance(exc, Terminated) else "interrupted (Ctrl+C)"
+                return loop.finish(clock.now_ns(), "stopped", how)
             if result is not None:
                 return result
             t_next += period
