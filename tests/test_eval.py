@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 import urllib.request
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,6 +27,22 @@ os.environ["HF_HUB_OFFLINE"] = "1"  # lerobot never reaches for the hub here
 SMALL_RIG = DATA / "small_cameras.toml"
 
 
+def _train_tiny_act(dataset, out, repo_id, steps, *extra):
+    """lerobot-train a few steps of a tiny ACT on ``dataset`` into ``out``."""
+    train = shutil.which("lerobot-train", path=os.path.dirname(sys.executable))
+    args = [
+        train, f"--dataset.repo_id={repo_id}", f"--dataset.root={dataset}", "--policy.type=act",
+        "--policy.device=cpu", f"--steps={steps}", "--batch_size=2", f"--output_dir={out}",
+        "--policy.push_to_hub=false", f"--save_freq={steps}", "--wandb.enable=false", "--policy.dim_model=64",
+        "--policy.n_heads=2", "--policy.dim_feedforward=128", "--policy.n_encoder_layers=1",
+        "--policy.n_decoder_layers=1", "--policy.chunk_size=10", "--policy.n_action_steps=10",
+        "--num_workers=0", *extra,
+    ]  # fmt: skip
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    r = subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=Path(out).parent, env=env)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """record 2 episodes -> export (64x48, one view) -> lerobot-train 4 steps of a tiny ACT."""
@@ -36,18 +53,7 @@ def trained(tmp_path_factory):
     r = run_cli("export", "--format", "lerobot", "--out", root / "ds", root / "rec", "--fps", "15",
                 "--image-size", "64x48", "--cameras", "top_down", timeout=600)  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
-    train = shutil.which("lerobot-train", path=os.path.dirname(sys.executable))
-    args = [
-        train, "--dataset.repo_id=local/ds", f"--dataset.root={root / 'ds'}", "--policy.type=act",
-        "--policy.device=cpu", "--steps=4", "--batch_size=2", f"--output_dir={root / 'train'}",
-        "--policy.push_to_hub=false", "--save_freq=4", "--wandb.enable=false", "--policy.dim_model=64",
-        "--policy.n_heads=2", "--policy.dim_feedforward=128", "--policy.n_encoder_layers=1",
-        "--policy.n_decoder_layers=1", "--policy.chunk_size=10", "--policy.n_action_steps=10",
-        "--num_workers=0", "--policy.pretrained_backbone_weights=null",
-    ]  # fmt: skip
-    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    r = subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=root, env=env)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    _train_tiny_act(root / "ds", root / "train", "local/ds", 4, "--policy.pretrained_backbone_weights=null")
     return root
 
 
@@ -186,17 +192,7 @@ def test_a_state_only_policy_reads_the_sim_worlds_object_poses(trained, tmp_path
     objects = [n.removesuffix(".x") for n in env["names"][::7]]
     assert "block" in objects and env["shape"] == [7 * len(objects)], env
     assert env["names"][:7] == [f"{objects[0]}.{c}" for c in ("x", "y", "z", "qw", "qx", "qy", "qz")], env
-    train = shutil.which("lerobot-train", path=os.path.dirname(sys.executable))
-    args = [
-        train, "--dataset.repo_id=local/state", f"--dataset.root={tmp_path / 'ds'}", "--policy.type=act",
-        "--policy.device=cpu", "--steps=2", "--batch_size=2", f"--output_dir={tmp_path / 'train'}",
-        "--policy.push_to_hub=false", "--save_freq=2", "--wandb.enable=false", "--policy.dim_model=32",
-        "--policy.n_heads=2", "--policy.dim_feedforward=64", "--policy.n_encoder_layers=1",
-        "--policy.n_decoder_layers=1", "--policy.chunk_size=10", "--policy.n_action_steps=10",
-        "--num_workers=0",
-    ]  # fmt: skip
-    r = subprocess.run(args, capture_output=True, text=True, timeout=900, cwd=tmp_path, env=os.environ)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    _train_tiny_act(tmp_path / "ds", tmp_path / "train", "local/state", 2)
     r = run_cli("eval", "--policy", tmp_path / "train", "--task", _short_task(tmp_path), "--rig",
                 SMALL_RIG, "--out", tmp_path / "eval", "--speed", "5", "--no-viewer", "--max-action-jump", "100",
                 timeout=600)  # fmt: skip
